@@ -1,0 +1,1 @@
+"""The loopback simulator: CiA 402 drives on the wire over the robot's physics."""

@@ -1,0 +1,199 @@
+"""Rigid-body dynamics of the closed chain, in task space, for the simulator.
+
+Generalised coordinates: the end-effector position X (2,).  Each chain's actuated angle
+th_i(X) comes from the loop closure (the chain's own inverse kinematics), so
+
+    thdot_i  = S_i(X) . Xdot
+    thddot_i = S_i(X) . Xddot + c_i(X, Xdot)
+    c_i      = (la_i cos(qb_i - th_i) thdot_i^2 + lb_i qbdot_i^2) / (la_i sin(qb_i - th_i))
+
+(differentiate O = A + la u(th) + lb u(qb) twice and project on u(qb)).  The kinetic
+energy is T = 1/2 m_O |Xdot|^2 + 1/2 sum J_i thdot_i^2 with
+
+    J_i = rotor inertia * gear^2 + active link inertia about A_i + (m_b / 2) la_i^2
+    m_O = end-effector mass + sum m_b / 2
+
+(each passive link lumped half at B_i and half at O: the documented model).  Lagrange's
+equations then reduce, because the Christoffel terms of the S_i cancel, to
+
+    M(X) Xddot + S^T (J o c) = S^T (tau - friction),   M = m_O I + S^T diag(J) S
+
+which is the issue's M(X) Xddot + C(X, Xdot) Xdot = S^T (tau - friction), with
+friction_i = b_i thdot_i + fc_i tanh(thdot_i / eps).  Integrated with classical RK4 at the
+loop period (energy drift ~1e-13 per second in free motion: see the tests).
+
+This module deliberately does not import rpmctl's kinematics: the simulated robot is an
+independent implementation that the controller's model is tested against.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+
+class PhysicsError(RuntimeError):
+    """The simulated mechanism left its assembly (a chain cannot close)."""
+
+
+@dataclass(frozen=True)
+class ChainParams:
+    ax: float
+    ay: float
+    la: float
+    lb: float
+    mode: float
+    inertia: float  # J_i, kg m^2 at the joint
+    viscous: float  # N m s / rad
+    coulomb: float  # N m
+    eps: float  # rad/s
+
+
+class RobotPhysics:
+    """The true robot: task-space state (X, Xdot) and continuous joint angles."""
+
+    def __init__(self, chains: tuple[ChainParams, ChainParams, ChainParams], point_mass: float, x0, v0=(0.0, 0.0)):
+        self.chains = chains
+        self.point_mass = float(point_mass)
+        self.x, self.y = float(x0[0]), float(x0[1])
+        self.vx, self.vy = float(v0[0]), float(v0[1])
+        self.work_in = 0.0  # integral of thdot . tau
+        self.work_friction = 0.0  # integral of thdot . friction (>= 0)
+        self.time = 0.0
+        th = self._angles(self.x, self.y)
+        self._th = list(th)  # continuous (unwrapped) joint angles
+
+    # ----------------------------------------------------------- kinematics
+    def _chain(self, c: ChainParams, x: float, y: float):
+        rx, ry = x - c.ax, y - c.ay
+        L2 = rx * rx + ry * ry
+        L = math.sqrt(L2)
+        cosg = (c.la * c.la + L2 - c.lb * c.lb) / (2.0 * c.la * L)
+        if not -1.0 < cosg < 1.0:
+            raise PhysicsError(f"chain cannot close at ({x * 1e3:.2f}, {y * 1e3:.2f}) mm")
+        th = math.atan2(ry, rx) + c.mode * math.acos(cosg)
+        ct, st = math.cos(th), math.sin(th)
+        ux, uy = rx - c.la * ct, ry - c.la * st  # O - B, length lb
+        qb = math.atan2(uy, ux)
+        cq, sq = math.cos(qb), math.sin(qb)
+        sn = math.sin(qb - th)
+        cs = math.cos(qb - th)
+        return th, ct, st, cq, sq, sn, cs
+
+    def _angles(self, x, y):
+        return tuple(self._chain(c, x, y)[0] for c in self.chains)
+
+    # ----------------------------------------------------------- dynamics
+    def _eval(self, x, y, vx, vy, tau):
+        """Xddot and the powers (thdot . tau, thdot . friction) at one state."""
+        m = self.point_mass
+        m00 = m01 = m11 = 0.0
+        m00 = m11 = m
+        fx = fy = 0.0
+        p_in = p_fr = 0.0
+        for c, t in zip(self.chains, tau):
+            th, ct, st, cq, sq, sn, cs = self._chain(c, x, y)
+            k = 1.0 / (c.la * sn)
+            s0, s1 = cq * k, sq * k  # row of S
+            kb = 1.0 / (c.lb * -sn)  # 1 / (lb sin(th - qb))
+            b0, b1 = ct * kb, st * kb  # row of the passive-joint Jacobian
+            w = s0 * vx + s1 * vy  # thdot
+            wb = b0 * vx + b1 * vy  # qbdot
+            conv = (c.la * cs * w * w + c.lb * wb * wb) * k
+            fr = c.viscous * w + c.coulomb * math.tanh(w / c.eps)
+            J = c.inertia
+            m00 += J * s0 * s0
+            m01 += J * s0 * s1
+            m11 += J * s1 * s1
+            g = t - fr - J * conv  # generalised joint force
+            fx += s0 * g
+            fy += s1 * g
+            p_in += w * t
+            p_fr += w * fr
+        idet = 1.0 / (m00 * m11 - m01 * m01)
+        return (m11 * fx - m01 * fy) * idet, (m00 * fy - m01 * fx) * idet, p_in, p_fr
+
+    def step(self, tau, dt: float) -> None:
+        """Advance by dt with joint torques tau (held constant over the step), RK4."""
+        x, y, vx, vy = self.x, self.y, self.vx, self.vy
+        a1x, a1y, p1, q1 = self._eval(x, y, vx, vy, tau)
+        h = 0.5 * dt
+        x2, y2, vx2, vy2 = x + h * vx, y + h * vy, vx + h * a1x, vy + h * a1y
+        a2x, a2y, p2, q2 = self._eval(x2, y2, vx2, vy2, tau)
+        x3, y3, vx3, vy3 = x + h * vx2, y + h * vy2, vx + h * a2x, vy + h * a2y
+        a3x, a3y, p3, q3 = self._eval(x3, y3, vx3, vy3, tau)
+        x4, y4, vx4, vy4 = x + dt * vx3, y + dt * vy3, vx + dt * a3x, vy + dt * a3y
+        a4x, a4y, p4, q4 = self._eval(x4, y4, vx4, vy4, tau)
+        s = dt / 6.0
+        self.x = x + s * (vx + 2 * vx2 + 2 * vx3 + vx4)
+        self.y = y + s * (vy + 2 * vy2 + 2 * vy3 + vy4)
+        self.vx = vx + s * (a1x + 2 * a2x + 2 * a3x + a4x)
+        self.vy = vy + s * (a1y + 2 * a2y + 2 * a3y + a4y)
+        self.work_in += s * (p1 + 2 * p2 + 2 * p3 + p4)
+        self.work_friction += s * (q1 + 2 * q2 + 2 * q3 + q4)
+        self.time += dt
+        th = self._angles(self.x, self.y)
+        prev = self._th
+        for i in range(3):
+            d = th[i] - prev[i]
+            prev[i] += d - 2.0 * math.pi * round(d / (2.0 * math.pi))
+
+    # ----------------------------------------------------------- views
+    @property
+    def position(self) -> tuple[float, float]:
+        return self.x, self.y
+
+    @property
+    def velocity(self) -> tuple[float, float]:
+        return self.vx, self.vy
+
+    def joint_angles(self) -> tuple[float, float, float]:
+        """Continuous actuated joint angles th_i (rad)."""
+        return tuple(self._th)
+
+    def joint_velocities(self) -> tuple[float, float, float]:
+        out = []
+        for c in self.chains:
+            _, _, _, cq, sq, sn, _ = self._chain(c, self.x, self.y)
+            out.append((cq * self.vx + sq * self.vy) / (c.la * sn))
+        return tuple(out)
+
+    def kinetic_energy(self, x=None, y=None, vx=None, vy=None) -> float:
+        x = self.x if x is None else x
+        y = self.y if y is None else y
+        vx = self.vx if vx is None else vx
+        vy = self.vy if vy is None else vy
+        T = 0.5 * self.point_mass * (vx * vx + vy * vy)
+        for c in self.chains:
+            _, _, _, cq, sq, sn, _ = self._chain(c, x, y)
+            w = (cq * vx + sq * vy) / (c.la * sn)
+            T += 0.5 * c.inertia * w * w
+        return T
+
+    def accel(self, X, V, tau) -> np.ndarray:
+        ax, ay, _, _ = self._eval(X[0], X[1], V[0], V[1], tau)
+        return np.array([ax, ay])
+
+    def jacobian(self, X) -> np.ndarray:
+        rows = []
+        for c in self.chains:
+            _, _, _, cq, sq, sn, _ = self._chain(c, X[0], X[1])
+            rows.append((cq / (c.la * sn), sq / (c.la * sn)))
+        return np.array(rows)
+
+    def inverse_dynamics(self, X, V, A) -> np.ndarray:
+        """The minimum-norm joint torques that produce Xddot = A at (X, V)."""
+        S = self.jacobian(X)
+        zero = (0.0, 0.0, 0.0)
+        # generalised force needed: M A + S^T (J c + friction) = S^T tau
+        ax0, ay0, _, _ = self._eval(X[0], X[1], V[0], V[1], zero)  # A with tau = 0
+        M = self.mass_matrix(X)
+        F = M @ (np.asarray(A, float) - np.array([ax0, ay0]))
+        return S @ np.linalg.solve(S.T @ S, F)
+
+    def mass_matrix(self, X) -> np.ndarray:
+        S = self.jacobian(X)
+        J = np.array([c.inertia for c in self.chains])
+        return self.point_mass * np.eye(2) + S.T @ (J[:, None] * S)

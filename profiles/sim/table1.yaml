@@ -1,0 +1,27 @@
+# A simulated build: the robot as the paper measured it (Table I).  The simulator's
+# physics uses this geometry; the controller never sees it.
+name: table1
+geometry:
+  base_mm: [[0, 250], [433, 2.1571], [436.5436, 500.4123]]
+  active_link_mm: [243.4827, 243.5634, 242.3579]
+  passive_link_mm: [243.8194, 243.9168, 246.7952]
+  encoder_bias_rad: [2.2215e-3, 1.2223e-3, 2.7343e-3]
+  working_mode: [1, 1, 1]
+encoder:
+  noise_rad: 0.0          # Gaussian noise added to every reading (quantisation is always on)
+  seed: 1
+dynamics:
+  # A 200 W servo motor has a rotor of about 1.4e-5 kg m^2; through a 50:1 harmonic gear
+  # that is 0.035 kg m^2 at the joint, the largest inertia in the machine.
+  rotor_inertia_kg_m2: 1.4e-5
+  # Aluminium active link, 244 mm, about 0.3 kg: m l^2 / 3 = 6e-3 kg m^2 about the joint.
+  active_link_inertia_kg_m2: 6.0e-3
+  # Passive link about 0.3 kg, lumped half at B_i and half at O (documented model).
+  passive_link_mass_kg: 0.3
+  # End-effector joint and tool.
+  end_effector_mass_kg: 0.5
+  # Harmonic gear friction at the joint: a few per cent of the 32 N*m rated torque.
+  viscous_nm_s_per_rad: 0.5
+  coulomb_nm: 0.8
+  coulomb_smoothing_rad_s: 1.0e-3
+initial_position_mm: [290, 250]

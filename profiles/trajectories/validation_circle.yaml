@@ -1,0 +1,17 @@
+# The paper's validation circle: centre (216.5, 250) mm, radius 70 mm, twice around.
+name: paper-validation-circle
+path:
+  kind: circle
+  center_m: [0.2165, 0.25]
+  radius_m: 0.07
+  start_angle_deg: 0
+  sweep_deg: 720
+motion:
+  kind: trapezoidal
+  max_velocity_m_s: 0.1
+  max_acceleration_m_s2: 1.0
+samples:
+  count: 100
+  settle_s: 0.1
+  average_s: 0.02
+settle_s: 0.2

@@ -1,0 +1,163 @@
+"""The rpmctl command line: one parser, ``main(argv) -> exit code``.
+
+Exit codes: 0 ok, 1 runtime failure (a fault, hardware that does not answer), 2 usage or
+configuration error (nothing moved).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from pathlib import Path
+from typing import Optional
+
+from . import __version__
+from .errors import ConfigError, PlanningError, RpmctlError
+
+log = logging.getLogger("rpmctl")
+
+EXIT_OK, EXIT_FAILURE, EXIT_USAGE = 0, 1, 2
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # usage errors: exit 2 with the message, no traceback
+        self.print_usage(sys.stderr)
+        raise SystemExit(f"{self.prog}: error: {message}") from None
+
+
+def _add_profile(p, sim=True):
+    p.add_argument("--profile", metavar="P", help="robot profile YAML (default profiles/robot.yaml or $RPMCTL_PROFILE)")
+    if sim:
+        p.add_argument("--sim-build", metavar="B",
+                       help="simulated build: a YAML file or a name in profiles/sim (default table1)")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = _Parser(prog="rpmctl", description="Control daemon for a redundantly actuated planar parallel manipulator.")
+    ap.add_argument("--version", action="version", version=f"rpmctl {__version__}")
+    ap.add_argument("-v", "--verbose", action="count", default=0, help="more logging (-vv for debug)")
+    sub = ap.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    p = sub.add_parser("check", help="validate a profile and trajectory files; print a summary and the CAN bus load")
+    _add_profile(p, sim=False)
+    p.add_argument("files", nargs="*", metavar="FILE.yaml", help="trajectory, profile or simulated-build files")
+    p.add_argument("--json", action="store_true")
+
+    p = sub.add_parser("drives", help="commissioning: boot the network, print each drive")
+    _add_profile(p)
+    p.add_argument("--enable-test", action="store_true",
+                   help="enable in torque mode at zero torque for 1 s, then disable")
+    p.add_argument("--json", action="store_true")
+
+    p = sub.add_parser("track", help="follow a trajectory file (on the simulator unless the profile says hardware)")
+    _add_profile(p)
+    p.add_argument("file", metavar="FILE", help="trajectory YAML, or a name in profiles/trajectories")
+    p.add_argument("--output", metavar="run.mcap", help="MCAP log (default runs/track-<time>.mcap)")
+    p.add_argument("--plot", metavar="errors.png", help="draw the X and Y tracking errors (the paper's Fig. 4)")
+    p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    p.add_argument("--realtime", action="store_true", help="on the simulator: pace by the wall clock, not lockstep")
+    p.add_argument("--fault", action="append", default=[], metavar="SPEC",
+                   help="simulator fault injection, e.g. drive_fault@500:node=2,code=0x2310 (repeatable)")
+    p.add_argument("--standalone", action="store_true", help="never hand the job to a running daemon")
+    p.add_argument("--socket", metavar="PATH", help="the daemon's control socket")
+    p.add_argument("--no-progress", action="store_true")
+
+    p = sub.add_parser("calibrate", help="drive the calibration path, identify the 12 parameters, validate")
+    _add_profile(p)
+    p.add_argument("--path", default="grid", metavar="NAME|FILE",
+                   help="'grid' (recommended, default), 'paper' (the paper's circle) or a trajectory YAML with samples")
+    p.add_argument("--output", metavar="calibrated.yaml", help="calibrated profile (default calibrated.yaml)")
+    p.add_argument("--log", metavar="run.mcap", help="MCAP log of the collection (default runs/calibrate-<time>.mcap)")
+    p.add_argument("--plot", metavar="DIR", help="write the validation figures (the paper's Fig. 3) here")
+    p.add_argument("--json", action="store_true")
+    p.add_argument("--datum", default="l_a1", metavar="NAME",
+                   help="the parameter held at its profile value to fix the invisible scale (default l_a1)")
+    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--maxiter", type=int, default=None, help="DE generations (default: the recommended settings)")
+    p.add_argument("--paper-settings", action="store_true", help="DE exactly as the paper: N = 120, F 0.5, CR 0.8")
+    p.add_argument("--standalone", action="store_true")
+    p.add_argument("--socket", metavar="PATH")
+    p.add_argument("--no-progress", action="store_true")
+
+    p = sub.add_parser("identify", help="identify the kinematic parameters from a calibration log or CSV, offline")
+    _add_profile(p)
+    p.add_argument("data", metavar="LOG.mcap|readings.csv")
+    p.add_argument("--output", metavar="calibrated.yaml")
+    p.add_argument("--json", action="store_true")
+    p.add_argument("--datum", default="l_a1", metavar="NAME")
+    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--maxiter", type=int, default=None)
+    p.add_argument("--paper-settings", action="store_true")
+    p.add_argument("--no-progress", action="store_true")
+
+    p = sub.add_parser("replay", help="feed a recorded run through the estimator and controller again")
+    _add_profile(p, sim=False)
+    p.add_argument("log_file", metavar="LOG.mcap")
+    p.add_argument("--json", action="store_true")
+    p.add_argument("--plot", metavar="out.png")
+
+    p = sub.add_parser("serve", help="run as the system service: own the bus and the loop")
+    p.add_argument("--config", metavar="FILE", help="service configuration (default: built-in simulator)")
+    p.add_argument("--socket", metavar="PATH", help="control socket path (overrides the configuration)")
+
+    p = sub.add_parser("sim", help="serve the simulated drives on a bus that crosses processes")
+    _add_profile(p)
+    p.add_argument("--listen", default="127.0.0.1:29536", metavar="HOST:PORT",
+                   help="socketcand-protocol server address (loopback)")
+    p.add_argument("--fault", action="append", default=[], metavar="SPEC")
+
+    for name, text in (("status", "show the daemon's state"), ("enable", "enable the drives (hold position)"),
+                       ("disable", "ramp to zero torque and disable"), ("stop", "stop the current job"),
+                       ("estop", "quick stop now"), ("reset", "clear a fault")):
+        p = sub.add_parser(name, help=text)
+        p.add_argument("--socket", metavar="PATH")
+        p.add_argument("--json", action="store_true")
+    return ap
+
+
+def _setup_logging(verbose: int) -> None:
+    level = logging.WARNING if verbose == 0 else logging.INFO if verbose == 1 else logging.DEBUG
+    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
+
+
+def main(argv: Optional[list[str]] = None) -> int:
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:
+        if exc.code not in (0, None):
+            if isinstance(exc.code, str):
+                print(exc.code, file=sys.stderr)
+            return EXIT_USAGE
+        return EXIT_OK
+    _setup_logging(args.verbose)
+    from . import commands
+
+    handler = getattr(commands, "cmd_" + args.command)
+    try:
+        return int(handler(args) or 0)
+    except ConfigError as err:
+        print(f"rpmctl {args.command}: configuration error:\n{err}", file=sys.stderr)
+        return EXIT_USAGE
+    except PlanningError as err:
+        print(f"rpmctl {args.command}: trajectory rejected before any motion:\n{err}", file=sys.stderr)
+        return EXIT_USAGE
+    except RpmctlError as err:
+        print(f"rpmctl {args.command}: {err}", file=sys.stderr)
+        return EXIT_FAILURE
+    except KeyboardInterrupt:
+        print(f"rpmctl {args.command}: interrupted", file=sys.stderr)
+        return 130
+    except Exception as err:  # HAL errors and the unexpected: a message, exit 1
+        from hal.errors import HalError
+
+        if isinstance(err, HalError):
+            print(f"rpmctl {args.command}: hardware: {err}", file=sys.stderr)
+            return EXIT_FAILURE
+        raise
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,169 @@
+"""Assemble the hardware (and, on the simulator, the simulated robot) from profiles.
+
+This is where the validated profiles become the HAL's plain configuration objects:
+the HAL knows nothing of rpmctl's profiles.
+"""
+
+from __future__ import annotations
+
+import itertools
+import logging
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Optional
+
+from hal.base import Hardware
+from hal.canopen.hardware import CanopenConfig, CanopenHardware, DriveSpec
+from hal.sim.drives import SimDriveSpec, SimSettings, SimulatedDrives
+from hal.sim.faults import FaultScript
+from hal.sim.physics import ChainParams, RobotPhysics
+from hal.units import JointUnits
+
+from .config import PACKAGE_ROOT, RobotProfile, SimBuildModel
+
+log = logging.getLogger(__name__)
+_channel_counter = itertools.count()
+
+
+def eds_path() -> str:
+    for cand in (Path("profiles/drive.eds"), PACKAGE_ROOT / "profiles" / "drive.eds"):
+        if cand.exists():
+            return str(cand)
+    raise FileNotFoundError("profiles/drive.eds not found")
+
+
+def joint_units(profile: RobotProfile) -> tuple[JointUnits, JointUnits, JointUnits]:
+    return tuple(
+        JointUnits(d.counts_per_rev, d.gear_ratio, d.motor_rated_torque_mnm, d.direction, d.zero_offset_counts)
+        for d in profile.drives
+    )
+
+
+def bus_kwargs(profile: RobotProfile, channel: Optional[str] = None) -> dict:
+    b = profile.bus
+    if b.interface is None:
+        return dict(b.options)  # python-can's configuration file and environment decide
+    kw = {"interface": b.interface, "bitrate": b.bitrate, **b.options}
+    ch = channel if channel is not None else b.channel
+    if ch is not None:
+        kw["channel"] = ch
+    if b.interface == "virtual":
+        kw.pop("bitrate", None)
+    return kw
+
+
+def canopen_config(profile: RobotProfile, *, lockstep: bool, channel: Optional[str] = None) -> CanopenConfig:
+    b = profile.bus
+    units = joint_units(profile)
+    return CanopenConfig(
+        drives=tuple(DriveSpec(d.node_id, d.name, u, d.max_torque_permille) for d, u in zip(profile.drives, units)),
+        eds=eds_path(),
+        period_s=profile.period_s,
+        bus_kwargs=bus_kwargs(profile, channel),
+        lockstep=lockstep,
+        master_node_id=b.master_node_id,
+        master_heartbeat_ms=b.master_heartbeat_ms,
+        drive_heartbeat_ms=b.drive_heartbeat_ms,
+        heartbeat_timeout_factor=b.heartbeat_timeout_factor,
+        boot_timeout_s=b.boot_timeout_s,
+        sdo_timeout_s=b.sdo_timeout_s,
+        tpdo_fields=tuple(b.tpdo_fields),
+        tpdo_wait_fraction=b.tpdo_wait_fraction,
+    )
+
+
+def build_physics(profile: RobotProfile, build: SimBuildModel, x0_m=None) -> RobotPhysics:
+    g = build.geometry.to_geometry()
+    dyn = build.dynamics
+    chains = []
+    for i, d in enumerate(profile.drives):
+        J = float(dyn.rotor_inertia_kg_m2 * d.gear_ratio**2 + dyn.active_link_inertia_kg_m2
+                  + 0.5 * dyn.passive_link_mass_kg * float(g.active[i]) ** 2)
+        chains.append(ChainParams(float(g.base[i, 0]), float(g.base[i, 1]), float(g.active[i]), float(g.passive[i]),
+                                  float(g.mode[i]), J, dyn.viscous_nm_s_per_rad, dyn.coulomb_nm, dyn.coulomb_smoothing_rad_s))
+    m = dyn.end_effector_mass_kg + 3 * 0.5 * dyn.passive_link_mass_kg
+    x0 = x0_m if x0_m is not None else (build.initial_position_mm[0] * 1e-3, build.initial_position_mm[1] * 1e-3)
+    return RobotPhysics(tuple(chains), m, x0)
+
+
+def build_simulator(profile: RobotProfile, build: SimBuildModel, *, clock: str, bus_kwargs_: dict,
+                    faults: Optional[FaultScript] = None, x0_m=None, bus=None) -> SimulatedDrives:
+    units = joint_units(profile)
+    specs = tuple(SimDriveSpec(d.node_id, u, d.max_torque_permille) for d, u in zip(profile.drives, units))
+    settings = SimSettings(
+        period_s=profile.period_s,
+        clock=clock,
+        encoder_bias_rad=tuple(build.geometry.encoder_bias_rad),
+        encoder_noise_rad=build.encoder.noise_rad,
+        seed=build.encoder.seed,
+        vendor_id=build.vendor_id,
+        product_code=build.product_code,
+    )
+    return SimulatedDrives(specs, build_physics(profile, build, x0_m), settings, eds_path(), bus=bus,
+                           bus_kwargs=bus_kwargs_, faults=faults)
+
+
+@dataclass
+class Rig:
+    """The hardware the loop drives, and the simulator behind it when there is one."""
+
+    hardware: Hardware
+    sim: Optional[SimulatedDrives]
+    lockstep: bool
+
+    def truth(self):
+        return None if self.sim is None else self.sim.truth
+
+    def close(self) -> None:
+        try:
+            self.hardware.shutdown()
+        finally:
+            if self.sim is not None:
+                self.sim.stop()
+
+
+def build_rig(profile: RobotProfile, build: Optional[SimBuildModel] = None, *, lockstep: Optional[bool] = None,
+              faults: Optional[FaultScript] = None, x0_m=None, transport: str = "loopback") -> Rig:
+    """Hardware from the profile's bus; with ``bus.simulate`` the simulated robot too.
+
+    In lockstep on the in-process bus, ``transport="loopback"`` (default) wires master
+    and simulator through :class:`hal.sim.loopback.LoopbackHub` (frames delivered in the
+    sender's thread: fast and deterministic); ``transport="bus"`` uses the profile's
+    python-can interface as it is (``virtual`` by default).  On the in-process virtual
+    bus each rig gets a channel of its own, so that rigs in one process never hear each
+    other.
+    """
+    sim = None
+    channel = None
+    if transport not in ("loopback", "bus"):
+        raise ValueError(f"transport must be 'loopback' or 'bus', got {transport!r}")
+    if profile.bus.simulate and (lockstep is None or lockstep) and transport == "loopback" \
+            and profile.bus.interface == "virtual":
+        from hal.sim.loopback import LoopbackHub
+
+        if build is None:
+            from .config import load_sim_build
+
+            build = load_sim_build()
+        hub = LoopbackHub()
+        sim = build_simulator(profile, build, clock="lockstep", bus_kwargs_={}, faults=faults, x0_m=x0_m,
+                              bus=hub.bus(channel="sim"))
+        sim.start()
+        hw = CanopenHardware(canopen_config(profile, lockstep=True), bus=hub.bus(channel="master"))
+        return Rig(hw, sim, True)
+    if profile.bus.simulate:
+        if build is None:
+            from .config import load_sim_build
+
+            build = load_sim_build()
+        lockstep = True if lockstep is None else lockstep
+        if profile.bus.interface == "virtual":
+            channel = f"{profile.bus.channel}-{os.getpid()}-{next(_channel_counter)}"
+        sim = build_simulator(profile, build, clock="lockstep" if lockstep else "realtime",
+                              bus_kwargs_=bus_kwargs(profile, channel), faults=faults, x0_m=x0_m)
+        sim.start()
+    else:
+        lockstep = False
+    hw = CanopenHardware(canopen_config(profile, lockstep=bool(lockstep), channel=channel))
+    return Rig(hw, sim, bool(lockstep))

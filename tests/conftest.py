@@ -1,0 +1,28 @@
+import os
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+PROFILES = ROOT / "profiles"
+
+
+@pytest.fixture(autouse=True)
+def _cwd_root(monkeypatch):
+    """Every test runs from the repository root, as the README's commands do."""
+    monkeypatch.chdir(ROOT)
+
+
+@pytest.fixture
+def profile():
+    from rpmctl.config import load_profile
+
+    return load_profile(PROFILES / "robot.yaml")
+
+
+@pytest.fixture
+def build():
+    from rpmctl.config import load_sim_build
+
+    return load_sim_build(PROFILES / "sim" / "table1.yaml")

@@ -1,0 +1,110 @@
+"""Config at the door: typed, frozen, and every error names file, key, value and range."""
+
+import pytest
+import yaml
+
+from rpmctl import config as C
+from rpmctl.cli import main
+from rpmctl.errors import ConfigError
+
+ROOT_PROFILE = "profiles/robot.yaml"
+
+
+def write(tmp_path, name, data):
+    p = tmp_path / name
+    p.write_text(yaml.safe_dump(data) if not isinstance(data, str) else data)
+    return p
+
+
+def robot_dict():
+    d = yaml.safe_load(open(ROOT_PROFILE))
+    d["drives"] = yaml.safe_load(open("profiles/drives.yaml"))["drives"]
+    return d
+
+
+def test_profiles_load_and_are_frozen(profile, build):
+    assert profile.control.rate_hz == 1000
+    assert profile.geometry.working_mode == (1, 1, 1)
+    assert build.geometry.base_mm[2] == (436.5436, 500.4123)
+    with pytest.raises(Exception):
+        profile.control.rate_hz = 5  # frozen
+    g = profile.geometry.to_geometry()
+    assert g.active[0] == pytest.approx(0.244)
+
+
+@pytest.mark.parametrize("path,value,needle", [
+    (("control", "rate_hz"), 5000, "control.rate_hz = 5000: Input should be less than or equal to 1000"),
+    (("control", "rate_hz"), 10, "greater than or equal to 100"),
+    (("geometry", "working_mode"), [1, 0, 1], "geometry.working_mode[1] = 0"),
+    (("geometry", "active_link_mm"), [244, -1, 244], "geometry.active_link_mm[1] = -1"),
+    (("bus", "bitrate"), 5, "bus.bitrate = 5"),
+    (("drives",), None, "drives"),
+])
+def test_profile_errors_name_key_value_and_range(tmp_path, path, value, needle):
+    d = robot_dict()
+    node = d
+    for k in path[:-1]:
+        node = node[k]
+    node[path[-1]] = value
+    p = write(tmp_path, "bad.yaml", d)
+    with pytest.raises(ConfigError) as exc:
+        C.load_profile(p)
+    assert str(p) in str(exc.value)
+    assert needle in str(exc.value)
+
+
+def test_unknown_key_is_named(tmp_path):
+    d = robot_dict()
+    d["control"]["kp"] = 3
+    with pytest.raises(ConfigError, match=r"control.kp = 3: unknown key"):
+        C.load_profile(write(tmp_path, "bad.yaml", d))
+
+
+def test_duplicate_node_ids_rejected(tmp_path):
+    d = robot_dict()
+    d["drives"][1]["node_id"] = 1
+    with pytest.raises(ConfigError, match="node ids must be distinct"):
+        C.load_profile(write(tmp_path, "bad.yaml", d))
+
+
+def test_not_yaml_and_missing_file(tmp_path):
+    with pytest.raises(ConfigError, match="not valid YAML"):
+        C.load_profile(write(tmp_path, "bad.yaml", "a: [1, 2\n"))
+    with pytest.raises(ConfigError, match="cannot read"):
+        C.load_profile(tmp_path / "nope.yaml")
+
+
+def test_trajectory_errors(tmp_path):
+    good = yaml.safe_load(open("profiles/trajectories/line.yaml"))
+    t = C.load_trajectory("profiles/trajectories/line.yaml")
+    assert t.path.start_m == (0.22, 0.19) and t.motion.max_velocity_m_s == 0.2
+    bad = dict(good, motion={"kind": "ruckig", "max_velocity_m_s": 0.2, "max_acceleration_m_s2": 5})
+    with pytest.raises(ConfigError, match="max_jerk_m_s3 is required"):
+        C.load_trajectory(write(tmp_path, "t.yaml", bad))
+    bad = dict(good, path={"kind": "spiral"})
+    with pytest.raises(ConfigError, match="path"):
+        C.load_trajectory(write(tmp_path, "t.yaml", bad))
+
+
+def test_check_command_prints_bus_load(capsys):
+    assert main(["check", "profiles/trajectories/line.yaml"]) == 0
+    out = capsys.readouterr().out
+    assert "load at  1000 Hz:  69.0 %" in out
+    assert "paper-line" in out
+
+
+def test_check_warns_above_70_percent(tmp_path, capsys):
+    d = robot_dict()
+    d["bus"]["tpdo_fields"] = ["statusword", "position_actual", "torque_actual"]
+    p = write(tmp_path, "p.yaml", d)
+    assert main(["check", "--profile", str(p)]) == 0
+    out = capsys.readouterr().out
+    assert "WARNING: CAN bus load 75.0%" in out
+
+
+def test_check_exit_2_on_bad_file_no_traceback(tmp_path, capsys):
+    p = write(tmp_path, "t.yaml", {"path": {"kind": "line", "start_m": [0.2, 0.2], "end_m": [0.3, 0.3]},
+                                   "motion": {"max_velocity_m_s": -1, "max_acceleration_m_s2": 1}})
+    assert main(["check", str(p)]) == 2
+    err = capsys.readouterr().err
+    assert "motion.max_velocity_m_s = -1" in err and "Traceback" not in err
