@@ -147,3 +147,130 @@ def traj_start(traj) -> tuple[float, float]:
     from .trajectory import segments_of
 
     return segments_of(traj.path)[0].at(0.0)[0]
+
+
+# ------------------------------------------------------------------ track
+def _progress_bar(total_s: float, enabled: bool, desc: str):
+    if not enabled or not sys.stderr.isatty():
+        return None, lambda: None
+    from tqdm import tqdm
+
+    bar = tqdm(total=round(total_s, 2), unit="s", desc=desc, leave=False, file=sys.stderr,
+               bar_format="{desc}: {percentage:3.0f}%|{bar}| {n:.1f}/{total:.1f} s [{elapsed}<{remaining}]")
+
+    def update(now):
+        bar.n = min(round(now, 2), bar.total)
+        bar.refresh()
+
+    return update, bar.close
+
+
+def print_track_summary(s: dict) -> None:
+    print(f"trajectory      {s['trajectory']}  ({s['mode']})")
+    print(f"duration        {s['duration_s']:.3f} s planned, {s['cycles']} cycles")
+    print(f"                      X            Y")
+    print(f"max error       {s['max_error_mm'][0]:9.4f} mm  {s['max_error_mm'][1]:9.4f} mm   (encoders, path phases)")
+    print(f"rms error       {s['rms_error_mm'][0]:9.4f} mm  {s['rms_error_mm'][1]:9.4f} mm")
+    if "true_max_error_mm" in s:
+        print(f"true max error  {s['true_max_error_mm'][0]:9.4f} mm  {s['true_max_error_mm'][1]:9.4f} mm   (simulator physics)")
+        print(f"true rms error  {s['true_rms_error_mm'][0]:9.4f} mm  {s['true_rms_error_mm'][1]:9.4f} mm")
+    print(f"peak torque     {s['max_torque_nm']:.3f} N*m ({s['saturated_cycles']} saturated cycles)")
+    lp = s["loop"]
+    lat = lp["lateness_us"]
+    cmp_ = lp["compute_us"]
+    if lat["p50"] is not None:
+        print(f"loop            lateness p50 {lat['p50']} us, p99 {lat['p99']} us, p99.9 {lat['p99.9']} us, max {lat['max']} us")
+    print(f"                compute p50 {cmp_['p50']} us, p99 {cmp_['p99']} us; missed {s['missed_cycles']} "
+          f"({lp['missed_pct']} %); {lp['speed_x_realtime']}x real time")
+    if lp.get("realtime") and "sched_fifo" in lp["realtime"]:
+        print(f"real time       {', '.join(f'{k} {v}' for k, v in lp['realtime'].items())}")
+    print(f"recorder        {s['recorder_dropped']} records dropped")
+    print(f"log             {s['log']}")
+    if s.get("fault"):
+        print(f"FAULT           {s['fault']['reason']}: {s['fault']['detail']} (cycle {s['fault']['cycle']})")
+
+
+def plot_errors(trace, path: str, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    d = trace.view()
+    fig, axes = plt.subplots(2, 1, figsize=(7, 5), sharex=True)
+    t = d[:, 0] - (d[0, 0] if len(d) else 0.0)
+    for ax, col, tcol, name in ((axes[0], 1, 3, "X"), (axes[1], 2, 4, "Y")):
+        ax.plot(t, d[:, col] * 1e3, label="from the encoders")
+        if np.isfinite(d[:, tcol]).any():
+            ax.plot(t, d[:, tcol] * 1e3, "--", label="true (simulator)")
+        ax.set_ylabel(f"{name} error (mm)")
+        ax.grid(True, alpha=0.3)
+        ax.legend(loc="upper right", fontsize=8)
+    axes[1].set_xlabel("time on the path (s)")
+    fig.suptitle(title)
+    fig.tight_layout()
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def cmd_track(args) -> int:
+    from . import jobs
+
+    profile = load_profile_arg(args)
+    build = load_build_arg(args, profile)
+    traj = C.load_trajectory(args.file)
+    if not args.standalone:
+        from .client import try_daemon
+
+        handled = try_daemon(args, {"cmd": "track", "file": str(Path(C.resolve_named(args.file, "trajectories")).resolve()),
+                                    "output": args.output})
+        if handled is not None:
+            return handled
+    update, close = _progress_bar(1.0, not args.no_progress and not args.json, "track")
+    stop = _signal_stop()
+    try:
+        res = jobs.track(profile, build, traj, output=args.output, lockstep=None if not args.realtime else False,
+                         faults=tuple(args.fault), progress=update, stop=stop)
+    finally:
+        close()
+        _restore_signals()
+    if args.plot and res.trace is not None:
+        plot_errors(res.trace, args.plot, f"{traj.name}: tracking errors ({profile.name} profile)")
+        res.summary["plot"] = args.plot
+    if args.json:
+        _print_json(res.summary)
+    else:
+        print_track_summary(res.summary)
+    return 1 if res.fault is not None else 0
+
+
+_old_handlers: dict = {}
+
+
+def _signal_stop():
+    """SIGINT / SIGTERM during a run: a ramped stop, a finished log, then exit."""
+    import signal
+    import threading
+
+    ev = threading.Event()
+    if threading.current_thread() is not threading.main_thread():
+        return ev
+
+    def handler(signum, frame):
+        if ev.is_set():  # second signal: the loop is already stopping; do not kill the log
+            return
+        ev.set()
+
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        _old_handlers[sig] = signal.signal(sig, handler)
+    return ev
+
+
+def _restore_signals():
+    import signal
+
+    for sig, h in _old_handlers.items():
+        signal.signal(sig, h)
+    _old_handlers.clear()

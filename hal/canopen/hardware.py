@@ -109,7 +109,10 @@ class CanopenHardware(Hardware):
         self.supported_modes = [0] * n
         self._cmd_cw = cia402.controlword(cia402.Command.ENABLE_OPERATION)
         self._cycles = 0
-        self._rated_checked = False
+        # the cyclic frames, built once and refilled every cycle (no allocation per cycle)
+        self._sync_msg = can.Message(arbitration_id=pdo.SYNC_COB_ID, data=b"", is_extended_id=False)
+        self._rpdo_msgs = [can.Message(arbitration_id=pdo.RPDO1_BASE + d.node_id, data=bytes(4), is_extended_id=False)
+                           for d in config.drives]
 
     # ================================================================ configure
     def _configure(self) -> None:
@@ -281,7 +284,11 @@ class CanopenHardware(Hardware):
         with self._cond:
             self._seq += 1
             seq = self._seq
-        net.send_message(pdo.SYNC_COB_ID, b"")
+        try:
+            with net.send_lock:
+                net.bus.send(self._sync_msg)
+        except can.CanError as err:
+            raise HalOperationError(f"sending SYNC failed: {err}") from err
         timeout = cfg.lockstep_timeout_s if cfg.lockstep else cfg.tpdo_wait_fraction * cfg.period_s
         arrived = self._arrived_seq
         with self._cond:
@@ -332,10 +339,12 @@ class CanopenHardware(Hardware):
         return tuple(ev)
 
     def _send_rpdos(self, cw: int, torques_permille) -> None:
-        send = self.network.send_message
+        net = self.network
         pack = self._rpdo_struct.pack
-        for spec, p in zip(self.config.drives, torques_permille):
-            send(pdo.RPDO1_BASE + spec.node_id, pack(cw, p))
+        with net.send_lock:
+            for msg, p in zip(self._rpdo_msgs, torques_permille):
+                msg.data = pack(cw, p)
+                net.bus.send(msg)
 
     def _write(self, command: JointCommand) -> None:
         d = self.config.drives

@@ -86,6 +86,7 @@ class _Drive:
     rpdo: Optional[struct.Struct] = None
     rpdo_fields: tuple[str, ...] = ()
     tpdo_cob: int = 0
+    tpdo_msg: Optional[can.Message] = None
     consumer_node: int = 0
     consumer_time_s: float = 0.0
     last_master_hb: Optional[float] = None
@@ -272,6 +273,7 @@ class SimulatedDrives:
         d.tpdo = tl.struct if not tcob & pdo.PDO_DISABLED and tl.fields else None
         d.tpdo_fields = tl.fields
         d.tpdo_cob = tcob & 0x7FF
+        d.tpdo_msg = can.Message(arbitration_id=d.tpdo_cob, data=bytes(tl.size), is_extended_id=False)
         d.rpdo = rl.struct if not rcob & pdo.PDO_DISABLED and rl.fields else None
         d.rpdo_fields = rl.fields
 
@@ -406,10 +408,13 @@ class SimulatedDrives:
                 if d.drop_tpdo > 0:
                     d.drop_tpdo -= 1
                     continue
-                frames.append((d.tpdo_cob, self._pack_tpdo(d)))
-            send = self.network.send_message
-        for cob, payload in frames:
-            send(cob, payload)
+                msg = d.tpdo_msg
+                msg.data = self._pack_tpdo(d)
+                frames.append(msg)
+            net = self.network
+        with net.send_lock:
+            for msg in frames:
+                net.bus.send(msg)
         if self.on_cycle is not None:
             self.on_cycle(self.cycle)
 

@@ -64,6 +64,8 @@ class RobotPhysics:
         self.time = 0.0
         th = self._angles(self.x, self.y)
         self._th = list(th)  # continuous (unwrapped) joint angles
+        self._w = [0.0, 0.0, 0.0]
+        self._update_joints()
 
     # ----------------------------------------------------------- kinematics
     def _chain(self, c: ChainParams, x: float, y: float):
@@ -134,11 +136,18 @@ class RobotPhysics:
         self.work_in += s * (p1 + 2 * p2 + 2 * p3 + p4)
         self.work_friction += s * (q1 + 2 * q2 + 2 * q3 + q4)
         self.time += dt
-        th = self._angles(self.x, self.y)
+        self._update_joints()
+
+    def _update_joints(self) -> None:
+        """Continuous joint angles and joint rates at the current state, in one pass."""
         prev = self._th
-        for i in range(3):
-            d = th[i] - prev[i]
+        w = self._w
+        x, y, vx, vy = self.x, self.y, self.vx, self.vy
+        for i, c in enumerate(self.chains):
+            th, _, _, cq, sq, sn, _ = self._chain(c, x, y)
+            d = th - prev[i]
             prev[i] += d - 2.0 * math.pi * round(d / (2.0 * math.pi))
+            w[i] = (cq * vx + sq * vy) / (c.la * sn)
 
     # ----------------------------------------------------------- views
     @property
@@ -154,11 +163,8 @@ class RobotPhysics:
         return tuple(self._th)
 
     def joint_velocities(self) -> tuple[float, float, float]:
-        out = []
-        for c in self.chains:
-            _, _, _, cq, sq, sn, _ = self._chain(c, self.x, self.y)
-            out.append((cq * self.vx + sq * self.vy) / (c.la * sn))
-        return tuple(out)
+        """Joint rates th_i dot (rad/s) at the current state."""
+        return tuple(self._w)
 
     def kinetic_energy(self, x=None, y=None, vx=None, vy=None) -> float:
         x = self.x if x is None else x

@@ -1,0 +1,90 @@
+"""Estimator and task-space PD: the per-cycle numerics, in plain floats.
+
+Estimator: O by forward kinematics of all three encoders; joint rates by differencing
+the encoder angles (wrapped), through a first-order low-pass of cut-off
+``velocity_filter_hz`` (0 = raw); Odot = S^+ thdot with the 2x2 normal equations.
+
+Controller (the paper's): F = Kp e + Kv edot, tau = S (S^T S)^-1 F, the minimum-norm
+torques with S^T tau = F.  Saturation scales the whole torque vector so that no joint
+exceeds its limit: the direction of the task force is kept.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from .kinematics import CycleKinematics, Geometry
+
+TWO_PI = 2.0 * math.pi
+
+
+@dataclass(frozen=True, slots=True)
+class Estimate:
+    x: float
+    y: float
+    vx: float
+    vy: float
+    S: tuple
+    margin: float
+    qd: tuple[float, float, float]
+
+
+class Estimator:
+    def __init__(self, geometry: Geometry, period_s: float, filter_hz: float):
+        self.kin = CycleKinematics(geometry)
+        self.period = period_s
+        self.alpha = 1.0 if filter_hz <= 0 else period_s / (period_s + 1.0 / (TWO_PI * filter_hz))
+        self._prev = None
+        self._w = [0.0, 0.0, 0.0]
+
+    def reset(self) -> None:
+        self._prev = None
+        self._w = [0.0, 0.0, 0.0]
+
+    def update(self, q, dt: float | None = None) -> Estimate:
+        q0, q1, q2 = q
+        x, y, S, margin = self.kin.forward_jacobian(q0, q1, q2)
+        w = self._w
+        if self._prev is not None:
+            h = dt or self.period
+            a = self.alpha
+            p = self._prev
+            for i, qi in enumerate(q):
+                d = qi - p[i]
+                if d > math.pi or d < -math.pi:
+                    d -= TWO_PI * round(d / TWO_PI)
+                w[i] += a * (d / h - w[i])
+        self._prev = q
+        vx, vy = CycleKinematics.velocity(S, w[0], w[1], w[2])
+        return Estimate(x, y, vx, vy, S, margin, (w[0], w[1], w[2]))
+
+
+@dataclass(frozen=True, slots=True)
+class ControlOutput:
+    tau: tuple[float, float, float]
+    fx: float
+    fy: float
+    ex: float
+    ey: float
+    scale: float
+    saturated: bool
+
+
+class TaskPD:
+    def __init__(self, kp, kv, torque_limit):
+        self.kpx, self.kpy = float(kp[0]), float(kp[1])
+        self.kvx, self.kvy = float(kv[0]), float(kv[1])
+        self.limit = tuple(float(v) for v in torque_limit)
+
+    def compute(self, est: Estimate, rx, ry, rvx, rvy) -> ControlOutput:
+        ex, ey = rx - est.x, ry - est.y
+        fx = self.kpx * ex + self.kvx * (rvx - est.vx)
+        fy = self.kpy * ey + self.kvy * (rvy - est.vy)
+        t0, t1, t2 = CycleKinematics.torques(est.S, fx, fy)
+        lim = self.limit
+        r = max(abs(t0) / lim[0], abs(t1) / lim[1], abs(t2) / lim[2])
+        if r > 1.0:
+            s = 1.0 / r
+            return ControlOutput((t0 * s, t1 * s, t2 * s), fx, fy, ex, ey, s, True)
+        return ControlOutput((t0, t1, t2), fx, fy, ex, ey, 1.0, False)

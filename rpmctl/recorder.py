@@ -1,0 +1,244 @@
+"""MCAP recording that never blocks the loop.
+
+``record()`` is a non-blocking append of a tuple to a bounded deque (a full one counts a
+drop; a deque append takes no lock, so the loop never waits for the writer: a
+``queue.Queue`` made the loop convoy behind the writer thread's mutex); a writer thread owns the ``mcap`` Writer, turns tuples into JSON messages with
+flat numeric fields (jsonschema schemas, so Foxglove plots every field directly),
+writes zstd chunks of at most 64 KiB and flushes a chunk at least once a second, so a
+hard kill loses at most about one second.  ``close()`` always finishes the file (summary,
+chunk indexes, statistics), also on a fault or a signal.
+"""
+
+from __future__ import annotations
+
+import collections
+import json
+import logging
+import math
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Optional, Sequence
+
+from mcap.writer import CompressionType, Writer
+
+log = logging.getLogger(__name__)
+
+SCHEMA_VERSION = 1  # bump when a topic's fields change meaning; replay refuses newer ones
+PROFILE = "rpmctl"
+
+
+@dataclass(frozen=True)
+class Topic:
+    name: str
+    schema: str
+    fields: tuple[str, ...]
+    units: dict
+    integer_fields: tuple[str, ...] = ()
+    description: str = ""
+
+
+def _num(units: str) -> dict:
+    return {"type": ["number", "null"], "description": units}
+
+
+def _topic(name, schema, spec: Sequence[tuple[str, str]], description="", ints=()) -> Topic:
+    fields = ("t",) + tuple(f for f, _ in spec)
+    units = {"t": "s since the start of the run"} | {f: u for f, u in spec}
+    return Topic(name, schema, fields, units, tuple(ints), description)
+
+
+TOPICS: dict[str, Topic] = {t.name: t for t in (
+    _topic("/joint_state", "rpmctl.JointState", [
+        ("q1", "rad"), ("q2", "rad"), ("q3", "rad"),
+        ("qd1", "rad/s"), ("qd2", "rad/s"), ("qd3", "rad/s"),
+        ("counts1", "counts"), ("counts2", "counts"), ("counts3", "counts"),
+        ("torque_actual1", "N*m"), ("torque_actual2", "N*m"), ("torque_actual3", "N*m"),
+        ("statusword1", "CiA 402"), ("statusword2", "CiA 402"), ("statusword3", "CiA 402"),
+        ("fresh", "bit i set: TPDO of drive i+1 arrived this cycle")],
+        "encoder readings and drive feedback, as the HAL delivered them",
+        ints=("counts1", "counts2", "counts3", "statusword1", "statusword2", "statusword3", "fresh")),
+    _topic("/task_state", "rpmctl.TaskState", [
+        ("x", "m"), ("y", "m"), ("vx", "m/s"), ("vy", "m/s"), ("margin", "singularity margin, 0..1")],
+        "end-effector estimate: FK of all three encoders, S^+ of the joint rates"),
+    _topic("/reference", "rpmctl.Reference", [
+        ("x", "m"), ("y", "m"), ("vx", "m/s"), ("vy", "m/s"), ("ax", "m/s^2"), ("ay", "m/s^2"),
+        ("phase", "index of the plan phase"), ("mode", "0 idle 1 hold 2 track 3 stopping 4 fault")],
+        "desired end-effector motion", ints=("phase", "mode")),
+    _topic("/command", "rpmctl.Command", [
+        ("tau1", "N*m"), ("tau2", "N*m"), ("tau3", "N*m"), ("fx", "N"), ("fy", "N"),
+        ("ex", "m"), ("ey", "m"), ("scale", "torque saturation scale, 1 = none"), ("saturated", "0/1")],
+        "task-space PD output and the joint torques sent", ints=("saturated",)),
+    _topic("/loop", "rpmctl.LoopStats", [
+        ("cycle", "count"), ("lateness_us", "us"), ("compute_us", "us"), ("missed", "cumulative count"),
+        ("dropped", "recorder drops, cumulative")], "timing of each cycle", ints=("cycle", "missed", "dropped")),
+    _topic("/sim/truth", "rpmctl.SimTruth", [
+        ("x", "m"), ("y", "m"), ("vx", "m/s"), ("vy", "m/s")], "the simulator's true end-effector state"),
+    _topic("/calibration/sample", "rpmctl.CalibrationSample", [
+        ("index", "sample number"), ("q1", "rad"), ("q2", "rad"), ("q3", "rad"),
+        ("std1", "rad"), ("std2", "rad"), ("std3", "rad"), ("n", "readings averaged"),
+        ("target_x", "m"), ("target_y", "m")], "averaged encoder readings at a calibration station",
+        ints=("index", "n")),
+)}
+
+
+def json_schema(topic: Topic) -> bytes:
+    props = {}
+    for f in topic.fields:
+        if f in topic.integer_fields:
+            props[f] = {"type": "integer", "description": topic.units[f]}
+        else:
+            props[f] = _num(topic.units[f])
+    return json.dumps({"title": topic.schema, "description": topic.description, "type": "object",
+                       "properties": props, "required": list(topic.fields)}).encode()
+
+
+LOG_SCHEMA = json.dumps({
+    "title": "foxglove.Log", "type": "object",
+    "properties": {
+        "timestamp": {"type": "object", "properties": {"sec": {"type": "integer"}, "nsec": {"type": "integer"}}},
+        "level": {"type": "integer", "description": "1 debug, 2 info, 3 warning, 4 error, 5 fatal"},
+        "message": {"type": "string"}, "name": {"type": "string"}, "file": {"type": "string"},
+        "line": {"type": "integer"},
+    },
+}).encode()
+EVENTS_TOPIC = "/events"
+LEVELS = {"debug": 1, "info": 2, "warning": 3, "error": 4, "fatal": 5}
+
+_STOP = object()
+
+
+def _clean(v):
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    return v
+
+
+class Recorder:
+    """One run, one MCAP file."""
+
+    def __init__(self, path: str | Path, *, metadata: dict[str, dict[str, str]] | None = None,
+                 attachments: Sequence[tuple[str, bytes, str]] = (), start_ns: Optional[int] = None,
+                 queue_size: int = 200_000, chunk_size: int = 64 * 1024, flush_interval_s: float = 1.0):
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.start_ns = time.time_ns() if start_ns is None else start_ns
+        self._q: collections.deque = collections.deque()
+        self._cap = queue_size
+        self.dropped = 0
+        self.written = 0
+        self._flush_interval = flush_interval_s
+        self._stream = open(self.path, "wb")
+        self._writer = Writer(self._stream, chunk_size=chunk_size, compression=CompressionType.ZSTD,
+                              enable_data_crcs=True)
+        self._writer.start(profile=PROFILE, library=f"rpmctl {_version()}")
+        self._channels: dict[str, int] = {}
+        for topic in TOPICS.values():
+            sid = self._writer.register_schema(topic.schema, "jsonschema", json_schema(topic))
+            self._channels[topic.name] = self._writer.register_channel(topic.name, "json", sid)
+        sid = self._writer.register_schema("foxglove.Log", "jsonschema", LOG_SCHEMA)
+        self._channels[EVENTS_TOPIC] = self._writer.register_channel(EVENTS_TOPIC, "json", sid)
+        metadata = dict(metadata or {})
+        md = {"schema_version": str(SCHEMA_VERSION), "rpmctl_version": _version(), "start_ns": str(self.start_ns)}
+        self._writer.add_metadata("rpmctl", md | metadata.pop("rpmctl", {}))
+        for name, data in metadata.items():
+            self._writer.add_metadata(name, {k: str(v) for k, v in data.items()})
+        for name, data, media in attachments:
+            self._writer.add_attachment(self.start_ns, self.start_ns, name, media, data)
+        self._writer.flush()
+        self._closed = False
+        self._wake = threading.Event()
+        self._templates = {
+            name: "{" + ",".join(f'"{f}":%r' for f in topic.fields) + "}" for name, topic in TOPICS.items()
+        }
+        self._error: Optional[BaseException] = None
+        self._thread = threading.Thread(target=self._run, name="mcap-recorder", daemon=True)
+        self._thread.start()
+
+    # ------------------------------------------------------------ producer side
+    def record(self, topic: str, t: float, values: tuple) -> None:
+        """Non-blocking.  ``values`` in the topic's field order, without ``t``."""
+        q = self._q
+        if len(q) < self._cap and not self._closed:
+            q.append((topic, t, values))
+        else:
+            self.dropped += 1
+
+    def event(self, t: float, level: str, message: str, name: str = "rpmctl") -> None:
+        self.record(EVENTS_TOPIC, t, (LEVELS.get(level, 2), message, name))
+
+    # ------------------------------------------------------------ writer thread
+    def _encode(self, topic: str, t: float, values) -> bytes:
+        if topic == EVENTS_TOPIC:
+            level, message, name = values
+            ns = self.start_ns + int(round(t * 1e9))
+            return json.dumps({"timestamp": {"sec": ns // 1_000_000_000, "nsec": ns % 1_000_000_000},
+                               "level": level, "message": message, "name": name, "file": "", "line": 0}).encode()
+        text = self._templates[topic] % ((t,) + tuple(values))
+        if "(" in text:  # a numpy scalar's repr: take the slow, exact path
+            fields = TOPICS[topic].fields
+            d = {"t": t}
+            for k, v in zip(fields[1:], values):
+                d[k] = _clean(float(v)) if not isinstance(v, (int, bool)) else v
+            return json.dumps(d, allow_nan=False).encode()
+        if "nan" in text or "inf" in text:
+            # NaN and infinities are not JSON (no field name contains either word)
+            text = text.replace("-inf", "null").replace("inf", "null").replace("nan", "null")
+        return text.encode()
+
+    def _write(self, item) -> None:
+        topic, t, values = item
+        ns = self.start_ns + int(round(t * 1e9))
+        self._writer.add_message(self._channels[topic], log_time=ns, data=self._encode(topic, t, values), publish_time=ns)
+        self.written += 1
+
+    def _run(self) -> None:
+        last_flush = time.monotonic()
+        q = self._q
+        try:
+            while True:
+                n = 0
+                while q and n < 5000:
+                    item = q.popleft()
+                    if item is _STOP:
+                        return
+                    self._write(item)
+                    n += 1
+                now = time.monotonic()
+                if now - last_flush >= self._flush_interval:
+                    self._writer.flush()
+                    last_flush = now
+                if not q:
+                    self._wake.wait(0.005)  # poll: the producer never signals (that would cost it a lock)
+        except BaseException as err:  # the loop must learn of it at close()
+            self._error = err
+            log.exception("recorder thread failed")
+
+    # ------------------------------------------------------------ end
+    def close(self) -> None:
+        """Finish the file: drain the queue, write the summary and indexes.  Idempotent."""
+        if self._closed:
+            return
+        self._closed = True
+        self._q.append(_STOP)
+        self._wake.set()
+        self._thread.join()
+        try:
+            self._writer.finish()
+        finally:
+            self._stream.close()
+        if self._error is not None:
+            raise RuntimeError(f"MCAP recorder failed: {self._error}") from self._error
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+def _version() -> str:
+    from . import __version__
+
+    return __version__

@@ -1,0 +1,247 @@
+"""Clocks for the loop.  The runner is the only place that reads the clock.
+
+Real time: absolute deadlines from ``time.monotonic_ns()`` (``time.sleep`` sleeps with
+``clock_nanosleep`` to an absolute deadline internally on 3.11); lateness and compute are
+measured every cycle; a cycle later than a whole period counts the periods it missed
+and skips them: the next deadline is the next one in the future, never a burst.
+
+Lockstep: ``now = k * period`` with no sleeping: the simulator advances the physics by one
+period per SYNC, so a run is deterministic.
+
+Real-time set-up (when permitted): SCHED_FIFO for the loop thread, mlockall,
+``/dev/cpu_dma_latency`` held at 0, the garbage collector frozen and disabled during
+motion, a short GIL switch interval.  What was refused is reported, never fatal.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import gc
+import logging
+import os
+import struct
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Optional
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+MCL_CURRENT, MCL_FUTURE = 1, 2
+
+
+@dataclass
+class RealtimeReport:
+    sched_fifo: str = "not requested"
+    mlockall: str = "not requested"
+    cpu_dma_latency: str = "not requested"
+    gc: str = "not requested"
+    switch_interval: str = "not requested"
+
+    def as_dict(self):
+        return dict(self.__dict__)
+
+    def summary(self) -> str:
+        return ", ".join(f"{k}: {v}" for k, v in self.__dict__.items())
+
+
+class RealtimeSession:
+    """Apply what the system permits; undo on exit."""
+
+    def __init__(self, priority: int = 80, enabled: bool = True):
+        self.priority = priority
+        self.enabled = enabled
+        self.report = RealtimeReport()
+        self._dma_fd: Optional[int] = None
+        self._old_policy = None
+        self._old_switch = sys.getswitchinterval()
+        self._gc_was_enabled = gc.isenabled()
+
+    def __enter__(self):
+        if not self.enabled:
+            return self
+        try:
+            self._old_policy = (os.sched_getscheduler(0), os.sched_getparam(0))
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.priority))
+            self.report.sched_fifo = f"on, priority {self.priority}"
+        except (PermissionError, OSError, AttributeError) as err:
+            self.report.sched_fifo = f"refused ({getattr(err, 'strerror', None) or err})"
+        try:
+            libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+            if libc.mlockall(MCL_CURRENT | MCL_FUTURE) == 0:
+                self.report.mlockall = "on"
+            else:
+                self.report.mlockall = f"refused ({os.strerror(ctypes.get_errno())})"
+        except OSError as err:
+            self.report.mlockall = f"unavailable ({err})"
+        try:
+            fd = os.open("/dev/cpu_dma_latency", os.O_WRONLY)
+            os.write(fd, struct.pack("i", 0))
+            self._dma_fd = fd
+            self.report.cpu_dma_latency = "held at 0"
+        except OSError as err:
+            self.report.cpu_dma_latency = f"unavailable ({err.strerror})"
+        gc.collect()
+        gc.freeze()
+        gc.disable()
+        self.report.gc = "frozen and disabled"
+        sys.setswitchinterval(1e-4)
+        self.report.switch_interval = "0.1 ms"
+        return self
+
+    def __exit__(self, *exc):
+        if not self.enabled:
+            return
+        if self._gc_was_enabled:
+            gc.enable()
+        gc.unfreeze()
+        sys.setswitchinterval(self._old_switch)
+        if self._dma_fd is not None:
+            os.close(self._dma_fd)
+            self._dma_fd = None
+        if self._old_policy is not None and self.report.sched_fifo.startswith("on"):
+            try:
+                os.sched_setscheduler(0, self._old_policy[0], self._old_policy[1])
+            except OSError:
+                pass
+
+
+@dataclass
+class RunStats:
+    cycles: int = 0
+    missed: int = 0
+    wall_s: float = 0.0
+    sim_s: float = 0.0
+    lateness_us: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    compute_us: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    realtime: Optional[dict] = None
+
+    def percentiles(self, arr, ps=(50, 99, 99.9)):
+        if arr.size == 0:
+            return {f"p{p:g}": None for p in ps} | {"max": None}
+        q = np.percentile(arr, ps)
+        return {f"p{p:g}": round(float(v), 1) for p, v in zip(ps, q)} | {"max": round(float(arr.max()), 1)}
+
+    def as_dict(self):
+        return {
+            "cycles": self.cycles,
+            "missed_cycles": self.missed,
+            "missed_pct": round(100.0 * self.missed / max(self.cycles + self.missed, 1), 3),
+            "wall_s": round(self.wall_s, 3),
+            "sim_s": round(self.sim_s, 3),
+            "speed_x_realtime": round(self.sim_s / self.wall_s, 2) if self.wall_s > 0 else None,
+            "lateness_us": self.percentiles(self.lateness_us),
+            "compute_us": self.percentiles(self.compute_us, (50, 99)),
+            "realtime": self.realtime,
+        }
+
+
+class Runner:
+    """Steps a loop on one of the two clocks."""
+
+    def __init__(self, loop, *, lockstep: bool, realtime_setup: bool = True, rt_priority: int = 80,
+                 capacity: int = 2_000_000):
+        self.loop = loop
+        self.period = loop.period
+        self.lockstep = lockstep
+        self.realtime_setup = realtime_setup and not lockstep
+        self.rt_priority = rt_priority
+        self.now = 0.0
+        self._k = 0  # lockstep cycle counter
+        self._lat = np.zeros(capacity)
+        self._cmp = np.zeros(capacity)
+        self._n = 0
+        self._cap = capacity
+        self.stats = RunStats()
+        self._t0_ns: Optional[int] = None
+        self._next_ns = 0
+
+    def _clock_start(self) -> None:
+        if self._t0_ns is None:
+            self._t0_ns = time.monotonic_ns()
+            self._next_ns = self._t0_ns
+
+    def run(self, until: Callable[[], bool], *, max_s: float = 3600.0, progress: Optional[Callable[[float], None]] = None,
+            stop: Optional[threading.Event] = None, on_stop: Optional[Callable[[float], None]] = None) -> RunStats:
+        """Step until ``until()`` is true (checked after each cycle) or ``max_s`` of loop time.
+
+        ``stop`` set from elsewhere (a signal) calls ``on_stop(now)`` once and carries on
+        (so the loop can ramp down), then ``until`` decides.
+        """
+        period = self.period
+        period_ns = int(round(period * 1e9))
+        loop = self.loop
+        end = self.now + max_s
+        stopped = False
+        wall0 = time.perf_counter()
+        sim0 = self.now
+        last_progress = 0.0
+        rt = RealtimeSession(self.rt_priority, self.realtime_setup)
+        with rt:
+            self.stats.realtime = rt.report.as_dict() if self.realtime_setup else {"mode": "lockstep"}
+            if self.lockstep:
+                while self.now < end:
+                    self._k += 1
+                    self.now = self._k * period
+                    c0 = time.perf_counter()
+                    loop.step(self.now)
+                    self._push(0.0, time.perf_counter() - c0)
+                    if stop is not None and stop.is_set() and not stopped:
+                        stopped = True
+                        if on_stop:
+                            on_stop(self.now)
+                    if until():
+                        break
+                    if progress is not None and self.now - last_progress >= 0.25:
+                        last_progress = self.now
+                        progress(self.now)
+            else:
+                self._clock_start()
+                sleep = time.sleep
+                mono = time.monotonic_ns
+                while self.now < end:
+                    self._next_ns += period_ns
+                    delay = self._next_ns - mono()
+                    if delay > 0:
+                        sleep(delay * 1e-9)
+                    wake = mono()
+                    late = wake - self._next_ns
+                    missed = 0
+                    if late >= period_ns:
+                        missed = late // period_ns
+                        self._next_ns += missed * period_ns
+                        late -= missed * period_ns
+                        self.stats.missed += missed
+                    self.now = (self._next_ns - self._t0_ns) * 1e-9
+                    c0 = time.perf_counter()
+                    loop.step(self.now, late * 1e-9, missed)
+                    self._push(late * 1e-3, time.perf_counter() - c0)
+                    if stop is not None and stop.is_set() and not stopped:
+                        stopped = True
+                        if on_stop:
+                            on_stop(self.now)
+                    if until():
+                        break
+                    if progress is not None and self.now - last_progress >= 0.25:
+                        last_progress = self.now
+                        progress(self.now)
+        self.stats.wall_s += time.perf_counter() - wall0
+        self.stats.sim_s += self.now - sim0
+        return self.stats
+
+    def _push(self, lateness_us: float, compute_s: float) -> None:
+        i = self._n % self._cap
+        self._lat[i] = lateness_us
+        self._cmp[i] = compute_s * 1e6
+        self._n += 1
+        self.stats.cycles += 1
+
+    def finish(self) -> RunStats:
+        n = min(self._n, self._cap)
+        self.stats.lateness_us = self._lat[:n].copy() if not self.lockstep else np.zeros(0)
+        self.stats.compute_us = self._cmp[:n].copy()
+        return self.stats
