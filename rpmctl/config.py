@@ -165,7 +165,7 @@ class DynamicsModel(BaseModel):
     end_effector_mass_kg: float = Field(0.5, gt=0, le=50)
     viscous_nm_s_per_rad: float = Field(0.3, ge=0, le=100, description="joint side")
     coulomb_nm: float = Field(0.2, ge=0, le=100, description="joint side")
-    coulomb_smoothing_rad_s: float = Field(1e-3, gt=0, le=1)
+    coulomb_smoothing_rad_s: float = Field(0.02, ge=0.005, le=1, description="tanh smoothing of Coulomb friction")
 
 
 class SimBuildModel(BaseModel):

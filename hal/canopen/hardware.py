@@ -118,6 +118,7 @@ class CanopenHardware(Hardware):
     def _configure(self) -> None:
         cfg = self.config
         net = canopen.Network(self._bus)
+        net.NOTIFIER_CYCLE = 0.1  # the notifier's recv timeout: bounds how long disconnect() waits
         net.listeners.append(_ErrorFrames(self._events.append))
         try:
             net.connect(**({} if self._bus is not None else cfg.bus_kwargs))

@@ -137,6 +137,7 @@ class SimulatedDrives:
     # ------------------------------------------------------------- set-up
     def start(self) -> "SimulatedDrives":
         net = canopen.Network(self._bus)
+        net.NOTIFIER_CYCLE = 0.1  # the notifier's recv timeout: bounds how long disconnect() waits
         net.connect(**({} if self._bus is not None else self._bus_kwargs))
         if hasattr(net.bus, "attach"):  # the lockstep loopback delivers in the sender's thread
             net.bus.attach(net.listeners)
@@ -180,13 +181,18 @@ class SimulatedDrives:
 
     def _factory_defaults(self, d: _Drive) -> None:
         node, s = d.node, self.settings
+        # identity and the motor's rated torque are properties of the device: they survive a reset
+        keep = {i: node.data_store[i] for i in (0x1018, 0x6076) if i in node.data_store}
         node.data_store.clear()
+        node.data_store.update(keep)
         put = node.set_data
-        put(0x1018, 1, struct.pack("<I", s.vendor_id))
-        put(0x1018, 2, struct.pack("<I", s.product_code))
-        put(0x1018, 3, struct.pack("<I", s.revision))
-        put(0x1018, 4, struct.pack("<I", 0x1000 + d.spec.node_id))
-        put(0x6076, 0, struct.pack("<I", int(round(d.spec.units.motor_rated_torque_mnm))))
+        if 0x1018 not in keep:
+            put(0x1018, 1, struct.pack("<I", s.vendor_id))
+            put(0x1018, 2, struct.pack("<I", s.product_code))
+            put(0x1018, 3, struct.pack("<I", s.revision))
+            put(0x1018, 4, struct.pack("<I", 0x1000 + d.spec.node_id))
+        if 0x6076 not in keep:
+            put(0x6076, 0, struct.pack("<I", int(round(d.spec.units.motor_rated_torque_mnm))))
         put(0x6072, 0, struct.pack("<H", d.spec.max_torque_permille))
         d.state = State.SWITCH_ON_DISABLED
         d.controlword = 0

@@ -63,9 +63,15 @@ class LoopbackBus(can.BusABC):
             raise can.CanOperationError("lockstep loopback bus is shut down")
         self._hub._deliver(self, msg)
 
+    def recv(self, timeout: Optional[float] = None):
+        """Nothing is ever queued (frames arrive through attach()); returns None soon, so
+        that a Notifier stopping its thread is not kept waiting for its full timeout."""
+        self._closed.wait(min(timeout, 0.05) if timeout is not None else 0.05)
+        return None
+
     def _recv_internal(self, timeout: Optional[float]):
         # nothing is ever queued: frames arrive through attach()
-        self._closed.wait(timeout if timeout is not None else 1.0)
+        self._closed.wait(min(timeout, 0.05) if timeout is not None else 0.05)  # short: shutdown joins this
         return None, False
 
     def shutdown(self) -> None:

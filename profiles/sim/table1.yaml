@@ -23,5 +23,6 @@ dynamics:
   # Harmonic gear friction at the joint: a few per cent of the 32 N*m rated torque.
   viscous_nm_s_per_rad: 0.5
   coulomb_nm: 0.8
-  coulomb_smoothing_rad_s: 1.0e-3
+  # tanh smoothing of the Coulomb term: stiff enough to hold, soft enough for RK4 at 1 kHz
+  coulomb_smoothing_rad_s: 0.02
 initial_position_mm: [290, 250]

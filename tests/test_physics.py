@@ -1,0 +1,87 @@
+"""The simulator's physics: energy, inverse dynamics, work-energy with friction."""
+
+import numpy as np
+import pytest
+
+from hal.sim.physics import ChainParams, RobotPhysics
+from rpmctl import kinematics as K
+from rpmctl.rig import build_physics
+
+
+def physics(build, profile, friction=True, v0=(0.15, -0.08)):
+    p = build_physics(profile, build)
+    if not friction:
+        p.chains = tuple(ChainParams(c.ax, c.ay, c.la, c.lb, c.mode, c.inertia, 0.0, 0.0, c.eps) for c in p.chains)
+    p.vx, p.vy = v0
+    p._update_joints()
+    return p
+
+
+def test_energy_conserved_in_free_motion(profile, build):
+    p = physics(build, profile, friction=False)
+    E0 = p.kinetic_energy()
+    dt = profile.period_s
+    for _ in range(int(round(1.0 / dt))):
+        p.step((0.0, 0.0, 0.0), dt)
+    assert abs(p.kinetic_energy() - E0) / E0 <= 1e-9
+    # and it really moved through the workspace
+    assert np.hypot(p.x - 0.29, p.y - 0.25) > 0.05
+
+
+def test_inverse_dynamics_against_finite_differences_of_the_lagrangian(profile, build):
+    """d/dt(dT/dXdot) - dT/dX computed by finite differences equals S^T tau."""
+    p = physics(build, profile, friction=False)
+    X = np.array([0.31, 0.24])
+    V = np.array([0.12, -0.2])
+    A = np.array([1.5, 0.7])
+    tau = p.inverse_dynamics(X, V, A)
+    S = p.jacobian(X)
+    Q = S.T @ tau  # generalised force
+
+    def T(x, v):
+        return p.kinetic_energy(x[0], x[1], v[0], v[1])
+
+    def dT_dv(x, v, h=1e-6):
+        return np.array([(T(x, v + h * e) - T(x, v - h * e)) / (2 * h) for e in np.eye(2)])
+
+    def dT_dx(x, v, h=1e-6):
+        return np.array([(T(x + h * e, v) - T(x - h * e, v)) / (2 * h) for e in np.eye(2)])
+
+    dt = 1e-5
+    ddt = (dT_dv(X + V * dt + 0.5 * A * dt**2, V + A * dt) - dT_dv(X - V * dt + 0.5 * A * dt**2, V - A * dt)) / (2 * dt)
+    lag = ddt - dT_dx(X, V)
+    assert np.allclose(lag, Q, rtol=1e-5, atol=1e-6 * np.abs(Q).max())
+    # forward dynamics undoes inverse dynamics
+    assert np.allclose(p.accel(X, V, tuple(tau)), A, atol=1e-9)
+
+
+@pytest.mark.parametrize("substeps,tol", [(1, 2e-6), (10, 1e-9)])
+def test_work_energy_balance_with_friction_and_torque(profile, build, substeps, tol):
+    """T(t) - T(0) = work of the motors - work of friction.  At the loop period the
+    Coulomb kink limits RK4 to ~1e-6 of the energy scale; ten substeps give 1e-9 (4th order)."""
+    p = physics(build, profile, friction=True)
+    E0 = p.kinetic_energy()
+    dt = profile.period_s / substeps
+    for k in range(1000 * substeps):
+        t = k * dt
+        tau = (0.6 * np.sin(7 * t), -0.4, 0.3 * np.cos(3 * t))
+        p.step(tau, dt)
+    balance = p.kinetic_energy() - E0 - (p.work_in - p.work_friction)
+    assert p.work_friction > 0.01 * E0
+    assert abs(balance) <= tol * max(E0, p.work_in, p.work_friction)
+
+
+def test_physics_matches_the_controller_kinematics(profile, build):
+    p = physics(build, profile)
+    g = build.geometry.to_geometry()
+    X = np.array([p.x, p.y])
+    th = np.array(p.joint_angles())
+    q = th - g.bias
+    assert np.allclose(K.forward(g, q), X, atol=1e-12)
+    assert np.allclose(p.jacobian(X), K.jacobian(g, X), atol=1e-12)
+
+
+def test_task_space_mass_is_a_few_kg(profile, build):
+    p = physics(build, profile)
+    ev = np.linalg.eigvalsh(p.mass_matrix(np.array([0.29, 0.25])))
+    assert 1.0 < ev.min() and ev.max() < 10.0
