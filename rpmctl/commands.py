@@ -274,3 +274,61 @@ def _restore_signals():
     for sig, h in _old_handlers.items():
         signal.signal(sig, h)
     _old_handlers.clear()
+
+
+# ------------------------------------------------------------------ drives
+def cmd_drives(args) -> int:
+    from hal.types import JointCommand
+
+    from .rig import build_rig
+
+    profile = load_profile_arg(args)
+    build = load_build_arg(args, profile)
+    rig = build_rig(profile, build)
+    report = {"bus": bus_summary(profile), "mode": "simulator" if rig.sim else "hardware", "drives": []}
+    try:
+        hw = rig.hardware
+        hw.configure()
+        report["drives"] = hw.describe()
+        if args.enable_test:
+            test = {"steps": []}
+            hw.activate()
+            test["steps"].append({"step": "enable", "states": [d["state"] for d in hw.describe()]})
+            period = profile.period_s
+            n = int(round(1.0 / period))
+            t0 = time.monotonic()
+            stale = 0
+            for k in range(n):
+                js = hw.read(k * period)
+                stale += 3 - sum(js.fresh)
+                hw.write(JointCommand((0.0, 0.0, 0.0)))
+                if not rig.lockstep:
+                    delay = t0 + (k + 1) * period - time.monotonic()
+                    if delay > 0:
+                        time.sleep(delay)
+            test["steps"].append({"step": "zero torque for 1 s", "cycles": n, "stale_tpdos": stale,
+                                  "position_rad": list(js.position)})
+            hw.deactivate()
+            test["steps"].append({"step": "disable", "states": [d["state"] for d in hw.describe()]})
+            test["ok"] = all(s == "SWITCH ON DISABLED" for s in test["steps"][-1]["states"])
+            report["enable_test"] = test
+    finally:
+        rig.close()
+    if args.json:
+        _print_json(report)
+        return 0 if report.get("enable_test", {}).get("ok", True) else 1
+    print(f"{report['mode']} on {report['bus']['interface']} {report['bus']['channel']}")
+    print(f"{'node':>4}  {'name':8} {'vendor':>10} {'product':>10} {'serial':>10}  {'state':20} {'modes':14} "
+          f"{'position':>12} {'heartbeat':>9}")
+    for d in report["drives"]:
+        pos = "-" if d["position_rad"] is None else f"{d['position_rad']:.5f} rad"
+        hb = "-" if d["heartbeat_age_ms"] is None else f"{d['heartbeat_age_ms']:.0f} ms"
+        print(f"{d['node_id']:>4}  {d['name']:8} {d['identity'].get('vendor_id', '?'):>10} "
+              f"{d['identity'].get('product_code', '?'):>10} {d['identity'].get('serial', '?'):>10}  {d['state']:20} "
+              f"{','.join(d['supported_modes']):14} {pos:>12} {hb:>9}")
+    if "enable_test" in report:
+        for s in report["enable_test"]["steps"]:
+            print(f"enable test: {s['step']}: " + ", ".join(f"{k} {v}" for k, v in s.items() if k != "step"))
+        print("enable test: " + ("OK" if report["enable_test"]["ok"] else "FAILED"))
+        return 0 if report["enable_test"]["ok"] else 1
+    return 0

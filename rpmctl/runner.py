@@ -144,7 +144,8 @@ class Runner:
     """Steps a loop on one of the two clocks."""
 
     def __init__(self, loop, *, lockstep: bool, realtime_setup: bool = True, rt_priority: int = 80,
-                 capacity: int = 2_000_000):
+                 capacity: int = 2_000_000, clock_ns: Callable[[], int] = time.monotonic_ns,
+                 sleep: Callable[[float], None] = time.sleep):
         self.loop = loop
         self.period = loop.period
         self.lockstep = lockstep
@@ -159,10 +160,12 @@ class Runner:
         self.stats = RunStats()
         self._t0_ns: Optional[int] = None
         self._next_ns = 0
+        self._clock_ns = clock_ns
+        self._sleep = sleep
 
     def _clock_start(self) -> None:
         if self._t0_ns is None:
-            self._t0_ns = time.monotonic_ns()
+            self._t0_ns = self._clock_ns()
             self._next_ns = self._t0_ns
 
     def run(self, until: Callable[[], bool], *, max_s: float = 3600.0, progress: Optional[Callable[[float], None]] = None,
@@ -201,8 +204,8 @@ class Runner:
                         progress(self.now)
             else:
                 self._clock_start()
-                sleep = time.sleep
-                mono = time.monotonic_ns
+                sleep = self._sleep
+                mono = self._clock_ns
                 while self.now < end:
                     self._next_ns += period_ns
                     delay = self._next_ns - mono()
