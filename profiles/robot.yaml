@@ -42,9 +42,9 @@ bus:
   options: {}
   simulate: true
   master_node_id: 127
-  master_heartbeat_ms: 50
-  drive_heartbeat_ms: 50
-  heartbeat_timeout_factor: 3.0
+  master_heartbeat_ms: 100       # the drives (0x1016) fault 250 ms after the master falls silent
+  drive_heartbeat_ms: 100        # 0x1017; the master faults 250 ms after a drive falls silent
+  heartbeat_timeout_factor: 2.5
   boot_timeout_s: 3.0
   sdo_timeout_s: 0.5
   tpdo_fields: [statusword, position_actual]   # 6 bytes; add torque_actual below 1 kHz

@@ -72,8 +72,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--log", metavar="run.mcap", help="MCAP log of the collection (default runs/calibrate-<time>.mcap)")
     p.add_argument("--plot", metavar="DIR", help="write the validation figures (the paper's Fig. 3) here")
     p.add_argument("--json", action="store_true")
-    p.add_argument("--datum", default="l_a1", metavar="NAME",
-                   help="the parameter held at its profile value to fix the invisible scale (default l_a1)")
+    p.add_argument("--datum", default="mean_length", metavar="SPEC",
+                   help="what fixes the invisible scale: mean_length (default: the six link lengths average the "
+                        "profile's), or a parameter held at its profile value (l_a1) or at a measured value (l_a1=243.5)")
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--maxiter", type=int, default=None, help="DE generations (default: the recommended settings)")
     p.add_argument("--paper-settings", action="store_true", help="DE exactly as the paper: N = 120, F 0.5, CR 0.8")
@@ -86,7 +87,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("data", metavar="LOG.mcap|readings.csv")
     p.add_argument("--output", metavar="calibrated.yaml")
     p.add_argument("--json", action="store_true")
-    p.add_argument("--datum", default="l_a1", metavar="NAME")
+    p.add_argument("--datum", default="mean_length", metavar="SPEC", help="see rpmctl calibrate --help")
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--maxiter", type=int, default=None)
     p.add_argument("--paper-settings", action="store_true")

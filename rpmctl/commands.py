@@ -95,7 +95,7 @@ def cmd_check(args) -> int:
         if "path" in data:
             traj = C.load_trajectory(path)
             start = traj_start(traj)
-            plan = plan_trajectory(traj, start)
+            plan = plan_trajectory(traj, start, g, profile.limits)
             chk = check_plan(plan, g, profile.limits, profile.control.torque_limit_nm,
                              profile.limits.task_mass_estimate_kg, source=str(path))
             report["files"].append({"file": str(path), "kind": "trajectory", "name": traj.name,
@@ -144,8 +144,11 @@ def cmd_check(args) -> int:
 
 def traj_start(traj) -> tuple[float, float]:
     """Where a check assumes the robot is: the start of the path (no approach)."""
+    from .config import GridPath
     from .trajectory import segments_of
 
+    if isinstance(traj.path, GridPath):
+        return (0.29, 0.25)  # the workspace centre: where a calibration starts from
     return segments_of(traj.path)[0].at(0.0)[0]
 
 
@@ -332,3 +335,133 @@ def cmd_drives(args) -> int:
         print("enable test: " + ("OK" if report["enable_test"]["ok"] else "FAILED"))
         return 0 if report["enable_test"]["ok"] else 1
     return 0
+
+
+# ------------------------------------------------------------------ calibrate / identify
+def _de_progress(enabled: bool, total: int):
+    if not enabled or not sys.stderr.isatty():
+        return None, lambda: None
+    from tqdm import tqdm
+
+    bar = tqdm(total=total, unit="gen", desc="differential evolution", leave=False, file=sys.stderr)
+
+    def update(k, fun):
+        bar.n = min(k, total)
+        bar.set_postfix_str(f"J={fun:.3e}", refresh=False)
+        bar.refresh()
+
+    return update, bar.close
+
+
+def _line_check(profile, calibrated_path, build) -> dict:
+    """The paper's line with the nominal and with the calibrated profile (simulator only)."""
+    import tempfile
+
+    from . import jobs
+
+    traj = C.load_trajectory("line")
+    out = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for name, prof in (("nominal", profile), ("calibrated", C.load_profile(calibrated_path))):
+            res = jobs.track(prof, build, traj, output=Path(tmp) / f"{name}.mcap")
+            out[name] = {"true_max_error_mm": res.summary["true_max_error_mm"],
+                         "true_rms_error_mm": res.summary["true_rms_error_mm"],
+                         "max_error_mm": res.summary["max_error_mm"]}
+    return out
+
+
+def cmd_calibrate(args) -> int:
+    from .calibration import run as R
+    from .calibration.collect import write_csv
+    from .calibration.params import parse_datum
+
+    profile = load_profile_arg(args)
+    build = load_build_arg(args, profile)
+    traj = R.resolve_path(args.path)
+    validation = C.load_trajectory(R.VALIDATION)
+    parse_datum(args.datum, profile.geometry.to_geometry())  # a bad datum fails before any motion
+    settings = R.settings_from_args(args.paper_settings, args.seed, args.maxiter)
+    output = Path(args.output or "calibrated.yaml")
+    if profile.source and output.resolve() == Path(profile.source).resolve():
+        raise ConfigError(f"--output {output}: refusing to overwrite the nominal profile; choose another file")
+    if not args.standalone:
+        from .client import try_daemon
+
+        handled = try_daemon(args, {"cmd": "calibrate", "path": args.path, "output": str(output.resolve())})
+        if handled is not None:
+            return handled
+    t0 = time.perf_counter()
+    update, close = _progress_bar(1.0, not args.no_progress and not args.json, "calibrate")
+    stop = _signal_stop()
+    try:
+        session, cal, val = R.collect(profile, build, traj, validation, log_path=args.log, progress=update, stop=stop)
+    finally:
+        close()
+        _restore_signals()
+    try:
+        session.release()  # no torque, no bus while the optimiser runs; the log stays open
+        csv_path = output.with_suffix(".readings.csv")
+        write_csv(csv_path, [(0, *cal), (1, *val)])
+        de_update, de_close = _de_progress(not args.no_progress and not args.json, settings.maxiter)
+        try:
+            ident, report = R.run_identify(cal[0], val[0], profile, args.datum, settings,
+                                           build=build if profile.bus.simulate else None,
+                                           data_sha=R.sha256_of(csv_path), data_source=str(csv_path), progress=de_update)
+        finally:
+            de_close()
+        session.recorder.add_metadata("calibration_result", {**report["parameters"], "datum": args.datum,
+                                                             "seed": args.seed, "maxiter": settings.maxiter})
+    finally:
+        session.close()
+    report["path"] = traj.name
+    report["log"] = str(session.recorder.path)
+    report["readings_csv"] = str(csv_path)
+    R.write_profile(output, R.calibrated_profile(profile, ident, report), profile.source)
+    report["output"] = str(output)
+    if profile.bus.simulate:
+        report["line_check"] = _line_check(profile, output, build)
+    if args.plot:
+        geoms = {"nominal": profile.geometry.to_geometry(), "identified": ident.geometry}
+        report["plots"] = R.plot_validation(val[0], geoms, Path(args.plot))
+    report["time_s"] = round(time.perf_counter() - t0, 3)
+    if args.json:
+        _print_json(report)
+    else:
+        print(f"path            {traj.name}: {len(cal[0])} stations; validation {validation.name}: {len(val[0])}")
+        R.print_report(report)
+        if "line_check" in report:
+            lc = report["line_check"]
+            print(f"paper's line    true max error nominal {lc['nominal']['true_max_error_mm']} mm, "
+                  f"calibrated {lc['calibrated']['true_max_error_mm']} mm")
+        print(f"log             {report['log']}")
+        print(f"readings        {report['readings_csv']}")
+        print(f"profile         {report['output']}  (rpmctl track --profile {report['output']} ...)")
+    return 0 if report["trusted"] else 1
+
+
+def cmd_identify(args) -> int:
+    from .calibration import run as R
+
+    profile = load_profile_arg(args)
+    data = Path(args.data)
+    sets = R.read_readings(data)
+    settings = R.settings_from_args(args.paper_settings, args.seed, args.maxiter)
+    build = None
+    if profile.bus.simulate and getattr(args, "sim_build", None):
+        build = C.load_sim_build(args.sim_build)
+    update, close = _de_progress(not args.no_progress and not args.json, settings.maxiter)
+    try:
+        ident, report = R.run_identify(sets[0], sets.get(1), profile, args.datum, settings, build=build,
+                                       data_sha=R.sha256_of(data), data_source=str(data), progress=update)
+    finally:
+        close()
+    if args.output:
+        R.write_profile(Path(args.output), R.calibrated_profile(profile, ident, report), profile.source)
+        report["output"] = args.output
+    if args.json:
+        _print_json(report)
+    else:
+        R.print_report(report)
+        if args.output:
+            print(f"profile         {args.output}")
+    return 0 if report["trusted"] else 1

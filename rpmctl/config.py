@@ -69,9 +69,9 @@ class BusModel(BaseModel):
     options: dict[str, Any] = Field(default_factory=dict)
     simulate: bool = Field(True, description="start the built-in simulated drives on this bus")
     master_node_id: int = Field(127, ge=1, le=127)
-    master_heartbeat_ms: int = Field(50, ge=10, le=1000)
-    drive_heartbeat_ms: int = Field(50, ge=10, le=1000)
-    heartbeat_timeout_factor: float = Field(3.0, ge=1.5, le=10)
+    master_heartbeat_ms: int = Field(100, ge=10, le=1000)
+    drive_heartbeat_ms: int = Field(100, ge=10, le=1000)
+    heartbeat_timeout_factor: float = Field(2.5, ge=1.5, le=10)
     boot_timeout_s: float = Field(3.0, gt=0, le=60)
     sdo_timeout_s: float = Field(0.5, gt=0, le=10)
     tpdo_fields: tuple[Literal["statusword", "position_actual", "torque_actual", "velocity_actual"], ...] = (
@@ -214,6 +214,16 @@ class CirclePath(BaseModel):
         return v
 
 
+class GridPath(BaseModel):
+    """Computed from the profile's geometry: ~count points over the workspace that is
+    reachable with at least ``min_singularity_margin`` (rpmctl.calibration.paths)."""
+
+    model_config = _frozen()
+    kind: Literal["grid"]
+    count: int = Field(100, ge=12, le=2000)
+    min_singularity_margin: float = Field(0.3, ge=0.05, le=0.95)
+
+
 class MotionModel(BaseModel):
     model_config = _frozen()
     kind: Literal["trapezoidal", "ruckig"] = "trapezoidal"
@@ -248,13 +258,16 @@ class SampleModel(BaseModel):
 class Trajectory(BaseModel):
     model_config = _frozen()
     name: str = "trajectory"
-    path: Union[LinePath, PolylinePath, CirclePath] = Field(discriminator="kind")
+    path: Union[LinePath, PolylinePath, CirclePath, GridPath] = Field(discriminator="kind")
     motion: MotionModel
     repeats: int = Field(1, ge=1, le=1000)
     approach: ApproachModel = ApproachModel()
     settle_s: float = Field(0.3, ge=0, le=60)
     samples: Optional[SampleModel] = None
     source: Optional[str] = Field(None, exclude=True)
+
+
+PATH_KINDS = ("line", "polyline", "circle", "arc", "grid")
 
 
 # ------------------------------------------------------------------- loading
@@ -271,7 +284,9 @@ def _fmt_loc(loc) -> str:
 def _format_errors(source: str, err: ValidationError) -> str:
     lines = []
     for e in err.errors():
-        loc = [p for p in e["loc"] if not (isinstance(p, str) and p in ("line", "polyline", "circle", "arc") and e["loc"].index(p) > 0 and e["loc"][e["loc"].index(p) - 1] == "path")]
+        # drop the union tag pydantic inserts after "path" (path.line.start_m -> path.start_m)
+        raw = list(e["loc"])
+        loc = [p for k, p in enumerate(raw) if not (k > 0 and raw[k - 1] == "path" and p in PATH_KINDS)]
         value = e.get("input")
         shown = repr(value) if not isinstance(value, dict) else "{...}"
         if len(shown) > 60:

@@ -109,14 +109,19 @@ class Session:
 
         self.runner.run(until)
 
+    def release(self) -> None:
+        """Disable the drives and release the bus (the log stays open).  Idempotent."""
+        try:
+            if self.rig.hardware.state.value in ("active", "fault"):
+                self.loop.disable(self.runner.now)
+        except Exception as err:  # still release the bus and finish the log
+            log.error("disabling the drives failed: %s", err)
+        finally:
+            self.rig.close()
+
     def close(self) -> None:
         try:
-            try:
-                if self.rig.hardware.state.value in ("active", "fault"):
-                    self.loop.disable(self.runner.now)
-            except Exception as err:  # still release the bus and finish the log
-                log.error("disabling the drives failed: %s", err)
-            self.rig.close()
+            self.release()
         finally:
             self.recorder.close()
 
@@ -134,7 +139,8 @@ def open_session(kind: str, profile: RobotProfile, build: Optional[SimBuildModel
     path = Path(output) if output else default_log_path(kind)
     try:
         rec = Recorder(path, metadata=run_metadata(kind, profile, build, extra_metadata),
-                       attachments=attachments_for(profile, build, *attach))
+                       attachments=attachments_for(profile, build, *attach),
+                       queue_size=50_000 if rig.lockstep else 200_000, backpressure=rig.lockstep)
     except BaseException:
         rig.close()
         raise

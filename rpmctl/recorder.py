@@ -76,10 +76,10 @@ TOPICS: dict[str, Topic] = {t.name: t for t in (
     _topic("/sim/truth", "rpmctl.SimTruth", [
         ("x", "m"), ("y", "m"), ("vx", "m/s"), ("vy", "m/s")], "the simulator's true end-effector state"),
     _topic("/calibration/sample", "rpmctl.CalibrationSample", [
-        ("index", "sample number"), ("q1", "rad"), ("q2", "rad"), ("q3", "rad"),
+        ("set", "0 calibration, 1 validation"), ("index", "sample number"), ("q1", "rad"), ("q2", "rad"), ("q3", "rad"),
         ("std1", "rad"), ("std2", "rad"), ("std3", "rad"), ("n", "readings averaged"),
         ("target_x", "m"), ("target_y", "m")], "averaged encoder readings at a calibration station",
-        ints=("index", "n")),
+        ints=("set", "index", "n")),
 )}
 
 
@@ -107,6 +107,7 @@ EVENTS_TOPIC = "/events"
 LEVELS = {"debug": 1, "info": 2, "warning": 3, "error": 4, "fatal": 5}
 
 _STOP = object()
+_METADATA = object()
 
 
 def _clean(v):
@@ -120,12 +121,17 @@ class Recorder:
 
     def __init__(self, path: str | Path, *, metadata: dict[str, dict[str, str]] | None = None,
                  attachments: Sequence[tuple[str, bytes, str]] = (), start_ns: Optional[int] = None,
-                 queue_size: int = 200_000, chunk_size: int = 64 * 1024, flush_interval_s: float = 1.0):
+                 queue_size: int = 200_000, chunk_size: int = 64 * 1024, flush_interval_s: float = 1.0,
+                 backpressure: bool = False):
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.start_ns = time.time_ns() if start_ns is None else start_ns
         self._q: collections.deque = collections.deque()
         self._cap = queue_size
+        # lockstep runs are not real time: there the producer waits for the writer instead
+        # of dropping (the writer is slower than a loop running at many times real time)
+        self.backpressure = backpressure
+        self.waited_s = 0.0
         self.dropped = 0
         self.written = 0
         self._flush_interval = flush_interval_s
@@ -160,10 +166,19 @@ class Recorder:
     def record(self, topic: str, t: float, values: tuple) -> None:
         """Non-blocking.  ``values`` in the topic's field order, without ``t``."""
         q = self._q
+        if len(q) >= self._cap and self.backpressure and not self._closed:
+            t0 = time.perf_counter()
+            while len(q) > self._cap // 2 and self._thread.is_alive():
+                time.sleep(0.001)
+            self.waited_s += time.perf_counter() - t0
         if len(q) < self._cap and not self._closed:
             q.append((topic, t, values))
         else:
             self.dropped += 1
+
+    def add_metadata(self, name: str, data: dict) -> None:
+        """A metadata record written by the writer thread (e.g. a calibration result)."""
+        self.record(_METADATA, 0.0, (name, {k: str(v) for k, v in data.items()}))
 
     def event(self, t: float, level: str, message: str, name: str = "rpmctl") -> None:
         self.record(EVENTS_TOPIC, t, (LEVELS.get(level, 2), message, name))
@@ -189,6 +204,9 @@ class Recorder:
 
     def _write(self, item) -> None:
         topic, t, values = item
+        if topic is _METADATA:
+            self._writer.add_metadata(values[0], values[1])
+            return
         ns = self.start_ns + int(round(t * 1e9))
         self._writer.add_message(self._channels[topic], log_time=ns, data=self._encode(topic, t, values), publish_time=ns)
         self.written += 1
@@ -205,6 +223,8 @@ class Recorder:
                         return
                     self._write(item)
                     n += 1
+                    if n % 64 == 0:
+                        time.sleep(0)  # hand the GIL over: heartbeat threads must not starve behind us
                 now = time.monotonic()
                 if now - last_flush >= self._flush_interval:
                     self._writer.flush()

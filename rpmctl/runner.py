@@ -32,6 +32,7 @@ import numpy as np
 log = logging.getLogger(__name__)
 
 MCL_CURRENT, MCL_FUTURE = 1, 2
+LOCKSTEP_SWITCH_INTERVAL_S = 5e-4
 
 
 @dataclass
@@ -179,11 +180,25 @@ class Runner:
         period_ns = int(round(period * 1e9))
         loop = self.loop
         end = self.now + max_s
-        stopped = False
         wall0 = time.perf_counter()
         sim0 = self.now
-        last_progress = 0.0
         rt = RealtimeSession(self.rt_priority, self.realtime_setup)
+        old_switch = sys.getswitchinterval()
+        if self.lockstep:
+            # the loop never sleeps in lockstep: with the default 5 ms switch interval the
+            # heartbeat threads starve behind it and the recorder (seen: 150 ms heartbeat gaps)
+            sys.setswitchinterval(LOCKSTEP_SWITCH_INTERVAL_S)
+        try:
+            self._run(rt, until, end, period, period_ns, loop, stop, on_stop, progress)
+        finally:
+            sys.setswitchinterval(old_switch)
+        self.stats.wall_s += time.perf_counter() - wall0
+        self.stats.sim_s += self.now - sim0
+        return self.stats
+
+    def _run(self, rt, until, end, period, period_ns, loop, stop, on_stop, progress) -> None:
+        stopped = False
+        last_progress = 0.0
         with rt:
             self.stats.realtime = rt.report.as_dict() if self.realtime_setup else {"mode": "lockstep"}
             if self.lockstep:
@@ -232,9 +247,6 @@ class Runner:
                     if progress is not None and self.now - last_progress >= 0.25:
                         last_progress = self.now
                         progress(self.now)
-        self.stats.wall_s += time.perf_counter() - wall0
-        self.stats.sim_s += self.now - sim0
-        return self.stats
 
     def _push(self, lateness_us: float, compute_s: float) -> None:
         i = self._n % self._cap

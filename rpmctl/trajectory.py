@@ -17,7 +17,7 @@ from typing import Optional, Sequence
 import numpy as np
 import ruckig
 
-from .config import CirclePath, LimitsModel, LinePath, PolylinePath, Trajectory
+from .config import CirclePath, GridPath, LimitsModel, LinePath, PolylinePath, Trajectory
 from .errors import PlanningError
 
 
@@ -268,8 +268,22 @@ def approach_phase(plan: Plan, start, target, traj: Trajectory) -> None:
     plan.dwell("settle", target, traj.approach.settle_s)
 
 
-def plan_trajectory(traj: Trajectory, start) -> Plan:
-    """The whole motion for ``rpmctl track``: approach, settle, path x repeats, settle."""
+def plan_trajectory(traj: Trajectory, start, geometry=None, limits: Optional[LimitsModel] = None) -> Plan:
+    """The whole motion for ``rpmctl track``: approach, settle, path x repeats, settle.
+
+    A ``grid`` path is computed from ``geometry`` and the workspace ``limits``."""
+    if isinstance(traj.path, GridPath):
+        if geometry is None or limits is None or traj.samples is None:
+            raise PlanningError(f"{traj.source or traj.name}: a grid path needs the profile's geometry and a samples block")
+        from .calibration.paths import grid_points
+
+        pts = grid_points(geometry, tuple(v * 1e-3 for v in limits.workspace_x_mm),
+                          tuple(v * 1e-3 for v in limits.workspace_y_mm), traj.samples.count,
+                          traj.path.min_singularity_margin)
+        if len(pts) < 12:
+            raise PlanningError(f"{traj.source or traj.name}: only {len(pts)} grid points have a singularity margin "
+                                f">= {traj.path.min_singularity_margin}")
+        return plan_points(pts, traj, start, name=traj.name)
     segs = segments_of(traj.path)
     if not segs:
         raise PlanningError(f"{traj.source or traj.name}: path has zero length")

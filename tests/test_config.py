@@ -89,7 +89,12 @@ def test_trajectory_errors(tmp_path):
 def test_check_command_prints_bus_load(capsys):
     assert main(["check", "profiles/trajectories/line.yaml"]) == 0
     out = capsys.readouterr().out
-    assert "load at  1000 Hz:  69.0 %" in out
+    # 685 bits per cycle worst case at 1 kHz on 1 Mbit/s, plus four 10 Hz heartbeats
+    from hal.canopen import pdo
+
+    expected = pdo.bus_load(1000, 1_000_000, pdo.PdoLayout(pdo.DEFAULT_TPDO_FIELDS), heartbeat_hz=10)
+    assert expected == pytest.approx(0.685 + 40 * pdo.frame_bits(1) / 1e6)
+    assert f"load at  1000 Hz: {expected * 100:5.1f} %" in out
     assert "paper-line" in out
 
 
@@ -99,7 +104,7 @@ def test_check_warns_above_70_percent(tmp_path, capsys):
     p = write(tmp_path, "p.yaml", d)
     assert main(["check", "--profile", str(p)]) == 0
     out = capsys.readouterr().out
-    assert "WARNING: CAN bus load 75.0%" in out
+    assert "WARNING: CAN bus load 74.8%" in out
 
 
 def test_check_exit_2_on_bad_file_no_traceback(tmp_path, capsys):

@@ -1,0 +1,203 @@
+"""Kinematic self-identification from the redundant encoder (the paper's eq. 12-13).
+
+For every sampled configuration m, forward kinematics with the candidate parameters and
+the measured readings gives O(m); the closure residuals are
+
+    E_i(m) = |O(m) - B_i(m)|^2 - l_bi^2,   J = sum_m E(m)^T E(m)
+
+minimised by scipy's differential evolution (rand/1/bin, population 10 n, F = 0.5,
+CR = 0.8; scipy redraws a parameter that leaves its range uniformly inside it, as the
+paper does), the objective vectorised over the whole population, followed by a bounded
+local refinement (least squares, trust-region reflective) from the DE result.  The datum
+(see :mod:`.params`) is eliminated from the search, so no bound decides the scale.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Optional
+
+import numpy as np
+from scipy.optimize import differential_evolution, least_squares
+
+from ..kinematics import Geometry, forward_from_points
+from .params import NAMES, Datum, SearchSpace, from_vector, keyed, to_vector
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class DESettings:
+    popsize: int = 10  # x n parameters (scipy's convention): N = 10 n as in the paper
+    mutation: float = 0.5
+    recombination: float = 0.8
+    strategy: str = "rand1bin"
+    maxiter: int = 200  # recommended: a short global search, then the bounded refinement
+    tol: float = 1e-6
+    seed: int = 1
+
+    @classmethod
+    def paper(cls, seed: int = 1, maxiter: int = 5000) -> "DESettings":
+        """The paper's settings, run to convergence (about 5000 generations here)."""
+        return cls(maxiter=maxiter, tol=1e-10, seed=seed)
+
+
+def residuals(P: np.ndarray, q: np.ndarray, template: Geometry) -> np.ndarray:
+    """Closure residuals E (..., M, 3) in m^2 for physical parameters P (..., 12) and readings q (M, 3)."""
+    P = np.asarray(P, float)
+    lead = P.shape[:-1]
+    base = np.broadcast_to(template.base, lead + (3, 2)).copy()
+    base[..., 1, 1] = P[..., 0]
+    base[..., 2, 0] = P[..., 1]
+    base[..., 2, 1] = P[..., 2]
+    la, lb, dq = P[..., 3:6], P[..., 6:9], P[..., 9:12]
+    th = q + dq[..., None, :]  # (..., M, 3)
+    # B_i = A_i + (lac cos q - las sin q, lac sin q + las cos q) = A_i + la (cos th, sin th)
+    B = base[..., None, :, :] + la[..., None, :, None] * np.stack((np.cos(th), np.sin(th)), axis=-1)
+    O, _ = forward_from_points(B, lb[..., None, :])
+    d = O[..., None, :] - B
+    return np.sum(d * d, axis=-1) - lb[..., None, :] ** 2
+
+
+def objective(P, q, template) -> np.ndarray:
+    E = residuals(P, q, template)
+    return np.sum(E * E, axis=(-1, -2))
+
+
+@dataclass
+class StageResult:
+    parameters: np.ndarray  # physical, SI
+    objective: float
+    evaluations: int
+    iterations: int
+    time_s: float
+    success: bool
+    message: str
+
+
+@dataclass
+class Identification:
+    de: StageResult
+    refined: StageResult
+    space: SearchSpace
+    datum: Datum
+    singular_values: np.ndarray
+    condition_number: float
+    condition_number_without_datum: float
+    std: dict
+    residual_rms_m2: float
+    at_bounds: list[str]
+    samples: int
+    settings: DESettings
+    warnings: list[str] = field(default_factory=list)
+
+    @property
+    def geometry(self) -> Geometry:
+        return from_vector(self.refined.parameters, self.space.nominal)
+
+    def parameters_dict(self, stage: str = "refined") -> dict:
+        p = (self.refined if stage == "refined" else self.de).parameters
+        return {k: round(v, 9) for k, v in keyed(p).items()}
+
+
+def _fd_jacobian(fun: Callable[[np.ndarray], np.ndarray], x: np.ndarray, steps: np.ndarray) -> np.ndarray:
+    cols = []
+    for k in range(x.size):
+        e = np.zeros_like(x)
+        e[k] = steps[k]
+        cols.append((fun(x + e) - fun(x - e)) / (2 * steps[k]))
+    return np.stack(cols, axis=-1)
+
+
+def identify(q: np.ndarray, nominal: Geometry, datum: Datum, settings: DESettings = DESettings(), *,
+             progress: Optional[Callable[[int, float], None]] = None, refine: bool = True) -> Identification:
+    """Identify the 12 parameters from encoder readings ``q`` (M, 3) in rad."""
+    q = np.asarray(q, float)
+    if q.ndim != 2 or q.shape[1] != 3 or q.shape[0] < 12:
+        raise ValueError(f"identification needs readings of shape (M >= 12, 3), got {q.shape}")
+    if not np.all(np.isfinite(q)):
+        raise ValueError("identification readings contain NaN or infinity")
+    space = SearchSpace(nominal, datum)
+    counter = {"n": 0}
+
+    def f_vec(Z):  # scipy passes (n, S)
+        counter["n"] += Z.shape[1]
+        return objective(space.to_physical(Z.T), q, nominal)
+
+    gen = {"k": 0}
+
+    def cb(intermediate_result):
+        gen["k"] += 1
+        if progress is not None:
+            progress(gen["k"], float(intermediate_result.fun))
+
+    t0 = time.perf_counter()
+    res = differential_evolution(
+        f_vec, space.bounds, strategy=settings.strategy, maxiter=settings.maxiter, popsize=settings.popsize,
+        mutation=settings.mutation, recombination=settings.recombination, tol=settings.tol, atol=0.0,
+        seed=np.random.default_rng(settings.seed), polish=False, init="latinhypercube", updating="deferred",
+        vectorized=True, callback=cb)
+    t_de = time.perf_counter() - t0
+    de = StageResult(space.to_physical(res.x), float(res.fun), counter["n"], int(res.nit), t_de, bool(res.success),
+                     str(res.message))
+
+    z = res.x
+    if refine:
+        scale = np.maximum(space.upper - space.lower, 1e-9)
+        t1 = time.perf_counter()
+        lsq = least_squares(lambda zz: residuals(space.to_physical(zz), q, nominal).ravel(), z,
+                            bounds=(space.lower, space.upper), method="trf", x_scale=scale, ftol=1e-15,
+                            xtol=1e-15, gtol=1e-15, max_nfev=2000)
+        t_ls = time.perf_counter() - t1
+        z = lsq.x
+        refined = StageResult(space.to_physical(z), float(2.0 * lsq.cost), int(lsq.nfev), int(lsq.nfev), t_ls,
+                              bool(lsq.success), str(lsq.message))
+        if refined.objective > de.objective:  # never worse than DE
+            z = res.x
+            refined = StageResult(de.parameters, de.objective, 0, 0, t_ls, False, "refinement did not improve on DE")
+    else:
+        refined = de
+
+    # identifiability at the optimum: column-normalised Jacobian of E in z
+    steps = 1e-7 * np.maximum(np.abs(space.upper - space.lower), 1e-6)
+    Jz = _fd_jacobian(lambda zz: residuals(space.to_physical(zz), q, nominal).ravel(), z, steps)
+    norms = np.linalg.norm(Jz, axis=0)
+    norms[norms == 0] = 1.0
+    sv = np.linalg.svd(Jz / norms, compute_uv=False)
+    cond = float(sv[0] / sv[-1]) if sv[-1] > 0 else math.inf
+    # the same without a datum (all 12 physical parameters free): shows the invisible direction
+    p_opt = space.to_physical(z)
+    Jp = _fd_jacobian(lambda pp: residuals(pp, q, nominal).ravel(), p_opt,
+                      np.where(np.arange(12) >= 9, 1e-8, 1e-8))
+    npn = np.linalg.norm(Jp, axis=0)
+    npn[npn == 0] = 1.0
+    sv12 = np.linalg.svd(Jp / npn, compute_uv=False)
+    cond12 = float(sv12[0] / sv12[-1]) if sv12[-1] > 0 else math.inf
+    # standard deviations from the residual noise (delta method through p(z))
+    E = residuals(p_opt, q, nominal).ravel()
+    dof = max(E.size - space.n, 1)
+    sigma2 = float(E @ E) / dof
+    std = {}
+    try:
+        cov_z = sigma2 * np.linalg.inv(Jz.T @ Jz)
+        Dp = _fd_jacobian(lambda zz: space.to_physical(zz), z, steps)
+        cov_p = Dp @ cov_z @ Dp.T
+        sd = np.sqrt(np.maximum(np.diag(cov_p), 0.0))
+        std = {k: round(v, 12) for k, v in keyed(sd).items()}
+    except np.linalg.LinAlgError:
+        std = {k: None for k in keyed(p_opt)}
+    span = space.upper - space.lower
+    at_bounds = [c for c, zz, lo, hi, s in zip(space.columns, z, space.lower, space.upper, span)
+                 if zz - lo < 1e-6 * s or hi - zz < 1e-6 * s]
+    warnings = []
+    if at_bounds:
+        warnings.append(f"parameters at their search bounds: {', '.join(at_bounds)}: the bounds decided them; "
+                        "do not trust this result (widen the bounds, check the data and the working modes)")
+    if cond > 1e4:
+        warnings.append(f"the identification is badly conditioned (condition number {cond:.3g}): the path does not "
+                        "excite every parameter; use the recommended grid path")
+    return Identification(de, refined, space, datum, sv, cond, cond12, std, math.sqrt(sigma2), at_bounds,
+                          int(q.shape[0]), settings, warnings)

@@ -1,0 +1,295 @@
+"""``rpmctl calibrate`` and ``rpmctl identify``: collect, identify, validate, report."""
+
+from __future__ import annotations
+
+import csv
+import datetime as _dt
+import hashlib
+import json
+import logging
+import math
+import time
+from pathlib import Path
+from typing import Callable, Optional
+
+import numpy as np
+import yaml
+
+from .. import config as C
+from .. import kinematics as K
+from ..errors import ConfigError, LogError, RpmctlError, SafetyFault
+from ..loop import Mode
+from ..trajectory import check_plan, plan_trajectory
+from .collect import Collector, write_csv
+from .identify import DESettings, Identification, identify
+from .params import NAMES, UNITS, keyed, parse_datum, satisfy_datum, to_vector
+
+log = logging.getLogger(__name__)
+
+PATHS = {"grid": "calibration_grid", "paper": "calibration_circle"}
+VALIDATION = "validation_circle"
+
+
+def resolve_path(spec: str) -> C.Trajectory:
+    name = PATHS.get(spec, spec)
+    traj = C.load_trajectory(name)
+    if traj.samples is None:
+        raise ConfigError(f"{traj.source}: samples: a calibration path needs a samples block (count, settle_s, average_s)")
+    return traj
+
+
+def settings_from_args(paper: bool, seed: int, maxiter: Optional[int]) -> DESettings:
+    if paper:
+        return DESettings.paper(seed=seed, maxiter=maxiter or 5000)
+    return DESettings(seed=seed, maxiter=maxiter or DESettings.maxiter)
+
+
+# ------------------------------------------------------------------ collection on the robot
+def _collect(session, traj: C.Trajectory, set_id: int, progress=None, stop=None):
+    from ..jobs import run_plan
+
+    loop = session.loop
+    geometry = session.profile.geometry.to_geometry()
+    est = loop.last
+    plan = plan_trajectory(traj, (est.x, est.y), geometry, session.profile.limits)
+    check_plan(plan, geometry, session.profile.limits, session.profile.control.torque_limit_nm,
+               session.profile.limits.task_mass_estimate_kg, source=str(traj.source))
+    col = Collector(plan, set_id, session.recorder)
+    loop.listeners.append(col)
+    try:
+        if loop.mode is Mode.IDLE:
+            run_plan(session, plan, progress=progress, stop=stop)
+        else:  # already enabled (second path of a calibration): just follow it
+            loop.start_plan(plan, session.runner.now)
+            session.runner.run(lambda: loop.mode is Mode.FAULT or (loop.mode is Mode.HOLD and loop.plan_done),
+                               max_s=plan.duration + 60, progress=progress, stop=stop,
+                               on_stop=lambda now: loop.request_stop(now, "signal"))
+    finally:
+        loop.listeners.remove(col)
+    col.finish_all(session.runner.now)
+    if loop.fault is not None:
+        raise loop.fault
+    if not col.complete:
+        raise RpmctlError(f"calibration path {traj.name}: stopped before every station was sampled "
+                          f"({int((col.n > 0).sum())} of {len(col.n)})")
+    return col.readings()
+
+
+def collect(profile, build, traj, validation, *, log_path=None, progress=None, stop=None):
+    """Drive the calibration path and the validation circle; return readings and the log path."""
+    from ..jobs import open_session
+
+    session = open_session("calibrate", profile, build, output=log_path,
+                           attach=[("calibration_path.yaml", traj.source), ("validation_path.yaml", validation.source)],
+                           extra_metadata={"calibration": {"path": traj.name, "validation": validation.name}})
+    try:
+        cal = _collect(session, traj, 0, progress, stop)
+        val = _collect(session, validation, 1, progress, stop)
+    except BaseException:
+        session.close()
+        raise
+    return session, cal, val
+
+
+# ------------------------------------------------------------------ readings from files
+def read_readings(path: Path) -> dict[int, np.ndarray]:
+    """{set: (M, 3) readings} from a calibration MCAP log or a readings CSV."""
+    path = Path(path)
+    sets: dict[int, list] = {}
+    if path.suffix == ".csv":
+        try:
+            with open(path, newline="") as f:
+                rows = list(csv.DictReader(f))
+        except OSError as err:
+            raise ConfigError(f"{path}: cannot read: {err.strerror}") from err
+        need = {"q1_rad", "q2_rad", "q3_rad"}
+        if not rows or not need <= set(rows[0]):
+            raise ConfigError(f"{path}: not a readings CSV: needs columns {sorted(need)} (and optionally set)")
+        for k, r in enumerate(rows, start=2):
+            try:
+                sets.setdefault(int(r.get("set") or 0), []).append([float(r["q1_rad"]), float(r["q2_rad"]), float(r["q3_rad"])])
+            except ValueError as err:
+                raise ConfigError(f"{path}: line {k}: {err}") from None
+    else:
+        from ..logs import open_log
+
+        with open_log(path, need=("/calibration/sample",)) as lg:
+            for d in lg.messages("/calibration/sample"):
+                sets.setdefault(int(d["set"]), []).append([d["q1"], d["q2"], d["q3"]])
+    if 0 not in sets:
+        raise ConfigError(f"{path}: no calibration readings (set 0)")
+    return {k: np.array(v, float) for k, v in sets.items()}
+
+
+# ------------------------------------------------------------------ the report
+def validate(q_val: np.ndarray, geometries: dict[str, K.Geometry]) -> dict:
+    out = {}
+    for name, g in geometries.items():
+        try:
+            out[name] = K.aj_rmse(g, q_val)
+        except K.KinematicsError as err:
+            out[name] = None
+            log.warning("AJ-RMSE of %s: %s", name, err)
+    return out
+
+
+def build_report(ident: Identification, profile: C.RobotProfile, q_val: Optional[np.ndarray],
+                 build: Optional[C.SimBuildModel], data_sha: str, data_source: str, t_total: float) -> dict:
+    nominal = profile.geometry.to_geometry()
+    identified = ident.geometry
+    geoms = {"nominal": nominal, "identified": identified}
+    if build is not None:
+        geoms["true_build"] = build.geometry.to_geometry()
+    report = {
+        "parameters": ident.parameters_dict("refined"),
+        "parameters_de": ident.parameters_dict("de"),
+        "nominal_parameters": {k: round(v, 9) for k, v in keyed(to_vector(nominal)).items()},
+        "std": ident.std,
+        "objective": {"de": ident.de.objective, "refined": ident.refined.objective, "unit": "m^4"},
+        "de": {"generations": ident.de.iterations, "evaluations": ident.de.evaluations, "time_s": round(ident.de.time_s, 3),
+               "message": ident.de.message, "settings": ident.settings.__dict__},
+        "refinement": {"evaluations": ident.refined.evaluations, "time_s": round(ident.refined.time_s, 3),
+                       "message": ident.refined.message},
+        "condition_number": round(ident.condition_number, 3),
+        "condition_number_without_datum": float(f"{ident.condition_number_without_datum:.4g}"),
+        "singular_values": [float(f"{v:.5g}") for v in ident.singular_values],
+        "residual_rms_m2": ident.residual_rms_m2,
+        "datum": ident.datum.as_dict(),
+        "samples": ident.samples,
+        "at_bounds": ident.at_bounds,
+        "warnings": list(ident.warnings),
+        "trusted": not ident.at_bounds and ident.condition_number < 1e4,
+        "data": {"source": data_source, "sha256": data_sha},
+        "time_s": round(t_total, 3),
+    }
+    if q_val is not None and len(q_val):
+        aj = validate(q_val, geoms)
+        report["aj_rmse_rad"] = aj
+        report["validation_samples"] = int(len(q_val))
+        if aj.get("identified") is not None and aj.get("nominal"):
+            report["aj_rmse_improvement"] = round(aj["nominal"] / max(aj["identified"], 1e-300), 3)
+    if build is not None:
+        true_p = satisfy_datum(to_vector(build.geometry.to_geometry()), nominal, ident.datum)
+        err = ident.refined.parameters - true_p
+        report["errors_vs_build"] = {k: float(f"{v:.6g}") for k, v in keyed(err).items()}
+        report["true_build_parameters_datum_equivalent"] = {k: round(v, 9) for k, v in keyed(true_p).items()}
+        lens = np.abs(err[:9]).max() * 1e3
+        report["max_length_error_mm"] = round(float(lens), 6)
+        report["max_bias_error_rad"] = float(f"{np.abs(err[9:]).max():.6g}")
+    return report
+
+
+def calibrated_profile(profile: C.RobotProfile, ident: Identification, report: dict) -> dict:
+    d = C.profile_to_dict(profile)
+    d["name"] = f"{profile.name}-calibrated"
+    d["geometry"] = ident.geometry.to_mm_dict()
+    d["provenance"] = {
+        "calibrated_from": str(profile.source),
+        "date": _dt.datetime.now().astimezone().isoformat(timespec="seconds"),
+        "data": report["data"],
+        "datum": report["datum"]["description"],
+        "objective_m4": report["objective"]["refined"],
+        "condition_number": report["condition_number"],
+        "aj_rmse_rad": report.get("aj_rmse_rad"),
+        "samples": report["samples"],
+        "trusted": report["trusted"],
+        "rpmctl_version": _version(),
+    }
+    return d
+
+
+def write_profile(path: Path, data: dict, nominal_source: Optional[str]) -> None:
+    path = Path(path)
+    if nominal_source and path.resolve() == Path(nominal_source).resolve():
+        raise ConfigError(f"--output {path}: refusing to overwrite the nominal profile; choose another file")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    header = ("# Calibrated by rpmctl: the nominal profile with the identified geometry.\n"
+              "# Its provenance block says from what data, with which datum, and how well it validated.\n")
+    path.write_text(header + yaml.safe_dump(data, sort_keys=False, default_flow_style=None))
+
+
+def _version():
+    from .. import __version__
+
+    return __version__
+
+
+def sha256_of(path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+# ------------------------------------------------------------------ plots (the paper's Fig. 3)
+def plot_validation(q_val: np.ndarray, geoms: dict[str, K.Geometry], folder: Path) -> list[str]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    fig, axes = plt.subplots(3, 1, figsize=(7, 6.5), sharex=True)
+    j = np.arange(len(q_val))
+    for name, g in geoms.items():
+        qhat = K.inverse(g, K.forward(g, q_val), check=False)
+        err = K.wrap_angle(qhat - q_val)
+        for i in range(3):
+            axes[i].plot(j, err[:, i] * 1e3, label=name, lw=1.2)
+    for i in range(3):
+        axes[i].set_ylabel(f"joint {i + 1} error (mrad)")
+        axes[i].grid(True, alpha=0.3)
+    axes[0].legend(fontsize=8)
+    axes[-1].set_xlabel("validation sample")
+    fig.suptitle("actuated-joint errors on the validation circle (q_hat - q)")
+    fig.tight_layout()
+    out = folder / "validation_joint_errors.png"
+    fig.savefig(out, dpi=120)
+    plt.close(fig)
+    return [str(out)]
+
+
+# ------------------------------------------------------------------ the commands' bodies
+def run_identify(q_cal, q_val, profile, datum_spec, settings, *, build=None, data_sha="", data_source="",
+                 progress=None):
+    nominal = profile.geometry.to_geometry()
+    datum = parse_datum(datum_spec, nominal)
+    t0 = time.perf_counter()
+    ident = identify(q_cal, nominal, datum, settings, progress=progress)
+    report = build_report(ident, profile, q_val, build, data_sha, data_source, time.perf_counter() - t0)
+    return ident, report
+
+
+def print_report(r: dict) -> None:
+    print(f"identification  {r['samples']} samples, datum: {r['datum']['description']}")
+    d = r["de"]
+    print(f"DE              {d['generations']} generations, {d['evaluations']} evaluations, {d['time_s']} s, "
+          f"objective {r['objective']['de']:.4e} m^4")
+    print(f"refinement      {r['refinement']['evaluations']} evaluations, {r['refinement']['time_s']} s, "
+          f"objective {r['objective']['refined']:.4e} m^4")
+    print(f"conditioning    condition number {r['condition_number']:.4g} with the datum "
+          f"({r['condition_number_without_datum']:.3g} without: the invisible direction)")
+    print(f"                singular values {', '.join(f'{v:.3g}' for v in r['singular_values'])}")
+    err = r.get("errors_vs_build")
+    head = f"{'parameter':12} {'nominal':>12} {'identified':>12} {'std':>10}"
+    print(head + (f" {'error vs build':>15}" if err else ""))
+    for n in NAMES:
+        key = f"{n}_{UNITS[n]}"
+        unit = UNITS[n]
+        fmt = (lambda v: f"{v:12.4f}") if unit == "mm" else (lambda v: f"{v:12.4e}")
+        sd = r["std"].get(key)
+        sd_s = "-" if sd is None else (f"{sd:10.4f}" if unit == "mm" else f"{sd:10.2e}")
+        line = f"{key:12} {fmt(r['nominal_parameters'][key])} {fmt(r['parameters'][key])} {sd_s:>10}"
+        if err:
+            line += f" {err[key]:15.4g}"
+        print(line)
+    if "aj_rmse_rad" in r:
+        aj = r["aj_rmse_rad"]
+        parts = [f"{k} {v:.4e}" for k, v in aj.items() if v is not None]
+        print(f"AJ-RMSE         {', '.join(parts)} rad on {r['validation_samples']} validation samples"
+              + (f" ({r['aj_rmse_improvement']}x better than nominal)" if "aj_rmse_improvement" in r else ""))
+    for w in r["warnings"]:
+        print(f"WARNING: {w}")
+    print("result          " + ("trusted" if r["trusted"] else "NOT TRUSTED (see the warnings)"))

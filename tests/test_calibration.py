@@ -1,0 +1,226 @@
+"""Calibration: the identifiability fix, the identification against known builds, and
+`rpmctl calibrate` / `rpmctl identify` end to end on the simulator."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+from mcap.reader import make_reader
+
+from rpmctl import kinematics as K
+from rpmctl.calibration.identify import DESettings, identify, objective, residuals
+from rpmctl.calibration.params import (NAMES, SearchSpace, from_vector, invisible_transform, parse_datum,
+                                       satisfy_datum, to_vector)
+from rpmctl.calibration.paths import grid_points
+from rpmctl.cli import main
+from rpmctl.errors import ConfigError
+
+NOM = K.NOMINAL
+GRID = grid_points(NOM, (0.04, 0.5), (0.02, 0.48), 100, 0.3)
+PAPER_CIRCLE = K.circle_points([0.29, 0.25], 0.04, 100)
+
+
+def random_build(seed):
+    """A plausible build: lengths and base coordinates within +-3 mm, biases within +-5 mrad."""
+    rng = np.random.default_rng(seed)
+    p = to_vector(NOM)
+    p[:9] += rng.uniform(-3e-3, 3e-3, 9)
+    p[9:] += rng.uniform(-5e-3, 5e-3, 3)
+    return from_vector(p, NOM)
+
+
+def readings(g, pts, noise=0.0, seed=0):
+    q = K.inverse(g, pts)
+    if noise:
+        q = q + np.random.default_rng(seed).normal(0, noise, q.shape)
+    return q
+
+
+def test_the_invisible_direction_changes_no_joint_angle():
+    p = to_vector(K.TABLE_I)
+    q = readings(K.TABLE_I, GRID)
+    for k in (0.98, 1.0137):
+        p2 = invisible_transform(p, NOM, k)
+        assert p2[0] != p[0] and abs(from_vector(p2, NOM).base[1, 0] - 0.433) < 1e-15  # x_a2 stays fixed
+        E = residuals(p2, q, NOM)
+        assert np.abs(E).max() < 1e-15  # every closure still holds
+        assert K.aj_rmse(from_vector(p2, NOM), q) < 1e-12
+    # but the paper's objective is not invariant away from the optimum: it prefers a smaller robot
+    pn = to_vector(NOM)
+    assert objective(invisible_transform(pn, NOM, 0.95), q, NOM) < objective(pn, q, NOM)
+
+
+def test_datum_parsing():
+    assert parse_datum("mean_length", NOM).value == pytest.approx(0.244)
+    d = parse_datum("l_a1=243.5", NOM)
+    assert d.name == "l_a1" and d.value == pytest.approx(0.2435)
+    with pytest.raises(ConfigError, match="unknown parameter; allowed: mean_length or one of y_a2"):
+        parse_datum("lengthy", NOM)
+    with pytest.raises(ConfigError, match="a bias cannot fix the scale"):
+        parse_datum("dq_a1", NOM)
+
+
+@pytest.mark.parametrize("spec", ["mean_length", "l_a1", "l_b2=244.3", "x_a3"])
+def test_search_space_round_trip_and_datum(spec):
+    d = parse_datum(spec, NOM)
+    sp = SearchSpace(NOM, d)
+    assert sp.n == 11
+    p = to_vector(K.TABLE_I)
+    p = satisfy_datum(p, NOM, d)
+    z = sp.from_physical(p)
+    assert np.allclose(sp.to_physical(z), p, atol=1e-12)
+    if d.kind == "mean_length":
+        assert np.mean(sp.to_physical(z)[3:9]) == pytest.approx(0.244)
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_noise_free_readings_recover_lengths_to_1e_3_mm(seed):
+    g = random_build(seed)
+    d = parse_datum("mean_length", NOM)
+    r = identify(readings(g, GRID), NOM, d, DESettings(seed=seed))
+    err = r.refined.parameters - satisfy_datum(to_vector(g), NOM, d)
+    assert np.abs(err[:9]).max() * 1e3 < 1e-3
+    assert not r.at_bounds and r.condition_number < 1e3
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_recommended_grid_with_averaged_encoder_noise(seed):
+    """1e-4 rad per reading, averaged over the 50 readings of a 50 ms window at 1 kHz."""
+    g = random_build(100 + seed)
+    d = parse_datum("mean_length", NOM)
+    q = readings(g, GRID, 1e-4 / np.sqrt(50), seed)
+    r = identify(q, NOM, d, DESettings(seed=seed))
+    err = r.refined.parameters - satisfy_datum(to_vector(g), NOM, d)
+    assert np.abs(err[:9]).max() * 1e3 <= 0.3
+    assert np.abs(err[9:]).max() <= 6e-4
+    qv = readings(g, K.circle_points([0.2165, 0.25], 0.07, 100, 2), 1e-4 / np.sqrt(20), 50 + seed)
+    assert K.aj_rmse(r.geometry, qv) <= 1.1 * K.aj_rmse(g, qv)
+
+
+def test_paper_circle_is_badly_conditioned_but_improves_the_joints():
+    d = parse_datum("mean_length", NOM)
+    q = readings(K.TABLE_I, PAPER_CIRCLE)
+    q = np.round(q * 1e6) / 1e6  # about the encoder quantum
+    r = identify(q, NOM, d, DESettings())
+    assert r.condition_number > 1e5
+    assert r.warnings and "badly conditioned" in " ".join(r.warnings)
+    qv = readings(K.TABLE_I, K.circle_points([0.2165, 0.25], 0.07, 100, 2))
+    nominal, ident = K.aj_rmse(NOM, qv), K.aj_rmse(r.geometry, qv)
+    assert ident <= 7e-4 and nominal / ident >= 5
+
+
+def test_grid_is_computed_inside_the_conditioned_workspace():
+    assert 90 <= len(GRID) <= 110
+    c = K.conditioning(NOM, GRID)
+    assert c.margin.min() >= 0.3
+
+
+# ------------------------------------------------------------------ end to end
+@pytest.fixture(scope="module")
+def calibrated(tmp_path_factory):
+    d = tmp_path_factory.mktemp("cal")
+    out = d / "calibrated.yaml"
+    log = d / "cal.mcap"
+    import io
+    from contextlib import redirect_stdout
+
+    buf = io.StringIO()
+    with redirect_stdout(buf):
+        rc = main(["calibrate", "--sim-build", "table1-noisy", "--output", str(out), "--log", str(log),
+                   "--plot", str(d / "plots"), "--json", "--standalone"])
+    return rc, json.loads(buf.getvalue()), out, log, d
+
+
+def test_calibrate_on_the_noisy_table_i_build(calibrated):
+    rc, r, out, log, d = calibrated
+    assert rc == 0 and r["trusted"]
+    assert set(r["parameters"]) == {f"{n}_{'rad' if n.startswith('dq') else 'mm'}" for n in NAMES}
+    errs = r["errors_vs_build"]
+    assert max(abs(v) for k, v in errs.items() if k.endswith("_mm")) <= 0.3
+    assert max(abs(v) for k, v in errs.items() if k.endswith("_rad")) <= 6e-4
+    aj = r["aj_rmse_rad"]
+    assert aj["identified"] <= 1.1 * aj["true_build"]
+    assert aj["nominal"] / aj["identified"] > 20
+    for key in ("objective", "condition_number", "datum", "time_s", "output"):
+        assert key in r
+    assert r["datum"]["kind"] == "mean_length"
+    assert r["de"]["time_s"] + r["refinement"]["time_s"] < 30
+    # the paper's line again: smaller true error with the calibrated profile
+    lc = r["line_check"]
+    assert max(lc["calibrated"]["true_max_error_mm"]) < max(lc["nominal"]["true_max_error_mm"])
+    assert Path(r["plots"][0]).stat().st_size > 10_000
+
+
+def test_calibrated_profile_has_provenance_and_loads(calibrated):
+    rc, r, out, log, d = calibrated
+    from rpmctl.config import load_profile
+
+    p = load_profile(out)
+    prov = p.provenance
+    for key in ("data", "date", "objective_m4", "aj_rmse_rad", "datum", "condition_number"):
+        assert key in prov
+    assert prov["data"]["sha256"] and prov["datum"].startswith("mean of the six link lengths")
+    g = p.geometry.to_geometry()
+    assert g.passive[2] * 1e3 == pytest.approx(r["parameters"]["l_b3_mm"], abs=1e-5)
+
+
+def test_calibration_log_has_the_readings(calibrated):
+    rc, r, out, log, d = calibrated
+    with open(log, "rb") as f:
+        reader = make_reader(f)
+        samples = [json.loads(m.data) for _, _, m in reader.iter_messages(topics=["/calibration/sample"])]
+        md = {m.name: m.metadata for m in reader.iter_metadata()}
+    assert len([s for s in samples if s["set"] == 0]) == 100 and len([s for s in samples if s["set"] == 1]) == 100
+    assert all(s["n"] >= 45 for s in samples if s["set"] == 0)  # 50 ms windows at 1 kHz
+    assert all(s["n"] >= 18 for s in samples if s["set"] == 1)  # 20 ms windows
+    assert "calibration_result" in md
+    assert (d / "calibrated.readings.csv").exists()
+
+
+def test_identify_offline_reproduces_the_recorded_result(calibrated, capsys):
+    rc, r, out, log, d = calibrated
+    for data in (log, d / "calibrated.readings.csv"):
+        assert main(["identify", str(data), "--json", "--no-progress"]) == 0
+        r2 = json.loads(capsys.readouterr().out)
+        for k, v in r["parameters"].items():
+            assert r2["parameters"][k] == pytest.approx(v, abs=1e-9 if k.endswith("_rad") else 1e-6)
+
+
+def test_calibrate_refuses_to_overwrite_the_nominal_profile(capsys):
+    assert main(["calibrate", "--output", "profiles/robot.yaml", "--standalone"]) == 2
+    assert "refusing to overwrite the nominal profile" in capsys.readouterr().err
+
+
+def test_bad_datum_fails_before_motion(capsys):
+    assert main(["calibrate", "--datum", "nonsense", "--standalone"]) == 2
+    assert "unknown parameter" in capsys.readouterr().err
+
+
+def test_identify_bad_inputs(tmp_path, capsys):
+    bad = tmp_path / "r.csv"
+    bad.write_text("a,b\n1,2\n")
+    assert main(["identify", str(bad)]) == 2
+    assert "not a readings CSV" in capsys.readouterr().err
+    junk = tmp_path / "x.mcap"
+    junk.write_bytes(b"not an mcap file at all")
+    assert main(["identify", str(junk)]) == 1
+    assert "not an MCAP file" in capsys.readouterr().err
+
+
+def test_calibrate_a_random_plausible_build_end_to_end(tmp_path, capsys):
+    g = random_build(7)
+    build = yaml.safe_load(open("profiles/sim/table1-noisy.yaml"))
+    build["name"] = "random7"
+    build["geometry"] = g.to_mm_dict()
+    bpath = tmp_path / "random7.yaml"
+    bpath.write_text(yaml.safe_dump(build))
+    rc = main(["calibrate", "--sim-build", str(bpath), "--output", str(tmp_path / "c.yaml"), "--log",
+               str(tmp_path / "c.mcap"), "--json", "--standalone"])
+    r = json.loads(capsys.readouterr().out)
+    assert rc == 0
+    errs = r["errors_vs_build"]
+    assert max(abs(v) for k, v in errs.items() if k.endswith("_mm")) <= 0.3
+    assert max(abs(v) for k, v in errs.items() if k.endswith("_rad")) <= 6e-4
+    assert r["aj_rmse_rad"]["identified"] <= 1.1 * r["aj_rmse_rad"]["true_build"]
