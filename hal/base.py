@@ -25,7 +25,7 @@ log = logging.getLogger(__name__)
 # backend name -> (module, class)
 BACKENDS: dict[str, tuple[str, str]] = {
     "canopen": ("hal.canopen.hardware", "CanopenHardware"),
-    "replay": ("hal.replay", "ReplayHardware"),
+    "replay": ("hal.replay", "ReplayHardware"),  # recorded joint states, for replay
 }
 
 

@@ -68,6 +68,10 @@ def build_parser() -> argparse.ArgumentParser:
     _add_profile(p)
     p.add_argument("--path", default="grid", metavar="NAME|FILE",
                    help="'grid' (recommended, default), 'paper' (the paper's circle) or a trajectory YAML with samples")
+    p.add_argument("--validation", default="validation_circle", metavar="NAME|FILE",
+                   help="validation path with samples (default: the paper's validation circle)")
+    p.add_argument("--no-line-check", action="store_true",
+                   help="on the simulator, skip tracking the paper's line with both profiles afterwards")
     p.add_argument("--output", metavar="calibrated.yaml", help="calibrated profile (default calibrated.yaml)")
     p.add_argument("--log", metavar="run.mcap", help="MCAP log of the collection (default runs/calibrate-<time>.mcap)")
     p.add_argument("--plot", metavar="DIR", help="write the validation figures (the paper's Fig. 3) here")

@@ -378,7 +378,7 @@ def cmd_calibrate(args) -> int:
     profile = load_profile_arg(args)
     build = load_build_arg(args, profile)
     traj = R.resolve_path(args.path)
-    validation = C.load_trajectory(R.VALIDATION)
+    validation = R.resolve_path(args.validation)
     parse_datum(args.datum, profile.geometry.to_geometry())  # a bad datum fails before any motion
     settings = R.settings_from_args(args.paper_settings, args.seed, args.maxiter)
     output = Path(args.output or "calibrated.yaml")
@@ -418,7 +418,7 @@ def cmd_calibrate(args) -> int:
     report["readings_csv"] = str(csv_path)
     R.write_profile(output, R.calibrated_profile(profile, ident, report), profile.source)
     report["output"] = str(output)
-    if profile.bus.simulate:
+    if profile.bus.simulate and not args.no_line_check:
         report["line_check"] = _line_check(profile, output, build)
     if args.plot:
         geoms = {"nominal": profile.geometry.to_geometry(), "identified": ident.geometry}
@@ -465,3 +465,33 @@ def cmd_identify(args) -> int:
         if args.output:
             print(f"profile         {args.output}")
     return 0 if report["trusted"] else 1
+
+
+# ------------------------------------------------------------------ replay
+def cmd_replay(args) -> int:
+    from . import replay as RP
+
+    profile = C.load_profile(args.profile) if args.profile else None
+    res = RP.replay(args.log_file, profile)
+    s = res.summary
+    if args.plot:
+        RP.plot_replay(res, args.plot)
+        s["plot"] = args.plot
+    if args.json:
+        _print_json(s)
+    else:
+        print(f"log             {s['log']} (recorded by rpmctl {s['recorded_version']})")
+        print(f"profile         {s['profile']}")
+        print(f"cycles          {s['cycles']}, {s['commands_compared']} commands compared")
+        d = s["max_abs_diff_nm"]
+        print(f"command diff    max |replayed - recorded| = {d[0]:.3g}, {d[1]:.3g}, {d[2]:.3g} N*m"
+              + ("  (identical)" if s["identical"] else ""))
+        if s["tracking_cycles"]:
+            print(f"tracking error  max {s['max_error_mm'][0]:.4f} / {s['max_error_mm'][1]:.4f} mm, "
+                  f"rms {s['rms_error_mm'][0]:.4f} / {s['rms_error_mm'][1]:.4f} mm (X / Y, {s['tracking_cycles']} cycles)")
+        print(f"speed           {s['duration_s']:.3f} s of log in {s['wall_s']:.3f} s: {s['speed_x_realtime']}x real time")
+        for f in s["faults"]:
+            print(f"recorded fault  {f}")
+        if s["truncated"]:
+            print(f"WARNING: {s['truncated']}")
+    return 0

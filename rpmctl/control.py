@@ -46,18 +46,25 @@ class Estimator:
         q0, q1, q2 = q
         x, y, S, margin = self.kin.forward_jacobian(q0, q1, q2)
         w = self._w
-        if self._prev is not None:
-            h = dt or self.period
+        p = self._prev
+        if p is not None:
+            inv_h = 1.0 / (dt or self.period)
             a = self.alpha
-            p = self._prev
-            for i, qi in enumerate(q):
-                d = qi - p[i]
-                if d > math.pi or d < -math.pi:
-                    d -= TWO_PI * round(d / TWO_PI)
-                w[i] += a * (d / h - w[i])
+            d0, d1, d2 = q0 - p[0], q1 - p[1], q2 - p[2]
+            # a jump by a whole turn is a wrap of the reading, not motion
+            if not (-math.pi < d0 < math.pi):
+                d0 -= TWO_PI * round(d0 / TWO_PI)
+            if not (-math.pi < d1 < math.pi):
+                d1 -= TWO_PI * round(d1 / TWO_PI)
+            if not (-math.pi < d2 < math.pi):
+                d2 -= TWO_PI * round(d2 / TWO_PI)
+            w[0] += a * (d0 * inv_h - w[0])
+            w[1] += a * (d1 * inv_h - w[1])
+            w[2] += a * (d2 * inv_h - w[2])
         self._prev = q
-        vx, vy = CycleKinematics.velocity(S, w[0], w[1], w[2])
-        return Estimate(x, y, vx, vy, S, margin, (w[0], w[1], w[2]))
+        w0, w1, w2 = w
+        vx, vy = CycleKinematics.velocity(S, w0, w1, w2)
+        return Estimate(x, y, vx, vy, S, margin, (w0, w1, w2))
 
 
 @dataclass(frozen=True, slots=True)

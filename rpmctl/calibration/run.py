@@ -113,7 +113,7 @@ def read_readings(path: Path) -> dict[int, np.ndarray]:
     else:
         from ..logs import open_log
 
-        with open_log(path, need=("/calibration/sample",)) as lg:
+        with open_log(path, need=("/calibration/sample",), topics=("/calibration/sample",)) as lg:
             for d in lg.messages("/calibration/sample"):
                 sets.setdefault(int(d["set"]), []).append([d["q1"], d["q2"], d["q3"]])
     if 0 not in sets:

@@ -1,0 +1,117 @@
+"""Replay regression tests on the golden logs in tests/data (regenerate them with
+`python tests/data/regenerate.py` when a change of behaviour is intended)."""
+
+import json
+import shutil
+from pathlib import Path
+
+import pytest
+from mcap.writer import Writer
+
+from rpmctl import config as C
+from rpmctl.cli import main
+from rpmctl.errors import LogError
+from rpmctl.logs import LogFile
+from rpmctl.replay import replay
+
+DATA = Path(__file__).parent / "data"
+GOLDEN = ["line.mcap", "fault.mcap", "calibration.mcap"]
+
+
+@pytest.mark.parametrize("name", GOLDEN)
+def test_golden_logs_are_small(name):
+    assert (DATA / name).stat().st_size < 1_000_000
+
+
+@pytest.mark.parametrize("name", GOLDEN)
+def test_replay_reproduces_the_recorded_commands_exactly(name):
+    r = replay(DATA / name)
+    s = r.summary
+    assert s["commands_compared"] > 100
+    assert s["identical"], s["max_abs_diff_nm"]
+    assert s["max_abs_diff_nm"] == [0.0, 0.0, 0.0]
+    assert s["truncated"] is None
+
+
+def test_replay_of_the_fault_log_shows_the_fault():
+    s = replay(DATA / "fault.mcap").summary
+    assert any("FAULT drive_fault" in f and "0x2310" in f for f in s["faults"])
+
+
+def test_replay_with_other_gains_shows_what_that_controller_would_do(tmp_path):
+    d = C.profile_to_dict(C.load_profile(DATA / "profile-250hz.yaml"))
+    d["control"]["kp_n_per_m"] = [20000, 20000]
+    p = tmp_path / "soft.yaml"
+    import yaml
+
+    p.write_text(yaml.safe_dump(d))
+    s = replay(DATA / "line.mcap", C.load_profile(p)).summary
+    assert not s["identical"] and max(s["max_abs_diff_nm"]) > 0.01
+    assert s["max_error_mm"][0] is not None
+
+
+def test_identify_on_the_golden_calibration_log_gives_the_recorded_parameters(capsys):
+    lg = LogFile(DATA / "calibration.mcap")
+    recorded = lg.metadata["calibration_result"]
+    assert main(["identify", str(DATA / "calibration.mcap"), "--profile", str(DATA / "profile-250hz.yaml"),
+                 "--json", "--no-progress"]) == 0
+    r = json.loads(capsys.readouterr().out)
+    for k, v in r["parameters"].items():
+        assert float(recorded[k]) == pytest.approx(v, abs=1e-9)
+
+
+def test_cli_replay_json(capsys, tmp_path):
+    assert main(["replay", str(DATA / "line.mcap"), "--json", "--plot", str(tmp_path / "r.png")]) == 0
+    s = json.loads(capsys.readouterr().out)
+    assert s["identical"] and s["speed_x_realtime"] > 1
+    assert (tmp_path / "r.png").stat().st_size > 10_000
+
+
+# ------------------------------------------------------------------ logs from elsewhere
+def _write_log(path, *, profile="rpmctl", version="1", topics=("/joint_state",)):
+    with open(path, "wb") as f:
+        w = Writer(f)
+        w.start(profile=profile, library="test")
+        w.add_metadata("rpmctl", {"schema_version": version})
+        for t in topics:
+            sid = w.register_schema("x", "jsonschema", b"{}")
+            cid = w.register_channel(t, "json", sid)
+            w.add_message(cid, log_time=1, publish_time=1, data=b'{"t": 0.0}')
+        w.finish()
+
+
+def test_newer_schema_is_refused(tmp_path):
+    _write_log(tmp_path / "new.mcap", version="99")
+    with pytest.raises(LogError, match="schema version 99 is newer than this rpmctl reads"):
+        LogFile(tmp_path / "new.mcap")
+
+
+def test_a_log_of_another_program_is_refused(tmp_path):
+    _write_log(tmp_path / "ros.mcap", profile="ros2")
+    with pytest.raises(LogError, match="not an rpmctl log"):
+        LogFile(tmp_path / "ros.mcap")
+
+
+def test_missing_topic_is_named(tmp_path, capsys):
+    _write_log(tmp_path / "few.mcap")
+    assert main(["replay", str(tmp_path / "few.mcap")]) == 1
+    err = capsys.readouterr().err
+    assert "/reference" in err and "/command" in err and "missing" in err
+
+
+def test_damaged_file(tmp_path, capsys):
+    p = tmp_path / "junk.mcap"
+    p.write_bytes(b"\x89MCAP0\r\n" + b"\xff" * 100)
+    assert main(["replay", str(p)]) == 1
+    assert "not an MCAP file" in capsys.readouterr().err
+
+
+def test_truncated_file_is_read_up_to_the_break(tmp_path, capsys):
+    src = (DATA / "line.mcap").read_bytes()
+    p = tmp_path / "cut.mcap"
+    p.write_bytes(src[: len(src) // 2])
+    r = replay(p)
+    assert r.summary["truncated"] and "truncated" in r.summary["truncated"]
+    assert r.summary["identical"] and r.summary["cycles"] > 50
+    assert main(["replay", str(p)]) == 0
+    assert "WARNING" in capsys.readouterr().out
