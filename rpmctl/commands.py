@@ -495,3 +495,48 @@ def cmd_replay(args) -> int:
         if s["truncated"]:
             print(f"WARNING: {s['truncated']}")
     return 0
+
+
+# ------------------------------------------------------------------ sim
+def cmd_sim(args) -> int:
+    """The simulated robot in a process of its own, behind a socketcand server on loopback."""
+    import signal
+    import threading
+
+    from hal.sim.faults import FaultEvent, FaultScript
+    from hal.sim.socketcand import SocketcandHub
+
+    from .rig import build_simulator
+
+    profile = load_profile_arg(args)
+    build = C.load_sim_build(getattr(args, "sim_build", None))
+    host, _, port = args.listen.rpartition(":")
+    try:
+        hub = SocketcandHub((host or "127.0.0.1", int(port))).start()
+    except (ValueError, OSError) as err:
+        raise ConfigError(f"--listen {args.listen}: {err}") from None
+    try:
+        script = FaultScript(FaultEvent.parse(s) for s in args.fault)
+    except ValueError as err:
+        raise ConfigError(f"--fault: {err}") from None
+    bus = {"interface": "socketcand", "channel": "can0", "host": hub.address[0], "port": hub.port, "tcp_tune": True}
+    sim = build_simulator(profile, build, clock="realtime", bus_kwargs_=bus, faults=script)
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    seen = [None, None, None]
+    try:
+        sim.start()
+        print(f"rpmctl sim: {build.name} on socketcand {hub.address[0]}:{hub.port} channel can0 "
+              f"(nodes {', '.join(str(d.node_id) for d in profile.drives)}); ready", flush=True)
+        while not stop.wait(0.01):
+            for i, d in enumerate(sim.drives):
+                st = (d.state.value, d.error_code)
+                if st != seen[i]:
+                    seen[i] = st
+                    code = f" error 0x{d.error_code:04X}" if d.error_code else ""
+                    print(f"{time.monotonic():.3f} node {d.spec.node_id}: {d.state.value}{code}", flush=True)
+    finally:
+        sim.stop()
+        hub.stop()
+    return 0

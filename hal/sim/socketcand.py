@@ -1,0 +1,184 @@
+"""A CAN bus that crosses processes on a machine without SocketCAN: a small server that
+speaks the socketcand protocol (rawmode) on a loopback TCP port and relays every frame
+to every other client.  python-can's ``socketcand`` interface is the client, so the
+simulator and the master connect to it exactly as they would to a real socketcand.
+
+    hub = SocketcandHub(("127.0.0.1", 29536)).start()
+    can.Bus(interface="socketcand", channel="can0", host="127.0.0.1", port=29536)
+
+Frames are relayed in the order each client sent them; there is no arbitration or bit
+timing (bus load is computed, not observed).
+"""
+
+from __future__ import annotations
+
+import logging
+import socket
+import threading
+import time
+from typing import Optional
+
+log = logging.getLogger(__name__)
+
+
+class _Client:
+    def __init__(self, hub: "SocketcandHub", sock: socket.socket, addr):
+        self.hub = hub
+        self.sock = sock
+        self.addr = addr
+        self.lock = threading.Lock()
+        self.raw = False
+        self.opened = False
+        self.pending: list[str] = []  # frames that arrived between "rawmode" and its grace period
+        self.alive = True
+
+    def send(self, text: str) -> None:
+        try:
+            with self.lock:
+                self.sock.sendall(text.encode("ascii"))
+        except OSError:
+            self.alive = False
+
+    def serve(self) -> None:
+        buf = ""
+        try:
+            self.send("< hi >")
+            while self.alive and not self.hub._stop.is_set():
+                try:
+                    data = self.sock.recv(65536)
+                except socket.timeout:
+                    continue
+                if not data:
+                    break
+                buf += data.decode("ascii", "replace")
+                while True:
+                    start = buf.find("<")
+                    end = buf.find(">", start + 1)
+                    if start < 0 or end < 0:
+                        if start < 0:
+                            buf = ""
+                        break
+                    self._command(buf[start + 1:end].strip())
+                    buf = buf[end + 1:]
+        except OSError:
+            pass
+        finally:
+            self.alive = False
+            self.hub._drop(self)
+            try:
+                self.sock.close()
+            except OSError:
+                pass
+
+    def _go_raw(self) -> None:
+        with self.lock:
+            pending, self.pending = self.pending, []
+            self.raw = True
+        for text in pending:
+            self.send(text)
+
+    def deliver(self, text: str) -> None:
+        if self.raw:
+            self.send(text)
+            return
+        with self.lock:
+            if not self.raw:
+                self.pending.append(text)
+                return
+        self.send(text)
+
+    def _command(self, cmd: str) -> None:
+        parts = cmd.split()
+        if not parts:
+            return
+        word = parts[0]
+        if word == "open":
+            self.send("< ok >")
+        elif word == "rawmode":
+            self.send("< ok >")
+            self.opened = True
+            # python-can's client reads the "< ok >" with one recv() and compares it whole:
+            # frames are held back until it has surely read it, then sent in order
+            threading.Timer(0.05, self._go_raw).start()
+        elif word == "send" and len(parts) >= 3:
+            try:
+                can_id = int(parts[1], 16)
+                n = int(parts[2], 16)
+                data = bytes(int(b, 16) for b in parts[3:3 + n])
+            except ValueError:
+                self.send("< error bad send >")
+                return
+            self.hub._relay(self, can_id, len(parts[1]) > 3, data)
+        elif word == "echo":
+            self.send("< echo >")
+
+
+class SocketcandHub:
+    """The wire: relays each client's frames to all the others."""
+
+    def __init__(self, address=("127.0.0.1", 29536)):
+        host, port = address
+        if host not in ("127.0.0.1", "localhost", "::1"):
+            raise ValueError(f"the simulator's socketcand server listens on loopback only, not {host!r}")
+        self.address = (host, int(port))
+        self._srv: Optional[socket.socket] = None
+        self._clients: list[_Client] = []
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self.frames = 0
+
+    def start(self) -> "SocketcandHub":
+        srv = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        srv.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        srv.bind(self.address)
+        srv.listen(16)
+        srv.settimeout(0.2)
+        self.address = srv.getsockname()
+        self._srv = srv
+        threading.Thread(target=self._accept, name="socketcand-accept", daemon=True).start()
+        return self
+
+    @property
+    def port(self) -> int:
+        return self.address[1]
+
+    def _accept(self) -> None:
+        while not self._stop.is_set():
+            try:
+                sock, addr = self._srv.accept()
+            except socket.timeout:
+                continue
+            except OSError:
+                break
+            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            sock.settimeout(0.5)
+            c = _Client(self, sock, addr)
+            with self._lock:
+                self._clients = self._clients + [c]
+            threading.Thread(target=c.serve, name=f"socketcand-{addr[1]}", daemon=True).start()
+
+    def _drop(self, c: _Client) -> None:
+        with self._lock:
+            self._clients = [x for x in self._clients if x is not c]
+
+    def _relay(self, sender: _Client, can_id: int, extended: bool, data: bytes) -> None:
+        self.frames += 1
+        ident = f"{can_id:08X}" if extended else f"{can_id:03X}"
+        text = f"< frame {ident} {time.time():.6f} {data.hex().upper()} >"
+        for c in self._clients:
+            if c is not sender and c.opened and c.alive:
+                c.deliver(text)
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._srv is not None:
+            try:
+                self._srv.close()
+            except OSError:
+                pass
+        for c in list(self._clients):
+            c.alive = False
+            try:
+                c.sock.shutdown(socket.SHUT_RDWR)
+            except OSError:
+                pass
