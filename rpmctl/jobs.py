@@ -165,6 +165,7 @@ class TrackResult:
     fault: Optional[SafetyFault]
     trace: object = None
     log: Optional[Path] = None
+    sim_history: Optional[list] = None  # per simulated drive: [(sim time, CiA 402 state), ...]
 
 
 def run_plan(session: Session, plan: Plan, *, progress=None, stop: Optional[threading.Event] = None,
@@ -209,7 +210,8 @@ def track(profile: RobotProfile, build: Optional[SimBuildModel], traj: Trajector
     finally:
         session.close()
     stats = session.runner.finish()
-    return TrackResult(summarise(session, stats, plan), fault, session.loop.trace, session.recorder.path)
+    history = [list(d.history) for d in session.rig.sim.drives] if session.rig.sim is not None else None
+    return TrackResult(summarise(session, stats, plan), fault, session.loop.trace, session.recorder.path, history)
 
 
 def summarise(session: Session, stats, plan: Plan) -> dict:

@@ -59,6 +59,7 @@ class LogFile:
             raise LogError(f"{self.path}: not an MCAP file (bad magic {buf[:8]!r})")
         off, end = 8, len(buf)
         head = struct.Struct("<BQ").unpack_from
+        footer = False
         try:
             while off < end:
                 if end - off < 9:
@@ -82,8 +83,14 @@ class LogFile:
                     rec = Attachment.read(ReadDataStream(io.BytesIO(buf[body:nxt])))
                     self.attachments[rec.name] = bytes(rec.data)
                 elif op == Opcode.FOOTER:
+                    footer = True
                     break  # the summary section repeats what was read; MESSAGE_INDEX etc. are skipped
                 off = nxt
+            if not footer:
+                n = sum(len(v) for v in self.by_topic.values())
+                self.truncated = (f"{self.path}: ends without a footer at byte {end}: the recording was not "
+                                  f"finished (killed?); read {n} messages")
+                log.warning("%s", self.truncated)
         except Exception as err:  # McapError, struct.error, zstd errors: a damaged or truncated file
             if self.header is None:
                 raise LogError(f"{self.path}: not an MCAP file ({type(err).__name__}: {err})") from None

@@ -4,8 +4,8 @@
 drop; a deque append takes no lock, so the loop never waits for the writer: a
 ``queue.Queue`` made the loop convoy behind the writer thread's mutex); a writer thread owns the ``mcap`` Writer, turns tuples into JSON messages with
 flat numeric fields (jsonschema schemas, so Foxglove plots every field directly),
-writes zstd chunks of at most 64 KiB and flushes a chunk at least once a second, so a
-hard kill loses at most about one second.  ``close()`` always finishes the file (summary,
+writes zstd chunks of at most 64 KiB and flushes the open chunk every 0.5 s, so a hard
+kill loses less than a second (the flush interval plus the writer's lag).  ``close()`` always finishes the file (summary,
 chunk indexes, statistics), also on a fault or a signal.
 """
 
@@ -121,7 +121,7 @@ class Recorder:
 
     def __init__(self, path: str | Path, *, metadata: dict[str, dict[str, str]] | None = None,
                  attachments: Sequence[tuple[str, bytes, str]] = (), start_ns: Optional[int] = None,
-                 queue_size: int = 200_000, chunk_size: int = 64 * 1024, flush_interval_s: float = 1.0,
+                 queue_size: int = 200_000, chunk_size: int = 64 * 1024, flush_interval_s: float = 0.5,
                  backpressure: bool = False):
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)

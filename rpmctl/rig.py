@@ -127,10 +127,12 @@ def build_rig(profile: RobotProfile, build: Optional[SimBuildModel] = None, *, l
               faults: Optional[FaultScript] = None, x0_m=None, transport: str = "loopback") -> Rig:
     """Hardware from the profile's bus; with ``bus.simulate`` the simulated robot too.
 
-    In lockstep on the in-process bus, ``transport="loopback"`` (default) wires master
-    and simulator through :class:`hal.sim.loopback.LoopbackHub` (frames delivered in the
-    sender's thread: fast and deterministic); ``transport="bus"`` uses the profile's
-    python-can interface as it is (``virtual`` by default).  On the in-process virtual
+    On the in-process bus, ``transport="loopback"`` (default) wires master and simulator
+    through :class:`hal.sim.loopback.LoopbackHub`: frames are delivered in the sender's
+    thread, so a SYNC returns with the TPDOs received (fast and deterministic in lockstep;
+    in real time the simulator's work shows in the loop's compute time, and no thread
+    hand-off can make a TPDO late).  ``transport="bus"`` uses the profile's python-can
+    interface as it is (``virtual`` by default), with the simulator on its own threads.  On the in-process virtual
     bus each rig gets a channel of its own, so that rigs in one process never hear each
     other.
     """
@@ -138,20 +140,20 @@ def build_rig(profile: RobotProfile, build: Optional[SimBuildModel] = None, *, l
     channel = None
     if transport not in ("loopback", "bus"):
         raise ValueError(f"transport must be 'loopback' or 'bus', got {transport!r}")
-    if profile.bus.simulate and (lockstep is None or lockstep) and transport == "loopback" \
-            and profile.bus.interface == "virtual":
+    if profile.bus.simulate and transport == "loopback" and profile.bus.interface == "virtual":
         from hal.sim.loopback import LoopbackHub
 
         if build is None:
             from .config import load_sim_build
 
             build = load_sim_build()
+        lockstep = True if lockstep is None else lockstep
         hub = LoopbackHub()
-        sim = build_simulator(profile, build, clock="lockstep", bus_kwargs_={}, faults=faults, x0_m=x0_m,
-                              bus=hub.bus(channel="sim"))
+        sim = build_simulator(profile, build, clock="lockstep" if lockstep else "realtime", bus_kwargs_={},
+                              faults=faults, x0_m=x0_m, bus=hub.bus(channel="sim"))
         sim.start()
-        hw = CanopenHardware(canopen_config(profile, lockstep=True), bus=hub.bus(channel="master"))
-        return Rig(hw, sim, True)
+        hw = CanopenHardware(canopen_config(profile, lockstep=lockstep), bus=hub.bus(channel="master"))
+        return Rig(hw, sim, lockstep)
     if profile.bus.simulate:
         if build is None:
             from .config import load_sim_build
