@@ -23,7 +23,7 @@ PACKAGE_ROOT = Path(__file__).resolve().parent.parent
 
 
 def _frozen() -> ConfigDict:
-    return ConfigDict(frozen=True, extra="forbid")
+    return ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
 
 Pos = Annotated[float, Field(gt=0)]

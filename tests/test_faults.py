@@ -284,8 +284,20 @@ def test_host_death_the_drives_stop_by_themselves(tmp_path):
     pfile.write_text(yaml.safe_dump(prof))
     sim = subprocess.Popen(RPMCTL + ["sim", "--listen", f"127.0.0.1:{port}"], cwd=ROOT, env=_env(),
                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    import queue
+    import threading
+
+    lines: queue.Queue = queue.Queue()
+    threading.Thread(target=lambda: [lines.put(x) for x in sim.stdout], daemon=True).start()
+
+    def next_line(timeout):
+        try:
+            return lines.get(timeout=timeout)
+        except queue.Empty:
+            return None
+
     try:
-        assert "ready" in sim.stdout.readline()
+        assert "ready" in next_line(20)
         traj = tmp_path / "long.yaml"
         d = yaml.safe_load(open("profiles/trajectories/line.yaml"))
         d["repeats"] = 30
@@ -293,28 +305,23 @@ def test_host_death_the_drives_stop_by_themselves(tmp_path):
         ctl = subprocess.Popen(RPMCTL + ["track", str(traj), "--profile", str(pfile), "--output",
                                          str(tmp_path / "h.mcap"), "--standalone"], cwd=ROOT, env=_env(),
                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        lines = []
-        while True:
-            line = sim.stdout.readline()
-            lines.append(line)
-            if line.count("OPERATION ENABLED") and sum("OPERATION ENABLED" in x for x in lines) >= 3:
-                break
+        enabled = 0
+        seen = []
+        while enabled < 3:
+            line = next_line(30)
+            assert line is not None, seen[-5:]
+            seen.append(line)
+            enabled += "OPERATION ENABLED" in line
         time.sleep(1.0)
-        import select
-
         ctl.kill()
         t_kill = time.monotonic()
         ctl.wait(5)
         faults = {}
         while len(faults) < 3 and time.monotonic() - t_kill < 3.0:
-            r, _, _ = select.select([sim.stdout], [], [], 0.5)
-            if not r:
-                continue
-            line = sim.stdout.readline()
-            if "FAULT error 0x8130" in line:
-                t, node = float(line.split()[0]), line.split()[2]
-                faults[node] = t
-        assert len(faults) == 3, lines[-5:]
+            line = next_line(0.5)
+            if line and "FAULT error 0x8130" in line:
+                faults[line.split()[2]] = float(line.split()[0])
+        assert len(faults) == 3, seen[-5:]
         consumer = prof["bus"]["master_heartbeat_ms"] * prof["bus"]["heartbeat_timeout_factor"] / 1000
         for t in faults.values():
             assert t - t_kill < consumer + 0.15
