@@ -257,12 +257,14 @@ def test_sigkill_loses_at_most_the_last_second(tmp_path):
     d = yaml.safe_load(open("profiles/trajectories/line.yaml"))
     d["repeats"] = 20
     traj.write_text(yaml.safe_dump(d))
+    errf = open(tmp_path / "stderr.txt", "w+")
     p = subprocess.Popen(RPMCTL + ["track", str(traj), "--output", str(log), "--standalone", "--realtime"],
-                         cwd=ROOT, env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                         cwd=ROOT, env=_env(), stdout=subprocess.DEVNULL, stderr=errf)
     deadline = time.time() + 30
-    while time.time() < deadline and (not log.exists() or log.stat().st_size < 200_000):
-        time.sleep(0.1)
+    while time.time() < deadline and (not log.exists() or log.stat().st_size < 100_000) and p.poll() is None:
+        time.sleep(0.05)
     time.sleep(1.5)
+    assert p.poll() is None, "the run ended before the kill: " + open(tmp_path / "stderr.txt").read()[-2000:]
     kill_ns = time.time_ns()
     p.kill()
     p.wait(10)
