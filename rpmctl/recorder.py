@@ -223,8 +223,6 @@ class Recorder:
                         return
                     self._write(item)
                     n += 1
-                    if n % 64 == 0:
-                        time.sleep(0)  # hand the GIL over: heartbeat threads must not starve behind us
                 now = time.monotonic()
                 if now - last_flush >= self._flush_interval:
                     self._writer.flush()

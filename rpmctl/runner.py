@@ -32,7 +32,6 @@ import numpy as np
 log = logging.getLogger(__name__)
 
 MCL_CURRENT, MCL_FUTURE = 1, 2
-LOCKSTEP_SWITCH_INTERVAL_S = 5e-4
 
 
 @dataclass
@@ -183,15 +182,7 @@ class Runner:
         wall0 = time.perf_counter()
         sim0 = self.now
         rt = RealtimeSession(self.rt_priority, self.realtime_setup)
-        old_switch = sys.getswitchinterval()
-        if self.lockstep:
-            # the loop never sleeps in lockstep: with the default 5 ms switch interval the
-            # heartbeat threads starve behind it and the recorder (seen: 150 ms heartbeat gaps)
-            sys.setswitchinterval(LOCKSTEP_SWITCH_INTERVAL_S)
-        try:
-            self._run(rt, until, end, period, period_ns, loop, stop, on_stop, progress)
-        finally:
-            sys.setswitchinterval(old_switch)
+        self._run(rt, until, end, period, period_ns, loop, stop, on_stop, progress)
         self.stats.wall_s += time.perf_counter() - wall0
         self.stats.sim_s += self.now - sim0
         return self.stats

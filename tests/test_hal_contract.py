@@ -147,20 +147,27 @@ def test_dropped_tpdos_are_seen_as_stale(make):
 
 
 def test_drives_stop_by_themselves_when_the_master_falls_silent(make, profile):
+    """The drives' heartbeat consumers (0x1016).  In lockstep every heartbeat runs on the
+    simulated clock, so the time is counted in cycles; in real time on the wall clock."""
     rig = make()
     hw = rig.hardware
     hw.configure()
     hw.activate()
     cycles(hw, 3, (0.0, 0.0, 0.0))
     hw.stop_heartbeat()
+    realtime = make.transport == "virtual-realtime"
     t0 = time.monotonic()
+    k = 3
+    while time.monotonic() - t0 < 3.0 and rig.sim.states() != (cia402.State.FAULT,) * 3:
+        k += 1
+        hw.read(k * 1e-3)
+        if realtime:
+            time.sleep(0.001)
+    elapsed = (time.monotonic() - t0) if realtime else (k - 3) * 1e-3
     limit = profile.bus.master_heartbeat_ms * profile.bus.heartbeat_timeout_factor / 1000
-    while time.monotonic() - t0 < 2.0 and rig.sim.states() != (cia402.State.FAULT,) * 3:
-        time.sleep(0.005)
-    elapsed = time.monotonic() - t0
     assert rig.sim.states() == (cia402.State.FAULT,) * 3
     assert all(d.error_code == 0x8130 for d in rig.sim.drives)
-    assert elapsed < limit + profile.bus.master_heartbeat_ms / 1000 + 0.2
+    assert limit - profile.bus.master_heartbeat_ms / 1000 - 0.01 < elapsed < limit + 0.2
 
 
 def test_lost_drive_heartbeat_is_reported(make, profile):

@@ -109,6 +109,11 @@ class CanopenHardware(Hardware):
         self.supported_modes = [0] * n
         self._cmd_cw = cia402.controlword(cia402.Command.ENABLE_OPERATION)
         self._cycles = 0
+        self._now = 0.0  # the loop's clock at the last read()
+        self._hb_next = 0.0
+        self._hb_silent = False
+        self._hb_msg = can.Message(arbitration_id=pdo.HEARTBEAT_BASE + config.master_node_id, data=bytes([0x05]),
+                                   is_extended_id=False)
         # the cyclic frames, built once and refilled every cycle (no allocation per cycle)
         self._sync_msg = can.Message(arbitration_id=pdo.SYNC_COB_ID, data=b"", is_extended_id=False)
         self._rpdo_msgs = [can.Message(arbitration_id=pdo.RPDO1_BASE + d.node_id, data=bytes(4), is_extended_id=False)
@@ -149,10 +154,15 @@ class CanopenHardware(Hardware):
         for i, (spec, node) in enumerate(zip(cfg.drives, self.nodes)):
             self._configure_drive(i, spec, node)
 
-        # our heartbeat, which every drive now watches
-        self._master_hb = net.send_periodic(
-            pdo.HEARTBEAT_BASE + cfg.master_node_id, [0x05], cfg.master_heartbeat_ms / 1000.0
-        )
+        # our heartbeat, which every drive now watches: a wall-clock thread in real time; in
+        # lockstep read() sends it on the loop's clock (deterministic, and no thread starves)
+        if not cfg.lockstep:
+            self._master_hb = net.send_periodic(
+                pdo.HEARTBEAT_BASE + cfg.master_node_id, [0x05], cfg.master_heartbeat_ms / 1000.0
+            )
+        else:
+            with net.send_lock:
+                net.bus.send(self._hb_msg)
         for i, node in enumerate(self.nodes):
             node.nmt.send_command(0x01)  # OPERATIONAL
         deadline = time.monotonic() + cfg.boot_timeout_s
@@ -243,7 +253,7 @@ class CanopenHardware(Hardware):
     def _make_hb_cb(self, i: int):
         def cb(can_id, data, timestamp):
             state = data[0] & 0x7F
-            self._hb_last[i] = time.monotonic()
+            self._hb_last[i] = self._now if self.config.lockstep else time.monotonic()
             self._hb_state[i] = state
             if state == 0:
                 self._boot[i].set()
@@ -282,11 +292,15 @@ class CanopenHardware(Hardware):
     def _read(self, now: float) -> JointState:
         cfg = self.config
         net = self.network
+        self._now = now
         with self._cond:
             self._seq += 1
             seq = self._seq
         try:
             with net.send_lock:
+                if cfg.lockstep and not self._hb_silent and now >= self._hb_next:
+                    self._hb_next = now + cfg.master_heartbeat_ms / 1000.0
+                    net.bus.send(self._hb_msg)
                 net.bus.send(self._sync_msg)
         except can.CanError as err:
             raise HalOperationError(f"sending SYNC failed: {err}") from err
@@ -317,7 +331,7 @@ class CanopenHardware(Hardware):
         ev = []
         while self._events:
             ev.append(self._events.popleft())
-        mono = time.monotonic()
+        mono = self._now if self.config.lockstep else time.monotonic()
         limit = self.config.drive_heartbeat_ms * self.config.heartbeat_timeout_factor / 1000.0
         for i, spec in enumerate(self.config.drives):
             last = self._hb_last[i]
@@ -461,6 +475,7 @@ class CanopenHardware(Hardware):
 
     def stop_heartbeat(self) -> None:
         """Silence the master heartbeat (tests of the drives' consumer)."""
+        self._hb_silent = True
         if self._master_hb is not None:
             self._master_hb.stop()
             self._master_hb = None
@@ -488,7 +503,8 @@ class CanopenHardware(Hardware):
                 "supported_modes_word": f"0x{modes:08X}",
                 "position_counts": counts,
                 "position_rad": spec.units.counts_to_rad(counts) if counts is not None else None,
-                "heartbeat_age_ms": None if hb is None else round((time.monotonic() - hb) * 1e3, 1),
+                "heartbeat_age_ms": None if hb is None else round(
+                    ((self._now if self.config.lockstep else time.monotonic()) - hb) * 1e3, 1),
                 "nmt_state": self._hb_state[i],
             })
         return out

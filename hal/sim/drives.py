@@ -95,6 +95,9 @@ class _Drive:
     glitch_rad: float = 0.0
     torque_cap_permille: Optional[int] = None
     history: list = field(default_factory=list)  # (sim time, state) transitions, for tests
+    hb_period_s: float = 0.0  # lockstep: heartbeats produced on the simulated clock
+    hb_next: float = 0.0
+    hb_silenced: bool = False
 
     @property
     def nmt_state(self) -> str:
@@ -156,9 +159,19 @@ class SimulatedDrives:
         self._sample_encoders()
         for d in self.drives:
             self._boot(d)
-        self._watchdog = threading.Thread(target=self._watch, name="sim-heartbeat-consumer", daemon=True)
-        self._watchdog.start()
+        if not self.lockstep:  # in lockstep the consumer is checked on every SYNC instead
+            self._watchdog = threading.Thread(target=self._watch, name="sim-heartbeat-consumer", daemon=True)
+            self._watchdog.start()
         return self
+
+    @property
+    def lockstep(self) -> bool:
+        return self.settings.clock == "lockstep"
+
+    def _clock(self) -> float:
+        """Heartbeat time: the simulated clock in lockstep (deterministic, and no thread can
+        starve), the wall clock in real time."""
+        return self.sim_time if self.lockstep else time.monotonic()
 
     def stop(self) -> None:
         self._stopping.set()
@@ -203,6 +216,7 @@ class SimulatedDrives:
         d.tpdo = d.rpdo = None
         d.consumer_time_s = 0.0
         d.last_master_hb = None
+        d.hb_period_s = 0.0
 
     def _boot(self, d: _Drive) -> None:
         d.node.nmt.send_command(129)  # INITIALISING: sends the boot-up message
@@ -251,6 +265,14 @@ class SimulatedDrives:
                     d.target_permille = struct.unpack("<h", data)[0]
                 elif index == 0x6072:
                     d.max_permille = struct.unpack("<H", data)[0]
+                elif index == 0x1017:
+                    ms = struct.unpack("<H", data)[0]
+                    if self.lockstep:
+                        # LocalNode starts a wall-clock thread for this (NmtSlave.on_write ran
+                        # first); in lockstep the SYNC handler produces the heartbeats instead
+                        d.node.nmt.stop_heartbeat()
+                        d.hb_period_s = ms / 1000.0
+                        d.hb_next = self.sim_time
                 elif index == 0x1016 and subindex == 1:
                     v = struct.unpack("<I", data)[0]
                     d.consumer_node = (v >> 16) & 0x7F
@@ -330,6 +352,7 @@ class SimulatedDrives:
     # ------------------------------------------------------------- bus callbacks
     def _on_nmt(self, can_id, data, timestamp):
         cmd, node_id = data[0], data[1]
+        announce = []
         for d in self.drives:
             if node_id not in (0, d.spec.node_id):
                 continue
@@ -347,9 +370,14 @@ class SimulatedDrives:
                 elif cmd in (2, 128):
                     if d.state is State.OPERATION_ENABLED:
                         self._set_state(d, State.QUICK_STOP_ACTIVE)
+                if self.lockstep and d.hb_period_s > 0 and cmd not in (129, 130):
+                    announce.append(d)
+        # in lockstep heartbeats follow the simulated clock; a state change is announced at once
+        for d in announce:
+            self.network.send_message(pdo.HEARTBEAT_BASE + d.spec.node_id, bytes([d.node.nmt._state]))
 
     def _on_master_heartbeat(self, can_id, data, timestamp):
-        now = time.monotonic()
+        now = self._clock()
         node_id = can_id - pdo.HEARTBEAT_BASE
         for d in self.drives:
             if d.consumer_node == node_id and d.consumer_time_s > 0:
@@ -408,6 +436,13 @@ class SimulatedDrives:
                     self._set_state(d, State.SWITCH_ON_DISABLED)
             self._sample_encoders()
             frames = []
+            if self.lockstep:
+                self._check_consumers(self.sim_time)
+                for d in self.drives:
+                    if d.hb_period_s > 0 and not d.hb_silenced and self.sim_time >= d.hb_next - 1e-12:
+                        d.hb_next += d.hb_period_s
+                        frames.append(can.Message(arbitration_id=pdo.HEARTBEAT_BASE + d.spec.node_id,
+                                                  data=bytes([d.node.nmt._state]), is_extended_id=False))
             for d in self.drives:
                 if d.tpdo is None or d.nmt_state != "OPERATIONAL":
                     continue
@@ -464,6 +499,7 @@ class SimulatedDrives:
                 self.fault(d, ev.code or 0x2310)
             elif ev.kind == "heartbeat_loss":
                 d.node.nmt.stop_heartbeat()
+                d.hb_silenced = True
             elif ev.kind == "drop_tpdo":
                 d.drop_tpdo = ev.count
             elif ev.kind == "encoder_glitch":
@@ -478,14 +514,17 @@ class SimulatedDrives:
 
     def _watch(self) -> None:
         while not self._stopping.wait(self.settings.watchdog_period_s):
-            now = time.monotonic()
-            for d in self.drives:
-                if d.consumer_time_s <= 0 or d.last_master_hb is None:
-                    continue
-                if now - d.last_master_hb > d.consumer_time_s and d.state is not State.FAULT:
-                    log.warning("node %d: master heartbeat lost (%.0f ms)", d.spec.node_id, d.consumer_time_s * 1e3)
-                    self.fault(d, 0x8130, register=0x11)
-                    d.last_master_hb = None
+            self._check_consumers(time.monotonic())
+
+    def _check_consumers(self, now: float) -> None:
+        """Each drive's heartbeat consumer (0x1016): fault with 0x8130 when the master is silent."""
+        for d in self.drives:
+            if d.consumer_time_s <= 0 or d.last_master_hb is None:
+                continue
+            if now - d.last_master_hb > d.consumer_time_s and d.state is not State.FAULT:
+                log.warning("node %d: master heartbeat lost (%.0f ms)", d.spec.node_id, d.consumer_time_s * 1e3)
+                self.fault(d, 0x8130, register=0x11)
+                d.last_master_hb = None
 
     # ------------------------------------------------------------- views
     def states(self) -> tuple[State, State, State]:
