@@ -540,3 +540,57 @@ def cmd_sim(args) -> int:
         sim.stop()
         hub.stop()
     return 0
+
+
+# ------------------------------------------------------------------ the service
+def cmd_serve(args) -> int:
+    from .daemon import Daemon, load_service_config
+
+    if args.verbose == 0:  # a service logs what it does (journald keeps it)
+        logging.getLogger().setLevel(logging.INFO)
+    cfg = load_service_config(args.config)
+    if args.socket:
+        cfg = cfg.model_copy(update={"socket": args.socket})
+    return Daemon(cfg, args.config).serve()
+
+
+def _simple(args, cmd: str) -> int:
+    from .client import DaemonClient, socket_path
+
+    c = DaemonClient(socket_path(args))
+    try:
+        r = c.request({"cmd": cmd})
+    finally:
+        c.close()
+    if args.json:
+        _print_json(r)
+    else:
+        if not r.get("ok", False):
+            print(f"rpmctl {cmd}: {r.get('error')}", file=sys.stderr)
+        else:
+            print(" ".join(f"{k}={v}" for k, v in r.items() if k != "ok"))
+    return 0 if r.get("ok") else 1
+
+
+def cmd_status(args) -> int:
+    return _simple(args, "status")
+
+
+def cmd_enable(args) -> int:
+    return _simple(args, "enable")
+
+
+def cmd_disable(args) -> int:
+    return _simple(args, "disable")
+
+
+def cmd_stop(args) -> int:
+    return _simple(args, "stop")
+
+
+def cmd_estop(args) -> int:
+    return _simple(args, "estop")
+
+
+def cmd_reset(args) -> int:
+    return _simple(args, "reset")

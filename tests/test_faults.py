@@ -281,7 +281,8 @@ def test_host_death_the_drives_stop_by_themselves(tmp_path):
     prof["drives"] = str(ROOT / "profiles" / "drives.yaml")
     prof["control"].update(rate_hz=250, velocity_filter_hz=60)
     prof["bus"].update(interface="socketcand", channel="can0", options={"host": "127.0.0.1", "port": port,
-                                                                         "tcp_tune": True}, simulate=False)
+                                                                         "tcp_tune": True}, simulate=False,
+                       tpdo_wait_fraction=0.8, stale_cycles_fault=10)  # frames cross processes over TCP
     pfile = tmp_path / "sock.yaml"
     pfile.write_text(yaml.safe_dump(prof))
     sim = subprocess.Popen(RPMCTL + ["sim", "--listen", f"127.0.0.1:{port}"], cwd=ROOT, env=_env(),

@@ -1,0 +1,273 @@
+"""`rpmctl serve` as a subprocess against the simulator: the notify protocol, the control
+socket, jobs, signals, bad requests, and daemon and simulator in separate processes."""
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+import yaml
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from mcap.reader import make_reader
+
+from rpmctl.client import DaemonClient
+
+ROOT = Path(__file__).resolve().parent.parent
+RPMCTL = [sys.executable, "-m", "rpmctl.cli"]
+
+
+class NotifySocket:
+    """Stands in for systemd: a Unix datagram socket collecting sd_notify messages."""
+
+    def __init__(self, path):
+        self.path = str(path)
+        self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+        self.sock.bind(self.path)
+        self.sock.settimeout(0.2)
+        self.messages = []
+        self._stop = threading.Event()
+        threading.Thread(target=self._run, daemon=True).start()
+
+    def _run(self):
+        while not self._stop.is_set():
+            try:
+                self.messages.append(self.sock.recv(4096).decode())
+            except socket.timeout:
+                continue
+            except OSError:
+                return
+
+    def wait_for(self, needle, timeout=20.0):
+        t = time.monotonic()
+        while time.monotonic() - t < timeout:
+            if any(needle in m for m in self.messages):
+                return True
+            time.sleep(0.05)
+        return False
+
+    def close(self):
+        self._stop.set()
+        self.sock.close()
+
+
+@pytest.fixture
+def daemon(tmp_path):
+    procs = []
+
+    def start(config="250hz", extra_env=None):
+        """config: a service config file, "250hz" (the test profile: more slack for a loaded
+        machine) or None (the built-in default: nominal profile at 1 kHz)."""
+        sock = tmp_path / "control.sock"
+        if config == "250hz":
+            config = tmp_path / "svc.yaml"
+            config.write_text(yaml.safe_dump({"profile": str(ROOT / "tests/data/profile-250hz.yaml"),
+                                              "socket": str(sock), "log_dir": str(tmp_path)}))
+        notify = NotifySocket(tmp_path / f"notify{len(procs)}.sock")
+        env = dict(os.environ, PYTHONPATH=str(ROOT), NOTIFY_SOCKET=notify.path, WATCHDOG_USEC="400000")
+        env.update(extra_env or {})
+        args = RPMCTL + ["serve", "--socket", str(sock)] + (["--config", str(config)] if config else [])
+        p = subprocess.Popen(args, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        procs.append((p, notify))
+        assert notify.wait_for("READY=1"), p.stderr.read() if p.poll() is not None else "no READY=1"
+        return p, notify, str(sock)
+
+    yield start
+    for p, notify in procs:
+        if p.poll() is None:
+            p.kill()
+            p.wait(10)
+        notify.close()
+
+
+def ask(sock, req):
+    c = DaemonClient(sock)
+    try:
+        return c.request(req)
+    finally:
+        c.close()
+
+
+def long_line(tmp_path, repeats):
+    d = yaml.safe_load(open(ROOT / "profiles/trajectories/line.yaml"))
+    d["repeats"] = repeats
+    p = tmp_path / f"line{repeats}.yaml"
+    p.write_text(yaml.safe_dump(d))
+    return str(p)
+
+
+def test_ready_watchdog_status_and_inactive_start(daemon):
+    p, notify, sock = daemon(config=None)
+    assert notify.wait_for("WATCHDOG=1")
+    assert notify.wait_for("STATUS=")
+    st = ask(sock, {"cmd": "status"})
+    assert st["ok"] and st["state"] == "inactive" and st["simulator"] is True
+    assert oct(os.stat(sock).st_mode & 0o777) == "0o660"
+
+
+def test_jobs_over_the_control_socket(daemon, tmp_path):
+    p, notify, sock = daemon()
+    assert ask(sock, {"cmd": "enable"})["state"] == "holding"
+    c = DaemonClient(sock, timeout=60)
+    c.send({"cmd": "track", "file": str(ROOT / "profiles/trajectories/line.yaml"), "output": str(tmp_path / "j.mcap")})
+    events = [r.get("event") for r in c.replies() if not (r.get("event") == "done" and c.close())] if False else []
+    got = []
+    for r in c.replies():
+        got.append(r)
+        if r.get("event") == "done" or r.get("ok") is False:
+            break
+    c.close()
+    assert got[0]["event"] == "started" and any(r.get("event") == "progress" for r in got)
+    done = got[-1]
+    assert done["ok"] and done["fault"] is None and max(done["max_error_mm"]) < 1.5
+    with open(tmp_path / "j.mcap", "rb") as f:
+        assert make_reader(f).get_summary() is not None
+    assert ask(sock, {"cmd": "status"})["state"] == "holding"  # enabled and idle: holds position
+    assert ask(sock, {"cmd": "disable"})["state"] == "inactive"
+
+
+def test_bad_requests_never_harm_the_daemon(daemon):
+    p, notify, sock = daemon()
+    raw = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    raw.connect(sock)
+    f = raw.makefile("rwb")
+    for line, needle in ((b"this is not json\n", b"malformed request"), (b"[1, 2]\n", b"expected an object"),
+                         (b'{"cmd": 7}\n', b"expected an object"), (b'{"cmd": "fly"}\n', b"unknown cmd"),
+                         (b'{"cmd": "track"}\n', b"'file'"),
+                         (b'{"cmd": "track", "file": "/nonexistent.yaml"}\n', b"cannot read")):
+        f.write(line)
+        f.flush()
+        assert needle in f.readline(), line
+    f.write(b'{"cmd": "status", "pad": "' + b"x" * 70000 + b'"}\n')
+    f.flush()
+    assert b"exceeds the limit" in f.readline()
+    raw.close()
+    assert ask(sock, {"cmd": "status"})["ok"]
+    assert p.poll() is None
+
+
+@settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(payload=st.one_of(st.binary(max_size=300).map(lambda b: b.replace(b"\n", b" ")),
+                         st.dictionaries(st.sampled_from(["cmd", "file", "data", "output", "seed", "x"]),
+                                         st.one_of(st.none(), st.integers(), st.text(max_size=20),
+                                                   st.sampled_from(["status", "stop", "fly", "identify"])),
+                                         max_size=4).map(lambda d: json.dumps(d).encode())))
+def test_fuzzed_requests_get_a_reply(fuzz_daemon, payload):
+    p, sock = fuzz_daemon
+    raw = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    raw.settimeout(10)
+    raw.connect(sock)
+    f = raw.makefile("rwb")
+    f.write(payload + b"\n")
+    f.flush()
+    reply = json.loads(f.readline())
+    raw.close()
+    assert isinstance(reply, dict) and "ok" in reply or "state" in reply
+    assert p.poll() is None
+
+
+@pytest.fixture(scope="module")
+def fuzz_daemon(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("fuzz")
+    sock = str(tmp / "c.sock")
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    p = subprocess.Popen(RPMCTL + ["serve", "--socket", sock], cwd=ROOT, env=env,
+                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    t = time.monotonic()
+    while not os.path.exists(sock) and time.monotonic() - t < 20:
+        time.sleep(0.05)
+    time.sleep(0.5)
+    yield p, sock
+    p.kill()
+    p.wait(10)
+
+
+def test_one_client_holds_motion(daemon, tmp_path):
+    p, notify, sock = daemon()
+    a = DaemonClient(sock, timeout=60)
+    a.send({"cmd": "track", "file": long_line(tmp_path, 3), "output": str(tmp_path / "a.mcap")})
+    first = next(a.replies())
+    assert first["event"] == "started"
+    r = ask(sock, {"cmd": "enable"})
+    assert not r["ok"] and "held by another client" in r["error"]
+    st = ask(sock, {"cmd": "status"})
+    assert st["state"] == "moving", st
+    assert ask(sock, {"cmd": "estop"})["ok"]  # anyone may stop the robot
+    for r in a.replies():
+        if r.get("event") == "done":
+            break
+    a.close()
+    assert r["fault"]["reason"] == "estop"
+    assert ask(sock, {"cmd": "status"})["state"] == "fault"
+    assert ask(sock, {"cmd": "enable"})["ok"] is False  # a fault needs an explicit reset
+    assert ask(sock, {"cmd": "reset"})["state"] == "inactive"
+
+
+def test_sigterm_during_motion(daemon, tmp_path):
+    p, notify, sock = daemon()
+    log = tmp_path / "t.mcap"
+    a = DaemonClient(sock, timeout=60)
+    a.send({"cmd": "track", "file": long_line(tmp_path, 20), "output": str(log)})
+    first = next(a.replies())
+    assert first.get("event") == "started", first
+    time.sleep(1.5)
+    p.send_signal(signal.SIGTERM)
+    assert p.wait(20) == 0
+    assert notify.wait_for("STOPPING=1", 2)
+    with open(log, "rb") as f:
+        r = make_reader(f)
+        assert r.get_summary() is not None
+        msgs = [json.loads(m.data)["message"] for _, _, m in r.iter_messages(topics=["/events"])]
+    assert any("ramped stop: SIGTERM" in m for m in msgs), msgs
+    a.close()
+
+
+def test_sighup_reloads_when_idle_and_refuses_in_motion(daemon, tmp_path):
+    p, notify, sock = daemon()
+    p.send_signal(signal.SIGHUP)
+    time.sleep(1.0)
+    assert ask(sock, {"cmd": "enable"})["ok"]
+    p.send_signal(signal.SIGHUP)
+    time.sleep(1.0)
+    p.send_signal(signal.SIGTERM)
+    _, err = p.communicate(timeout=20)
+    assert "configuration reloaded" in err and "reload refused" in err
+
+
+def test_daemon_and_simulator_in_separate_processes(daemon, tmp_path):
+    port = 29900 + os.getpid() % 90
+    sim = subprocess.Popen(RPMCTL + ["sim", "--listen", f"127.0.0.1:{port}"], cwd=ROOT,
+                           env=dict(os.environ, PYTHONPATH=str(ROOT)), stdout=subprocess.PIPE, text=True)
+    try:
+        assert "ready" in sim.stdout.readline()
+        prof = yaml.safe_load(open(ROOT / "profiles/robot.yaml"))
+        prof["drives"] = str(ROOT / "profiles/drives.yaml")
+        prof["control"].update(rate_hz=250, velocity_filter_hz=60)
+        prof["bus"].update(interface="socketcand", channel="can0", simulate=False,
+                           options={"host": "127.0.0.1", "port": port, "tcp_tune": True},
+                           tpdo_wait_fraction=0.8, stale_cycles_fault=10)  # frames cross three processes over TCP
+        pf = tmp_path / "robot.yaml"
+        pf.write_text(yaml.safe_dump(prof))
+        cfg = tmp_path / "rpmctl.yaml"
+        cfg.write_text(yaml.safe_dump({"profile": str(pf), "socket": str(tmp_path / "x.sock"),
+                                       "log_dir": str(tmp_path)}))
+        p, notify, sock = daemon(config=cfg)
+        st = ask(sock, {"cmd": "status"})
+        assert st["simulator"] is False and st["state"] == "inactive"
+        assert ask(sock, {"cmd": "enable"})["state"] == "holding"
+        c = DaemonClient(sock, timeout=60)
+        c.send({"cmd": "track", "file": str(ROOT / "profiles/trajectories/line.yaml")})
+        for r in c.replies():
+            if r.get("event") == "done":
+                break
+        c.close()
+        assert r["ok"], r
+    finally:
+        sim.terminate()
+        sim.wait(10)
