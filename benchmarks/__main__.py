@@ -169,7 +169,7 @@ def bench_realtime(seconds: float):
     import yaml
 
     d = yaml.safe_load(open("profiles/trajectories/line.yaml"))
-    d["repeats"] = max(1, int(seconds / 1.0))
+    d["repeats"] = max(1, int(seconds / 0.85) + 1)  # one pass of the line with its settle: ~0.9 s
     prof = C.load_profile()
     build = C.load_sim_build()
     with tempfile.TemporaryDirectory() as tmp:
@@ -187,8 +187,11 @@ def bench_realtime(seconds: float):
     report("lateness p50 / p99 / p99.9 / max", f"{lat['p50']} / {lat['p99']} / {lat['p99.9']} / {lat['max']}", "us",
            "p99 <= 200" + ("" if fifo else " (SCHED_FIFO refused)"), lat["p99"] <= 200 if fifo else None)
     report("missed cycles", f"{s['missed_cycles']} ({lp['missed_pct']} %)", "", "<= 0.5 %", lp["missed_pct"] <= 0.5)
-    report("step p50 / p99 incl. the inline simulator", f"{cmp_['p50']} / {cmp_['p99']}", "us",
-           note="the loopback simulator runs inside read(): physics RK4 and the drives' frames count here")
+    stp = lp["step_us"]
+    report("compute p50 / p99 (estimate, reference, control, checks, record)", f"{cmp_['p50']} / {cmp_['p99']}", "us",
+           "p99 <= 100", cmp_["p99"] <= 100)
+    report("whole step p50 / p99 incl. the HAL and the inline simulator", f"{stp['p50']} / {stp['p99']}", "us",
+           note="the loopback simulator runs inside read(): its physics and frames count here")
     report("recorder drops", s["recorder_dropped"], "", "0", s["recorder_dropped"] == 0)
     if s["fault"]:
         report("fault during the run", s["fault"]["reason"], "", ok=False)
@@ -223,7 +226,9 @@ def bench_realtime_process(seconds: float):
         report("lateness p50 / p99 / p99.9 / max", f"{lat['p50']} / {lat['p99']} / {lat['p99.9']} / {lat['max']}",
                "us", "p99 <= 200", lat["p99"] <= 200)
         report("missed cycles", f"{s['missed_cycles']} ({lp['missed_pct']} %)", "", "<= 0.5 %", lp["missed_pct"] <= 0.5)
-        report("step p50 / p99 incl. waiting for TPDOs over TCP", f"{cmp_['p50']} / {cmp_['p99']}", "us")
+        report("compute p50 / p99", f"{cmp_['p50']} / {cmp_['p99']}", "us", "p99 <= 100", cmp_["p99"] <= 100)
+        stp = lp["step_us"]
+        report("whole step p50 / p99 incl. waiting for TPDOs over TCP", f"{stp['p50']} / {stp['p99']}", "us")
         if s["fault"]:
             report("fault during the run", f"{s['fault']['reason']}: {s['fault']['detail']}", "", ok=False,
                    note="three Python processes relaying frames over TCP on 2 cores")

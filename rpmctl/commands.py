@@ -183,8 +183,10 @@ def print_track_summary(s: dict) -> None:
     cmp_ = lp["compute_us"]
     if lat["p50"] is not None:
         print(f"loop            lateness p50 {lat['p50']} us, p99 {lat['p99']} us, p99.9 {lat['p99.9']} us, max {lat['max']} us")
-    print(f"                compute p50 {cmp_['p50']} us, p99 {cmp_['p99']} us; missed {s['missed_cycles']} "
-          f"({lp['missed_pct']} %); {lp['speed_x_realtime']}x real time")
+    stp = lp["step_us"]
+    print(f"                compute p50 {cmp_['p50']} us, p99 {cmp_['p99']} us (step with the HAL's I/O: p50 "
+          f"{stp['p50']} us, p99 {stp['p99']} us)")
+    print(f"                missed {s['missed_cycles']} ({lp['missed_pct']} %); {lp['speed_x_realtime']}x real time")
     if lp.get("realtime") and "sched_fifo" in lp["realtime"]:
         print(f"real time       {', '.join(f'{k} {v}' for k, v in lp['realtime'].items())}")
     print(f"recorder        {s['recorder_dropped']} records dropped")

@@ -152,6 +152,7 @@ class ControlLoop:
         self.last_state: Optional[JointState] = None
         self.last_ref = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
         self.cycle = 0
+        self.last_compute_s = 0.0  # the last step without the HAL's read() and write()
         self.missed = 0
         self.peak_torque = 0.0
         self.saturated_cycles = 0
@@ -220,7 +221,7 @@ class ControlLoop:
 
     # ================================================================ the cycle
     def step(self, now: float, lateness: float = 0.0, missed: int = 0) -> None:
-        t_start = time.perf_counter()
+        t_start = t_start0 = time.perf_counter()
         self.cycle += 1
         if missed:
             self.missed += missed
@@ -230,6 +231,7 @@ class ControlLoop:
         dt = self.period if self._prev_now is None else max(now - self._prev_now, 1e-6)
         self._prev_now = now
         js = self.hw.read(now)
+        t_read = time.perf_counter()
         self.last_state = js
         est = self.est.update(js.position, dt)
         self.last = est
@@ -242,7 +244,9 @@ class ControlLoop:
             out = self.pd.compute(est, rx, ry, rvx, rvy)
             reason = self._check_control(now, out, rvx, rvy)
             if reason is None:
+                t_w = time.perf_counter()
                 self.hw.write(JointCommand(out.tau))
+                t_start += time.perf_counter() - t_w  # the write is I/O, not compute
         if reason is not None:
             self._group_fault(now, *reason)
         truth = self.truth() if self.truth is not None else None
@@ -262,7 +266,8 @@ class ControlLoop:
                                    tey if tey is not None else math.nan, phase, m)
         for fn in self.listeners:
             fn(self, now, js, est)
-        compute = time.perf_counter() - t_start
+        compute = time.perf_counter() - t_read - (t_start - t_start0)  # estimator, reference, control, checks
+        self.last_compute_s = compute
         if self.recorder is not None:
             self._record(now, js, est, out, phase, truth, lateness, compute)
 
@@ -304,15 +309,22 @@ class ControlLoop:
                     continue
                 return "bus_error", f"CAN {ev.message}"
         lim = self.limits
+        torque_on = self.mode in (Mode.HOLD, Mode.TRACK, Mode.STOPPING)
         for i in range(3):
             if js.fresh[i]:
                 self._stale[i] = 0
             else:
                 self._stale[i] += 1
                 if self._stale[i] >= self.profile.bus.stale_cycles_fault:
-                    return "stale_tpdo", f"drive {i + 1}: no TPDO for {self._stale[i]} cycles"
+                    if torque_on:
+                        return "stale_tpdo", f"drive {i + 1}: no TPDO for {self._stale[i]} cycles"
+                    self._event(js.t, "warning", f"drive {i + 1}: no TPDO for {self._stale[i]} cycles (drives disabled)")
+                    self._stale[i] = 0
         if self._late_streak >= lim.missed_cycle_streak:
-            return "missed_cycles", f"{self._late_streak} late cycles in a row"
+            if torque_on:
+                return "missed_cycles", f"{self._late_streak} late cycles in a row"
+            self._event(js.t, "warning", f"{self._late_streak} late cycles in a row (drives disabled)")
+            self._late_streak = 0
         prev = self._prev_q
         self._prev_q = js.position
         if prev is not None:

@@ -117,7 +117,8 @@ class RunStats:
     wall_s: float = 0.0
     sim_s: float = 0.0
     lateness_us: np.ndarray = field(default_factory=lambda: np.zeros(0))
-    compute_us: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    compute_us: np.ndarray = field(default_factory=lambda: np.zeros(0))  # the loop's own work
+    step_us: np.ndarray = field(default_factory=lambda: np.zeros(0))  # the whole step, HAL I/O included
     realtime: Optional[dict] = None
 
     def percentiles(self, arr, ps=(50, 99, 99.9)):
@@ -136,6 +137,7 @@ class RunStats:
             "speed_x_realtime": round(self.sim_s / self.wall_s, 2) if self.wall_s > 0 else None,
             "lateness_us": self.percentiles(self.lateness_us),
             "compute_us": self.percentiles(self.compute_us, (50, 99)),
+            "step_us": self.percentiles(self.step_us, (50, 99)),
             "realtime": self.realtime,
         }
 
@@ -155,6 +157,7 @@ class Runner:
         self._k = 0  # lockstep cycle counter
         self._lat = np.zeros(capacity)
         self._cmp = np.zeros(capacity)
+        self._stp = np.zeros(capacity)
         self._n = 0
         self._cap = capacity
         self.stats = RunStats()
@@ -239,10 +242,11 @@ class Runner:
                         last_progress = self.now
                         progress(self.now)
 
-    def _push(self, lateness_us: float, compute_s: float) -> None:
+    def _push(self, lateness_us: float, step_s: float) -> None:
         i = self._n % self._cap
         self._lat[i] = lateness_us
-        self._cmp[i] = compute_s * 1e6
+        self._stp[i] = step_s * 1e6
+        self._cmp[i] = getattr(self.loop, "last_compute_s", step_s) * 1e6
         self._n += 1
         self.stats.cycles += 1
 
@@ -250,4 +254,5 @@ class Runner:
         n = min(self._n, self._cap)
         self.stats.lateness_us = self._lat[:n].copy() if not self.lockstep else np.zeros(0)
         self.stats.compute_us = self._cmp[:n].copy()
+        self.stats.step_us = self._stp[:n].copy()
         return self.stats

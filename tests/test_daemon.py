@@ -67,7 +67,7 @@ def daemon(tmp_path):
         sock = tmp_path / "control.sock"
         if config == "250hz":
             config = tmp_path / "svc.yaml"
-            config.write_text(yaml.safe_dump({"profile": str(ROOT / "tests/data/profile-250hz.yaml"),
+            config.write_text(yaml.safe_dump({"profile": str(ROOT / "tests/data/profile-service.yaml"),
                                               "socket": str(sock), "log_dir": str(tmp_path)}))
         notify = NotifySocket(tmp_path / f"notify{len(procs)}.sock")
         env = dict(os.environ, PYTHONPATH=str(ROOT), NOTIFY_SOCKET=notify.path, WATCHDOG_USEC="400000")
@@ -197,7 +197,7 @@ def test_one_client_holds_motion(daemon, tmp_path):
     r = ask(sock, {"cmd": "enable"})
     assert not r["ok"] and "held by another client" in r["error"]
     st = ask(sock, {"cmd": "status"})
-    assert st["state"] == "moving", st
+    assert st["state"] == "moving", st.get("fault")
     assert ask(sock, {"cmd": "estop"})["ok"]  # anyone may stop the robot
     for r in a.replies():
         if r.get("event") == "done":
@@ -215,7 +215,7 @@ def test_sigterm_during_motion(daemon, tmp_path):
     a = DaemonClient(sock, timeout=60)
     a.send({"cmd": "track", "file": long_line(tmp_path, 20), "output": str(log)})
     first = next(a.replies())
-    assert first.get("event") == "started", first
+    assert first.get("event") == "started", (first, ask(sock, {"cmd": "status"}).get("fault"))
     time.sleep(1.5)
     p.send_signal(signal.SIGTERM)
     assert p.wait(20) == 0

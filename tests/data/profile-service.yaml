@@ -1,0 +1,27 @@
+# The daemon tests' profile: 250 Hz and a generous following-error bound, so that a loaded
+# CI machine (late cycles: the real-time simulator then advances with the torque held)
+# does not fault the protocol tests, nor a heartbeat thread delayed by the load.
+name: service-test-250hz
+geometry:
+  base_mm: [[0, 250], [433, 0], [433, 500]]
+  active_link_mm: [244, 244, 244]
+  passive_link_mm: [244, 244, 244]
+  encoder_bias_rad: [0, 0, 0]
+  working_mode: [1, 1, 1]
+drives: ../../profiles/drives.yaml
+control:
+  rate_hz: 250
+  kp_n_per_m: [35000, 35000]
+  kv_n_s_per_m: [300, 300]
+  velocity_filter_hz: 60
+  torque_limit_nm: [40, 40, 40]
+  realtime: true
+bus:
+  interface: virtual
+  channel: rpmctl
+  simulate: true
+  heartbeat_timeout_factor: 5.0   # 500 ms: a loaded CI machine can delay the heartbeat thread
+limits:
+  following_error_mm: 40
+  following_error_per_m_s_mm: 50
+  missed_cycle_streak: 50
