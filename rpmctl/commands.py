@@ -389,7 +389,9 @@ def cmd_calibrate(args) -> int:
     if not args.standalone:
         from .client import try_daemon
 
-        handled = try_daemon(args, {"cmd": "calibrate", "path": args.path, "output": str(output.resolve())})
+        handled = try_daemon(args, {"cmd": "calibrate", "path": args.path, "validation": args.validation,
+                                    "datum": args.datum, "seed": args.seed, "paper_settings": args.paper_settings,
+                                    "output": str(output.resolve())})
         if handled is not None:
             return handled
     t0 = time.perf_counter()

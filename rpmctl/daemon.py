@@ -251,6 +251,9 @@ class Daemon:
             elif kind == "track":
                 self._run_track(arg, client)
                 return
+            elif kind == "calibrate":
+                self._run_calibrate(arg, client)
+                return
             else:
                 reply = {"ok": False, "error": f"unknown command {kind!r}"}
         except (RpmctlError, Exception) as err:  # report, never die
@@ -316,6 +319,81 @@ class Daemon:
         if self.rig.sim is not None:
             result["true_max_error_mm"] = [tr.true_max_ex * 1e3, tr.true_max_ey * 1e3]
         self._end_job(result)
+
+    def _run_calibrate(self, req: dict, client: Optional[Client]) -> None:
+        """Collect on the running loop, disable, identify on a worker thread while the loop
+        keeps cycling (no torque), write the calibrated profile."""
+        from .calibration import run as R
+        from .calibration.collect import write_csv
+        from .calibration.params import parse_datum
+        from .jobs import Session, attachments_for, run_metadata
+
+        loop = self.loop
+        self._job_ids += 1
+        job = Job("calibrate", req, client, self._job_ids)
+        try:
+            traj = R.resolve_path(str(req.get("path", "grid")))
+            validation = R.resolve_path(str(req.get("validation", R.VALIDATION)))
+            datum = str(req.get("datum", "mean_length"))
+            parse_datum(datum, self.profile.geometry.to_geometry())
+            output = Path(str(req.get("output") or Path(self.cfg.log_dir) / "calibrated.yaml"))
+            if self.profile.source and output.resolve() == Path(self.profile.source).resolve():
+                raise ConfigError(f"output {output}: refusing to overwrite the nominal profile")
+            settings = R.settings_from_args(bool(req.get("paper_settings")), int(req.get("seed", 1)), None)
+        except (ConfigError, ValueError, TypeError) as err:
+            client and client.send({"ok": False, "event": "rejected", "error": str(err)})
+            return
+        stamp = time.strftime("%Y%m%d-%H%M%S")
+        log_path = Path(self.cfg.log_dir) / f"calibrate-{stamp}-{job.id}.mcap"
+        self.recorder = Recorder(log_path, metadata=run_metadata("calibrate", self.profile, self.build),
+                                 attachments=attachments_for(self.profile, self.build,
+                                                             ("calibration_path.yaml", traj.source)),
+                                 start_ns=time.time_ns() - int(self.runner.now * 1e9))
+        loop.recorder = self.recorder
+        self.job = job
+        session = Session(self.profile, self.rig, loop, self.runner, self.recorder)
+        client and client.send({"event": "started", "job": job.id, "duration_s": None, "log": str(log_path)})
+        t0 = self.runner.now
+
+        def progress(now):
+            client and client.send({"event": "progress", "job": job.id, "t": round(now - t0, 2), "of": 0.0,
+                                    "mode": loop.mode.name})
+
+        try:
+            cal = R._collect(session, traj, 0, progress)
+            val = R._collect(session, validation, 1, progress)
+            loop.disable(self.runner.now)  # no torque while the optimiser runs
+        except (RpmctlError, Exception) as err:
+            self._end_job({"ok": False, "event": "done", "job": job.id, "error": f"calibrate: {err}",
+                           "state": self.state_name()})
+            return
+        csv_path = output.with_suffix(".readings.csv")
+        write_csv(csv_path, [(0, *cal), (1, *val)])
+        box: dict = {}
+
+        def work():
+            try:
+                box["result"] = R.run_identify(cal[0], val[0], self.profile, datum, settings,
+                                               build=self.build, data_sha=R.sha256_of(csv_path),
+                                               data_source=str(csv_path))
+            except Exception as err:  # reported to the client
+                box["error"] = err
+
+        worker = threading.Thread(target=work, name="identify", daemon=True)
+        worker.start()
+        self.runner.run(lambda: not worker.is_alive() or self.shutdown.is_set(), max_s=600)
+        worker.join()
+        if "error" in box:
+            self._end_job({"ok": False, "event": "done", "job": job.id, "error": f"identify: {box['error']}"})
+            return
+        ident, report = box["result"]
+        R.write_profile(output, R.calibrated_profile(self.profile, ident, report), self.profile.source)
+        self.recorder.add_metadata("calibration_result", {**report["parameters"], "datum": datum})
+        self._end_job({"ok": report["trusted"], "event": "done", "job": job.id, "log": str(log_path),
+                       "output": str(output), "parameters": report["parameters"],
+                       "aj_rmse_rad": report.get("aj_rmse_rad"), "condition_number": report["condition_number"],
+                       "datum": report["datum"]["description"], "warnings": report["warnings"],
+                       "state": self.state_name()})
 
     def _end_job(self, result: dict) -> None:
         job = self.job
@@ -471,29 +549,26 @@ class Daemon:
         elif cmd == "stop":
             self.flags["stop"] = True
             c.send({"ok": True})
-        elif cmd in ("enable", "disable", "reset", "track"):
+        elif cmd in ("enable", "disable", "reset", "track", "calibrate"):
             if cmd in self.MOTION or cmd == "disable":
                 if self.holder is not None and self.holder is not c and self.holder.alive:
                     c.send({"ok": False, "error": "motion is held by another client"})
                     return
                 if cmd in self.MOTION:
                     self.holder = c
-            if cmd == "track":
+            if cmd in ("track", "calibrate"):
                 if self.job is not None:
                     c.send({"ok": False, "error": f"busy: job {self.job.id} ({self.job.kind}) is running"})
                     return
-                if not isinstance(req.get("file"), str):
+                if cmd == "track" and not isinstance(req.get("file"), str):
                     c.send({"ok": False, "error": "track: 'file' (a trajectory path) is required"})
                     return
             self.commands.put((cmd, req, c))
         elif cmd == "identify":
             self._identify(c, req)
-        elif cmd == "calibrate":
-            c.send({"ok": False, "error": "calibrate: run it standalone on the robot for now "
-                                          "(rpmctl disable; rpmctl calibrate --standalone)"})
         else:
             c.send({"ok": False, "error": f"unknown cmd {cmd!r}; allowed: status, enable, disable, stop, estop, "
-                                          "reset, track, identify"})
+                                          "reset, track, calibrate, identify"})
 
     def _identify(self, c: Client, req: dict) -> None:
         """Offline: no motion, on this client's thread; one job at a time."""

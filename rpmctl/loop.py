@@ -194,7 +194,7 @@ class ControlLoop:
         if self.mode not in (Mode.HOLD,):
             raise SafetyFault("not_enabled", f"cannot start a plan in mode {self.mode.name}")
         self.plan = plan
-        self.plan_t0 = now
+        self.plan_t0 = None  # the plan starts at the next cycle, whenever it comes (no jump after a pause)
         self.plan_done = False
         self._path_phase = [p.name.startswith("path") for p in plan.phases]
         self.mode = Mode.TRACK
@@ -273,6 +273,8 @@ class ControlLoop:
 
     def _reference(self, now):
         if self.mode is Mode.TRACK:
+            if self.plan_t0 is None:
+                self.plan_t0 = now
             t = now - self.plan_t0
             r = self.plan.sample(t)
             ref = (r.x, r.y, r.vx, r.vy, r.ax, r.ay)

@@ -185,14 +185,32 @@ class Runner:
         wall0 = time.perf_counter()
         sim0 = self.now
         rt = RealtimeSession(self.rt_priority, self.realtime_setup)
+        if not self.lockstep and self._t0_ns is not None:
+            # the loop was paused on purpose between runs (planning, enabling): start again on
+            # the grid at the present, without counting the pause as missed cycles
+            now_ns = self._clock_ns()
+            if now_ns - self._next_ns > period_ns:
+                self._next_ns = now_ns - (now_ns - self._t0_ns) % period_ns
         self._run(rt, until, end, period, period_ns, loop, stop, on_stop, progress)
         self.stats.wall_s += time.perf_counter() - wall0
         self.stats.sim_s += self.now - sim0
         return self.stats
 
+    def _after_step(self, st: dict, stop, on_stop, until, progress) -> bool:
+        """After each cycle: a stop request (once), the end condition, progress every 0.25 s."""
+        if stop is not None and stop.is_set() and not st["stopped"]:
+            st["stopped"] = True
+            if on_stop:
+                on_stop(self.now)
+        if until():
+            return True
+        if progress is not None and self.now - st["progress"] >= 0.25:
+            st["progress"] = self.now
+            progress(self.now)
+        return False
+
     def _run(self, rt, until, end, period, period_ns, loop, stop, on_stop, progress) -> None:
-        stopped = False
-        last_progress = 0.0
+        st = {"stopped": False, "progress": 0.0}
         with rt:
             self.stats.realtime = rt.report.as_dict() if self.realtime_setup else {"mode": "lockstep"}
             if self.lockstep:
@@ -202,15 +220,8 @@ class Runner:
                     c0 = time.perf_counter()
                     loop.step(self.now)
                     self._push(0.0, time.perf_counter() - c0)
-                    if stop is not None and stop.is_set() and not stopped:
-                        stopped = True
-                        if on_stop:
-                            on_stop(self.now)
-                    if until():
+                    if self._after_step(st, stop, on_stop, until, progress):
                         break
-                    if progress is not None and self.now - last_progress >= 0.25:
-                        last_progress = self.now
-                        progress(self.now)
             else:
                 self._clock_start()
                 sleep = self._sleep
@@ -232,15 +243,8 @@ class Runner:
                     c0 = time.perf_counter()
                     loop.step(self.now, late * 1e-9, missed)
                     self._push(late * 1e-3, time.perf_counter() - c0)
-                    if stop is not None and stop.is_set() and not stopped:
-                        stopped = True
-                        if on_stop:
-                            on_stop(self.now)
-                    if until():
+                    if self._after_step(st, stop, on_stop, until, progress):
                         break
-                    if progress is not None and self.now - last_progress >= 0.25:
-                        last_progress = self.now
-                        progress(self.now)
 
     def _push(self, lateness_us: float, step_s: float) -> None:
         i = self._n % self._cap

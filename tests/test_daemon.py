@@ -271,3 +271,22 @@ def test_daemon_and_simulator_in_separate_processes(daemon, tmp_path):
     finally:
         sim.terminate()
         sim.wait(10)
+
+
+def test_calibrate_through_the_daemon(daemon, tmp_path):
+    p, notify, sock = daemon()
+    c = DaemonClient(sock, timeout=120)
+    c.send({"cmd": "calibrate", "path": str(ROOT / "tests/data/calibration_mini.yaml"),
+            "validation": str(ROOT / "tests/data/validation_mini.yaml"), "output": str(tmp_path / "cal.yaml")})
+    got = []
+    for r in c.replies():
+        got.append(r)
+        if r.get("event") in ("done", "rejected"):
+            break
+    c.close()
+    done = got[-1]
+    assert got[0]["event"] == "started" and done["event"] == "done", done
+    assert "error" not in done, done
+    assert set(done["parameters"]) >= {"l_a1_mm", "dq_a3_rad"} and (tmp_path / "cal.yaml").exists()
+    assert done["aj_rmse_rad"]["identified"] < done["aj_rmse_rad"]["nominal"]
+    assert ask(sock, {"cmd": "status"})["state"] == "inactive"  # no torque after a calibration

@@ -34,7 +34,7 @@ class Collector:
         self._k = 0
 
     def __call__(self, loop, now, js, est):
-        if loop.plan is not self.plan:
+        if loop.plan is not self.plan or loop.plan_t0 is None:
             return
         t = now - loop.plan_t0
         wins = self.plan.windows
