@@ -147,6 +147,62 @@ def bench_cyclic_frames():
     net.disconnect()
 
 
+# ------------------------------------------------------------------ recorder: thread or process
+def _writer_process(q, path):
+    """The alternative: the MCAP writer in a process of its own, fed by a multiprocessing queue."""
+    from rpmctl.recorder import Recorder
+
+    rec = Recorder(path)
+    while True:
+        item = q.get()
+        if item is None:
+            break
+        rec._write(item)
+    rec.close()
+
+
+def bench_recorder():
+    print("\n== recorder: writer thread (kept) vs writer process, one cycle = 6 records ==")
+    import multiprocessing as mp
+
+    from rpmctl.recorder import Recorder
+
+    js = (0.9, 3.0, -1.1, 0.0, 0.0, 0.0, 972217, 3168096, -1204501, float("nan"), float("nan"), float("nan"),
+          0x237, 0x237, 0x237, 7)
+    cycle = [("/joint_state", js), ("/task_state", (0.29, 0.25, 0.0, 0.0, 0.5)),
+             ("/reference", (0.29, 0.25, 0.0, 0.0, 0.0, 0.0, 1, 2)),
+             ("/command", (0.1, 0.2, 0.3, 1.0, 2.0, 1e-4, 2e-4, 1.0, 0)),
+             ("/loop", (1, 20.0, 30.0, 0, 0)), ("/sim/truth", (0.29, 0.25, 0.0, 0.0))]
+    n = 20000
+    with tempfile.TemporaryDirectory() as tmp:
+        rec = Recorder(Path(tmp) / "t.mcap")
+        t = time.perf_counter()
+        for k in range(n):
+            for topic, v in cycle:
+                rec.record(topic, k * 1e-3, v)
+        put_thread = (time.perf_counter() - t) / n * 1e6
+        rec.close()
+        total_thread = time.perf_counter() - t
+        ctx = mp.get_context("spawn")
+        q = ctx.Queue(maxsize=200_000)
+        proc = ctx.Process(target=_writer_process, args=(q, str(Path(tmp) / "p.mcap")))
+        proc.start()
+        time.sleep(1.0)  # let it import
+        t = time.perf_counter()
+        for k in range(n):
+            for topic, v in cycle:
+                q.put((topic, k * 1e-3, v))
+        put_proc = (time.perf_counter() - t) / n * 1e6
+        q.put(None)
+        proc.join()
+        total_proc = time.perf_counter() - t
+    report("loop side, thread: 6 x record() (deque append)", round(put_thread, 2), "us per cycle", ok=None)
+    report("loop side, process: 6 x multiprocessing put", round(put_proc, 2), "us per cycle",
+           note=f"{put_proc / put_thread:.1f}x the thread's cost, paid inside the cycle")
+    report("writer throughput, thread / process", f"{6 * n / total_thread:.0f} / {6 * n / total_proc:.0f}", "records/s",
+           note="the thread is kept: the loop pays least; its GIL share shows in the real-time figures")
+
+
 # ------------------------------------------------------------------ 3. lockstep
 def bench_lockstep():
     print("\n== lockstep simulator ==")
@@ -312,6 +368,7 @@ def main() -> int:
     print(f"rpmctl benchmarks on {os.cpu_count()} cores, Python {sys.version.split()[0]}")
     bench_compute()
     bench_cyclic_frames()
+    bench_recorder()
     bench_bus()
     bench_lockstep()
     bench_identification(args.quick)
