@@ -22,7 +22,7 @@ from canopen.sdo import SdoAbortedError, SdoCommunicationError
 
 from .. import cia402
 from ..base import Hardware
-from ..errors import DriveFault, HalInitError, HalOperationError, emcy_meaning
+from ..errors import DriveFault, HalInitError, HalOperationError
 from ..types import HalEvent, HalEventKind, JointCommand, JointState
 from ..units import JointUnits
 from . import pdo
@@ -284,7 +284,8 @@ class CanopenHardware(Hardware):
         def cb(err):
             if err.code & 0xFF00 == 0:
                 return  # error reset
-            self._events.append(HalEvent(HalEventKind.DRIVE_FAULT, node_id, err.code, emcy_meaning(err.code)))
+            fault = DriveFault(node_id, err.code)  # node, CiA 402 error code and its meaning
+            self._events.append(HalEvent(HalEventKind.DRIVE_FAULT, node_id, fault.code, fault.meaning))
 
         return cb
 
