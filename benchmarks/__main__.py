@@ -74,7 +74,7 @@ def bench_compute():
     def numpy_cycle():
         O = K.forward(g, np.array(q))
         S = K.jacobian(g, O, np.array(q))
-        v = np.linalg.pinv(S) @ np.zeros(3)
+        np.linalg.pinv(S) @ np.zeros(3)  # S^+ thdot
         return np.linalg.pinv(S.T) @ np.array([1.0, 2.0])
 
     ck = K.CycleKinematics(g)

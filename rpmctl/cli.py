@@ -7,10 +7,8 @@ configuration error (nothing moved).
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import sys
-from pathlib import Path
 from typing import Optional
 
 from . import __version__

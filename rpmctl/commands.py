@@ -9,7 +9,6 @@ import sys
 import time
 from pathlib import Path
 
-import yaml
 
 from hal.canopen import pdo
 
@@ -171,7 +170,7 @@ def _progress_bar(total_s: float, enabled: bool, desc: str):
 def print_track_summary(s: dict) -> None:
     print(f"trajectory      {s['trajectory']}  ({s['mode']})")
     print(f"duration        {s['duration_s']:.3f} s planned, {s['cycles']} cycles")
-    print(f"                      X            Y")
+    print("                      X            Y")
     print(f"max error       {s['max_error_mm'][0]:9.4f} mm  {s['max_error_mm'][1]:9.4f} mm   (encoders, path phases)")
     print(f"rms error       {s['rms_error_mm'][0]:9.4f} mm  {s['rms_error_mm'][1]:9.4f} mm")
     if "true_max_error_mm" in s:

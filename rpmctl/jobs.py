@@ -9,12 +9,10 @@ hardware released in ``finally``, whatever happened.
 from __future__ import annotations
 
 import datetime as _dt
-import hashlib
 import logging
-import math
 import platform
 import threading
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Optional
 

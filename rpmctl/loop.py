@@ -9,10 +9,8 @@ needs an explicit reset).
 from __future__ import annotations
 
 import enum
-import gc
 import logging
 import math
-import sys
 import time
 from dataclasses import dataclass
 from typing import Callable, Optional

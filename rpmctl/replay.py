@@ -10,7 +10,6 @@ another profile or other gains the difference is what that controller would have
 
 from __future__ import annotations
 
-import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,7 +23,7 @@ from hal.types import JointCommand, JointState
 
 from . import config as C
 from .control import Estimator, TaskPD
-from .errors import ConfigError, LogError
+from .errors import LogError
 from .logs import LogFile
 
 NAN = float("nan")

@@ -116,7 +116,6 @@ def test_jobs_over_the_control_socket(daemon, tmp_path):
     assert ask(sock, {"cmd": "enable"})["state"] == "holding"
     c = DaemonClient(sock, timeout=60)
     c.send({"cmd": "track", "file": str(ROOT / "profiles/trajectories/line.yaml"), "output": str(tmp_path / "j.mcap")})
-    events = [r.get("event") for r in c.replies() if not (r.get("event") == "done" and c.close())] if False else []
     got = []
     for r in c.replies():
         got.append(r)

@@ -193,7 +193,8 @@ def test_too_fast_trajectory_names_the_limit(tmp_path, capsys):
     p = tmp_path / "fast.yaml"
     p.write_text(yaml.safe_dump(d))
     assert main(["track", str(p), "--output", str(tmp_path / "x.mcap"), "--standalone"]) == 2
-    assert "limits.max_velocity_m_s = 0.5" in capsys.readouterr().err or True
+    err = capsys.readouterr().err
+    assert "speed 0.900 m/s exceeds limits.max_velocity_m_s = 0.5" in err and "O = (" in err
 
 
 # ------------------------------------------------------------------ recovery

@@ -13,7 +13,7 @@ from hal.errors import HalInitError, LifecycleError
 from hal.sim.faults import FaultEvent, FaultScript
 from hal.types import HalEventKind, JointCommand, Lifecycle
 from rpmctl import kinematics as K
-from rpmctl.rig import build_rig, canopen_config
+from rpmctl.rig import build_rig
 from hal.canopen.hardware import CanopenHardware
 
 TRANSPORTS = {

@@ -1,6 +1,5 @@
 """The paper's equations, checked numerically before anything is built on them."""
 
-import math
 
 import numpy as np
 import pytest

@@ -10,9 +10,8 @@ from mcap.reader import make_reader
 from rpmctl import config as C
 from rpmctl import jobs
 from rpmctl.cli import main
-from rpmctl.loop import Mode
 from rpmctl.runner import Runner
-from rpmctl.trajectory import Arc, Line, RuckigProfile, Trapezoid, plan_trajectory
+from rpmctl.trajectory import Arc, RuckigProfile, Trapezoid, plan_trajectory
 
 
 # ------------------------------------------------------------------ profiles

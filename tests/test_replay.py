@@ -2,7 +2,6 @@
 `python tests/data/regenerate.py` when a change of behaviour is intended)."""
 
 import json
-import shutil
 from pathlib import Path
 
 import pytest

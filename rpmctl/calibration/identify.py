@@ -24,7 +24,7 @@ import numpy as np
 from scipy.optimize import differential_evolution, least_squares
 
 from ..kinematics import Geometry, forward_from_points
-from .params import NAMES, Datum, SearchSpace, from_vector, keyed, to_vector
+from .params import Datum, SearchSpace, from_vector, keyed
 
 log = logging.getLogger(__name__)
 

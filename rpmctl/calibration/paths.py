@@ -4,7 +4,6 @@ and visited in serpentine order."""
 
 from __future__ import annotations
 
-import math
 
 import numpy as np
 
@@ -54,13 +53,11 @@ def grid_points(g: K.Geometry, x_range_m, y_range_m, count: int = 100, min_margi
                 rows.append(pts if j % 2 == 0 else pts[::-1])
         return np.concatenate(rows) if rows else np.zeros((0, 2))
 
-    lo, hi = 0.005, 0.2
-    best = lattice(hi)
+    lo, hi = 0.005, 0.2  # spacing: lattice(lo) has >= count points, lattice(hi) fewer
     for _ in range(30):
         mid = 0.5 * (lo + hi)
-        pts = lattice(mid)
-        if len(pts) >= count:
-            lo, best = mid, pts
+        if len(lattice(mid)) >= count:
+            lo = mid
         else:
             hi = mid
     pts = lattice(lo)

@@ -5,22 +5,20 @@ from __future__ import annotations
 import csv
 import datetime as _dt
 import hashlib
-import json
 import logging
-import math
 import time
 from pathlib import Path
-from typing import Callable, Optional
+from typing import Optional
 
 import numpy as np
 import yaml
 
 from .. import config as C
 from .. import kinematics as K
-from ..errors import ConfigError, LogError, RpmctlError, SafetyFault
+from ..errors import ConfigError, RpmctlError
 from ..loop import Mode
 from ..trajectory import check_plan, plan_trajectory
-from .collect import Collector, write_csv
+from .collect import Collector
 from .identify import DESettings, Identification, identify
 from .params import NAMES, UNITS, keyed, parse_datum, satisfy_datum, to_vector
 
