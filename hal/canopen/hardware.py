@@ -154,8 +154,8 @@ class CanopenHardware(Hardware):
         for i, (spec, node) in enumerate(zip(cfg.drives, self.nodes)):
             self._configure_drive(i, spec, node)
 
-        # our heartbeat, which every drive now watches: a wall-clock thread in real time; in
-        # lockstep read() sends it on the loop's clock (deterministic, and no thread starves)
+        # our heartbeat, which every drive now watches: read() sends it on the loop's clock;
+        # in real time a wall-clock thread as well, for the pauses between runs
         if not cfg.lockstep:
             self._master_hb = net.send_periodic(
                 pdo.HEARTBEAT_BASE + cfg.master_node_id, [0x05], cfg.master_heartbeat_ms / 1000.0
@@ -299,7 +299,10 @@ class CanopenHardware(Hardware):
             seq = self._seq
         try:
             with net.send_lock:
-                if cfg.lockstep and not self._hb_silent and now >= self._hb_next:
+                # the loop sends our heartbeat itself (on its own clock), so that a delayed
+                # heartbeat thread cannot make the drives fault while the loop is cycling; in
+                # real time the thread covers the pauses between runs
+                if not self._hb_silent and now >= self._hb_next:
                     self._hb_next = now + cfg.master_heartbeat_ms / 1000.0
                     net.bus.send(self._hb_msg)
                 net.bus.send(self._sync_msg)
