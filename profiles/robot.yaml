@@ -17,6 +17,8 @@ control:
   torque_limit_nm: [40, 40, 40]  # joint side, applied by scaling the whole torque vector
   realtime: true               # SCHED_FIFO + mlockall + /dev/cpu_dma_latency when permitted
   rt_priority: 80
+  spin_us: 0                   # e.g. 200: sleep to 200 us before each deadline, then spin (lateness p99 ~20-40 us
+                               # instead of ~170, for a fifth of a core; starves other processes on 2 cores)
 limits:
   max_velocity_m_s: 0.5
   max_acceleration_m_s2: 20

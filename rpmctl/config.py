@@ -101,6 +101,7 @@ class ControlModel(BaseModel):
     torque_limit_nm: tuple[Annotated[float, Field(gt=0, le=1000)], ...] = Field((40, 40, 40), min_length=3, max_length=3)
     realtime: bool = Field(True, description="try SCHED_FIFO, mlockall, cpu_dma_latency")
     rt_priority: int = Field(80, ge=1, le=99)
+    spin_us: float = Field(0, ge=0, le=1000, description="spin this long before each deadline (0: sleep only)")
 
 
 class LimitsModel(BaseModel):

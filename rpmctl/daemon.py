@@ -162,7 +162,7 @@ class Daemon:
         self.loop = ControlLoop(self.rig.hardware, self.profile, truth=(lambda: self.rig.sim.truth) if self.rig.sim else None)
         self.loop.listeners.append(self._listener)
         self.runner = Runner(self.loop, lockstep=False, realtime_setup=self.profile.control.realtime,
-                             rt_priority=self.profile.control.rt_priority)
+                             rt_priority=self.profile.control.rt_priority, spin_us=self.profile.control.spin_us)
 
     def _tear_down(self) -> None:
         if self.rig is not None:

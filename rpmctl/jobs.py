@@ -145,7 +145,7 @@ def open_session(kind: str, profile: RobotProfile, build: Optional[SimBuildModel
     loop = ControlLoop(rig.hardware, profile, recorder=rec, truth=(lambda: rig.sim.truth) if rig.sim else None,
                        trace_capacity=trace_capacity)
     runner = Runner(loop, lockstep=rig.lockstep, realtime_setup=profile.control.realtime,
-                    rt_priority=profile.control.rt_priority)
+                    rt_priority=profile.control.rt_priority, spin_us=profile.control.spin_us)
     s = Session(profile, rig, loop, runner, rec)
     try:
         rig.hardware.configure()

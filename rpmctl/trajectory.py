@@ -363,6 +363,7 @@ def plan_points(points: Sequence, traj: Trajectory, start, name="points") -> Pla
 
 
 # =================================================================== checks before motion
+MAX_PLAN_S = 4 * 3600.0  # a longer plan is a typo in the limits, not a job
 @dataclass(frozen=True)
 class PlanCheck:
     duration_s: float
@@ -380,6 +381,9 @@ def check_plan(plan: Plan, geometry, limits: LimitsModel, torque_limit_nm, task_
     :class:`PlanningError` naming the first offending point and the limit."""
     from . import kinematics as K
 
+    if not plan.duration <= MAX_PLAN_S:
+        raise PlanningError(f"{source}: the motion would take {plan.duration:.4g} s, longer than {MAX_PLAN_S:g} s: "
+                            "check the motion limits (max_velocity_m_s, max_acceleration_m_s2) and repeats")
     t, P, V, A = plan.sample_array(dt)
 
     def where(k):

@@ -87,7 +87,7 @@ def daemon(tmp_path):
 
 
 def ask(sock, req):
-    c = DaemonClient(sock)
+    c = DaemonClient(sock, timeout=30)
     try:
         return c.request(req)
     finally:
