@@ -28,6 +28,7 @@ from .kinematics import Geometry
 from .trajectory import Plan
 
 log = logging.getLogger(__name__)
+WORKSPACE_TOLERANCE_M = 0.01
 
 
 class Mode(enum.IntEnum):
@@ -164,10 +165,9 @@ class ControlLoop:
         self._prev_q: Optional[tuple] = None
         self._prev_now: Optional[float] = None
         self._path_phase = [False]
-        self._xlo, self._xhi = (v * 1e-3 - 0.01 for v in lim.workspace_x_mm)
-        self._ylo, self._yhi = (v * 1e-3 - 0.01 for v in lim.workspace_y_mm)
-        self._xhi += 0.02
-        self._yhi += 0.02
+        tol = WORKSPACE_TOLERANCE_M  # the box is checked before motion; in motion allow this much
+        self._xlo, self._xhi = lim.workspace_x_mm[0] * 1e-3 - tol, lim.workspace_x_mm[1] * 1e-3 + tol
+        self._ylo, self._yhi = lim.workspace_y_mm[0] * 1e-3 - tol, lim.workspace_y_mm[1] * 1e-3 + tol
         self._jump = lim.encoder_jump_factor * lim.max_joint_velocity_rad_s
 
     # ================================================================ commands

@@ -98,7 +98,7 @@ class CanopenHardware(Hardware):
         self._cond = threading.Condition()
         self._seq = 0
         self._arrived_seq = [-1] * n
-        self._values = [[0] * len(self._tpdo.fields) for _ in range(n)]
+        self._values = [(0,) * len(self._tpdo.fields) for _ in range(n)]
         self._hb_last = [None] * n
         self._hb_state = [None] * n
         self._hb_lost_reported = [False] * n
@@ -245,9 +245,10 @@ class CanopenHardware(Hardware):
         counts = self._up(node, 0x6064, 0, "<i", "position actual (0x6064)")
         sw = self._up(node, 0x6041, 0, "<H", "statusword (0x6041)")
         with self._cond:
-            vals = self._values[i]
+            vals = list(self._values[i])
             vals[self._idx["position_actual"]] = counts
             vals[self._idx["statusword"]] = sw
+            self._values[i] = tuple(vals)  # always tuples: read() copies nothing
 
     # ================================================================ callbacks
     def _make_hb_cb(self, i: int):
@@ -313,7 +314,7 @@ class CanopenHardware(Hardware):
         with self._cond:
             if not (arrived[0] == seq and arrived[1] == seq and arrived[2] == seq):
                 self._cond.wait_for(lambda: arrived[0] == seq and arrived[1] == seq and arrived[2] == seq, timeout)
-            vals = [tuple(v) for v in self._values]
+            vals = list(self._values)  # the callback replaces whole tuples
             fresh = (arrived[0] == seq, arrived[1] == seq, arrived[2] == seq)
         self._cycles += 1
         idx = self._idx
@@ -346,7 +347,7 @@ class CanopenHardware(Hardware):
                                        f"no heartbeat for {(mono - last) * 1e3:.0f} ms (limit {limit * 1e3:.0f} ms)"))
             else:
                 self._hb_lost_reported[i] = False
-            if sw[i] & cia402.SW_FAULT and (sw[i] & 0x4F) == 0x08:
+            if cia402.decode_status(sw[i]) is cia402.State.FAULT:
                 ev.append(HalEvent(HalEventKind.DRIVE_FAULT, spec.node_id, 0, "statusword shows FAULT"))
         if self._cycles % 100 == 0 and self.network is not None:
             try:
