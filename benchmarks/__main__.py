@@ -96,8 +96,8 @@ def bench_cyclic_frames():
     print("\n== cyclic frames: canopen PDO objects vs raw struct frames (master side, one cycle) ==")
     import canopen
 
-    from hal.canopen import pdo
-    from hal.sim.loopback import LoopbackHub
+    from rpmctl_hal.canopen import pdo
+    from rpmctl_hal.sim.loopback import LoopbackHub
 
     hub = LoopbackHub()
     bus = hub.bus(channel="master")
@@ -347,7 +347,7 @@ def bench_replay():
 # ------------------------------------------------------------------ 6. bus load
 def bench_bus():
     print("\n== CAN bus load, configured PDO layout, worst-case bit stuffing ==")
-    from hal.canopen import pdo
+    from rpmctl_hal.canopen import pdo
 
     prof = C.load_profile()
     layout = pdo.PdoLayout(tuple(prof.bus.tpdo_fields))

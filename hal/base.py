@@ -24,8 +24,8 @@ log = logging.getLogger(__name__)
 
 # backend name -> (module, class)
 BACKENDS: dict[str, tuple[str, str]] = {
-    "canopen": ("hal.canopen.hardware", "CanopenHardware"),
-    "replay": ("hal.replay", "ReplayHardware"),  # recorded joint states, for replay
+    "canopen": ("rpmctl_hal.canopen.hardware", "CanopenHardware"),
+    "replay": ("rpmctl_hal.replay", "ReplayHardware"),  # recorded joint states, for replay
 }
 
 

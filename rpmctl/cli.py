@@ -154,7 +154,7 @@ def main(argv: Optional[list[str]] = None) -> int:
         print(f"rpmctl {args.command}: interrupted", file=sys.stderr)
         return 130
     except Exception as err:  # HAL errors and the unexpected: a message, exit 1
-        from hal.errors import HalError
+        from rpmctl_hal.errors import HalError
 
         if isinstance(err, HalError):
             print(f"rpmctl {args.command}: hardware: {err}", file=sys.stderr)

@@ -10,7 +10,7 @@ import time
 from pathlib import Path
 
 
-from hal.canopen import pdo
+from rpmctl_hal.canopen import pdo
 
 from . import config as C
 from .errors import ConfigError
@@ -282,7 +282,7 @@ def _restore_signals():
 
 # ------------------------------------------------------------------ drives
 def cmd_drives(args) -> int:
-    from hal.types import JointCommand
+    from rpmctl_hal.types import JointCommand
 
     from .rig import build_rig
 
@@ -506,8 +506,8 @@ def cmd_sim(args) -> int:
     import signal
     import threading
 
-    from hal.sim.faults import FaultEvent, FaultScript
-    from hal.sim.socketcand import SocketcandHub
+    from rpmctl_hal.sim.faults import FaultEvent, FaultScript
+    from rpmctl_hal.sim.socketcand import SocketcandHub
 
     from .rig import build_simulator
 

@@ -19,7 +19,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 from .errors import ConfigError
 from .kinematics import Geometry
 
-PACKAGE_ROOT = Path(__file__).resolve().parent.parent
+from rpmctl_profiles import PROFILES_DIR
 
 
 def _frozen() -> ConfigDict:
@@ -329,14 +329,14 @@ def default_profile_path() -> Path:
     env = os.environ.get("RPMCTL_PROFILE")
     if env:
         return Path(env)
-    for cand in (Path("profiles/robot.yaml"), PACKAGE_ROOT / "profiles" / "robot.yaml", Path("/etc/rpmctl/robot.yaml")):
+    for cand in (Path("profiles/robot.yaml"), PROFILES_DIR / "robot.yaml", Path("/etc/rpmctl/robot.yaml")):
         if cand.exists():
             return cand
     return Path("profiles/robot.yaml")
 
 
 def default_sim_build_path() -> Path:
-    for cand in (Path("profiles/sim/table1.yaml"), PACKAGE_ROOT / "profiles" / "sim" / "table1.yaml"):
+    for cand in (Path("profiles/sim/table1.yaml"), PROFILES_DIR / "sim" / "table1.yaml"):
         if cand.exists():
             return cand
     return Path("profiles/sim/table1.yaml")
@@ -347,7 +347,7 @@ def resolve_named(name_or_path: str, folder: str, suffix: str = ".yaml") -> Path
     p = Path(name_or_path)
     if p.exists() or p.suffix in (".yaml", ".yml", ".csv", ".mcap"):
         return p
-    for root in (Path("profiles"), PACKAGE_ROOT / "profiles"):
+    for root in (Path("profiles"), PROFILES_DIR):
         cand = root / folder / (name_or_path + suffix)
         if cand.exists():
             return cand

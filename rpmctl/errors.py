@@ -1,4 +1,4 @@
-"""rpmctl's exception tree.  HAL errors live in :mod:`hal.errors` and are translated
+"""rpmctl's exception tree.  HAL errors live in :mod:`rpmctl_hal.errors` and are translated
 at the boundary; the CLI maps ConfigError to exit code 2 and RpmctlError to 1."""
 
 

@@ -18,7 +18,7 @@ from typing import Callable, Optional
 
 import yaml
 
-from hal.sim.faults import FaultEvent, FaultScript
+from rpmctl_hal.sim.faults import FaultEvent, FaultScript
 
 from . import __version__
 from .config import RobotProfile, SimBuildModel, Trajectory

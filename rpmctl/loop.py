@@ -17,9 +17,9 @@ from typing import Callable, Optional
 
 import numpy as np
 
-from hal import cia402
-from hal.base import Hardware
-from hal.types import HalEventKind, JointCommand, JointState, Lifecycle
+from rpmctl_hal import cia402
+from rpmctl_hal.base import Hardware
+from rpmctl_hal.types import HalEventKind, JointCommand, JointState, Lifecycle
 
 from .config import RobotProfile
 from .control import Estimate, Estimator, TaskPD

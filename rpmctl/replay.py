@@ -18,8 +18,8 @@ from typing import Optional
 import numpy as np
 import yaml
 
-from hal.base import create
-from hal.types import JointCommand, JointState
+from rpmctl_hal.base import create
+from rpmctl_hal.types import JointCommand, JointState
 
 from . import config as C
 from .control import Estimator, TaskPD

@@ -13,21 +13,21 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Optional
 
-from hal.base import Hardware
-from hal.canopen.hardware import CanopenConfig, CanopenHardware, DriveSpec
-from hal.sim.drives import SimDriveSpec, SimSettings, SimulatedDrives
-from hal.sim.faults import FaultScript
-from hal.sim.physics import ChainParams, RobotPhysics
-from hal.units import JointUnits
+from rpmctl_hal.base import Hardware
+from rpmctl_hal.canopen.hardware import CanopenConfig, CanopenHardware, DriveSpec
+from rpmctl_hal.sim.drives import SimDriveSpec, SimSettings, SimulatedDrives
+from rpmctl_hal.sim.faults import FaultScript
+from rpmctl_hal.sim.physics import ChainParams, RobotPhysics
+from rpmctl_hal.units import JointUnits
 
-from .config import PACKAGE_ROOT, RobotProfile, SimBuildModel
+from .config import PROFILES_DIR, RobotProfile, SimBuildModel
 
 log = logging.getLogger(__name__)
 _channel_counter = itertools.count()
 
 
 def eds_path() -> str:
-    for cand in (Path("profiles/drive.eds"), PACKAGE_ROOT / "profiles" / "drive.eds"):
+    for cand in (Path("profiles/drive.eds"), PROFILES_DIR / "drive.eds"):
         if cand.exists():
             return str(cand)
     raise FileNotFoundError("profiles/drive.eds not found")
@@ -128,7 +128,7 @@ def build_rig(profile: RobotProfile, build: Optional[SimBuildModel] = None, *, l
     """Hardware from the profile's bus; with ``bus.simulate`` the simulated robot too.
 
     On the in-process bus, ``transport="loopback"`` (default) wires master and simulator
-    through :class:`hal.sim.loopback.LoopbackHub`: frames are delivered in the sender's
+    through :class:`rpmctl_hal.sim.loopback.LoopbackHub`: frames are delivered in the sender's
     thread, so a SYNC returns with the TPDOs received (fast and deterministic in lockstep;
     in real time the simulator's work shows in the loop's compute time, and no thread
     hand-off can make a TPDO late).  ``transport="bus"`` uses the profile's python-can
@@ -141,7 +141,7 @@ def build_rig(profile: RobotProfile, build: Optional[SimBuildModel] = None, *, l
     if transport not in ("loopback", "bus"):
         raise ValueError(f"transport must be 'loopback' or 'bus', got {transport!r}")
     if profile.bus.simulate and transport == "loopback" and profile.bus.interface == "virtual":
-        from hal.sim.loopback import LoopbackHub
+        from rpmctl_hal.sim.loopback import LoopbackHub
 
         if build is None:
             from .config import load_sim_build

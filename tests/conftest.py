@@ -1,9 +1,14 @@
+import sys
 from pathlib import Path
 
 import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
 PROFILES = ROOT / "profiles"
+
+# Another project's top-level ``hal`` (LinuxCNC's) ahead of everything, for the whole
+# suite: rpmctl's HAL is installed and imported as ``rpmctl_hal`` and must not care.
+sys.path.insert(0, str(ROOT / "tests" / "shadow"))
 
 
 @pytest.fixture(autouse=True)

@@ -4,9 +4,9 @@ import math
 
 import pytest
 
-from hal import cia402
-from hal.cia402 import Command, State, TRANSITIONS
-from hal.units import JointUnits
+from rpmctl_hal import cia402
+from rpmctl_hal.cia402 import Command, State, TRANSITIONS
+from rpmctl_hal.units import JointUnits
 
 
 @pytest.mark.parametrize("row", [t for t in TRANSITIONS if t.command is not None and t.source is not State.FAULT],

@@ -90,7 +90,7 @@ def test_check_command_prints_bus_load(capsys):
     assert main(["check", "profiles/trajectories/line.yaml"]) == 0
     out = capsys.readouterr().out
     # 685 bits per cycle worst case at 1 kHz on 1 Mbit/s, plus four 10 Hz heartbeats
-    from hal.canopen import pdo
+    from rpmctl_hal.canopen import pdo
 
     expected = pdo.bus_load(1000, 1_000_000, pdo.PdoLayout(pdo.DEFAULT_TPDO_FIELDS), heartbeat_hz=10)
     assert expected == pytest.approx(0.685 + 40 * pdo.frame_bits(1) / 1e6)

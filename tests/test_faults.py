@@ -16,9 +16,9 @@ import pytest
 import yaml
 from mcap.reader import make_reader
 
-from hal import cia402
-from hal.replay import ReplayHardware
-from hal.types import JointState
+from rpmctl_hal import cia402
+from rpmctl_hal.replay import ReplayHardware
+from rpmctl_hal.types import JointState
 from rpmctl import config as C
 from rpmctl import jobs
 from rpmctl import kinematics as K

@@ -7,14 +7,14 @@ import time
 import numpy as np
 import pytest
 
-from hal import cia402
-from hal.canopen import pdo
-from hal.errors import HalInitError, LifecycleError
-from hal.sim.faults import FaultEvent, FaultScript
-from hal.types import HalEventKind, JointCommand, Lifecycle
+from rpmctl_hal import cia402
+from rpmctl_hal.canopen import pdo
+from rpmctl_hal.errors import HalInitError, LifecycleError
+from rpmctl_hal.sim.faults import FaultEvent, FaultScript
+from rpmctl_hal.types import HalEventKind, JointCommand, Lifecycle
 from rpmctl import kinematics as K
 from rpmctl.rig import build_rig
-from hal.canopen.hardware import CanopenHardware
+from rpmctl_hal.canopen.hardware import CanopenHardware
 
 TRANSPORTS = {
     "loopback-lockstep": dict(lockstep=True, transport="loopback"),
@@ -254,7 +254,7 @@ def test_wrong_rated_torque_is_refused(profile, build):
 
 
 def test_unsupported_torque_mode_is_refused(profile, build, monkeypatch):
-    import hal.sim.drives as simdrives
+    import rpmctl_hal.sim.drives as simdrives
 
     monkeypatch.setattr(simdrives, "SUPPORTED_MODES_WORD", 1 << 7)
     rig = build_rig(profile, build, lockstep=True)

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from hal.sim.physics import ChainParams
+from rpmctl_hal.sim.physics import ChainParams
 from rpmctl import kinematics as K
 from rpmctl.rig import build_physics
 

@@ -2,7 +2,7 @@
 
 canopen does the acyclic work (NMT, SDO, heartbeat, EMCY) over any python-can bus; the
 cyclic SYNC / RPDO / TPDO frames are raw python-can messages packed with the layout in
-:mod:`hal.canopen.pdo` (the simulator shares it).  Blocking steps (boot, SDO, the CiA 402
+:mod:`rpmctl_hal.canopen.pdo` (the simulator shares it).  Blocking steps (boot, SDO, the CiA 402
 walk) live in configure() and activate(); read() and write() never do SDO.
 """
 

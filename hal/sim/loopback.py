@@ -7,7 +7,7 @@ master and the simulator use it exactly as any other python-can bus (canopen's N
 threads still run; they simply find nothing to receive).  Owners hand their listeners to
 :meth:`LoopbackBus.attach` after connecting (both HAL network owners do so when the bus
 has that method).  Bit timing and arbitration are not simulated (nor are they by
-python-can's ``virtual``): bus load is computed, see :func:`hal.canopen.pdo.bus_load`.
+python-can's ``virtual``): bus load is computed, see :func:`rpmctl_hal.canopen.pdo.bus_load`.
 """
 
 from __future__ import annotations
