@@ -122,6 +122,9 @@ class LimitsModel(BaseModel):
     encoder_jump_factor: float = Field(3.0, ge=1, le=100, description="x max joint velocity x period")
     stop_time_s: float = Field(0.15, gt=0, le=5, description="ramped stop duration")
     task_mass_estimate_kg: float = Field(3.0, gt=0, le=100, description="for the torque check before motion")
+    closure_tolerance_mm: float = Field(5.0, gt=0, le=100,
+                                        description="the three chains must agree on the end-effector point within this")
+    max_stall_s: float = Field(0.05, gt=0, le=5, description="longest time between two completed cycles")
 
 
 class RobotProfile(BaseModel):

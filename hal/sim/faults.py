@@ -12,7 +12,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Iterable, Optional
 
-KINDS = ("drive_fault", "heartbeat_loss", "drop_tpdo", "encoder_glitch", "torque_limit", "bus_error")
+KINDS = ("drive_fault", "heartbeat_loss", "drop_tpdo", "encoder_glitch", "torque_limit", "bus_error",
+         "loop_stall", "send_error")
+# host-side faults: they work on every bus, simulated or real (the loop thread blocks for
+# ``value`` s; the master's bus ``send()`` raises from then on)
+HOST_KINDS = ("loop_stall", "send_error")
 
 
 @dataclass(frozen=True)
