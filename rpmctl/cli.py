@@ -12,7 +12,7 @@ import sys
 from typing import Optional
 
 from . import __version__
-from .errors import ConfigError, PlanningError, RpmctlError
+from .errors import ConfigError, LogError, PlanningError, RpmctlError
 
 log = logging.getLogger("rpmctl")
 
@@ -23,6 +23,39 @@ class _Parser(argparse.ArgumentParser):
     def error(self, message):  # usage errors: exit 2 with the message, no traceback
         self.print_usage(sys.stderr)
         raise SystemExit(f"{self.prog}: error: {message}") from None
+
+
+def _int_in(lo: int, hi: int):
+    """An argparse type: an integer in [lo, hi], the message naming the range."""
+
+    def parse(text: str) -> int:
+        try:
+            v = int(text, 0)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not an integer (allowed {lo}..{hi})") from None
+        if not lo <= v <= hi:
+            raise argparse.ArgumentTypeError(f"{v} is outside the allowed range {lo}..{hi}")
+        return v
+
+    parse.__name__ = "integer"
+    return parse
+
+
+def _fault_spec(text: str) -> str:
+    """``--fault``: checked when parsed (kind, time or cycle, keys and their ranges)."""
+    from rpmctl_hal.sim.faults import FaultEvent
+
+    try:
+        FaultEvent.parse(text)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
+    return text
+
+
+_fault_spec.__name__ = "fault spec"
+FAULT_HELP = ("fault injection, e.g. drive_fault@500:node=2,code=0x2310 or loop_stall@1.0s:value=1.0 "
+              "(repeatable; kinds: drive_fault, heartbeat_loss, drop_tpdo, encoder_glitch, torque_limit, "
+              "bus_error on the simulator; loop_stall, send_error on any bus)")
 
 
 def _add_profile(p, sim=True):
@@ -56,8 +89,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--plot", metavar="errors.png", help="draw the X and Y tracking errors (the paper's Fig. 4)")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     p.add_argument("--realtime", action="store_true", help="on the simulator: pace by the wall clock, not lockstep")
-    p.add_argument("--fault", action="append", default=[], metavar="SPEC",
-                   help="simulator fault injection, e.g. drive_fault@500:node=2,code=0x2310 (repeatable)")
+    p.add_argument("--fault", action="append", default=[], metavar="SPEC", type=_fault_spec, help=FAULT_HELP)
     p.add_argument("--standalone", action="store_true", help="never hand the job to a running daemon")
     p.add_argument("--socket", metavar="PATH", help="the daemon's control socket")
     p.add_argument("--no-progress", action="store_true")
@@ -77,8 +109,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--datum", default="mean_length", metavar="SPEC",
                    help="what fixes the invisible scale: mean_length (default: the six link lengths average the "
                         "profile's), or a parameter held at its profile value (l_a1) or at a measured value (l_a1=243.5)")
-    p.add_argument("--seed", type=int, default=1)
-    p.add_argument("--maxiter", type=int, default=None, help="DE generations (default: the recommended settings)")
+    p.add_argument("--seed", type=_int_in(0, 2**32 - 1), default=1)
+    p.add_argument("--maxiter", type=_int_in(1, 100_000), default=None,
+                   help="DE generations, 1..100000 (default: the recommended settings)")
     p.add_argument("--paper-settings", action="store_true", help="DE exactly as the paper: N = 120, F 0.5, CR 0.8")
     p.add_argument("--standalone", action="store_true")
     p.add_argument("--socket", metavar="PATH")
@@ -90,8 +123,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--output", metavar="calibrated.yaml")
     p.add_argument("--json", action="store_true")
     p.add_argument("--datum", default="mean_length", metavar="SPEC", help="see rpmctl calibrate --help")
-    p.add_argument("--seed", type=int, default=1)
-    p.add_argument("--maxiter", type=int, default=None)
+    p.add_argument("--seed", type=_int_in(0, 2**32 - 1), default=1)
+    p.add_argument("--maxiter", type=_int_in(1, 100_000), default=None, help="DE generations, 1..100000")
     p.add_argument("--paper-settings", action="store_true")
     p.add_argument("--no-progress", action="store_true")
 
@@ -125,39 +158,76 @@ def _setup_logging(verbose: int) -> None:
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
 
 
+def _wants_json(argv: Optional[list[str]]) -> bool:
+    return "--json" in (sys.argv[1:] if argv is None else argv)
+
+
+def _report_error(command: str, kind: str, message: str, as_json: bool, field: Optional[str] = None,
+                  heading: str = "") -> None:
+    """An error as the user asked for output: JSON on stdout with ``--json`` (the same exit
+    code), else text on stderr."""
+    if as_json:
+        import json
+
+        print(json.dumps({"ok": False, "command": command, "error": message, "kind": kind, "field": field}, indent=2))
+    else:
+        print(f"rpmctl {command}: {heading}{message}", file=sys.stderr)
+
+
+def _option_of(message: str) -> Optional[str]:
+    """The option an argparse message is about: 'argument --fault: ...' -> '--fault'."""
+    import re
+
+    m = re.search(r"argument ([^:]+):", message)
+    return m.group(1).split("/")[0] if m else None
+
+
 def main(argv: Optional[list[str]] = None) -> int:
     parser = build_parser()
+    as_json = _wants_json(argv)
     try:
         args = parser.parse_args(argv)
     except SystemExit as exc:
         if exc.code not in (0, None):
             if isinstance(exc.code, str):
-                print(exc.code, file=sys.stderr)
+                if as_json:
+                    words = [a for a in (sys.argv[1:] if argv is None else argv) if not a.startswith("-")]
+                    _report_error(words[0] if words else "(usage)", "usage", exc.code.split("error: ", 1)[-1], True, _option_of(exc.code))
+                else:
+                    print(exc.code, file=sys.stderr)
             return EXIT_USAGE
         return EXIT_OK
     _setup_logging(args.verbose)
     from . import commands
 
+    as_json = bool(getattr(args, "json", False))
     handler = getattr(commands, "cmd_" + args.command)
+    cmd = args.command
     try:
         return int(handler(args) or 0)
     except ConfigError as err:
-        print(f"rpmctl {args.command}: configuration error:\n{err}", file=sys.stderr)
+        _report_error(cmd, "configuration", str(err), as_json, err.field, "configuration error:\n")
         return EXIT_USAGE
     except PlanningError as err:
-        print(f"rpmctl {args.command}: trajectory rejected before any motion:\n{err}", file=sys.stderr)
+        _report_error(cmd, "planning", str(err), as_json, None, "trajectory rejected before any motion:\n")
+        return EXIT_USAGE
+    except LogError as err:
+        _report_error(cmd, "input", str(err), as_json, None, "input file not usable:\n")
         return EXIT_USAGE
     except RpmctlError as err:
-        print(f"rpmctl {args.command}: {err}", file=sys.stderr)
+        _report_error(cmd, "runtime", str(err), as_json)
         return EXIT_FAILURE
     except KeyboardInterrupt:
-        print(f"rpmctl {args.command}: interrupted", file=sys.stderr)
+        _report_error(cmd, "interrupted", "interrupted", as_json)
         return 130
     except Exception as err:  # HAL errors and the unexpected: a message, exit 1
-        from rpmctl_hal.errors import HalError
+        from rpmctl_hal.errors import HalConfigError, HalError
 
+        if isinstance(err, HalConfigError):
+            _report_error(cmd, "configuration", str(err), as_json, None, "configuration error:\n")
+            return EXIT_USAGE
         if isinstance(err, HalError):
-            print(f"rpmctl {args.command}: hardware: {err}", file=sys.stderr)
+            _report_error(cmd, "hardware", str(err), as_json, None, "hardware: ")
             return EXIT_FAILURE
         raise
 

@@ -1,5 +1,6 @@
 """rpmctl's exception tree.  HAL errors live in :mod:`rpmctl_hal.errors` and are translated
-at the boundary; the CLI maps ConfigError to exit code 2 and RpmctlError to 1."""
+at the boundary; the CLI maps ConfigError, PlanningError and LogError to exit code 2 and every other
+RpmctlError to 1."""
 
 
 class RpmctlError(Exception):
@@ -7,7 +8,14 @@ class RpmctlError(Exception):
 
 
 class ConfigError(RpmctlError):
-    """A profile, trajectory or request that does not validate; names file, key, value, range."""
+    """A profile, trajectory or request that does not validate; names file, key, value, range.
+
+    ``field`` is the offending key's dotted path (``limits.workspace_x_mm``) or option
+    (``--fault``) when there is one: ``--json`` errors carry it."""
+
+    def __init__(self, message: str, field: str | None = None):
+        self.field = field
+        super().__init__(message)
 
 
 class PlanningError(RpmctlError):
@@ -24,4 +32,5 @@ class SafetyFault(RpmctlError):
 
 
 class LogError(RpmctlError):
-    """An MCAP log that cannot be used (unknown schema, missing topic, damaged)."""
+    """An input log or readings file that cannot be used (not rpmctl's, unknown schema,
+    missing topic, damaged): a usage error, exit 2, nothing moved."""

@@ -1,0 +1,50 @@
+"""The command line's own contract: exit codes, JSON errors, arguments checked at the door."""
+
+import json
+
+import pytest
+
+from rpmctl.cli import main
+
+
+def _json_out(capsys):
+    out = capsys.readouterr().out
+    return json.loads(out)
+
+
+def test_bad_fault_spec_is_a_usage_error_naming_the_option(capsys):
+    assert main(["track", "line", "--standalone", "--fault", "drive_fault@abc:node=2"]) == 2
+    err = capsys.readouterr().err
+    assert "--fault" in err
+
+
+def test_json_errors_are_json_on_stdout_with_the_same_exit_code(capsys):
+    assert main(["track", "line", "--standalone", "--json", "--fault", "drive_fault@abc"]) == 2
+    r = _json_out(capsys)
+    assert r["ok"] is False and r["kind"] == "usage" and r["field"] == "--fault" and r["command"] == "track"
+
+
+def test_json_configuration_error(capsys, tmp_path):
+    bad = tmp_path / "t.yaml"
+    bad.write_text("name: x\npath: {kind: line, start_m: [0.22, 0.19], end_m: [0.35, 0.29]}\n"
+                   "motion: {max_velocity_m_s: 99, max_acceleration_m_s2: 5}\n")
+    assert main(["check", str(bad), "--json"]) == 2
+    r = _json_out(capsys)
+    assert r["kind"] == "configuration" and "max_velocity_m_s" in r["error"]
+
+
+@pytest.mark.parametrize("argv, needle", [
+    (["calibrate", "--standalone", "--seed", "-1"], "0..4294967295"),
+    (["calibrate", "--standalone", "--maxiter", "0"], "1..100000"),
+    (["identify", "x.csv", "--maxiter", "lots"], "not an integer"),
+])
+def test_numeric_options_name_their_range(capsys, argv, needle):
+    assert main(argv) == 2
+    assert needle in capsys.readouterr().err
+
+
+def test_an_unusable_input_file_is_exit_2(capsys, tmp_path):
+    csv = tmp_path / "readings.csv"
+    csv.write_text("set,q1,q2,q3\n")
+    assert main(["replay", str(csv)]) == 2
+    assert "replay" in capsys.readouterr().err
