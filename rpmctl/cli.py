@@ -134,6 +134,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true")
     p.add_argument("--plot", metavar="out.png")
 
+    p = sub.add_parser("plot", help="draw the tracking errors of one or more track logs on one figure (Fig. 4)")
+    p.add_argument("logs", nargs="+", metavar="LOG.mcap", help="track logs; several are overlaid, aligned at the "
+                                                               "start of the path (nominal vs calibrated)")
+    p.add_argument("--label", action="append", metavar="TEXT", help="legend label per log, in order (repeatable)")
+    p.add_argument("--output", metavar="fig.png", help="figure file (default: the first log's name .errors.png)")
+    p.add_argument("--title", metavar="TEXT")
+    p.add_argument("--json", action="store_true")
+
     p = sub.add_parser("serve", help="run as the system service: own the bus and the loop")
     p.add_argument("--config", metavar="FILE", help="service configuration (default: built-in simulator)")
     p.add_argument("--socket", metavar="PATH", help="control socket path (overrides the configuration)")
@@ -156,6 +164,17 @@ def build_parser() -> argparse.ArgumentParser:
 def _setup_logging(verbose: int) -> None:
     level = logging.WARNING if verbose == 0 else logging.INFO if verbose == 1 else logging.DEBUG
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
+
+
+# commands whose handlers live outside rpmctl.commands
+HANDLERS = {"plot": ("rpmctl.plots", "cmd_plot")}
+
+
+def _handler(command: str):
+    import importlib
+
+    module, name = HANDLERS.get(command, ("rpmctl.commands", "cmd_" + command))
+    return getattr(importlib.import_module(module), name)
 
 
 def _wants_json(argv: Optional[list[str]]) -> bool:
@@ -198,10 +217,8 @@ def main(argv: Optional[list[str]] = None) -> int:
             return EXIT_USAGE
         return EXIT_OK
     _setup_logging(args.verbose)
-    from . import commands
-
     as_json = bool(getattr(args, "json", False))
-    handler = getattr(commands, "cmd_" + args.command)
+    handler = _handler(args.command)
     cmd = args.command
     try:
         return int(handler(args) or 0)

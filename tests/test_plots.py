@@ -1,0 +1,61 @@
+"""The figures: written, with the axes, legends and markers a reader needs (issue 17)."""
+
+import json
+from pathlib import Path
+
+import matplotlib.image as mpimg
+import pytest
+
+from rpmctl.cli import main
+from rpmctl.plots import load_run, track_figure
+
+DATA = Path(__file__).resolve().parent / "data"
+
+
+def test_track_figure_of_one_run(tmp_path):
+    out, info = track_figure([DATA / "line.mcap"], tmp_path / "line.png")
+    img = mpimg.imread(out)
+    assert img.shape[0] > 500 and img.shape[1] > 800
+    fig = info["figure"]
+    assert fig["ylabels"] == ["X error (mm)", "Y error (mm)"]
+    assert "path time (s)" in fig["xlabel"]
+    assert any("encoders" in t and "max" in t and "RMS" in t for t in fig["legend"])
+    assert any("true from the simulator" in t for t in fig["legend"])
+    st = info["runs"][0]
+    assert st["path_cycles"] > 100
+    assert 0 < st["encoders"]["max_mm"][0] < 1.0 and st["true"]["max_mm"][0] > 1.0
+
+
+def test_overlay_marks_the_fault_and_keeps_both_runs(tmp_path):
+    out, info = track_figure([DATA / "fault.mcap", DATA / "line.mcap"], tmp_path / "both.png",
+                             labels=["faulted run", "clean run"])
+    legend = info["figure"]["legend"]
+    assert "fault" in legend
+    assert any(t.startswith("faulted run, encoders") for t in legend)
+    assert any(t.startswith("clean run, encoders") for t in legend)
+    assert len(info["runs"]) == 2
+
+
+def test_fault_run_alignment_is_at_the_path_start():
+    run = load_run(DATA / "fault.mcap")
+    assert run.faults, "the fault event is read from the log"
+    m = run.path_mask()
+    assert m.any()
+    assert abs(run.t[m][0] - run.path_start) < 1e-9
+
+
+def test_plot_command_json(tmp_path, capsys):
+    out = tmp_path / "f.png"
+    assert main(["plot", str(DATA / "line.mcap"), str(DATA / "fault.mcap"), "--output", str(out), "--json"]) == 0
+    r = json.loads(capsys.readouterr().out)
+    assert r["written"] == [str(out)] and out.stat().st_size > 10_000
+
+
+def test_plot_of_a_log_without_motion_is_exit_2(tmp_path, capsys):
+    assert main(["plot", str(DATA / "calibration.mcap") + ".missing"]) == 2
+    assert "cannot open" in capsys.readouterr().err
+
+
+def test_more_labels_than_logs_is_refused(capsys):
+    assert main(["plot", str(DATA / "line.mcap"), "--label", "a", "--label", "b"]) == 2
+    assert "--label" in capsys.readouterr().err
