@@ -4,11 +4,13 @@ anywhere) so they can be compared with the recorded ones."""
 
 from __future__ import annotations
 
+import dataclasses
+import math
 from typing import Sequence
 
-from .base import Hardware
+from .base import TRANSITION_TARGET, Hardware
 from .errors import HalOperationError
-from .types import JointCommand, JointState
+from .types import JointCommand, JointState, Lifecycle
 
 
 class ReplayHardware(Hardware):
@@ -25,19 +27,12 @@ class ReplayHardware(Hardware):
     def _configure(self) -> None:
         self._i = 0
 
-    def _activate(self) -> None:
-        pass
+    def _cycle_until(self, done, limit_s: float, what: str) -> None:
+        # recorded drives confirm at once: a transition consumes no recorded state
+        if self._state in TRANSITION_TARGET:
+            self._state = TRANSITION_TARGET[self._state]
 
-    def _deactivate(self) -> None:
-        pass
-
-    def _quick_stop(self) -> None:
-        pass
-
-    def _reset(self) -> None:
-        pass
-
-    def _shutdown(self) -> None:
+    def _shutdown(self, confirmed_off: bool) -> None:
         pass
 
     def _read(self, now: float) -> JointState:
@@ -45,7 +40,12 @@ class ReplayHardware(Hardware):
             raise HalOperationError(f"replay: no recorded state left at t = {now:.6f} s")
         js = self._states[self._i]
         self._i += 1
+        if math.isnan(js.sample_time):  # logs older than sample_time: the cycle's time
+            js = dataclasses.replace(js, sample_time=js.t)
         return js
 
     def _write(self, command: JointCommand) -> None:
         self.commands.append(command)
+
+    def _write_idle(self, state: Lifecycle) -> None:
+        pass

@@ -12,8 +12,11 @@ class Lifecycle(enum.Enum):
 
     UNCONFIGURED = "unconfigured"  # nothing talks
     INACTIVE = "inactive"  # bus up, drives configured, read() works, no torque
-    ACTIVE = "active"  # drives enabled, write() accepted
-    FAULT = "fault"  # a drive or the bus failed: read() works, write() refuses
+    ENABLING = "enabling"  # the cycle walks every drive to OPERATION ENABLED (zero torque)
+    ACTIVE = "active"  # drives enabled, write() takes torques
+    DISABLING = "disabling"  # the cycle walks every drive to SWITCH ON DISABLED
+    RESETTING = "resetting"  # fault reset by the cycle (rising edge of bit 7)
+    FAULT = "fault"  # a drive or the bus failed: read() works, write() sends quick stop at zero torque
     FINALIZED = "finalized"  # shut down
 
 
@@ -24,12 +27,20 @@ class HalEventKind(enum.Enum):
     STALE = "stale"  # a TPDO missed this cycle
 
 
+SEVERITIES = ("info", "warning", "fault")
+
+
 @dataclass(frozen=True, slots=True)
 class HalEvent:
+    """``severity``: "info" (counted and logged: a single error frame, an ACK error, a
+    controller restart), "warning" (error passive, a stale TPDO) or "fault" (bus off, an
+    EMCY, a lost heartbeat: the group fault reaction)."""
+
     kind: HalEventKind
     node: Optional[int]
     code: int = 0
     message: str = ""
+    severity: str = "fault"
 
 
 @dataclass(frozen=True, slots=True)
@@ -40,6 +51,9 @@ class JointState:
     encoder bias is the calibration's business).  ``velocity`` and ``torque`` are NaN
     when the PDO layout does not carry them.  ``fresh[i]`` is False when drive i's TPDO
     did not arrive for this cycle (the value is then the last one received).
+    ``sample_time`` is when this cycle's SYNC went out (the drives sample at SYNC), in s
+    on the HAL's clock: time.monotonic() in real time, the loop's ``now`` in lockstep;
+    only differences are meaningful.  Differentiate encoder angles over it, not over ``t``.
     """
 
     t: float
@@ -50,6 +64,7 @@ class JointState:
     statusword: tuple[int, int, int]
     fresh: tuple[bool, bool, bool]
     events: tuple[HalEvent, ...] = field(default=())
+    sample_time: float = float("nan")
 
 
 @dataclass(frozen=True, slots=True)

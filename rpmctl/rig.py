@@ -53,7 +53,8 @@ def bus_kwargs(profile: RobotProfile, channel: Optional[str] = None) -> dict:
     return kw
 
 
-def canopen_config(profile: RobotProfile, *, lockstep: bool, channel: Optional[str] = None) -> CanopenConfig:
+def canopen_config(profile: RobotProfile, *, lockstep: bool, channel: Optional[str] = None,
+                   faults: Optional[FaultScript] = None) -> CanopenConfig:
     b = profile.bus
     units = joint_units(profile)
     return CanopenConfig(
@@ -70,6 +71,7 @@ def canopen_config(profile: RobotProfile, *, lockstep: bool, channel: Optional[s
         sdo_timeout_s=b.sdo_timeout_s,
         tpdo_fields=tuple(b.tpdo_fields),
         tpdo_wait_fraction=b.tpdo_wait_fraction,
+        send_error=faults.host_events("send_error") if faults is not None else (),
     )
 
 
@@ -152,7 +154,7 @@ def build_rig(profile: RobotProfile, build: Optional[SimBuildModel] = None, *, l
         sim = build_simulator(profile, build, clock="lockstep" if lockstep else "realtime", bus_kwargs_={},
                               faults=faults, x0_m=x0_m, bus=hub.bus(channel="sim"))
         sim.start()
-        hw = CanopenHardware(canopen_config(profile, lockstep=lockstep), bus=hub.bus(channel="master"))
+        hw = CanopenHardware(canopen_config(profile, lockstep=lockstep, faults=faults), bus=hub.bus(channel="master"))
         return Rig(hw, sim, lockstep)
     if profile.bus.simulate:
         if build is None:
@@ -167,5 +169,5 @@ def build_rig(profile: RobotProfile, build: Optional[SimBuildModel] = None, *, l
         sim.start()
     else:
         lockstep = False
-    hw = CanopenHardware(canopen_config(profile, lockstep=bool(lockstep), channel=channel))
+    hw = CanopenHardware(canopen_config(profile, lockstep=bool(lockstep), channel=channel, faults=faults))
     return Rig(hw, sim, bool(lockstep))

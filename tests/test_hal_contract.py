@@ -62,8 +62,9 @@ def test_lifecycle(make):
     hw.configure()
     assert hw.state is Lifecycle.INACTIVE
     hw.read(0.0)
+    hw.write(JointCommand((0.0, 0.0, 0.0)))  # zero torque: DISABLE VOLTAGE in the RPDO
     with pytest.raises(LifecycleError, match="only allowed in active"):
-        hw.write(JointCommand((0.0, 0.0, 0.0)))
+        hw.write(JointCommand((0.1, 0.0, 0.0)))
     hw.activate()
     assert hw.state is Lifecycle.ACTIVE
     assert rig.sim.states() == (cia402.State.OPERATION_ENABLED,) * 3
@@ -118,12 +119,12 @@ def test_torque_reaches_the_drive_in_per_mille(make):
 
 
 def test_emcy_becomes_a_drive_fault_event_with_code_and_meaning(make):
-    rig = make([FaultEvent("drive_fault", at_cycle=4, node=2, code=0x2310)])
+    rig = make([FaultEvent("drive_fault", at_cycle=20, node=2, code=0x2310)])  # enabling takes a few SYNCs
     hw = rig.hardware
     hw.configure()
     hw.activate()
     events = []
-    for k in range(10):
+    for k in range(30):
         js = hw.read(k * 1e-3)
         events += js.events
         if hw.state is Lifecycle.ACTIVE:
@@ -196,7 +197,7 @@ def test_quick_stop_then_fault_reset(make):
     cycles(hw, 2)
     assert all(s in (cia402.State.QUICK_STOP_ACTIVE, cia402.State.SWITCH_ON_DISABLED) for s in rig.sim.states())
     with pytest.raises(LifecycleError):
-        hw.write(JointCommand((0.0, 0.0, 0.0)))
+        hw.write(JointCommand((1.0, 0.0, 0.0)))  # no torque outside ACTIVE
     # drive-side fault too, then the reset walks through the rising edge of bit 7
     rig.sim.fault(rig.sim.drives[0], 0x7305)
     cycles(hw, 200, realtime=make.transport == "virtual-realtime")

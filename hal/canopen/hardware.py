@@ -1,9 +1,20 @@
 """The CANopen master for three CiA 402 drives in cyclic synchronous torque mode.
 
-canopen does the acyclic work (NMT, SDO, heartbeat, EMCY) over any python-can bus; the
-cyclic SYNC / RPDO / TPDO frames are raw python-can messages packed with the layout in
-:mod:`rpmctl_hal.canopen.pdo` (the simulator shares it).  Blocking steps (boot, SDO, the CiA 402
-walk) live in configure() and activate(); read() and write() never do SDO.
+canopen does the acyclic work (NMT, SDO, EMCY) over any python-can bus; the cyclic SYNC /
+RPDO / TPDO frames and the master heartbeat are raw python-can messages packed with the
+layout in :mod:`rpmctl_hal.canopen.pdo` (the simulator shares it).  Commissioning (boot,
+every SDO write read back) lives in :mod:`rpmctl_hal.canopen.commission` and runs in
+configure(); read() and write() never do SDO.
+
+The drives change CiA 402 state through the cycle: write() puts into each RPDO the
+controlword of the next step toward the current transition's target, chosen from that
+drive's last statusword, so SYNC, RPDOs and the heartbeat never pause (a drive applies a
+synchronous RPDO at the next SYNC; the TPDO after it confirms).
+
+The master heartbeat is sent only by read(), on the loop's clock: a loop that stops
+cycling stops the heartbeat, and the drives' own consumer (0x1016) and abort-connection
+reaction (0x6007, written at commissioning) stop the robot.  Between runs,
+``keepalive_between_runs(True)`` sends it from a thread while the lifecycle is INACTIVE.
 """
 
 from __future__ import annotations
@@ -22,8 +33,8 @@ from canopen.sdo import SdoAbortedError, SdoCommunicationError
 
 from .. import cia402
 from ..base import Hardware
-from ..errors import DriveFault, HalInitError, HalOperationError
-from ..types import HalEvent, HalEventKind, JointCommand, JointState
+from ..errors import DriveFault, HalConfigError, HalInitError, HalOperationError
+from ..types import HalEvent, HalEventKind, JointCommand, JointState, Lifecycle
 from ..units import JointUnits
 from . import pdo
 
@@ -32,6 +43,27 @@ log = logging.getLogger(__name__)
 NAN = float("nan")
 CST_MODE = 10
 CST_SUPPORTED_BIT = 1 << 9
+S = cia402.State
+CW_DISABLE_VOLTAGE = cia402.controlword(cia402.Command.DISABLE_VOLTAGE)
+CW_QUICK_STOP = cia402.controlword(cia402.Command.QUICK_STOP)
+CW_ENABLE = cia402.controlword(cia402.Command.ENABLE_OPERATION)
+CW_FAULT_RESET = cia402.CW_FAULT_RESET_BIT
+NMT_OPERATIONAL = 0x05
+
+
+@dataclass(frozen=True)
+class Reactions:
+    """What a drive does on its own (CiA 301 0x1029, CiA 402 0x6007 / 0x605A-0x605E).
+
+    The defaults are the safe ones: a lost master (heartbeat, SYNC, bus off, NMT leaving
+    OPERATIONAL) is a quick stop, never "keep the last torque"."""
+
+    abort_connection: int = 3  # 0x6007: 0 nothing, 1 fault, 2 disable voltage, 3 quick stop
+    quick_stop: int = 2  # 0x605A: 2 = quick-stop ramp, then SWITCH ON DISABLED
+    shutdown: int = 0  # 0x605B: 0 = power stage off
+    disable_operation: int = 1  # 0x605C: 1 = slow down, then off
+    fault_reaction: int = 2  # 0x605E: 2 = quick-stop ramp
+    communication_error: int = 0  # 0x1029 sub1: 0 = PRE-OPERATIONAL, 1 = no change, 2 = STOPPED
 
 
 @dataclass(frozen=True)
@@ -40,12 +72,13 @@ class DriveSpec:
     name: str
     units: JointUnits
     max_torque_permille: int = 3000
+    reactions: Reactions = Reactions()
 
 
 @dataclass(frozen=True)
 class CanopenConfig:
     drives: tuple[DriveSpec, DriveSpec, DriveSpec]
-    eds: str
+    eds: str  # the drives' EDS (the profile names it; resolved beside the profile)
     period_s: float
     bus_kwargs: dict = field(default_factory=dict)  # empty: python-can's config file / env
     lockstep: bool = False
@@ -59,13 +92,22 @@ class CanopenConfig:
     tpdo_wait_fraction: float = 0.5
     lockstep_timeout_s: float = 0.25
     state_timeout_s: float = 0.5
+    stop_settle_s: float = 0.3  # shutdown from a quick stop: wait this long before disable voltage
+    sync_window_factor: float = 0.0  # 0x1006 is written as the period; unused unless > 0
+    send_error: tuple = ()  # FaultEvents of kind send_error (host-side injection, loop clock)
 
 
 class _ErrorFrames(can.Listener):
-    """python-can error frames (canopen drops them) -> HAL events."""
+    """python-can error frames (canopen drops them) -> HAL events with a severity.
 
-    def __init__(self, sink):
+    SocketCAN error classes (linux/can/error.h): 0x040 bus off = fault; controller
+    problems (0x004) with data[1] error passive (0x10/0x20) = warning; everything else
+    (single bit/ACK/protocol errors, error warning level, "controller restarted" 0x100,
+    back to error active) = info: counted, CAN retransmits."""
+
+    def __init__(self, sink, counts: dict):
         self._sink = sink
+        self.counts = counts
 
     def on_message_received(self, msg: can.Message) -> None:
         if not msg.is_error_frame:
@@ -73,14 +115,25 @@ class _ErrorFrames(can.Listener):
         cid = msg.arbitration_id
         data1 = msg.data[1] if len(msg.data) > 1 else 0
         if cid & 0x040:
-            text = "bus off"
-        elif data1 & 0x30:
-            text = "error passive"
-        elif data1 & 0x0C:
-            text = "error warning"
+            text, sev = "bus off", "fault"
+        elif cid & 0x004 and data1 & 0x30:
+            text, sev = "error passive", "warning"
+        elif cid & 0x100:
+            text, sev = "controller restarted", "info"
+        elif cid & 0x004 and data1 & 0x40:
+            text, sev = "back to error active", "info"
+        elif cid & 0x004 and data1 & 0x0C:
+            text, sev = "error warning", "info"
+        elif cid & 0x020:
+            text, sev = "no ACK", "info"
         else:
-            text = f"error frame 0x{cid:03X}"
-        self._sink(HalEvent(HalEventKind.BUS_ERROR, None, cid, text))
+            text, sev = f"error frame 0x{cid:03X}", "info"
+        self.counts[text] = self.counts.get(text, 0) + 1
+        self._sink(HalEvent(HalEventKind.BUS_ERROR, None, cid, text, sev))
+
+
+def _broken_send(msg, timeout=None):
+    raise can.CanOperationError("injected send_error: the bus refuses to send")
 
 
 class CanopenHardware(Hardware):
@@ -95,23 +148,35 @@ class CanopenHardware(Hardware):
         self._tpdo_struct = self._tpdo.struct
         self._rpdo_struct = pdo.PdoLayout(pdo.RPDO_FIELDS).struct
         self._idx = {f: i for i, f in enumerate(self._tpdo.fields)}
+        self._isw = self._idx["statusword"]
         self._cond = threading.Condition()
         self._seq = 0
         self._arrived_seq = [-1] * n
+        self._fresh = (False,) * n
         self._values = [(0,) * len(self._tpdo.fields) for _ in range(n)]
         self._hb_last = [None] * n
         self._hb_state = [None] * n
         self._hb_lost_reported = [False] * n
         self._boot = [threading.Event() for _ in range(n)]
         self._events: collections.deque[HalEvent] = collections.deque(maxlen=256)
-        self._master_hb = None
+        self.error_frame_counts: dict[str, int] = {}
+        self.emcy_log: list[list[int]] = [[] for _ in range(n)]
         self.identity: list[dict] = [{} for _ in range(n)]
         self.supported_modes = [0] * n
-        self._cmd_cw = cia402.controlword(cia402.Command.ENABLE_OPERATION)
+        self.commissioning: list[dict] = [{} for _ in range(n)]
+        self._cw = [CW_DISABLE_VOLTAGE] * n  # the controlword last sent to each drive
+        self._qs_since: list[Optional[float]] = [None] * n
+        self._final_disable = False
         self._cycles = 0
         self._now = 0.0  # the loop's clock at the last read()
-        self._hb_next = 0.0
+        self._hb_sent: Optional[float] = None
         self._hb_silent = False
+        self._fault_t0: Optional[float] = None
+        self._escalated = False
+        self._send_error = tuple(config.send_error)
+        self._send_broken = False
+        self._keepalive: Optional[threading.Thread] = None
+        self._keepalive_stop = threading.Event()
         self._hb_msg = can.Message(arbitration_id=pdo.HEARTBEAT_BASE + config.master_node_id, data=bytes([0x05]),
                                    is_extended_id=False)
         # the cyclic frames, built once and refilled every cycle (no allocation per cycle)
@@ -121,10 +186,13 @@ class CanopenHardware(Hardware):
 
     # ================================================================ configure
     def _configure(self) -> None:
+        from .commission import commission_drive, load_od
+
         cfg = self.config
+        ods = [load_od(cfg.eds, spec.node_id) for spec in cfg.drives]  # a bad EDS fails before the bus opens
         net = canopen.Network(self._bus)
         net.NOTIFIER_CYCLE = 0.1  # the notifier's recv timeout: bounds how long disconnect() waits
-        net.listeners.append(_ErrorFrames(self._events.append))
+        net.listeners.append(_ErrorFrames(self._events.append, self.error_frame_counts))
         try:
             net.connect(**({} if self._bus is not None else cfg.bus_kwargs))
         except (can.CanError, OSError, ValueError, ImportError) as err:
@@ -133,13 +201,13 @@ class CanopenHardware(Hardware):
             net.bus.attach(net.listeners)
         self.network = net
         for i, spec in enumerate(cfg.drives):
-            node = canopen.RemoteNode(spec.node_id, canopen.import_od(cfg.eds, spec.node_id))
+            node = canopen.RemoteNode(spec.node_id, ods[i])
             net.add_node(node)
             node.sdo.RESPONSE_TIMEOUT = cfg.sdo_timeout_s
             node.sdo.MAX_RETRIES = 1
             net.subscribe(pdo.HEARTBEAT_BASE + spec.node_id, self._make_hb_cb(i))
             net.subscribe(pdo.TPDO1_BASE + spec.node_id, self._make_tpdo_cb(i))
-            node.emcy.add_callback(self._make_emcy_cb(spec.node_id))
+            node.emcy.add_callback(self._make_emcy_cb(i, spec.node_id))
             self.nodes.append(node)
 
         # NMT: reset every node and wait for its boot-up message
@@ -152,35 +220,40 @@ class CanopenHardware(Hardware):
                 raise HalInitError(f"no boot-up message within {cfg.boot_timeout_s} s of NMT reset", spec.node_id, "NMT boot")
 
         for i, (spec, node) in enumerate(zip(cfg.drives, self.nodes)):
-            self._configure_drive(i, spec, node)
+            rep = commission_drive(self, i, spec, node)
+            self.commissioning[i] = rep
+            self.identity[i] = rep["identity_raw"]
+            self.supported_modes[i] = rep["supported_modes_raw"]
+            with self._cond:
+                vals = list(self._values[i])
+                vals[self._idx["position_actual"]] = rep["position_counts"]
+                vals[self._isw] = rep["statusword"]
+                self._values[i] = tuple(vals)  # always tuples: read() copies nothing
+        for lst in self.emcy_log:
+            lst.clear()
 
-        # our heartbeat, which every drive now watches: read() sends it on the loop's clock;
-        # in real time a wall-clock thread as well, for the pauses between runs
-        if not cfg.lockstep:
-            self._master_hb = net.send_periodic(
-                pdo.HEARTBEAT_BASE + cfg.master_node_id, [0x05], cfg.master_heartbeat_ms / 1000.0
-            )
-        else:
-            with net.send_lock:
-                net.bus.send(self._hb_msg)
-        for i, node in enumerate(self.nodes):
+        # no master heartbeat yet: the drives' consumers start with the first one, which the
+        # first read() sends (a consumer watches only a producer it has heard)
+        for node in self.nodes:
             node.nmt.send_command(0x01)  # OPERATIONAL
         deadline = time.monotonic() + cfg.boot_timeout_s
         for i, spec in enumerate(cfg.drives):
-            while self._hb_state[i] != 0x05:
+            while self._hb_state[i] != NMT_OPERATIONAL:
                 if time.monotonic() > deadline:
                     raise HalInitError(
                         f"heartbeat does not show OPERATIONAL (state {self._hb_state[i]}) within {cfg.boot_timeout_s} s",
                         spec.node_id, "NMT start")
                 time.sleep(0.002)
+        self._cw = [CW_DISABLE_VOLTAGE] * len(self.nodes)
         log.info("CANopen: %d drives operational", len(self.nodes))
 
+    # SDO helpers for the commissioning module (translate canopen's errors at the boundary)
     def _sdo(self, node, step: str, fn, *args):
         try:
             return fn(*args)
         except SdoAbortedError as err:
             raise HalInitError(f"SDO abort 0x{err.code:08X} ({err})", node.id, step) from err
-        except (SdoCommunicationError, can.CanError) as err:
+        except (SdoCommunicationError, can.CanError, OSError) as err:
             raise HalInitError(f"SDO failed: {err}", node.id, step) from err
 
     def _up(self, node, index, sub, fmt, step):
@@ -189,66 +262,6 @@ class CanopenHardware(Hardware):
 
     def _down(self, node, index, sub, fmt, value, step):
         self._sdo(node, step, node.sdo.download, index, sub, struct.pack(fmt, value))
-
-    def _configure_drive(self, i: int, spec: DriveSpec, node) -> None:
-        cfg = self.config
-        ident = {}
-        for sub, key in ((1, "vendor_id"), (2, "product_code"), (3, "revision"), (4, "serial")):
-            ident[key] = self._up(node, 0x1018, sub, "<I", "identity (0x1018)")
-        self.identity[i] = ident
-        modes = self._up(node, 0x6502, 0, "<I", "supported modes (0x6502)")
-        self.supported_modes[i] = modes
-        if not modes & CST_SUPPORTED_BIT:
-            raise HalInitError(
-                f"drive does not support cyclic synchronous torque: 0x6502 = 0x{modes:08X}, bit 9 clear",
-                node.id, "supported modes (0x6502)")
-        rated = self._up(node, 0x6076, 0, "<I", "motor rated torque (0x6076)")
-        want = spec.units.motor_rated_torque_mnm
-        if abs(rated - want) > 0.01 * want:
-            raise HalInitError(
-                f"0x6076 motor rated torque is {rated} mN*m but the profile says {want:g} mN*m: torque units "
-                "would be wrong; fix drives.motor_rated_torque_mnm", node.id, "motor rated torque (0x6076)")
-        self._down(node, 0x6072, 0, "<H", spec.max_torque_permille, "max torque (0x6072)")
-
-        # PDO mapping from the shared table: disable, map, set synchronous, enable
-        step = "PDO mapping"
-        for comm, mapping, cob, layout in (
-            (pdo.RPDO1_COMM, pdo.RPDO1_MAP, pdo.RPDO1_BASE + node.id, pdo.PdoLayout(pdo.RPDO_FIELDS)),
-            (pdo.TPDO1_COMM, pdo.TPDO1_MAP, pdo.TPDO1_BASE + node.id, self._tpdo),
-        ):
-            self._down(node, comm, 1, "<I", cob | pdo.PDO_DISABLED, step)
-            self._down(node, mapping, 0, "<B", 0, step)
-            for k, entry in enumerate(layout.mappings, start=1):
-                self._down(node, mapping, k, "<I", entry, step)
-            self._down(node, mapping, 0, "<B", len(layout.mappings), step)
-            self._down(node, comm, 2, "<B", pdo.SYNCHRONOUS, step)
-            self._down(node, comm, 1, "<I", cob, step)
-
-        # heartbeats both ways
-        consumer_ms = int(round(cfg.master_heartbeat_ms * cfg.heartbeat_timeout_factor))
-        self._down(node, 0x1017, 0, "<H", cfg.drive_heartbeat_ms, "heartbeat producer (0x1017)")
-        self._down(node, 0x1016, 1, "<I", (cfg.master_node_id << 16) | consumer_ms, "heartbeat consumer (0x1016)")
-
-        # cyclic synchronous torque, verified on the display (never trust a setter)
-        self._down(node, 0x6071, 0, "<h", 0, "target torque (0x6071)")
-        self._down(node, 0x6060, 0, "<b", CST_MODE, "mode of operation (0x6060)")
-        deadline = time.monotonic() + cfg.state_timeout_s
-        while True:
-            shown = self._up(node, 0x6061, 0, "<b", "mode display (0x6061)")
-            if shown == CST_MODE:
-                break
-            if time.monotonic() > deadline:
-                raise HalInitError(f"0x6061 shows mode {shown}, not {CST_MODE} (cyclic synchronous torque)",
-                                   node.id, "mode of operation (0x6060)")
-            time.sleep(0.005)
-        # a first position, so that read() before the first TPDO is not garbage
-        counts = self._up(node, 0x6064, 0, "<i", "position actual (0x6064)")
-        sw = self._up(node, 0x6041, 0, "<H", "statusword (0x6041)")
-        with self._cond:
-            vals = list(self._values[i])
-            vals[self._idx["position_actual"]] = counts
-            vals[self._idx["statusword"]] = sw
-            self._values[i] = tuple(vals)  # always tuples: read() copies nothing
 
     # ================================================================ callbacks
     def _make_hb_cb(self, i: int):
@@ -272,7 +285,7 @@ class CanopenHardware(Hardware):
                 v = unpack(data)
             except struct.error:
                 self._events.append(HalEvent(HalEventKind.BUS_ERROR, self.config.drives[i].node_id, can_id,
-                                             f"TPDO of {len(data)} bytes, expected {self._tpdo.size}"))
+                                             f"TPDO of {len(data)} bytes, expected {self._tpdo.size}", "warning"))
                 return
             with cond:
                 values[i] = v
@@ -281,34 +294,57 @@ class CanopenHardware(Hardware):
 
         return cb
 
-    def _make_emcy_cb(self, node_id: int):
+    def _make_emcy_cb(self, i: int, node_id: int):
         def cb(err):
             if err.code & 0xFF00 == 0:
                 return  # error reset
+            if err.code not in self.emcy_log[i]:
+                self.emcy_log[i].append(err.code)
             fault = DriveFault(node_id, err.code)  # node, CiA 402 error code and its meaning
             self._events.append(HalEvent(HalEventKind.DRIVE_FAULT, node_id, fault.code, fault.meaning))
 
         return cb
 
+    # ================================================================ sending
+    def _send(self, msgs, what: str) -> None:
+        net = self.network
+        if net is None:
+            raise HalOperationError(f"sending {what} failed: the bus is closed")
+        try:
+            with net.send_lock:
+                for m in msgs:
+                    net.bus.send(m)
+        except (can.CanError, OSError) as err:
+            raise HalOperationError(f"sending {what} failed: {err}") from err
+
+    def _check_send_error(self, now: float) -> None:
+        """The injected host fault: from its cycle or time on, the master's send() raises."""
+        if self._send_broken or not self._send_error:
+            return
+        cyc = self._cycles + 1
+        for ev in self._send_error:
+            if (ev.at_cycle is not None and cyc >= ev.at_cycle) or (ev.at_time_s is not None and now >= ev.at_time_s):
+                log.warning("injecting send_error at cycle %d (t = %.3f s): the bus's send() raises from now on", cyc, now)
+                self._send_broken = True
+                if self.network is not None:
+                    self.network.bus.send = _broken_send  # canopen's SDO/NMT go through it too
+                return
+
     # ================================================================ cyclic
     def _read(self, now: float) -> JointState:
         cfg = self.config
-        net = self.network
         self._now = now
+        self._check_send_error(now)
         with self._cond:
             self._seq += 1
             seq = self._seq
-        try:
-            with net.send_lock:
-                # the loop sends our heartbeat itself (on its own clock), so that a delayed
-                # heartbeat thread cannot make the drives fault while the loop is cycling; in
-                # real time the thread covers the pauses between runs
-                if not self._hb_silent and now >= self._hb_next:
-                    self._hb_next = now + cfg.master_heartbeat_ms / 1000.0
-                    net.bus.send(self._hb_msg)
-                net.bus.send(self._sync_msg)
-        except can.CanError as err:
-            raise HalOperationError(f"sending SYNC failed: {err}") from err
+        hb = self._hb_sent
+        if not self._hb_silent and (hb is None or now - hb >= cfg.master_heartbeat_ms * 1e-3 or now < hb):
+            self._hb_sent = now
+            self._send((self._hb_msg, self._sync_msg), "heartbeat and SYNC")
+        else:
+            self._send((self._sync_msg,), "SYNC")
+        sample_time = now if cfg.lockstep else time.monotonic()
         timeout = cfg.lockstep_timeout_s if cfg.lockstep else cfg.tpdo_wait_fraction * cfg.period_s
         arrived = self._arrived_seq
         with self._cond:
@@ -316,9 +352,10 @@ class CanopenHardware(Hardware):
                 self._cond.wait_for(lambda: arrived[0] == seq and arrived[1] == seq and arrived[2] == seq, timeout)
             vals = list(self._values)  # the callback replaces whole tuples
             fresh = (arrived[0] == seq, arrived[1] == seq, arrived[2] == seq)
+        self._fresh = fresh
         self._cycles += 1
         idx = self._idx
-        ip, isw = idx["position_actual"], idx["statusword"]
+        ip, isw = idx["position_actual"], self._isw
         iv, it = idx.get("velocity_actual"), idx.get("torque_actual")
         pos, vel, tq, cnt, sw = [], [], [], [], []
         for spec, v in zip(cfg.drives, vals):
@@ -330,7 +367,7 @@ class CanopenHardware(Hardware):
             vel.append(u.velocity_to_rad_s(v[iv]) if iv is not None else NAN)
             tq.append(u.permille_to_nm(v[it]) if it is not None else NAN)
         events = self._collect_events(sw)
-        return JointState(now, tuple(pos), tuple(vel), tuple(tq), tuple(cnt), tuple(sw), fresh, events)
+        return JointState(now, tuple(pos), tuple(vel), tuple(tq), tuple(cnt), tuple(sw), fresh, events, sample_time)
 
     def _collect_events(self, sw) -> tuple:
         ev = []
@@ -347,131 +384,207 @@ class CanopenHardware(Hardware):
                                        f"no heartbeat for {(mono - last) * 1e3:.0f} ms (limit {limit * 1e3:.0f} ms)"))
             else:
                 self._hb_lost_reported[i] = False
-            if cia402.decode_status(sw[i]) is cia402.State.FAULT:
+            if cia402.decode_status(sw[i]) is S.FAULT:
                 ev.append(HalEvent(HalEventKind.DRIVE_FAULT, spec.node_id, 0, "statusword shows FAULT"))
         if self._cycles % 100 == 0 and self.network is not None:
             try:
                 state = self.network.bus.state
             except (NotImplementedError, AttributeError, can.CanError):
                 state = can.BusState.ACTIVE
-            if state is not can.BusState.ACTIVE:
-                ev.append(HalEvent(HalEventKind.BUS_ERROR, None, 0, f"bus state {state.name}"))
+            if state is can.BusState.PASSIVE:
+                ev.append(HalEvent(HalEventKind.BUS_ERROR, None, 0, "bus state PASSIVE (error passive)", "warning"))
+            elif state is can.BusState.ERROR:
+                ev.append(HalEvent(HalEventKind.BUS_ERROR, None, 0x40, "bus state ERROR (bus off)", "fault"))
         return tuple(ev)
 
-    def _send_rpdos(self, cw: int, torques_permille) -> None:
-        net = self.network
+    def _send_rpdos(self, cws, torques_permille) -> None:
         pack = self._rpdo_struct.pack
-        with net.send_lock:
-            for msg, p in zip(self._rpdo_msgs, torques_permille):
-                msg.data = pack(cw, p)
-                net.bus.send(msg)
+        msgs = self._rpdo_msgs
+        for msg, cw, p in zip(msgs, cws, torques_permille):
+            msg.data = pack(cw, p)
+        self._cw[0], self._cw[1], self._cw[2] = cws[0], cws[1], cws[2]
+        self._send(msgs, "RPDOs")
 
     def _write(self, command: JointCommand) -> None:
         d = self.config.drives
         t = command.torque
+        self._send_rpdos((CW_ENABLE, CW_ENABLE, CW_ENABLE),
+                         (d[0].units.nm_to_permille(t[0]), d[1].units.nm_to_permille(t[1]),
+                          d[2].units.nm_to_permille(t[2])))
+
+    # ================================================================ CiA 402 by the cycle
+    def _drive_states(self) -> list:
+        return [cia402.decode_status(v[self._isw]) for v in self._values]
+
+    def _write_idle(self, state: Lifecycle) -> None:
+        states = self._drive_states()
+        cws = [CW_DISABLE_VOLTAGE] * len(states)
+        if self._final_disable:
+            # shutdown: stop with the drive's quick stop, then power off once it has settled
+            for i, s in enumerate(states):
+                if s is S.OPERATION_ENABLED:
+                    cws[i] = CW_QUICK_STOP
+                elif s is S.QUICK_STOP_ACTIVE:
+                    if self._qs_since[i] is None:
+                        self._qs_since[i] = self._now
+                    settled = self._now - self._qs_since[i] >= self.config.stop_settle_s
+                    cws[i] = CW_DISABLE_VOLTAGE if settled else CW_QUICK_STOP
+        elif state is Lifecycle.FAULT:
+            cws = [CW_QUICK_STOP] * len(states)
+        elif state is Lifecycle.ENABLING:
+            for i, s in enumerate(states):
+                if s in (S.FAULT, S.FAULT_REACTION_ACTIVE, S.NOT_READY_TO_SWITCH_ON):
+                    continue  # never reset a fault while enabling
+                steps = cia402.path(s, S.OPERATION_ENABLED)
+                cws[i] = cia402.controlword(steps[0]) if steps else CW_ENABLE
+        elif state is Lifecycle.RESETTING:
+            for i, s in enumerate(states):
+                if s is S.FAULT:  # a rising edge of bit 7: low for one cycle, then high
+                    cws[i] = CW_DISABLE_VOLTAGE if self._cw[i] & CW_FAULT_RESET else CW_FAULT_RESET
+        # INACTIVE and DISABLING: DISABLE VOLTAGE (0x0000) to every drive
+        self._send_rpdos(cws, (0, 0, 0))
+
+    def _transition_check(self, state: Lifecycle):
+        states = self._drive_states()
+        fresh = self._fresh
+        if state is Lifecycle.ENABLING:
+            for spec, s in zip(self.config.drives, states):
+                if s in (S.FAULT, S.FAULT_REACTION_ACTIVE):
+                    return f"node {spec.node_id} ({spec.name}) shows {s.value}"
+            target = S.OPERATION_ENABLED
+        else:
+            if state is Lifecycle.DISABLING:
+                for spec, s in zip(self.config.drives, states):
+                    if s in (S.FAULT, S.FAULT_REACTION_ACTIVE):
+                        return f"node {spec.node_id} ({spec.name}) shows {s.value}"
+            target = S.SWITCH_ON_DISABLED
+        if all(fresh) and all(s is target for s in states):
+            return True
+        return None
+
+    def _transition_detail(self, state: Lifecycle) -> str:
+        parts = []
+        for i, (spec, s) in enumerate(zip(self.config.drives, self._drive_states())):
+            nmt = self._hb_state[i]
+            nmt_txt = {0x05: "OPERATIONAL", 0x7F: "PRE-OPERATIONAL", 0x04: "STOPPED"}.get(nmt, str(nmt))
+            parts.append(f"node {spec.node_id} {s.value}" + ("" if self._fresh[i] else f" (no TPDO; NMT {nmt_txt})"))
+        return "; ".join(parts)
+
+    def _on_transition(self, state: Lifecycle) -> None:
+        if state is Lifecycle.RESETTING:
+            # a drive that fell to PRE-OPERATIONAL (0x1029) takes no RPDO: start it again (one frame, no SDO)
+            for i, node in enumerate(self.nodes):
+                if self._hb_state[i] not in (None, NMT_OPERATIONAL):
+                    try:
+                        node.nmt.send_command(0x01)
+                    except (can.CanError, OSError) as err:
+                        log.warning("node %d: NMT start failed: %s", node.id, err)
+        elif state is Lifecycle.INACTIVE:
+            self._hb_lost_reported = [False] * len(self.nodes)
+            self._fault_t0 = None
+            self._escalated = False
+        elif state is Lifecycle.ENABLING:
+            self._qs_since = [None] * len(self.nodes)
+
+    def _any_enabled(self) -> bool:
+        return any(s is S.OPERATION_ENABLED for s in self._drive_states())
+
+    # ================================================================ the group fault reaction
+    def _fault_reaction(self, reason: str) -> None:
+        self._fault_t0 = None
+        self._escalated = False
         try:
-            self._send_rpdos(self._cmd_cw, (d[0].units.nm_to_permille(t[0]), d[1].units.nm_to_permille(t[1]),
-                                            d[2].units.nm_to_permille(t[2])))
-        except can.CanError as err:
-            raise HalOperationError(f"sending RPDOs failed: {err}") from err
+            self._send_rpdos((CW_QUICK_STOP,) * 3, (0, 0, 0))
+            return
+        except HalOperationError as err:
+            log.error("fault reaction: quick-stop RPDOs could not be sent (%s); trying SDO, then NMT", err)
+        self._escalate()
 
-    def _quick_stop(self) -> None:
-        try:
-            self._send_rpdos(cia402.controlword(cia402.Command.QUICK_STOP), (0, 0, 0))
-        except can.CanError as err:
-            log.error("quick stop RPDOs could not be sent: %s", err)
-
-    # ================================================================ CiA 402 walks
-    def _state_of(self, node) -> cia402.State:
-        return cia402.decode_status(self._up(node, 0x6041, 0, "<H", "statusword (0x6041)"))
-
-    def _walk(self, node, target: cia402.State) -> None:
-        cfg = self.config
-        state = self._state_of(node)
-        if state is cia402.State.FAULT_REACTION_ACTIVE:
-            time.sleep(cfg.state_timeout_s)
-            state = self._state_of(node)
-        for cmd in cia402.path(state, target):
-            step = f"CiA 402 {cmd.value}"
-            if cmd is cia402.Command.FAULT_RESET:
-                self._down(node, 0x6040, 0, "<H", 0x0000, step)  # bit 7 low, then the rising edge
-            self._down(node, 0x6040, 0, "<H", cia402.controlword(cmd), step)
-            expected = next((t.target for t in cia402.TRANSITIONS if t.source is state and t.command is cmd),
-                            cia402.State.SWITCH_ON_DISABLED)
-            deadline = time.monotonic() + cfg.state_timeout_s
-            while True:
-                state = self._state_of(node)
-                if state is expected:
-                    break
-                if time.monotonic() > deadline:
-                    raise HalInitError(f"expected {expected.value}, drive shows {state.value}", node.id, step)
-                time.sleep(0.002)
-
-    def _activate(self) -> None:
-        for node in self.nodes:
-            self._down(node, 0x6071, 0, "<h", 0, "target torque (0x6071)")
-        try:
-            for node in self.nodes:
-                self._walk(node, cia402.State.OPERATION_ENABLED)
-        except HalInitError:
-            self._disable_all()
-            raise
-        self._send_rpdos(self._cmd_cw, (0, 0, 0))  # zero torque until the loop writes
-
-    def _disable_all(self) -> None:
-        try:
-            self._send_rpdos(cia402.controlword(cia402.Command.SHUTDOWN), (0, 0, 0))
-        except can.CanError:
-            pass
+    def _escalate(self) -> None:
+        """Quick stop by SDO; where that fails, NMT PRE-OPERATIONAL (the drive's 0x6007 reaction)."""
         for node in self.nodes:
             try:
-                self._down(node, 0x6040, 0, "<H", cia402.controlword(cia402.Command.DISABLE_VOLTAGE), "CiA 402 disable voltage")
+                node.sdo.download(0x6040, 0, struct.pack("<H", CW_QUICK_STOP))
+                continue
+            except (SdoAbortedError, SdoCommunicationError, can.CanError, OSError) as err:
+                log.error("node %d: quick stop by SDO failed: %s; sending NMT PRE-OPERATIONAL", node.id, err)
+            try:
+                node.nmt.send_command(0x80)
+            except (can.CanError, OSError) as err:
+                log.error("node %d: NMT PRE-OPERATIONAL failed too: %s (the drive's heartbeat consumer must stop it)",
+                          node.id, err)
+
+    def _fault_watch(self, now: float) -> None:
+        if self._escalated:
+            return
+        if self._fault_t0 is None:
+            self._fault_t0 = now
+            return
+        if now - self._fault_t0 > self.config.state_timeout_s and self._any_enabled():
+            self._escalated = True
+            log.error("fault reaction: a drive still shows OPERATION ENABLED %.3f s after the quick stop; escalating",
+                      now - self._fault_t0)
+            if self.config.lockstep:
+                self._escalate()
+            else:  # SDO must not block the cycle
+                threading.Thread(target=self._escalate, name="hal-fault-escalation", daemon=True).start()
+
+    # ================================================================ shutdown
+    def _cycle_period(self) -> tuple[float, bool]:
+        return self.config.period_s, self.config.lockstep
+
+    def _state_timeout_s(self) -> float:
+        return self.config.state_timeout_s
+
+    def _off_confirmed(self) -> bool:
+        return all(self._fresh) and all(s in (S.SWITCH_ON_DISABLED, S.FAULT) for s in self._drive_states())
+
+    def _disable_for_shutdown(self) -> bool:
+        if self.network is None:
+            return True
+        if self._state in (Lifecycle.ACTIVE, Lifecycle.ENABLING, Lifecycle.DISABLING):
+            try:
+                self.deactivate()
+            except HalOperationError as err:
+                log.error("shutdown: disable failed: %s", err)
+                if self._send_broken:
+                    return False
+        self._final_disable = True
+        try:
+            self._cycle_until(self._off_confirmed, self.config.state_timeout_s + self.config.stop_settle_s, "shutdown")
+        finally:
+            self._final_disable = False
+        if self._off_confirmed():
+            return True
+        # no TPDOs (a drive in PRE-OPERATIONAL, say): ask each drive by SDO
+        for spec, node in zip(self.config.drives, self.nodes):
+            try:
+                s = cia402.decode_status(self._up(node, 0x6041, 0, "<H", "statusword (0x6041)"))
             except HalInitError as err:
-                log.warning("%s", err)
+                log.error("shutdown: %s", err)
+                return False
+            if s not in (S.SWITCH_ON_DISABLED, S.FAULT):
+                log.error("shutdown: node %d (%s) still shows %s", spec.node_id, spec.name, s.value)
+                return False
+        return True
 
-    def _deactivate(self) -> None:
-        self._disable_all()
-        deadline = time.monotonic() + self.config.state_timeout_s
-        for node in self.nodes:
-            while True:
-                try:
-                    state = self._state_of(node)
-                except HalInitError as err:
-                    log.warning("%s", err)
-                    break
-                if state in (cia402.State.SWITCH_ON_DISABLED, cia402.State.FAULT):
-                    break
-                if time.monotonic() > deadline:
-                    raise HalOperationError(f"node {node.id}: still {state.value} after disable voltage")
-                time.sleep(0.002)
-
-    def _reset(self) -> None:
-        deadline = time.monotonic() + self.config.state_timeout_s + 0.5
-        for node in self.nodes:
-            while self._state_of(node) is cia402.State.QUICK_STOP_ACTIVE and time.monotonic() < deadline:
-                time.sleep(0.005)
-            self._walk(node, cia402.State.SWITCH_ON_DISABLED)
-        self._hb_lost_reported = [False] * len(self.nodes)
-        self._events.clear()
-
-    def _shutdown(self) -> None:
-        if self._master_hb is not None:
-            try:
-                self._master_hb.stop()
-            except Exception as err:  # best effort at the end
-                log.debug("stopping heartbeat: %s", err)
-            self._master_hb = None
+    def _shutdown(self, confirmed_off: bool) -> None:
+        self.keepalive_between_runs(False)
         if self.network is not None:
-            for node in self.nodes:
-                try:  # an orderly goodbye: the drives stop watching us instead of faulting
-                    node.sdo.download(0x1016, 1, struct.pack("<I", 0))
-                except (SdoAbortedError, SdoCommunicationError, can.CanError) as err:
-                    log.debug("node %d: clearing 0x1016: %s", node.id, err)
-            try:
+            if confirmed_off:
                 for node in self.nodes:
-                    node.nmt.send_command(0x80)  # PRE-OPERATIONAL: no more PDOs
-            except can.CanError:
-                pass
+                    try:  # an orderly goodbye: the drives stop watching us instead of faulting
+                        node.sdo.download(0x1016, 1, struct.pack("<I", 0))
+                    except (SdoAbortedError, SdoCommunicationError, can.CanError, OSError) as err:
+                        log.warning("node %d: clearing 0x1016: %s", node.id, err)
+                try:
+                    for node in self.nodes:
+                        node.nmt.send_command(0x80)  # PRE-OPERATIONAL: no more PDOs
+                except (can.CanError, OSError):
+                    pass
+            else:
+                log.error("shutdown: heartbeat consumers (0x1016) left on and NMT left OPERATIONAL: "
+                          "the drives react to the silent master as 0x6007 says")
             try:
                 self.network.disconnect()
             except Exception as err:
@@ -481,16 +594,50 @@ class CanopenHardware(Hardware):
     def stop_heartbeat(self) -> None:
         """Silence the master heartbeat (tests of the drives' consumer)."""
         self._hb_silent = True
-        if self._master_hb is not None:
-            self._master_hb.stop()
-            self._master_hb = None
+        self.keepalive_between_runs(False)
+
+    def keepalive_between_runs(self, enabled: bool = True) -> None:
+        """Between runs (no loop cycling), send the master heartbeat from a thread, but only
+        while the lifecycle is INACTIVE and no drive's last statusword shows it enabled; in
+        every other state the thread sends nothing (the loop's read() must prove it is
+        alive).  A no-op in lockstep (the simulated clock does not run between cycles)."""
+        if not enabled:
+            if self._keepalive is not None:
+                self._keepalive_stop.set()
+                if self._keepalive is not threading.current_thread():
+                    self._keepalive.join(1.0)
+                self._keepalive = None
+            return
+        if self.config.lockstep or self._keepalive is not None:
+            return
+        self._keepalive_stop = threading.Event()
+        stop = self._keepalive_stop
+        period = self.config.master_heartbeat_ms * 1e-3
+
+        def run():
+            while not stop.wait(period):
+                if self._state is not Lifecycle.INACTIVE or self._hb_silent or self.network is None:
+                    continue
+                if any(s in cia402.TORQUE_STATES or s is S.QUICK_STOP_ACTIVE for s in self._drive_states()):
+                    continue
+                try:
+                    with self.network.send_lock:
+                        self.network.bus.send(self._hb_msg)
+                except (can.CanError, OSError, AttributeError) as err:
+                    log.warning("keep-alive heartbeat: %s", err)
+
+        self._keepalive = threading.Thread(target=run, name="hal-keepalive", daemon=True)
+        self._keepalive.start()
 
     # ================================================================ info
+    def _sdo_state(self, node) -> str:
+        return cia402.decode_status(self._up(node, 0x6041, 0, "<H", "statusword (0x6041)")).value
+
     def describe(self) -> list[dict]:
         out = []
         for i, (spec, node) in enumerate(zip(self.config.drives, self.nodes)):
             try:
-                state = self._state_of(node).value
+                state = self._sdo_state(node)
                 counts = self._up(node, 0x6064, 0, "<i", "position actual (0x6064)")
                 mode = self._up(node, 0x6061, 0, "<b", "mode display (0x6061)")
             except HalInitError as err:
@@ -513,3 +660,31 @@ class CanopenHardware(Hardware):
                 "nmt_state": self._hb_state[i],
             })
         return out
+
+    def drives_report(self) -> list[dict]:
+        """Per drive: the CiA 402 state read back (SDO; the last TPDO when SDO fails) and
+        every EMCY code received since configure() or clear_emcy_log() (hex strings)."""
+        out = []
+        for i, spec in enumerate(self.config.drives):
+            source = "sdo"
+            try:
+                if self.network is None or i >= len(self.nodes):
+                    raise HalInitError("not connected")
+                state = self._sdo_state(self.nodes[i])
+            except HalInitError:
+                state, source = cia402.decode_status(self._values[i][self._isw]).value, "last tpdo"
+            out.append({"node_id": spec.node_id, "name": spec.name, "state": state, "state_source": source,
+                        "emcy": [f"0x{c:04X}" for c in self.emcy_log[i]]})
+        return out
+
+    def clear_emcy_log(self) -> None:
+        for lst in self.emcy_log:
+            lst.clear()
+
+    def commissioning_report(self) -> list[dict]:
+        """Per drive, plain dicts: every object written with the value read back, the PDOs
+        disabled, the TPDOs expected per SYNC, objects missing (see commission.py)."""
+        return [{k: v for k, v in rep.items() if not k.endswith("_raw")} for rep in self.commissioning]
+
+
+__all__ = ["CanopenHardware", "CanopenConfig", "DriveSpec", "Reactions", "HalConfigError"]

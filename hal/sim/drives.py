@@ -492,6 +492,8 @@ class SimulatedDrives:
 
     # ------------------------------------------------------------- faults
     def _inject(self, ev: FaultEvent) -> None:
+        if ev.host_side:
+            return  # the master's side does these (the HAL, the runner)
         targets = [d for d in self.drives if ev.node in (None, d.spec.node_id)]
         log.info("sim: injecting %s at cycle %d", ev.kind, self.cycle)
         for d in targets:
