@@ -1,0 +1,83 @@
+"""Live view in Foxglove: the recorder's topics over the Foxglove WebSocket protocol.
+
+Built on Foxglove's own SDK (``foxglove-sdk`` on PyPI: the protocol, the server and its
+per-client queues are theirs, none of it written here).  Off by default; bound to
+127.0.0.1 unless configured.  The recorder's writer thread calls :meth:`Live.publish`
+with the JSON it has already encoded for the log, so the loop never waits on a client:
+a slow client fills the SDK's per-client backlog (``message_backlog_size``) and loses
+messages there.
+
+Topics: everything the log has (``/joint_state``, ``/task_state``, ``/reference``,
+``/command``, ``/loop``, ``/events``, ``/scene``, ``/tf``, ...), each with the same schema
+as in the MCAP file.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from typing import Optional
+
+log = logging.getLogger(__name__)
+
+DEFAULT_HOST = "127.0.0.1"
+DEFAULT_PORT = 8765
+
+
+class LiveError(RuntimeError):
+    pass
+
+
+class Live:
+    """One Foxglove WebSocket server and its channels."""
+
+    def __init__(self, host: str = DEFAULT_HOST, port: int = DEFAULT_PORT, *, name: str = "rpmctl",
+                 backlog: int = 1024):
+        try:
+            import foxglove
+        except ImportError as err:  # a dependency, so this means a broken install
+            raise LiveError(f"live view needs the foxglove-sdk package: {err}") from err
+        self._fx = foxglove
+        self._ctx = foxglove.Context()
+        try:
+            self.server = foxglove.start_server(name=name, host=host, port=port, context=self._ctx,
+                                                message_backlog_size=backlog)
+        except Exception as err:  # the SDK raises its own error types for a port in use etc.
+            raise LiveError(f"cannot serve Foxglove WebSocket on {host}:{port}: {err}") from err
+        self.host = host
+        self.port = int(self.server.port)
+        self._channels: dict[str, object] = {}
+        self._lock = threading.Lock()
+        self.published = 0
+        log.info("live view: ws://%s:%d (Foxglove: open connection, Foxglove WebSocket)", host, self.port)
+
+    @property
+    def url(self) -> str:
+        return f"ws://{self.host}:{self.port}"
+
+    def channel(self, topic: str, schema_name: str, schema_data: bytes):
+        with self._lock:
+            ch = self._channels.get(topic)
+            if ch is None:
+                sch = self._fx.Schema(name=schema_name, encoding="jsonschema", data=schema_data)
+                ch = self._fx.Channel(topic, schema=sch, message_encoding="json", context=self._ctx)
+                self._channels[topic] = ch
+            return ch
+
+    def publish(self, topic: str, log_time_ns: int, payload: bytes,
+                schema_name: Optional[str] = None, schema_data: Optional[bytes] = None) -> None:
+        """Send one JSON message (already encoded) to the subscribed clients; cheap when none."""
+        ch = self._channels.get(topic)
+        if ch is None:
+            if schema_name is None:
+                return
+            ch = self.channel(topic, schema_name, schema_data or b"{}")
+        if ch.has_sinks():
+            ch.base.log(payload, log_time_ns)
+            self.published += 1
+
+    def close(self) -> None:
+        try:
+            self.server.stop()
+        except Exception as err:  # leaving anyway
+            log.debug("live view stop: %s", err)
