@@ -201,6 +201,39 @@ def torque_map(S) -> np.ndarray:
     return S @ np.linalg.inv(np.swapaxes(S, -1, -2) @ S)
 
 
+def closure_residuals(g: Geometry, q) -> np.ndarray:
+    """How far the three chains disagree on the end-effector point: r (..., 3) in m.
+
+    The robot has one redundant encoder, so three readings over-determine the 2-DOF
+    point by one equation.  ``r[..., i]`` is the distance by which chain i's passive link
+    misses (along its length) the point where the other two chains' passive circles meet
+    (the intersection nearest the forward kinematics of all three).  With a single chain
+    off by e, its own entry is e and the others are e times ratios of link angles, so no
+    single reading can say which chain is wrong; ``min(r)`` is the smallest single-chain
+    error that explains the readings (a lower bound on the error of the wrong chain).
+    NaN where two circles do not meet.
+    """
+    B = active_points(g, q)
+    O, _ = forward_from_points(B, g.passive)
+    out = np.empty(B.shape[:-2] + (3,))
+    for i in range(3):
+        j, k = (i + 1) % 3, (i + 2) % 3
+        P, Q = B[..., j, :], B[..., k, :]
+        lj, lk = g.passive[j], g.passive[k]
+        dv = Q - P
+        d = np.hypot(dv[..., 0], dv[..., 1])
+        a = (lj * lj - lk * lk + d * d) / (2.0 * d)
+        with np.errstate(invalid="ignore"):
+            h = np.sqrt(lj * lj - a * a)
+        ex, ey = dv[..., 0] / d, dv[..., 1] / d
+        mx, my = P[..., 0] + a * ex, P[..., 1] + a * ey
+        # the two intersections M +- h (-ey, ex): take the one nearer O
+        side = np.where((O[..., 0] - mx) * -ey + (O[..., 1] - my) * ex >= 0.0, 1.0, -1.0)
+        px, py = mx - side * h * ey, my + side * h * ex
+        out[..., i] = np.abs(np.hypot(px - B[..., i, 0], py - B[..., i, 1]) - g.passive[i])
+    return out
+
+
 class Conditioning(NamedTuple):
     """How far a pose is from the singularities.
 
@@ -328,6 +361,34 @@ class CycleKinematics:
         S = (ux0 * k0, uy0 * k0, ux1 * k1, uy1 * k1, ux2 * k2, uy2 * k2)
         margin = min(abs(sn0), abs(sn1), abs(sn2))
         return x, y, S, margin
+
+    def closure(self, q0: float, q1: float, q2: float, x: float, y: float):
+        """:func:`closure_residuals` for one reading, in plain floats: (r1, r2, r3) in m.
+
+        ``(x, y)`` is the forward kinematics of the same reading (it picks the branch).
+        A pair of circles that does not meet gives ``inf`` for the chain left out.
+        """
+        ax, ay, la, lb2, bias = self.ax, self.ay, self.la, self.lb2, self.bias
+        cos, sin, sqrt = math.cos, math.sin, math.sqrt
+        t0, t1, t2 = q0 + bias[0], q1 + bias[1], q2 + bias[2]
+        bx = (ax[0] + la[0] * cos(t0), ax[1] + la[1] * cos(t1), ax[2] + la[2] * cos(t2))
+        by = (ay[0] + la[0] * sin(t0), ay[1] + la[1] * sin(t1), ay[2] + la[2] * sin(t2))
+        out = [0.0, 0.0, 0.0]
+        for i, j, k in ((0, 1, 2), (1, 2, 0), (2, 0, 1)):
+            dx, dy = bx[k] - bx[j], by[k] - by[j]
+            d = math.hypot(dx, dy)
+            a = (lb2[j] - lb2[k] + d * d) / (2.0 * d)
+            h2 = lb2[j] - a * a
+            if h2 < 0.0:
+                out[i] = math.inf
+                continue
+            h = sqrt(h2)
+            ex, ey = dx / d, dy / d
+            mx, my = bx[j] + a * ex, by[j] + a * ey
+            if (x - mx) * -ey + (y - my) * ex < 0.0:
+                h = -h
+            out[i] = abs(math.hypot(mx - h * ey - bx[i], my + h * ex - by[i]) - sqrt(lb2[i]))
+        return out[0], out[1], out[2]
 
     @staticmethod
     def velocity(S, w0: float, w1: float, w2: float):

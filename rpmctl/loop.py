@@ -1,9 +1,25 @@
-"""The fixed-rate control loop: ``step(now)`` = read -> estimate -> reference -> control
--> write -> record, plus the group fault reaction.  Only the runner reads the clock.
+"""The fixed-rate control loop, the one owner of the cycle.
 
-Modes: IDLE (drives disabled, reading), HOLD (enabled, holding a pose), TRACK (following
-a plan), STOPPING (a ramped stop to rest, then HOLD), FAULT (every drive quick-stopped;
-needs an explicit reset).
+``step(now)`` = take requests -> read -> estimate -> follow the hardware's lifecycle ->
+checks -> reference -> control -> write -> record.  Only the runner reads the clock; a
+step never raises (a failure of any kind is the group fault reaction and a FAULT event).
+
+Modes::
+
+    IDLE --request_enable--> ENABLING --(HAL ACTIVE)--> HOLD <--> TRACK (submit(plan))
+      ^                                                  |  \\--> STOPPING --> HOLD
+      +---------------- DISABLING <--request_disable-----+  (a ramped stop first if moving)
+    any --(a check fails, a HAL error, a stall)--> FAULT --request_reset--> RESETTING --> IDLE
+
+IDLE: drives disabled, reading.  ENABLING / DISABLING / RESETTING: the HAL walks the
+drives' CiA 402 state machines one transition per cycle (the controlword in the RPDO)
+while SYNC and heartbeat keep going; the loop follows ``hw.state``.  HOLD holds the pose
+measured in the cycle the drives became enabled.  FAULT: every drive quick-stopped; only
+``request_reset`` leaves it.
+
+Other threads use only :meth:`ControlLoop.submit`, :meth:`request_stop`, the other
+``request_*`` calls and :meth:`snapshot`: requests are flags and a one-slot mailbox that the
+loop takes at the start of its next cycle, without blocking.
 """
 
 from __future__ import annotations
@@ -11,7 +27,9 @@ from __future__ import annotations
 import enum
 import logging
 import math
+import threading
 import time
+from collections import deque
 from dataclasses import dataclass
 from typing import Callable, Optional
 
@@ -19,7 +37,7 @@ import numpy as np
 
 from rpmctl_hal import cia402
 from rpmctl_hal.base import Hardware
-from rpmctl_hal.types import HalEventKind, JointCommand, JointState, Lifecycle
+from rpmctl_hal.types import HalEventKind, JointCommand, JointState, Lifecycle, ZERO_COMMAND
 
 from .config import RobotProfile
 from .control import Estimate, Estimator, TaskPD
@@ -29,14 +47,25 @@ from .trajectory import Plan
 
 log = logging.getLogger(__name__)
 WORKSPACE_TOLERANCE_M = 0.01
+EVENT_RATE_LIMIT_S = 1.0  # repeated warnings of one kind: at most one event per second
+FRESH_CYCLES_TO_ENABLE = 2  # consecutive cycles with a TPDO from every drive before enabling
 
 
 class Mode(enum.IntEnum):
+    # the first five values are recorded in logs (/reference.mode): never renumber them
     IDLE = 0
     HOLD = 1
     TRACK = 2
     STOPPING = 3
     FAULT = 4
+    ENABLING = 5
+    DISABLING = 6
+    RESETTING = 7
+
+
+MOVING = (Mode.HOLD, Mode.TRACK, Mode.STOPPING)  # the drives are enabled and the loop commands torque
+TORQUE_MODES = MOVING + (Mode.ENABLING, Mode.DISABLING)  # the drives may produce torque
+_TORQUE_STATES = (cia402.State.OPERATION_ENABLED, cia402.State.QUICK_STOP_ACTIVE, cia402.State.FAULT_REACTION_ACTIVE)
 
 
 class _Stop:
@@ -126,6 +155,7 @@ class Trace:
         return self.data[: self.n]
 
 
+
 class ControlLoop:
     def __init__(self, hw: Hardware, profile: RobotProfile, geometry: Optional[Geometry] = None, *,
                  recorder=None, truth: Optional[Callable[[], tuple]] = None, trace_capacity: int = 0):
@@ -137,116 +167,287 @@ class ControlLoop:
         self.est = Estimator(self.geometry, self.period, c.velocity_filter_hz)
         self.pd = TaskPD(c.kp_n_per_m, c.kv_n_s_per_m, c.torque_limit_nm)
         self.limits = lim
-        self.recorder = recorder
+        self.recorder = recorder  # may be swapped between jobs from another thread: read once per cycle
         self.truth = truth
         self.mode = Mode.IDLE
         self.plan: Optional[Plan] = None
-        self.plan_t0 = 0.0
+        self.plan_t0: Optional[float] = 0.0
         self.plan_done = False
-        self.hold = (0.0, 0.0)
+        self.plan_seq = 0  # the ticket of the plan that started last
+        self.plan_done_seq = 0  # the ticket of the plan that finished last
+        self.hold: Optional[tuple[float, float]] = None  # set from the measured pose when the drives enable
         self._stop: Optional[_Stop] = None
+        self.stop_reason: Optional[str] = None  # why the last ramped stop was made
         self.fault: Optional[SafetyFault] = None
         self.fault_cycle: Optional[int] = None
         self.last: Optional[Estimate] = None
         self.last_state: Optional[JointState] = None
+        self.last_closure: Optional[tuple[float, float, float]] = None  # m, per chain (closure_residuals)
         self.last_ref = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
         self.cycle = 0
         self.last_compute_s = 0.0  # the last step without the HAL's read() and write()
         self.missed = 0
+        self.max_gap_s = 0.0  # the longest time between two completed cycles while torque was possible
+        self.hal_errors = 0  # HAL exceptions seen (the first one faults)
+        self.bus_errors = 0  # error frames of severity "info" (counted, not faults)
         self.peak_torque = 0.0
         self.saturated_cycles = 0
         self.tracking = TrackingStats()
         self.trace = Trace(trace_capacity) if trace_capacity else None
-        self.listeners: list[Callable] = []  # called with (loop, now, js, est) every cycle
+        self.listeners: list[Callable] = []  # called with (loop, now, js, est) every cycle with a reading
+        self.not_ready: Optional[str] = "no reading from the drives yet"  # why request_enable would refuse
+        self.request_result: Optional[str] = None  # why the last request was refused at cycle time
+        self.submission_result: Optional[tuple[int, bool, str]] = None  # (ticket, accepted, message)
+        # requests from other threads: flags and a one-slot mailbox, taken at the next cycle
+        self._req_enable = False
+        self._req_disable = False
+        self._req_reset = False
+        self._req_stop: Optional[str] = None
+        self._mailbox: deque = deque(maxlen=1)
+        self._submit_lock = threading.Lock()  # between submitters only; the loop never takes it
+        self._ticket = 0
+        self._disable_after_stop = False
+        self._driver = None  # a Runner registers itself: the blocking wrappers (enable(), ...) cycle through it
+        self._snapshot: dict = {}
         # safety state
         self._stale = [0, 0, 0]
+        self._fresh_streak = 0
         self._sat_since: Optional[float] = None
         self._late_streak = 0
         self._prev_q: Optional[tuple] = None
-        self._prev_now: Optional[float] = None
+        self._prev_sample: Optional[float] = None
+        self._last_done: Optional[float] = None  # `now` of the last completed cycle
+        self._read_failed: Optional[str] = None
         self._path_phase = [False]
+        self._rate: dict = {}
         tol = WORKSPACE_TOLERANCE_M  # the box is checked before motion; in motion allow this much
         self._xlo, self._xhi = lim.workspace_x_mm[0] * 1e-3 - tol, lim.workspace_x_mm[1] * 1e-3 + tol
         self._ylo, self._yhi = lim.workspace_y_mm[0] * 1e-3 - tol, lim.workspace_y_mm[1] * 1e-3 + tol
         self._jump = lim.encoder_jump_factor * lim.max_joint_velocity_rad_s
+        self._closure_tol = lim.closure_tolerance_mm * 1e-3
+        self._max_stall = lim.max_stall_s
+        self._publish(None)
 
-    # ================================================================ commands
+    # ================================================================ requests (any thread)
+    def request_enable(self, now: Optional[float] = None) -> None:
+        """Enable the drives and hold the measured pose.
+
+        Refused at once with ``SafetyFault("not_ready", why)`` unless the last cycle's
+        estimate comes from fresh readings of all three drives, is recent, inside the
+        workspace and passes the closure check; ``"fault_active"`` in FAULT.  Otherwise
+        the next cycle starts the HAL's cycle-driven enable (ENABLING); HOLD follows when
+        the HAL reports ACTIVE.  A no-op when already enabling or enabled.
+        """
+        mode = self.mode
+        if mode is Mode.FAULT or mode is Mode.RESETTING:
+            why = self.fault.detail if self.fault is not None else "the hardware is in fault"
+            raise SafetyFault("fault_active", f"reset the fault before enabling ({why})")
+        if mode in (Mode.ENABLING,) + MOVING:
+            return
+        if mode is Mode.DISABLING:
+            raise SafetyFault("not_ready", "the drives are being disabled; enable again when the loop is IDLE")
+        why = self._readiness(now)
+        if why is not None:
+            raise SafetyFault("not_ready", why)
+        self.request_result = None
+        self._req_disable = False
+        self._req_enable = True
+
+    def request_disable(self, now: Optional[float] = None) -> None:
+        """Disable the drives: a ramped stop first if moving, then the HAL's cycle-driven disable."""
+        self._req_enable = False
+        self._req_disable = True
+
+    def request_reset(self, now: Optional[float] = None) -> None:
+        """Leave FAULT: the HAL's fault reset (rising edge of bit 7), then IDLE."""
+        self._req_reset = True
+
+    def request_stop(self, why="stop requested", *legacy) -> None:
+        """A ramped stop from the current reference to rest, then HOLD (thread safe).
+
+        ``request_stop(now, why)`` (the old signature) is accepted while callers migrate.
+        """
+        if isinstance(why, (int, float)) and not isinstance(why, bool):
+            why = legacy[0] if legacy else "stop requested"
+        self._req_stop = str(why)
+
+    def submit(self, plan: Plan) -> int:
+        """Hand the loop a ready plan (thread safe, one slot, never blocks the loop).
+
+        Returns a ticket.  The loop takes it at its next cycle: it starts if the loop is in
+        HOLD, otherwise it is rejected; ``submission_result`` = (ticket, accepted, message)
+        and :meth:`snapshot` (``plan_seq``, ``plan_done_seq``, ``submission``) tell which.
+        Raises ``SafetyFault("busy")`` when a plan is already waiting, ``"not_holding"``
+        when the loop is not in HOLD now.
+        """
+        with self._submit_lock:
+            if self._mailbox:
+                raise SafetyFault("busy", "a plan is already waiting to start")
+            if self.mode is not Mode.HOLD:
+                raise SafetyFault("not_holding", f"a plan starts only in HOLD; the loop is in {self.mode.name}")
+            self._ticket += 1
+            ticket = self._ticket
+            self._mailbox.append((ticket, plan))
+        return ticket
+
+    def snapshot(self) -> dict:
+        """A small dict for other threads, published at the end of every cycle (never mutated)."""
+        return self._snapshot
+
+    @property
+    def ready(self) -> bool:
+        return self.not_ready is None and self.mode is Mode.IDLE
+
+    def torque_possible(self) -> bool:
+        """Whether any drive may be producing torque (mode, or the last statuswords)."""
+        if self.mode in TORQUE_MODES:
+            return True
+        js = self.last_state
+        if js is None:
+            return False
+        dec = cia402.decode_status
+        sw = js.statusword
+        return dec(sw[0]) in _TORQUE_STATES or dec(sw[1]) in _TORQUE_STATES or dec(sw[2]) in _TORQUE_STATES
+
+    def event(self, now: float, level: str, message: str) -> None:
+        """An event in the log (the runner's injected faults, the job's notes)."""
+        self._event(now, level, message)
+
+    # ================================================================ blocking wrappers
+    # For callers between runs, on the loop's own thread (jobs, tests): each posts the
+    # request and cycles the loop through the Runner that registered itself until done.
+    def _drive(self, until: Callable[[], bool], max_s: float) -> None:
+        if self._driver is not None and not until():
+            self._driver.run(until, max_s=max_s)
+
+    def _transition_s(self) -> float:
+        return 4.0 * float(self.hw._state_timeout_s()) + 1.0
+
     def enable(self, now: float) -> None:
-        """Activate the drives at zero torque and hold the measured pose (no jump)."""
-        if self.mode is Mode.FAULT:
-            raise SafetyFault("fault_active", "reset the fault before enabling")
-        self.hw.activate()
-        self._sat_since = None
-        self.mode = Mode.HOLD
-        self.hold = (self.last.x, self.last.y) if self.last is not None else self.hold
-        self._event(now, "info", f"enabled, holding ({self.hold[0] * 1e3:.2f}, {self.hold[1] * 1e3:.2f}) mm")
+        """request_enable, then cycle until HOLD; raises the fault if enabling failed."""
+        self.request_enable(now)
+        self._drive(lambda: self.mode in (Mode.HOLD, Mode.FAULT) or (self.mode is Mode.IDLE and not self._req_enable),
+                    self._transition_s())
+        if self.mode is Mode.FAULT and self.fault is not None:
+            raise self.fault
+        if self.mode is Mode.IDLE and self.request_result:
+            raise SafetyFault("not_ready", self.request_result)
 
     def disable(self, now: float) -> None:
-        if self.hw.state in (Lifecycle.ACTIVE, Lifecycle.FAULT):
-            self.hw.deactivate()
-        if self.mode is not Mode.FAULT:
-            self.mode = Mode.IDLE
-        self._event(now, "info", "drives disabled")
+        """request_disable, then cycle until IDLE (or FAULT)."""
+        if self.mode is Mode.IDLE:
+            return
+        if self.mode in (Mode.FAULT, Mode.RESETTING):  # the quick stop runs out; the state stays FAULT
+            self._drive(lambda: not self.torque_possible(), self._transition_s())
+            return
+        self.request_disable(now)
+        self._drive(lambda: self.mode in (Mode.IDLE, Mode.FAULT), self.limits.stop_time_s + self._transition_s())
 
     def start_plan(self, plan: Plan, now: float) -> None:
-        if self.mode not in (Mode.HOLD,):
-            raise SafetyFault("not_enabled", f"cannot start a plan in mode {self.mode.name}")
-        self.plan = plan
-        self.plan_t0 = None  # the plan starts at the next cycle, whenever it comes (no jump after a pause)
+        """submit(plan) for callers on the loop thread; it starts at the next cycle."""
+        try:
+            self.submit(plan)
+        except SafetyFault as err:
+            raise SafetyFault("not_enabled", err.detail) from None
         self.plan_done = False
-        self._path_phase = [p.name.startswith("path") for p in plan.phases]
-        self.mode = Mode.TRACK
-        self._event(now, "info", f"tracking {plan.name}: {plan.duration:.3f} s, {len(plan.phases)} phases")
-
-    def request_stop(self, now: float, why: str = "stop requested") -> None:
-        """A ramped stop from the current reference to rest, then hold."""
-        if self.mode not in (Mode.TRACK, Mode.HOLD):
-            return
-        x, y, vx, vy, _, _ = self.last_ref
-        self._stop = _Stop(now, x, y, vx, vy, self.limits.stop_time_s)
-        self.mode = Mode.STOPPING
-        self._event(now, "warning", f"ramped stop: {why}")
+        self._stop = None
 
     def reset_fault(self, now: float) -> None:
-        if self.hw.state is Lifecycle.FAULT:
-            self.hw.reset()
-        self.fault = None
-        self.fault_cycle = None
-        self.mode = Mode.IDLE
-        self._stale = [0, 0, 0]
-        self._prev_q = None
-        self._event(now, "info", "fault reset")
+        """request_reset, then cycle until IDLE."""
+        self.request_reset(now)
+        self._drive(lambda: self.mode is not Mode.RESETTING and not self._req_reset, self._transition_s())
+        if self.mode is Mode.FAULT:
+            raise self.fault or SafetyFault("reset_failed", "the fault reset did not complete")
 
     # ================================================================ the cycle
     def step(self, now: float, lateness: float = 0.0, missed: int = 0) -> None:
+        """One cycle; never raises (a failure is the group fault reaction)."""
+        try:
+            self._step(now, lateness, missed)
+        except Exception as err:  # a bug, or a hardware call that failed outside read/write
+            log.exception("cycle %d failed", self.cycle)
+            self._fault_from_exception(now, "cycle", err)
+            self._last_done = now
+            self._publish(now)
+
+    def _step(self, now: float, lateness: float, missed: int) -> None:
         t_start = t_start0 = time.perf_counter()
         self.cycle += 1
+        rec = self.recorder
+        torque = self.torque_possible()
         if missed:
             self.missed += missed
             self._late_streak += 1
         else:
             self._late_streak = 0
-        dt = self.period if self._prev_now is None else max(now - self._prev_now, 1e-6)
-        self._prev_now = now
-        js = self.hw.read(now)
+        # a stall is measured in time, whether it came as one long cycle or many late ones
+        if self._last_done is not None:
+            gap = now - self._last_done
+            if torque:
+                if gap > self.max_gap_s:
+                    self.max_gap_s = gap
+                if gap > self._max_stall and self.mode is not Mode.FAULT:
+                    self._group_fault(now, "stall", f"{gap:.3f} s since the last completed cycle "
+                                      f"({missed} cycles missed; limits.max_stall_s = {self._max_stall:g} s)")
+        try:
+            self._take_requests(now)
+        except Exception as err:  # begin_enable() and friends
+            self._fault_from_exception(now, "a lifecycle request", err)
+        hw = self.hw
+        try:
+            js = hw.read(now)
+        except Exception as err:
+            self._read_failed = f"{type(err).__name__}: {err}"
+            self.not_ready = f"the last read failed: {self._read_failed}"
+            self._fault_from_exception(now, "read()", err)
+            self._last_done = now
+            self._publish(now)
+            return
+        self._read_failed = None
         t_read = time.perf_counter()
         self.last_state = js
-        est = self.est.update(js.position, dt)
+        fresh = js.fresh
+        if fresh[0] and fresh[1] and fresh[2]:
+            self._fresh_streak += 1
+        else:
+            self._fresh_streak = 0
+        st = js.sample_time  # when this cycle's SYNC went out: the encoders' sampling instant
+        if st != st:  # NaN: a reading that does not say (a hand-made JointState)
+            st = now
+        prev = self._prev_sample
+        dt = st - prev if prev is not None else self.period
+        if not dt > 0.0:
+            dt = self.period
+        self._prev_sample = st
+        q = js.position
+        est = self.est.update(q, dt)
         self.last = est
-        moving = self.mode in (Mode.HOLD, Mode.TRACK, Mode.STOPPING)
-        reason = self._check_readings(js, est, dt) if self.mode is not Mode.FAULT else None
+        clo = self.est.kin.closure(q[0], q[1], q[2], est.x, est.y)
+        self.last_closure = clo
+        self._follow_hw(now, est)
+        mode = self.mode
+        reason = self._check_readings(js, est, dt, clo) if mode is not Mode.FAULT else None
+        if mode is Mode.IDLE:
+            self.not_ready = self._readiness(None)
         out = None
         phase = -1
-        if reason is None and moving:
+        command = ZERO_COMMAND
+        if reason is None and self.mode in MOVING:
             rx, ry, rvx, rvy, rax, ray, phase = self._reference(now)
             out = self.pd.compute(est, rx, ry, rvx, rvy)
             reason = self._check_control(now, out, rvx, rvy)
-            if reason is None:
-                t_w = time.perf_counter()
-                self.hw.write(JointCommand(out.tau))
-                t_start += time.perf_counter() - t_w  # the write is I/O, not compute
+            if reason is None and self.mode in MOVING:  # (a stop that ends in a disable writes zero)
+                command = JointCommand(out.tau)
         if reason is not None:
             self._group_fault(now, *reason)
+            out = None
+            command = ZERO_COMMAND
+        t_w = time.perf_counter()
+        try:
+            hw.write(command)  # in every configured state: outside ACTIVE the HAL sends the transition's step
+        except Exception as err:
+            self._fault_from_exception(now, "write()", err)
+        t_start += time.perf_counter() - t_w  # the write is I/O, not compute
         truth = self.truth() if self.truth is not None else None
         if out is not None:
             m = max(abs(out.tau[0]), abs(out.tau[1]), abs(out.tau[2]))
@@ -266,9 +467,174 @@ class ControlLoop:
             fn(self, now, js, est)
         compute = time.perf_counter() - t_read - (t_start - t_start0)  # estimator, reference, control, checks
         self.last_compute_s = compute
-        if self.recorder is not None:
-            self._record(now, js, est, out, phase, truth, lateness, compute)
+        if rec is not None:
+            self._record(rec, now, js, est, out, phase, truth, lateness, compute)
+        self._last_done = now
+        self._publish(now)
 
+    # ================================================================ requests and lifecycle
+    def _take_requests(self, now: float) -> None:
+        if self._req_stop is not None:
+            why, self._req_stop = self._req_stop, None
+            if self.mode in (Mode.TRACK, Mode.HOLD):
+                self._begin_stop(now, why)
+        if self._req_reset:
+            self._req_reset = False
+            if self.mode is Mode.FAULT:
+                self._begin_reset(now)
+        if self._req_disable:
+            self._req_disable = False
+            self._req_enable = False
+            self._mailbox.clear()
+            if self.mode in (Mode.TRACK, Mode.HOLD, Mode.STOPPING):
+                self._disable_after_stop = True
+                if self.mode is not Mode.STOPPING:
+                    self._begin_stop(now, "disable")
+            elif self.mode is Mode.ENABLING:
+                self._begin_disable(now)
+        if self._req_enable:
+            self._req_enable = False
+            if self.mode is Mode.IDLE:
+                why = self._readiness(now)
+                if why is not None:
+                    self.request_result = why
+                    self._event(now, "warning", f"enable refused: {why}")
+                else:
+                    self._begin_enable(now)
+        if self._mailbox:
+            ticket, plan = self._mailbox.popleft()
+            if self.mode is Mode.HOLD and not self._disable_after_stop:
+                self._start(now, ticket, plan)
+            else:
+                msg = f"plan {plan.name} rejected: the loop is in {self.mode.name}, not HOLD"
+                self.submission_result = (ticket, False, msg)
+                self._event(now, "warning", msg)
+
+    def _begin_enable(self, now: float) -> None:
+        self.request_result = None
+        self._stale = [0, 0, 0]  # stale counting restarts at enable
+        self._late_streak = 0
+        self._sat_since = None
+        self._stop = None
+        self._disable_after_stop = False
+        self.mode = Mode.ENABLING
+        self._event(now, "info", "enabling the drives")
+        self.hw.begin_enable()
+
+    def _begin_disable(self, now: float) -> None:
+        self._disable_after_stop = False
+        self.mode = Mode.DISABLING
+        self._event(now, "info", "disabling the drives")
+        self.hw.begin_disable()
+
+    def _begin_reset(self, now: float) -> None:
+        self.mode = Mode.RESETTING
+        self._event(now, "info", "fault reset")
+        if self.hw.state is Lifecycle.FAULT:
+            self.hw.begin_reset()
+
+    def _begin_stop(self, now: float, why: str) -> None:
+        x, y, vx, vy, _, _ = self.last_ref
+        if self.mode is Mode.HOLD:
+            x, y, vx, vy = self.hold[0], self.hold[1], 0.0, 0.0
+        self._stop = _Stop(now, x, y, vx, vy, self.limits.stop_time_s)
+        self.stop_reason = why
+        self.mode = Mode.STOPPING
+        self._event(now, "warning", f"ramped stop: {why}")
+
+    def _start(self, now: float, ticket: int, plan: Plan) -> None:
+        self.plan = plan
+        self.plan_t0 = None  # the plan starts at this cycle's reference
+        self.plan_done = False
+        self.plan_seq = ticket
+        self._stop = None
+        self._path_phase = [p.is_path for p in plan.phases]
+        self.mode = Mode.TRACK
+        msg = f"tracking {plan.name}: {plan.duration:.3f} s, {len(plan.phases)} phases"
+        self.submission_result = (ticket, True, msg)
+        self._event(now, "info", msg)
+
+    def _follow_hw(self, now: float, est: Estimate) -> None:
+        """Follow the HAL's lifecycle: the transitions it completes by itself."""
+        s = self.hw.state
+        mode = self.mode
+        if mode is Mode.ENABLING:
+            if s is Lifecycle.ACTIVE:
+                self.hold = (est.x, est.y)  # the measured pose of this very cycle: no jump
+                self.last_ref = (est.x, est.y, 0.0, 0.0, 0.0, 0.0)
+                self._stale = [0, 0, 0]
+                self._sat_since = None
+                self.mode = Mode.HOLD
+                self._event(now, "info", f"enabled, holding ({est.x * 1e3:.2f}, {est.y * 1e3:.2f}) mm")
+            elif s is Lifecycle.FAULT:
+                self._group_fault(now, "enable_failed", self.hw.fault_reason or "the drives did not enable")
+            elif s is Lifecycle.INACTIVE:
+                self.mode = Mode.IDLE
+                self._event(now, "warning", "enabling ended with the drives disabled")
+        elif mode is Mode.DISABLING:
+            if s is Lifecycle.INACTIVE:
+                self.mode = Mode.IDLE
+                self._prev_q = None
+                self._event(now, "info", "drives disabled")
+            elif s is Lifecycle.FAULT:
+                self._group_fault(now, "disable_failed", self.hw.fault_reason or "the drives did not disable")
+        elif mode is Mode.RESETTING:
+            if s is Lifecycle.INACTIVE:
+                self.fault = None
+                self.fault_cycle = None
+                self.mode = Mode.IDLE
+                self._stale = [0, 0, 0]
+                self._prev_q = None
+                self._event(now, "info", "fault cleared")
+            elif s is Lifecycle.FAULT:
+                self.mode = Mode.FAULT
+                self.request_result = f"fault reset failed: {self.hw.fault_reason or 'the drives stay in FAULT'}"
+                self._event(now, "error", self.request_result)
+        elif mode in MOVING:
+            if s is not Lifecycle.ACTIVE:
+                self._group_fault(now, "hardware_state", f"the hardware left active: {s.value}"
+                                  + (f" ({self.hw.fault_reason})" if self.hw.fault_reason else ""))
+        elif mode is Mode.IDLE and s is Lifecycle.FAULT:
+            self._group_fault(now, "hardware_fault", self.hw.fault_reason or "the hardware reports a fault")
+
+    def _readiness(self, now: Optional[float]) -> Optional[str]:
+        """None when an enable may start now, else why not (the same test everywhere)."""
+        js, est = self.last_state, self.last
+        if self._read_failed is not None:
+            return f"the last read failed: {self._read_failed}"
+        if js is None or est is None:
+            return "no reading from the drives yet"
+        if self._fresh_streak < FRESH_CYCLES_TO_ENABLE:
+            missing = [str(i + 1) for i in range(3) if not js.fresh[i]]
+            return (f"no fresh reading from drive {', '.join(missing)} in the last cycle" if missing else
+                    "waiting for fresh readings of all three drives")
+        if now is not None and self._last_done is not None and now - self._last_done > self._max_stall:
+            return f"the last reading is {now - self._last_done:.3f} s old: the loop is not cycling"
+        if self.hw.state is not Lifecycle.INACTIVE:
+            return f"the hardware is {self.hw.state.value}, not inactive"
+        for i in range(3):
+            st = cia402.decode_status(js.statusword[i])
+            if st is cia402.State.FAULT or st is cia402.State.FAULT_REACTION_ACTIVE:
+                return f"drive {i + 1} shows {st.value}: reset it first"
+        c = self.last_closure
+        if c is not None and not min(c) <= self._closure_tol:
+            return "closure check failed: " + self._closure_text(est, c)
+        if not (self._xlo <= est.x <= self._xhi and self._ylo <= est.y <= self._yhi) or not math.isfinite(est.x):
+            return f"the measured pose O = ({est.x * 1e3:.1f}, {est.y * 1e3:.1f}) mm is outside the workspace"
+        if est.margin < 0.5 * self.limits.min_singularity_margin:
+            return f"the measured pose is near a singularity (margin {est.margin:.3f})"
+        return None
+
+    def _closure_text(self, est: Estimate, c) -> str:
+        worst = min(c)
+        chains = "; ".join(f"chain {i + 1} misses the point of chains {(i + 1) % 3 + 1} and {(i + 2) % 3 + 1} by "
+                           f"{c[i] * 1e3:.2f} mm" for i in range(3))
+        return (f"the three encoders disagree on the end-effector point by {worst * 1e3:.2f} mm at "
+                f"O = ({est.x * 1e3:.1f}, {est.y * 1e3:.1f}) mm (limits.closure_tolerance_mm = "
+                f"{self._closure_tol * 1e3:g}): {chains}; check each joint's zero_offset_counts, gear_ratio "
+                f"and direction in drives.yaml")
+
+    # ================================================================ reference
     def _reference(self, now):
         if self.mode is Mode.TRACK:
             if self.plan_t0 is None:
@@ -279,6 +645,7 @@ class ControlLoop:
             phase = r.phase
             if t >= self.plan.duration:
                 self.plan_done = True
+                self.plan_done_seq = self.plan_seq
                 self.hold = (r.x, r.y)
                 self.mode = Mode.HOLD
                 self._event(now, "info", f"plan {self.plan.name} finished")
@@ -290,6 +657,8 @@ class ControlLoop:
                 self.hold = (x, y)
                 self.mode = Mode.HOLD
                 self._event(now, "info", f"stopped at ({x * 1e3:.2f}, {y * 1e3:.2f}) mm")
+                if self._disable_after_stop:
+                    self._begin_disable(now)
         else:
             ref = (self.hold[0], self.hold[1], 0.0, 0.0, 0.0, 0.0)
             phase = -1
@@ -297,19 +666,33 @@ class ControlLoop:
         return ref + (phase,)
 
     # ================================================================ safety
-    def _check_readings(self, js: JointState, est: Estimate, dt: float):
+    def _rate_limited(self, key, now) -> bool:
+        last = self._rate.get(key)
+        if last is not None and now - last < EVENT_RATE_LIMIT_S:
+            return True
+        self._rate[key] = now
+        return False
+
+    def _check_readings(self, js: JointState, est: Estimate, dt: float, clo):
         for ev in js.events:
             if ev.kind is HalEventKind.DRIVE_FAULT:
                 return "drive_fault", f"node {ev.node}: 0x{ev.code:04X} {ev.message}"
             if ev.kind is HalEventKind.HEARTBEAT_LOST:
                 return "heartbeat_lost", f"node {ev.node}: {ev.message}"
             if ev.kind is HalEventKind.BUS_ERROR:
-                if "warning" in ev.message:
-                    self._event(js.t, "warning", f"CAN {ev.message}")
-                    continue
-                return "bus_error", f"CAN {ev.message}"
+                sev = ev.severity
+                if sev == "fault":
+                    return "bus_error", f"CAN {ev.message}"
+                if sev == "warning":
+                    if not self._rate_limited("bus_warning", js.t):
+                        self._event(js.t, "warning", f"CAN {ev.message}")
+                else:
+                    self.bus_errors += 1
+                    if not self._rate_limited("bus_info", js.t):
+                        self._event(js.t, "info", f"CAN {ev.message} ({self.bus_errors} error frames so far)")
         lim = self.limits
-        torque_on = self.mode in (Mode.HOLD, Mode.TRACK, Mode.STOPPING)
+        mode = self.mode
+        torque_on = mode in TORQUE_MODES
         for i in range(3):
             if js.fresh[i]:
                 self._stale[i] = 0
@@ -318,7 +701,8 @@ class ControlLoop:
                 if self._stale[i] >= self.profile.bus.stale_cycles_fault:
                     if torque_on:
                         return "stale_tpdo", f"drive {i + 1}: no TPDO for {self._stale[i]} cycles"
-                    self._event(js.t, "warning", f"drive {i + 1}: no TPDO for {self._stale[i]} cycles (drives disabled)")
+                    if not self._rate_limited(("stale", i), js.t):
+                        self._event(js.t, "warning", f"drive {i + 1}: no TPDO for {self._stale[i]} cycles (drives disabled)")
                     self._stale[i] = 0
         if self._late_streak >= lim.missed_cycle_streak:
             if torque_on:
@@ -335,7 +719,9 @@ class ControlLoop:
                 if abs(d) > bound and js.fresh[i]:
                     return "encoder_jump", (f"joint {i + 1} moved {d:.4f} rad in {dt * 1e3:.2f} ms: faster than "
                                             f"{lim.encoder_jump_factor} x limits.max_joint_velocity_rad_s")
-        if self.mode in (Mode.HOLD, Mode.TRACK, Mode.STOPPING):
+        if torque_on and not min(clo) <= self._closure_tol:
+            return "closure", self._closure_text(est, clo)
+        if mode in MOVING:
             for i in range(3):
                 st = cia402.decode_status(js.statusword[i])
                 if st is not cia402.State.OPERATION_ENABLED and js.fresh[i]:
@@ -362,25 +748,69 @@ class ControlLoop:
         return None
 
     def _group_fault(self, now: float, reason: str, detail: str) -> None:
-        """Quick-stop all three drives now; record and remember why."""
-        self.hw.mark_fault(reason)
+        """Quick-stop all three drives now (every path the HAL has); record and remember why."""
+        try:
+            self.hw.mark_fault(f"{reason}: {detail}")
+        except Exception as err:  # mark_fault must not raise; if it does, the fault stands anyway
+            log.error("mark_fault raised: %s", err)
+            detail += f" (and the fault reaction raised {type(err).__name__}: {err})"
         self.mode = Mode.FAULT
+        self._stop = None
+        self._disable_after_stop = False
+        self._mailbox.clear()
         self.fault = SafetyFault(reason, detail)
         self.fault_cycle = self.cycle
         log.error("FAULT %s: %s", reason, detail)
         self._event(now, "error", f"FAULT {reason}: {detail}")
 
+    def _fault_from_exception(self, now: float, where: str, err: BaseException) -> None:
+        self.hal_errors += 1
+        text = f"{where} raised {type(err).__name__}: {err}"
+        if self.mode is not Mode.FAULT:
+            self._group_fault(now, "hal_error", text)
+        elif self.hal_errors <= 3 or not self._rate_limited("hal_error", now):
+            self._event(now, "error", f"in FAULT: {text} ({self.hal_errors} HAL errors)")
+
     def external_fault(self, now: float, reason: str, detail: str) -> None:
+        """A fault from outside the cycle (estop), on the loop's thread."""
         if self.mode is not Mode.FAULT:
             self._group_fault(now, reason, detail)
+
+    def _publish(self, now) -> None:
+        est, js, f = self.last, self.last_state, self.fault
+        drives = None
+        if js is not None:
+            dec = cia402.decode_status
+            drives = (dec(js.statusword[0]).value, dec(js.statusword[1]).value, dec(js.statusword[2]).value)
+        sub = self.submission_result
+        self._snapshot = {
+            "mode": self.mode.name,
+            "now": now,
+            "cycle": self.cycle,
+            "missed": self.missed,
+            "pose_m": None if est is None else (est.x, est.y),
+            "closure_mm": None if self.last_closure is None else min(self.last_closure) * 1e3,
+            "fault": None if f is None else {"reason": f.reason, "detail": f.detail},
+            "ready": self.mode is Mode.IDLE and self.not_ready is None,
+            "not_ready": self.not_ready if self.mode is Mode.IDLE else f"the loop is in {self.mode.name}",
+            "plan_seq": self.plan_seq,
+            "plan_done_seq": self.plan_done_seq,
+            "submission": None if sub is None or sub[1] else sub[2],
+            "submission_seq": None if sub is None else sub[0],
+            "stop": self.stop_reason,
+            "request": self.request_result,
+            "drives": drives,
+            "hardware": self.hw.state.value,
+            "max_gap_s": self.max_gap_s,
+        }
 
     # ================================================================ recording
     def _event(self, now, level, message):
         if self.recorder is not None:
             self.recorder.event(now, level, message)
 
-    def _record(self, now, js, est, out, phase, truth, lateness, compute):
-        rec = self.recorder.record
+    def _record(self, recorder, now, js, est, out, phase, truth, lateness, compute):
+        rec = recorder.record
         q, c, tq, sw, f = js.position, js.counts, js.torque, js.statusword, js.fresh
         rec("/joint_state", now, (q[0], q[1], q[2], est.qd[0], est.qd[1], est.qd[2], c[0], c[1], c[2],
                                   tq[0], tq[1], tq[2], sw[0], sw[1], sw[2], f[0] | f[1] << 1 | f[2] << 2))
@@ -390,6 +820,7 @@ class ControlLoop:
             rec("/reference", now, (r[0], r[1], r[2], r[3], r[4], r[5], phase, int(self.mode)))
             rec("/command", now, (out.tau[0], out.tau[1], out.tau[2], out.fx, out.fy, out.ex, out.ey, out.scale,
                                   int(out.saturated)))
-        rec("/loop", now, (self.cycle, lateness * 1e6, compute * 1e6, self.missed, self.recorder.dropped))
+        rec("/loop", now, (self.cycle, lateness * 1e6, compute * 1e6, self.missed, recorder.dropped))
         if truth is not None:
             rec("/sim/truth", now, (truth[1], truth[2], truth[3], truth[4]))
+

@@ -11,8 +11,20 @@ Lockstep: ``now = k * period`` with no sleeping: the simulator advances the phys
 period per SYNC, so a run is deterministic.
 
 Real-time set-up (when permitted): SCHED_FIFO for the loop thread, mlockall,
-``/dev/cpu_dma_latency`` held at 0, the garbage collector frozen and disabled during
-motion, a short GIL switch interval.  What was refused is reported, never fatal.
+``/dev/cpu_dma_latency`` held at 0, the garbage collector frozen and disabled, a short GIL
+switch interval.  What was refused is reported, never fatal.  It is done once per
+:class:`RealtimeSession`, which lives across runs (the daemon holds one for its life, a
+standalone job one per job): a run starts no set-up pause.  ``collect()`` runs the garbage
+collector only while no drive can produce torque.
+
+Pauses between runs: while torque is possible (the loop's ``torque_possible()``) the time
+between two runs is not left out: it arrives as missed cycles and as one long gap, which
+the loop's stall check judges.  Only a pause with every drive disabled re-anchors the
+grid (counted in ``RunStats.idle_pause_s``).
+
+Host-side fault injection: ``faults`` of kind ``loop_stall`` block the loop thread for
+``value`` s at their cycle or time (``self._sleep``: every other thread keeps running); in
+lockstep the loop's clock jumps by ``value`` instead.
 """
 
 from __future__ import annotations
@@ -62,10 +74,20 @@ class RealtimeSession:
         self._old_policy = None
         self._old_switch = sys.getswitchinterval()
         self._gc_was_enabled = gc.isenabled()
+        self._open = False
 
-    def __enter__(self):
+    @property
+    def is_open(self) -> bool:
+        return self._open
+
+    def open(self) -> "RealtimeSession":
+        """Apply the set-up once (idempotent)."""
+        if self._open:
+            return self
+        self._open = True
         if not self.enabled:
             return self
+        self._gc_was_enabled = gc.isenabled()
         try:
             self._old_policy = (os.sched_getscheduler(0), os.sched_getparam(0))
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.priority))
@@ -95,9 +117,31 @@ class RealtimeSession:
         self.report.switch_interval = "0.1 ms"
         return self
 
+    def collect(self) -> None:
+        """A garbage collection, then freeze again (call only with every drive disabled)."""
+        if self._open and self.enabled:
+            gc.unfreeze()
+            gc.collect()
+            gc.freeze()
+
+    def __enter__(self):
+        return self.open()
+
     def __exit__(self, *exc):
+        self.close()
+
+    def close(self) -> None:
+        """Undo the set-up (idempotent)."""
+        if not self._open:
+            return
+        self._open = False
         if not self.enabled:
             return
+        if self.report.mlockall == "on":
+            try:
+                ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True).munlockall()
+            except OSError:
+                pass
         if self._gc_was_enabled:
             gc.enable()
         gc.unfreeze()
@@ -112,12 +156,15 @@ class RealtimeSession:
                 pass
 
 
+
 @dataclass
 class RunStats:
     cycles: int = 0
     missed: int = 0
     wall_s: float = 0.0
     sim_s: float = 0.0
+    idle_pause_s: float = 0.0  # pauses between runs with every drive disabled (not missed cycles)
+    stalls_injected: int = 0
     lateness_us: np.ndarray = field(default_factory=lambda: np.zeros(0))
     compute_us: np.ndarray = field(default_factory=lambda: np.zeros(0))  # the loop's own work
     step_us: np.ndarray = field(default_factory=lambda: np.zeros(0))  # the whole step, HAL I/O included
@@ -134,6 +181,7 @@ class RunStats:
             "cycles": self.cycles,
             "missed_cycles": self.missed,
             "missed_pct": round(100.0 * self.missed / max(self.cycles + self.missed, 1), 3),
+            "idle_pause_s": round(self.idle_pause_s, 3),
             "wall_s": round(self.wall_s, 3),
             "sim_s": round(self.sim_s, 3),
             "speed_x_realtime": round(self.sim_s / self.wall_s, 2) if self.wall_s > 0 else None,
@@ -145,17 +193,25 @@ class RunStats:
 
 
 class Runner:
-    """Steps a loop on one of the two clocks."""
+    """Steps a loop on one of the two clocks.
+
+    ``realtime``: a :class:`RealtimeSession` held by the caller across runs (opened here on
+    the first run if it is not open yet, never closed here).  Without one, and with
+    ``realtime_setup``, the runner makes its own, opened at the first run and closed by
+    :meth:`close` (or :meth:`finish`).  ``faults``: fault events; the runner takes those of
+    kind ``loop_stall`` (the others belong to the HAL and the simulator).
+    """
 
     def __init__(self, loop, *, lockstep: bool, realtime_setup: bool = True, rt_priority: int = 80,
                  capacity: int = 2_000_000, clock_ns: Callable[[], int] = time.monotonic_ns,
-                 sleep: Callable[[float], None] = time.sleep, spin_us: float = 0.0):
+                 sleep: Callable[[float], None] = time.sleep, spin_us: float = 0.0,
+                 realtime: Optional[RealtimeSession] = None, faults=()):
         self.loop = loop
         self.period = loop.period
         self.lockstep = lockstep
         self.realtime_setup = realtime_setup and not lockstep
         self.rt_priority = rt_priority
-        self.now = 0.0
+        self.now = 0.0  # the loop's clock at the last cycle (readable from any thread)
         self._k = 0  # lockstep cycle counter
         self._lat = np.zeros(capacity)
         self._cmp = np.zeros(capacity)
@@ -168,6 +224,17 @@ class Runner:
         self._clock_ns = clock_ns
         self._sleep = sleep
         self.spin_us = spin_us
+        if realtime is not None:
+            self._rt, self._own_rt = realtime, False
+        else:
+            self._rt, self._own_rt = RealtimeSession(rt_priority, self.realtime_setup), True
+        self._stalls = [e for e in faults if getattr(e, "kind", None) == "loop_stall"]
+        if hasattr(loop, "_driver"):
+            loop._driver = self  # the loop's blocking wrappers (enable(), disable()) cycle through here
+
+    @property
+    def realtime(self) -> RealtimeSession:
+        return self._rt
 
     def _clock_start(self) -> None:
         if self._t0_ns is None:
@@ -187,17 +254,31 @@ class Runner:
         end = self.now + max_s
         wall0 = time.perf_counter()
         sim0 = self.now
-        rt = RealtimeSession(self.rt_priority, self.realtime_setup)
+        self._rt.open()
         if not self.lockstep and self._t0_ns is not None:
-            # the loop was paused on purpose between runs (planning, enabling): start again on
-            # the grid at the present, without counting the pause as missed cycles
             now_ns = self._clock_ns()
-            if now_ns - self._next_ns > period_ns:
-                self._next_ns = now_ns - (now_ns - self._t0_ns) % period_ns
-        self._run(rt, until, end, period, period_ns, loop, stop, on_stop, progress)
+            if now_ns - self._next_ns > period_ns and not self._torque_possible():
+                # every drive disabled: a pause between runs is harmless; start again on the
+                # grid at the present.  With torque possible the pause is not left out: it
+                # comes to the loop as missed cycles and one long gap (the stall check).
+                skipped = (now_ns - self._next_ns) // period_ns
+                self.stats.idle_pause_s += skipped * period
+                self._next_ns += skipped * period_ns
+        self._run(until, end, period, period_ns, loop, stop, on_stop, progress)
         self.stats.wall_s += time.perf_counter() - wall0
         self.stats.sim_s += self.now - sim0
         return self.stats
+
+    def _torque_possible(self) -> bool:
+        fn = getattr(self.loop, "torque_possible", None)
+        return True if fn is None else bool(fn())
+
+    def collect_garbage(self) -> bool:
+        """A garbage collection now if no drive can produce torque (else nothing); True if done."""
+        if self._torque_possible():
+            return False
+        self._rt.collect()
+        return True
 
     def _after_step(self, st: dict, stop, on_stop, until, progress) -> bool:
         """After each cycle: a stop request (once), the end condition, progress every 0.25 s."""
@@ -212,46 +293,69 @@ class Runner:
             progress(self.now)
         return False
 
-    def _run(self, rt, until, end, period, period_ns, loop, stop, on_stop, progress) -> None:
+    def _stall_due(self) -> Optional[float]:
+        """The length of an injected loop_stall due before the next cycle, else None."""
+        if not self._stalls:
+            return None
+        cycle = getattr(self.loop, "cycle", self.stats.cycles)
+        for k, e in enumerate(self._stalls):
+            if (e.at_cycle is not None and cycle >= e.at_cycle) or (e.at_time_s is not None and self.now >= e.at_time_s):
+                del self._stalls[k]
+                self.stats.stalls_injected += 1
+                ev = getattr(self.loop, "event", None)
+                if ev is not None:
+                    ev(self.now, "warning", f"injected loop_stall: the loop thread blocks for {e.value:.3f} s")
+                return max(float(e.value), 0.0)
+        return None
+
+    def _run(self, until, end, period, period_ns, loop, stop, on_stop, progress) -> None:
         st = {"stopped": False, "progress": 0.0}
-        with rt:
-            self.stats.realtime = rt.report.as_dict() if self.realtime_setup else {"mode": "lockstep"}
-            if self.lockstep:
-                while self.now < end:
-                    self._k += 1
-                    self.now = self._k * period
-                    c0 = time.perf_counter()
-                    loop.step(self.now)
-                    self._push(0.0, time.perf_counter() - c0)
-                    if self._after_step(st, stop, on_stop, until, progress):
-                        break
-            else:
-                self._clock_start()
-                sleep = self._sleep
-                mono = self._clock_ns
-                spin_ns = int(self.spin_us * 1000)
-                while self.now < end:
-                    self._next_ns += period_ns
-                    delay = self._next_ns - mono() - spin_ns
-                    if delay > 0:
-                        sleep(delay * 1e-9)
-                    if spin_ns:
-                        while mono() < self._next_ns:  # the last stretch: spin (FACTS.md: p99 70-110 us)
-                            pass
-                    wake = mono()
-                    late = wake - self._next_ns
-                    missed = 0
-                    if late >= period_ns:
-                        missed = late // period_ns
-                        self._next_ns += missed * period_ns
-                        late -= missed * period_ns
-                        self.stats.missed += missed
-                    self.now = (self._next_ns - self._t0_ns) * 1e-9
-                    c0 = time.perf_counter()
-                    loop.step(self.now, late * 1e-9, missed)
-                    self._push(late * 1e-3, time.perf_counter() - c0)
-                    if self._after_step(st, stop, on_stop, until, progress):
-                        break
+        self.stats.realtime = self._rt.report.as_dict() if self.realtime_setup else {"mode": "lockstep" if self.lockstep else "not requested"}
+        if self.lockstep:
+            while self.now < end:
+                missed = 0
+                stall = self._stall_due()
+                if stall:  # the loop's clock jumps: the cycles that did not run are missed
+                    missed = int(round(stall / period))
+                    self._k += missed
+                    self.stats.missed += missed
+                self._k += 1
+                self.now = self._k * period
+                c0 = time.perf_counter()
+                loop.step(self.now, 0.0, missed)
+                self._push(0.0, time.perf_counter() - c0)
+                if self._after_step(st, stop, on_stop, until, progress):
+                    break
+        else:
+            self._clock_start()
+            sleep = self._sleep
+            mono = self._clock_ns
+            spin_ns = int(self.spin_us * 1000)
+            while self.now < end:
+                stall = self._stall_due()
+                if stall:
+                    sleep(stall)  # the loop thread blocks; the heartbeat it sends stops with it
+                self._next_ns += period_ns
+                delay = self._next_ns - mono() - spin_ns
+                if delay > 0:
+                    sleep(delay * 1e-9)
+                if spin_ns:
+                    while mono() < self._next_ns:  # the last stretch: spin (FACTS.md: p99 70-110 us)
+                        pass
+                wake = mono()
+                late = wake - self._next_ns
+                missed = 0
+                if late >= period_ns:
+                    missed = late // period_ns
+                    self._next_ns += missed * period_ns
+                    late -= missed * period_ns
+                    self.stats.missed += missed
+                self.now = (self._next_ns - self._t0_ns) * 1e-9
+                c0 = time.perf_counter()
+                loop.step(self.now, late * 1e-9, missed)
+                self._push(late * 1e-3, time.perf_counter() - c0)
+                if self._after_step(st, stop, on_stop, until, progress):
+                    break
 
     def _push(self, lateness_us: float, step_s: float) -> None:
         i = self._n % self._cap
@@ -261,7 +365,13 @@ class Runner:
         self._n += 1
         self.stats.cycles += 1
 
+    def close(self) -> None:
+        """Undo the real-time set-up if this runner made it (idempotent)."""
+        if self._own_rt:
+            self._rt.close()
+
     def finish(self) -> RunStats:
+        self.close()
         n = min(self._n, self._cap)
         self.stats.lateness_us = self._lat[:n].copy() if not self.lockstep else np.zeros(0)
         self.stats.compute_us = self._cmp[:n].copy()
