@@ -8,7 +8,6 @@ import numpy as np
 import pytest
 
 from rpmctl import kinematics as K
-from rpmctl.config import load_profile, load_sim_build
 from rpmctl.scene import SCENE_TOPIC, TF_TOPIC, SceneTap, frame_transform, schema
 
 
@@ -25,9 +24,9 @@ def _records(g, O, t):
 
 
 def test_scene_and_transform_validate_and_are_rate_limited(validators):
-    prof = load_profile("profiles/robot.yaml")
-    build = load_sim_build("profiles/sim/table1.yaml")
-    g, gt = prof.geometry.to_geometry(), build.geometry.to_geometry()
+    g = K.Geometry.from_mm([[0, 250], [433, 0], [433, 500]], [244] * 3, [244] * 3)
+    gt = K.Geometry.from_mm([[0, 250], [433, 2.1571], [436.5436, 500.4123]], [243.4827, 243.5634, 242.3579],
+                            [243.8194, 243.9168, 246.7952], [2.2215e-3, 1.2223e-3, 2.7343e-3])  # Table I
     tap = SceneTap(g, true_geometry=gt, path_points=[(0.22, 0.19), (0.35, 0.29)], start_ns=1_700_000_000_000_000_000)
     out = []
     for k in range(1000):  # 1 s at 1 kHz
@@ -63,3 +62,16 @@ def test_frame_transform_schema_rejects_a_broken_message(validators):
     del m["rotation"]
     with pytest.raises(jsonschema.ValidationError):
         validators["FrameTransform"].validate(m)
+
+
+def test_shipped_layout_is_current_and_names_recorded_fields():
+    from rpmctl.layout import PLOTTED, SHIPPED, render
+    from rpmctl.recorder import TOPICS
+
+    assert SHIPPED.read_text() == render(), "run: python -m rpmctl.layout"
+    text = SHIPPED.read_text()
+    for pairs in PLOTTED.values():
+        for topic, field in pairs:
+            assert field in TOPICS[topic].fields, (topic, field)
+            assert f"{topic}.{field}" in text
+    assert '"/scene"' in text and '"/events"' in text
