@@ -161,9 +161,16 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
+# libraries whose INFO lines are chatter (canopen logs every SDO and NMT step): WARNING
+# unless -vv asks for everything
+CHATTY = ("canopen", "can")
+
+
 def _setup_logging(verbose: int) -> None:
     level = logging.WARNING if verbose == 0 else logging.INFO if verbose == 1 else logging.DEBUG
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
+    for name in CHATTY:
+        logging.getLogger(name).setLevel(logging.DEBUG if verbose >= 2 else logging.WARNING)
 
 
 # commands whose handlers live outside rpmctl.commands

@@ -48,3 +48,16 @@ def test_an_unusable_input_file_is_exit_2(capsys, tmp_path):
     csv.write_text("set,q1,q2,q3\n")
     assert main(["replay", str(csv)]) == 2
     assert "replay" in capsys.readouterr().err
+
+
+def test_library_chatter_stays_at_warning_unless_asked():
+    import logging
+
+    from rpmctl.cli import _setup_logging
+
+    _setup_logging(1)
+    assert logging.getLogger("canopen").getEffectiveLevel() == logging.WARNING
+    assert logging.getLogger("canopen.sdo.client").getEffectiveLevel() == logging.WARNING
+    _setup_logging(2)
+    assert logging.getLogger("canopen").getEffectiveLevel() == logging.DEBUG
+    _setup_logging(0)
