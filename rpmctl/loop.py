@@ -366,7 +366,7 @@ class ControlLoop:
             self._step(now, lateness, missed)
         except Exception as err:  # a bug, or a hardware call that failed outside read/write
             log.exception("cycle %d failed", self.cycle)
-            self._fault_from_exception(now, "cycle", err)
+            self._fault_from_exception(now, "the cycle", err, "internal_error")
             self._last_done = now
             self._publish(now)
 
@@ -426,7 +426,8 @@ class ControlLoop:
         self.last_closure = clo
         self._follow_hw(now, est)
         mode = self.mode
-        reason = self._check_readings(js, est, dt, clo) if mode is not Mode.FAULT else None
+        # in FAULT and while the fault reset runs, the drives show FAULT by design: no checks
+        reason = self._check_readings(js, est, dt, clo) if mode is not Mode.FAULT and mode is not Mode.RESETTING else None
         if mode is Mode.IDLE:
             self.not_ready = self._readiness(None)
         out = None
@@ -763,11 +764,11 @@ class ControlLoop:
         log.error("FAULT %s: %s", reason, detail)
         self._event(now, "error", f"FAULT {reason}: {detail}")
 
-    def _fault_from_exception(self, now: float, where: str, err: BaseException) -> None:
+    def _fault_from_exception(self, now: float, where: str, err: BaseException, reason: str = "hal_error") -> None:
         self.hal_errors += 1
         text = f"{where} raised {type(err).__name__}: {err}"
         if self.mode is not Mode.FAULT:
-            self._group_fault(now, "hal_error", text)
+            self._group_fault(now, reason, text)
         elif self.hal_errors <= 3 or not self._rate_limited("hal_error", now):
             self._event(now, "error", f"in FAULT: {text} ({self.hal_errors} HAL errors)")
 

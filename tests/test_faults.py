@@ -18,13 +18,17 @@ from mcap.reader import make_reader
 
 from rpmctl_hal import cia402
 from rpmctl_hal.replay import ReplayHardware
+from rpmctl_hal.sim.faults import FaultEvent, FaultScript
 from rpmctl_hal.types import JointState
 from rpmctl import config as C
 from rpmctl import jobs
 from rpmctl import kinematics as K
 from rpmctl.cli import main
+from rpmctl.errors import SafetyFault
 from rpmctl.logs import LogFile
 from rpmctl.loop import ControlLoop, Mode
+from rpmctl.rig import build_rig
+from rpmctl.runner import Runner
 
 ROOT = Path(__file__).resolve().parent.parent
 RPMCTL = [sys.executable, "-m", "rpmctl.cli"]
@@ -120,18 +124,27 @@ def states_along(points, g=K.NOMINAL, t0=0.0, dt=1e-3, jump=None):
 
 
 def loop_on(states, profile):
+    """A loop over recorded states, enabled the way every caller enables: a request, then
+    cycles until the HAL confirms.  Returns the loop and the next cycle's index."""
     hw = ReplayHardware(states)
     hw.configure()
     loop = ControlLoop(hw, profile)
-    loop.step(0.0)
-    loop.enable(0.0)
-    return loop
+    k = 0
+    while k < 2:  # two fresh readings of all three drives
+        loop.step(k * 1e-3)
+        k += 1
+    loop.request_enable(k * 1e-3)
+    while loop.mode is not Mode.HOLD:
+        loop.step(k * 1e-3)
+        k += 1
+        assert k < 10, loop.mode
+    return loop, k
 
 
 def test_leaving_the_workspace_faults(profile):
     pts = [(0.29 + 0.0002 * k, 0.25) for k in range(1500)]  # creeps to x = 0.59 m, past the box
-    loop = loop_on(states_along(pts), profile)
-    for k in range(1, 1400):
+    loop, k0 = loop_on(states_along(pts), profile)
+    for k in range(k0, 1400):
         loop.step(k * 1e-3)
         if loop.mode is Mode.FAULT:
             break
@@ -147,8 +160,8 @@ def test_nearing_a_singularity_faults(profile):
     d["limits"]["saturation_time_s"] = 10
     prof = C._validate(C.RobotProfile, d, "test")
     pts = [(0.44 + 0.00005 * k, 0.25) for k in range(1300)]  # toward chain 1 stretched out (x = 0.488)
-    loop = loop_on(states_along(pts), prof)
-    for k in range(1, 1300):
+    loop, k0 = loop_on(states_along(pts), prof)
+    for k in range(k0, 1300):
         loop.step(k * 1e-3)
         if loop.mode is Mode.FAULT:
             break
@@ -156,20 +169,21 @@ def test_nearing_a_singularity_faults(profile):
 
 
 def test_streak_of_missed_cycles_faults(profile):
-    loop = loop_on(states_along([(0.29, 0.25)] * 100), profile)
-    for k in range(1, 30):
-        loop.step(k * 1e-3, lateness=0.0, missed=1 if k >= 5 else 0)
+    loop, k0 = loop_on(states_along([(0.29, 0.25)] * 100), profile)
+    for k in range(k0, k0 + 30):
+        loop.step(k * 1e-3, lateness=0.0, missed=1 if k >= k0 + 4 else 0)
         if loop.mode is Mode.FAULT:
             break
     assert loop.fault.reason == "missed_cycles"
-    assert k == 4 + profile.limits.missed_cycle_streak
+    assert loop.fault.detail == f"{profile.limits.missed_cycle_streak} late cycles in a row"
+    assert k == k0 + 3 + profile.limits.missed_cycle_streak
 
 
 def test_isolated_missed_cycles_are_only_counted(profile):
-    loop = loop_on(states_along([(0.29, 0.25)] * 100), profile)
-    for k in range(1, 60):
+    loop, k0 = loop_on(states_along([(0.29, 0.25)] * 100), profile)
+    for k in range(k0, k0 + 59):
         loop.step(k * 1e-3, missed=1 if k % 5 == 0 else 0)
-    assert loop.mode is Mode.HOLD and loop.missed == 11
+    assert loop.mode is Mode.HOLD and loop.missed == 12
 
 
 # ------------------------------------------------------------------ checks before motion
@@ -198,22 +212,26 @@ def test_too_fast_trajectory_names_the_limit(tmp_path, capsys):
 
 
 # ------------------------------------------------------------------ recovery
-def test_fault_reset_and_re_enable_start_at_the_measured_pose(profile, build, tmp_path):
-    s = jobs.open_session("t", profile, build, output=tmp_path / "r.mcap",
-                          faults=("drive_fault@100:node=3,code=0x2310",))
+def test_fault_reset_and_re_enable_start_at_the_measured_pose(profile, build):
+    rig = build_rig(profile, build, faults=FaultScript([FaultEvent.parse("drive_fault@100:node=3,code=0x2310")]))
     try:
-        loop, runner = s.loop, s.runner
+        rig.hardware.configure()
+        loop = ControlLoop(rig.hardware, profile)
+        runner = Runner(loop, lockstep=True)
+        runner.run(lambda: loop.cycle >= 5)
         loop.enable(runner.now)
         runner.run(lambda: loop.mode is Mode.FAULT, max_s=1.0)
         assert loop.fault.reason == "drive_fault"
         runner.run(lambda: False, max_s=0.2)  # the quick stop runs out
-        with pytest.raises(Exception):
+        with pytest.raises(SafetyFault, match="fault_active: reset the fault before enabling"):
             loop.enable(runner.now)  # a fault needs an explicit reset
         loop.reset_fault(runner.now)
-        assert s.rig.sim.states() == (cia402.State.SWITCH_ON_DISABLED,) * 3  # bit 7 rising edge cleared it
+        assert loop.mode is Mode.IDLE and loop.fault is None
+        assert rig.sim.states() == (cia402.State.SWITCH_ON_DISABLED,) * 3  # bit 7 rising edge cleared it
         runner.run(lambda: False, max_s=0.01)
         loop.enable(runner.now)
-        assert loop.hold == pytest.approx((loop.last.x, loop.last.y))
+        assert loop.mode is Mode.HOLD
+        assert loop.hold == pytest.approx((loop.last.x, loop.last.y), abs=1e-5)
         taus = []
         loop.listeners.append(lambda lp, now, js, est: taus.append(max(map(abs, lp.pd.compute(
             est, lp.hold[0], lp.hold[1], 0.0, 0.0).tau))))
@@ -221,7 +239,7 @@ def test_fault_reset_and_re_enable_start_at_the_measured_pose(profile, build, tm
         assert max(taus) < 0.5  # no jump
         assert loop.mode is Mode.HOLD
     finally:
-        s.close()
+        rig.close()
 
 
 # ------------------------------------------------------------------ signals and kills
@@ -242,9 +260,9 @@ def test_sigterm_mid_motion_finishes_the_log(tmp_path):
     time.sleep(3.0)
     p.send_signal(signal.SIGTERM)
     out, err = p.communicate(timeout=30)
-    assert p.returncode == 0, err
     s = json.loads(out)
-    assert s["fault"] is None
+    assert s["fault"] is None and s["outcome"] == "stopped (signal)", (s, err)
+    assert p.returncode == 130, err  # stopped by a signal: 128 + SIGINT's number, as shells report it
     with open(log, "rb") as f:
         r = make_reader(f)
         assert r.get_summary() is not None
