@@ -119,3 +119,66 @@ def test_vectorised_over_leading_axes():
     assert q.shape == (3, 4, 3)
     assert K.forward(K.TABLE_I, q).shape == (3, 4, 2)
     assert K.jacobian(K.TABLE_I, P).shape == (3, 4, 3, 2)
+
+
+# ------------------------------------------------------------------ closure (the redundant encoder)
+@pytest.mark.parametrize("name", GEOMS)
+def test_consistent_readings_close(name):
+    g = GEOMS[name]
+    P, q = workspace_grid(g)
+    assert np.nanmax(K.closure_residuals(g, q)) * 1e3 < 1e-9  # mm
+
+
+def test_a_chain_off_by_e_misses_the_other_two_by_exactly_e():
+    """Readings of the Table I build; the model has chain k's passive link 1 mm too long:
+    the other two chains meet at the true point, which chain k misses by exactly 1 mm."""
+    P, q = workspace_grid(K.TABLE_I, 12)
+    for k in range(3):
+        lb = K.TABLE_I.passive.copy()
+        lb[k] += 1e-3
+        r = K.closure_residuals(K.TABLE_I.replace(passive=lb), q)
+        assert np.abs(r[:, k] - 1e-3).max() < 1e-12
+
+
+def test_one_reading_cannot_tell_which_chain_is_wrong():
+    """r_i |n_j x n_k| is the same for every chain i (n the passive link directions): the
+    closure is one number, whatever chain carries the error (checked to first order)."""
+    g = K.NOMINAL
+    P, q = workspace_grid(g, 10)
+    lb = g.passive.copy()
+    lb[1] += 1e-8  # small: where two passive links are nearly parallel the second order shows early
+    r = K.closure_residuals(g.replace(passive=lb), q)
+    qb = K.passive_angles(g, P, q)
+    n = np.stack((np.cos(qb), np.sin(qb)), -1)
+    cross = lambda a, b: np.abs(a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0])  # noqa: E731
+    inv = np.stack([r[:, i] * cross(n[:, (i + 1) % 3], n[:, (i + 2) % 3]) for i in range(3)], -1)
+    assert (np.abs(inv - inv[:, 1:2]).max(-1) / inv[:, 1]).max() < 1e-3
+    assert r.max() > 50 * r[:, 1].max()  # leaving out one chain of a near-parallel pair: far off
+
+
+def test_closure_of_a_zero_offset_matches_its_first_order_effect():
+    """Joint k read delta too high: chain k misses by la_k |sin(qb_k - th_k)| delta (finite difference)."""
+    g = K.TABLE_I
+    P, q = workspace_grid(g, 8)
+    delta = 1e-7
+    qb = K.passive_angles(g, P, q)
+    th = q + g.bias
+    for k in range(3):
+        dq = np.zeros(3)
+        dq[k] = delta
+        r = K.closure_residuals(g, q + dq)[:, k]
+        expect = g.active[k] * np.abs(np.sin(qb[:, k] - th[:, k])) * delta
+        assert np.allclose(r, expect, rtol=1e-4, atol=1e-15)
+
+
+def test_scalar_closure_matches_arrays():
+    ck = K.CycleKinematics(K.NOMINAL)
+    P, q = workspace_grid(K.TABLE_I, 9)
+    for qq in (q, q * np.array([1.0, 50 / 51, 1.0]), q + np.array([0.0, 0.0, 0.02])):
+        r = K.closure_residuals(K.NOMINAL, qq)
+        O = K.forward(K.NOMINAL, qq)
+        for i in range(len(qq)):
+            c = ck.closure(*qq[i], *O[i])
+            finite = np.isfinite(r[i])
+            assert np.allclose(np.array(c)[finite], r[i][finite], rtol=1e-9, atol=1e-13)
+            assert np.all(np.isinf(np.array(c)[~finite]))
