@@ -167,56 +167,90 @@ def _progress_bar(total_s: float, enabled: bool, desc: str):
     return update, bar.close
 
 
+def _pair(v, unit="mm") -> str:
+    if v is None:
+        return f"{'n/a':>9}     {'n/a':>9}   "
+    return f"{v[0]:9.4f} {unit}  {v[1]:9.4f} {unit}"
+
+
 def print_track_summary(s: dict) -> None:
     print(f"trajectory      {s['trajectory']}  ({s['mode']})")
-    print(f"duration        {s['duration_s']:.3f} s planned, {s['cycles']} cycles")
+    print(f"outcome         {s['outcome']}")
+    print(f"duration        {s['duration_s']:.3f} s planned, {s['cycles']} cycles, {s['path_cycles']} on the path")
     print("                      X            Y")
-    print(f"max error       {s['max_error_mm'][0]:9.4f} mm  {s['max_error_mm'][1]:9.4f} mm   (encoders, path phases)")
-    print(f"rms error       {s['rms_error_mm'][0]:9.4f} mm  {s['rms_error_mm'][1]:9.4f} mm")
+    print(f"max error       {_pair(s['max_error_mm'])}   (encoders, path phases)")
+    print(f"rms error       {_pair(s['rms_error_mm'])}")
     if "true_max_error_mm" in s:
-        print(f"true max error  {s['true_max_error_mm'][0]:9.4f} mm  {s['true_max_error_mm'][1]:9.4f} mm   (simulator physics)")
-        print(f"true rms error  {s['true_rms_error_mm'][0]:9.4f} mm  {s['true_rms_error_mm'][1]:9.4f} mm")
-    print(f"peak torque     {s['max_torque_nm']:.3f} N*m ({s['saturated_cycles']} saturated cycles)")
-    lp = s["loop"]
-    lat = lp["lateness_us"]
-    cmp_ = lp["compute_us"]
-    if lat["p50"] is not None:
-        print(f"loop            lateness p50 {lat['p50']} us, p99 {lat['p99']} us, p99.9 {lat['p99.9']} us, max {lat['max']} us")
-    stp = lp["step_us"]
-    print(f"                compute p50 {cmp_['p50']} us, p99 {cmp_['p99']} us (step with the HAL's I/O: p50 "
-          f"{stp['p50']} us, p99 {stp['p99']} us)")
-    print(f"                missed {s['missed_cycles']} ({lp['missed_pct']} %); {lp['speed_x_realtime']}x real time")
-    if lp.get("realtime") and "sched_fifo" in lp["realtime"]:
-        print(f"real time       {', '.join(f'{k} {v}' for k, v in lp['realtime'].items())}")
-    print(f"recorder        {s['recorder_dropped']} records dropped")
+        print(f"true max error  {_pair(s['true_max_error_mm'])}   (simulator physics)")
+        print(f"true rms error  {_pair(s['true_rms_error_mm'])}")
+    peak = "n/a" if s["max_torque_nm"] is None else f"{s['max_torque_nm']:.3f} N*m"
+    print(f"peak torque     {peak} ({s['saturated_cycles']} saturated cycles)")
+    lp = s.get("loop")
+    if lp:
+        lat = lp["lateness_us"]
+        cmp_ = lp["compute_us"]
+        if lat["p50"] is not None:
+            print(f"loop            lateness p50 {lat['p50']} us, p99 {lat['p99']} us, p99.9 {lat['p99.9']} us, max {lat['max']} us")
+        stp = lp["step_us"]
+        print(f"                compute p50 {cmp_['p50']} us, p99 {cmp_['p99']} us (step with the HAL's I/O: p50 "
+              f"{stp['p50']} us, p99 {stp['p99']} us)")
+        print(f"                missed {s['missed_cycles']} ({lp['missed_pct']} %); {lp['speed_x_realtime']}x real time")
+        if lp.get("realtime") and "sched_fifo" in lp["realtime"]:
+            print(f"real time       {', '.join(f'{k} {v}' for k, v in lp['realtime'].items())}")
+    if "recorder_dropped" in s:
+        print(f"recorder        {s['recorder_dropped']} records dropped")
     print(f"log             {s['log']}")
+    for d in s.get("drives_after") or []:
+        if "node_id" in d:
+            emcy = ", ".join(d.get("emcy") or []) or "none"
+            print(f"drive {d['node_id']} after   {d.get('state')}; EMCY {emcy}")
     if s.get("fault"):
-        print(f"FAULT           {s['fault']['reason']}: {s['fault']['detail']} (cycle {s['fault']['cycle']})")
+        print(f"FAULT           {s['fault']['reason']}: {s['fault']['detail']} (cycle {s['fault'].get('cycle')})")
+    for w in s.get("warnings") or []:
+        print(f"WARNING: {w}")
 
 
-def plot_errors(trace, path: str, title: str) -> None:
-    import matplotlib
+def _job_request(args, cmd: str, profile) -> dict:
+    """Every option of a job, for the daemon: the content of the files (the service cannot
+    see the users' files), paths resolved here; the daemon refuses what it cannot honour."""
+    req: dict = {"cmd": cmd}
+    if getattr(args, "profile", None):
+        req["profile"] = C.profile_to_dict(profile)
+        req["profile_source"] = str(Path(args.profile).resolve())
+    if getattr(args, "sim_build", None):
+        req["sim_build"] = args.sim_build
+    if getattr(args, "fault", None):
+        req["faults"] = list(args.fault)
+    if getattr(args, "plot", None):
+        req["plot"] = str(Path(args.plot).resolve())
+    return req
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    import numpy as np
 
-    d = trace.view()
-    fig, axes = plt.subplots(2, 1, figsize=(7, 5), sharex=True)
-    t = d[:, 0] - (d[0, 0] if len(d) else 0.0)
-    for ax, col, tcol, name in ((axes[0], 1, 3, "X"), (axes[1], 2, 4, "Y")):
-        ax.plot(t, d[:, col] * 1e3, label="from the encoders")
-        if np.isfinite(d[:, tcol]).any():
-            ax.plot(t, d[:, tcol] * 1e3, "--", label="true (simulator)")
-        ax.set_ylabel(f"{name} error (mm)")
-        ax.grid(True, alpha=0.3)
-        ax.legend(loc="upper right", fontsize=8)
-    axes[1].set_xlabel("time on the path (s)")
-    fig.suptitle(title)
-    fig.tight_layout()
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+def _hand_to_daemon(args, req: dict) -> int | None:
+    """Run the job on a listening daemon; None when there is none (run standalone)."""
+    from .client import daemon_running, run_job, socket_path
+    from .jobs import exit_code
+
+    path = socket_path(args)
+    if getattr(args, "standalone", False) or not daemon_running(path):
+        return None
+    event, final = run_job(path, req, json_out=args.json, ready_timeout_s=float(getattr(args, "wait_ready", None) or 30.0),
+                           show_progress=not getattr(args, "no_progress", False))
+    if event in ("rejected", "error") or not final.get("ok", False) and "outcome" not in final:
+        if args.json:
+            _print_json(final)
+        else:
+            print(f"rpmctl {req['cmd']}: the daemon refused the job: {final.get('error')}", file=sys.stderr)
+        return 2 if event == "rejected" else 1
+    final.pop("event", None)
+    final.pop("ok", None)
+    if args.json:
+        _print_json(final)
+    elif req["cmd"] == "track":
+        print_track_summary(final)
+    else:
+        _print_calibration(final)
+    return exit_code(final) if req["cmd"] == "track" else _calibration_exit(final)
 
 
 def cmd_track(args) -> int:
@@ -225,13 +259,13 @@ def cmd_track(args) -> int:
     profile = load_profile_arg(args)
     build = load_build_arg(args, profile)
     traj = C.load_trajectory(args.file)
-    if not args.standalone:
-        from .client import try_daemon
-
-        handled = try_daemon(args, {"cmd": "track", "file": str(Path(C.resolve_named(args.file, "trajectories")).resolve()),
-                                    "output": args.output})
-        if handled is not None:
-            return handled
+    req = _job_request(args, "track", profile)
+    req.update(name=traj.name, trajectory=Path(traj.source).read_text(), realtime=bool(args.realtime))
+    if args.output:
+        req["output"] = str(Path(args.output).resolve())
+    handled = _hand_to_daemon(args, req)
+    if handled is not None:
+        return handled
     update, close = _progress_bar(1.0, not args.no_progress and not args.json, "track")
     stop = _signal_stop()
     try:
@@ -240,14 +274,16 @@ def cmd_track(args) -> int:
     finally:
         close()
         _restore_signals()
-    if args.plot and res.trace is not None:
-        plot_errors(res.trace, args.plot, f"{traj.name}: tracking errors ({profile.name} profile)")
+    if args.plot:
+        from .plots import track_figure
+
+        track_figure([res.log], args.plot)
         res.summary["plot"] = args.plot
     if args.json:
         _print_json(res.summary)
     else:
         print_track_summary(res.summary)
-    return 1 if res.fault is not None else 0
+    return jobs.exit_code(res.summary)
 
 
 _old_handlers: dict = {}
@@ -258,14 +294,16 @@ def _signal_stop():
     import signal
     import threading
 
-    ev = threading.Event()
+    from .jobs import StopFlag
+
+    ev = StopFlag()
     if threading.current_thread() is not threading.main_thread():
         return ev
 
     def handler(signum, frame):
         if ev.is_set():  # second signal: the loop is already stopping; do not kill the log
             return
-        ev.set()
+        ev.set("signal")
 
     for sig in (signal.SIGINT, signal.SIGTERM):
         _old_handlers[sig] = signal.signal(sig, handler)
@@ -282,40 +320,20 @@ def _restore_signals():
 
 # ------------------------------------------------------------------ drives
 def cmd_drives(args) -> int:
-    from rpmctl_hal.types import JointCommand
-
-    from .rig import build_rig
+    from . import jobs
 
     profile = load_profile_arg(args)
     build = load_build_arg(args, profile)
-    rig = build_rig(profile, build)
+    rig, loop, runner = jobs.build_machine(profile, build)
     report = {"bus": bus_summary(profile), "mode": "simulator" if rig.sim else "hardware", "drives": []}
     try:
         hw = rig.hardware
         hw.configure()
         report["drives"] = hw.describe()
         if args.enable_test:
-            test = {"steps": []}
-            hw.activate()
-            test["steps"].append({"step": "enable", "states": [d["state"] for d in hw.describe()]})
-            period = profile.period_s
-            n = int(round(1.0 / period))
-            t0 = time.monotonic()
-            stale = 0
-            for k in range(n):
-                js = hw.read(k * period)
-                stale += 3 - sum(js.fresh)
-                hw.write(JointCommand((0.0, 0.0, 0.0)))
-                if not rig.lockstep:
-                    delay = t0 + (k + 1) * period - time.monotonic()
-                    if delay > 0:
-                        time.sleep(delay)
-            test["steps"].append({"step": "zero torque for 1 s", "cycles": n, "stale_tpdos": stale,
-                                  "position_rad": list(js.position)})
-            hw.deactivate()
-            test["steps"].append({"step": "disable", "states": [d["state"] for d in hw.describe()]})
-            test["ok"] = all(s == "SWITCH ON DISABLED" for s in test["steps"][-1]["states"])
-            report["enable_test"] = test
+            eng = jobs.InlineEngine(rig, loop, runner, profile, build)
+            eng.cycles(5)
+            report["enable_test"] = jobs.enable_test_job(eng)
     finally:
         rig.close()
     if args.json:
@@ -371,9 +389,38 @@ def _line_check(profile, calibrated_path, build) -> dict:
     return out
 
 
-def cmd_calibrate(args) -> int:
+def _print_calibration(report: dict) -> None:
     from .calibration import run as R
-    from .calibration.collect import write_csv
+
+    print(f"outcome         {report.get('outcome', 'completed')}")
+    if "parameters" in report and "std" in report:
+        R.print_report(report)
+    if "line_check" in report:
+        lc = report["line_check"]
+        print(f"paper's line    true max error nominal {lc['nominal']['true_max_error_mm']} mm, "
+              f"calibrated {lc['calibrated']['true_max_error_mm']} mm")
+    for key, name in (("log", "log"), ("readings_csv", "readings"), ("output", "profile")):
+        if report.get(key):
+            print(f"{name:16}{report[key]}" + (f"  (rpmctl track --profile {report[key]} ...)" if key == "output" else ""))
+    for d in report.get("drives_after") or []:
+        if "node_id" in d:
+            print(f"drive {d['node_id']} after   {d.get('state')}; EMCY {', '.join(d.get('emcy') or []) or 'none'}")
+    if report.get("fault"):
+        print(f"FAULT           {report['fault']['reason']}: {report['fault']['detail']}")
+
+
+def _calibration_exit(report: dict) -> int:
+    from .jobs import exit_code
+
+    code = exit_code(report)
+    if code:
+        return code
+    return 0 if report.get("trusted") else 1
+
+
+def cmd_calibrate(args) -> int:
+    from . import jobs
+    from .calibration import run as R
     from .calibration.params import parse_datum
 
     profile = load_profile_arg(args)
@@ -382,64 +429,60 @@ def cmd_calibrate(args) -> int:
     validation = R.resolve_path(args.validation)
     parse_datum(args.datum, profile.geometry.to_geometry())  # a bad datum fails before any motion
     settings = R.settings_from_args(args.paper_settings, args.seed, args.maxiter)
-    output = Path(args.output or "calibrated.yaml")
-    if profile.source and output.resolve() == Path(profile.source).resolve():
-        raise ConfigError(f"--output {output}: refusing to overwrite the nominal profile; choose another file")
-    if not args.standalone:
-        from .client import try_daemon
-
-        handled = try_daemon(args, {"cmd": "calibrate", "path": args.path, "validation": args.validation,
-                                    "datum": args.datum, "seed": args.seed, "paper_settings": args.paper_settings,
-                                    "output": str(output.resolve())})
-        if handled is not None:
-            return handled
+    output = jobs.calibration_output_checked(Path(args.output or "calibrated.yaml"), profile)
+    req = _job_request(args, "calibrate", profile)
+    req.update(path=args.path if args.path in R.PATHS else Path(traj.source).read_text(),
+               validation=args.validation if args.validation == R.VALIDATION else Path(validation.source).read_text(),
+               datum=args.datum, seed=args.seed, maxiter=args.maxiter, paper_settings=bool(args.paper_settings),
+               output=str(output.resolve()), line_check=bool(profile.bus.simulate and not args.no_line_check))
+    if args.log:
+        req["log"] = str(Path(args.log).resolve())
+    handled = _hand_to_daemon(args, req)
+    if handled is not None:
+        return handled
     t0 = time.perf_counter()
     update, close = _progress_bar(1.0, not args.no_progress and not args.json, "calibrate")
     stop = _signal_stop()
+    s = jobs.open_standalone("calibrate", profile, build, output=args.log,
+                             attach=[("calibration_path.yaml", traj.source), ("validation_path.yaml", validation.source)],
+                             extra_metadata={"calibration": {"path": traj.name, "validation": validation.name}})
+    report: dict = {}
     try:
-        session, cal, val = R.collect(profile, build, traj, validation, log_path=args.log, progress=update, stop=stop)
-    finally:
-        close()
-        _restore_signals()
-    try:
-        session.release()  # no torque, no bus while the optimiser runs; the log stays open
-        csv_path = output.with_suffix(".readings.csv")
-        write_csv(csv_path, [(0, *cal), (1, *val)])
-        de_update, de_close = _de_progress(not args.no_progress and not args.json, settings.maxiter)
         try:
-            ident, report = R.run_identify(cal[0], val[0], profile, args.datum, settings,
-                                           build=build if profile.bus.simulate else None,
-                                           data_sha=R.sha256_of(csv_path), data_source=str(csv_path), progress=de_update)
+            col = jobs.calibrate_collect_job(s.engine, traj, validation, s.recorder, progress=update, stop=stop)
         finally:
-            de_close()
-        session.recorder.add_metadata("calibration_result", {**report["parameters"], "datum": args.datum,
-                                                             "seed": args.seed, "maxiter": settings.maxiter})
+            close()
+            _restore_signals()
+        s.release()  # no torque, no bus while the optimiser runs; the log stays open
+        report["outcome"] = str(col.outcome)
+        if col.outcome.kind == "completed":
+            de_update, de_close = _de_progress(not args.no_progress and not args.json, settings.maxiter)
+            try:
+                report.update(jobs.identify_and_write(col, profile, build, args.datum, settings, output, s.recorder,
+                                                      de_update, seed=args.seed))
+            finally:
+                de_close()
     finally:
-        session.close()
+        s.close()
+    loop = s.engine.loop
+    report["fault"] = None if loop.fault is None else {"reason": loop.fault.reason, "detail": loop.fault.detail}
+    report["drives_after"] = s.drives_after
     report["path"] = traj.name
-    report["log"] = str(session.recorder.path)
-    report["readings_csv"] = str(csv_path)
-    R.write_profile(output, R.calibrated_profile(profile, ident, report), profile.source)
-    report["output"] = str(output)
-    if profile.bus.simulate and not args.no_line_check:
+    report["log"] = str(s.recorder.path)
+    geometry = report.pop("_identified_geometry", None)
+    if geometry is not None and profile.bus.simulate and not args.no_line_check:
         report["line_check"] = _line_check(profile, output, build)
-    if args.plot:
-        geoms = {"nominal": profile.geometry.to_geometry(), "identified": ident.geometry}
-        report["plots"] = R.plot_validation(val[0], geoms, Path(args.plot))
+    if geometry is not None and args.plot:
+        report["plots"] = R.plot_validation(col.val[0], {"nominal": profile.geometry.to_geometry(), "identified": geometry},
+                                            Path(args.plot))
     report["time_s"] = round(time.perf_counter() - t0, 3)
     if args.json:
         _print_json(report)
     else:
-        print(f"path            {traj.name}: {len(cal[0])} stations; validation {validation.name}: {len(val[0])}")
-        R.print_report(report)
-        if "line_check" in report:
-            lc = report["line_check"]
-            print(f"paper's line    true max error nominal {lc['nominal']['true_max_error_mm']} mm, "
-                  f"calibrated {lc['calibrated']['true_max_error_mm']} mm")
-        print(f"log             {report['log']}")
-        print(f"readings        {report['readings_csv']}")
-        print(f"profile         {report['output']}  (rpmctl track --profile {report['output']} ...)")
-    return 0 if report["trusted"] else 1
+        if geometry is not None:
+            print(f"path            {traj.name}: {len(col.cal[0])} stations; validation {validation.name}: {len(col.val[0])}")
+        _print_calibration(report)
+    return _calibration_exit(report)
 
 
 def cmd_identify(args) -> int:

@@ -1,44 +1,54 @@
 """``rpmctl serve``: the system service that owns the bus and the loop.
 
-Threads: the loop thread (the only one that touches the hardware: it runs the control
-loop continuously, and the jobs on it), one thread per control-socket client, and the
-systemd watchdog.  Clients never call the hardware: they queue a command that the loop
-thread takes between cycles (enable, disable, reset, jobs) or set a flag that a loop
-listener acts on within one cycle (stop, estop).
+The service only: the control socket and its protocol (:mod:`rpmctl.client`), sd_notify,
+signals and the lifecycle.  The job logic is :mod:`rpmctl.jobs`, the same as the
+standalone commands'.
 
-Start-up is INACTIVE (no torque) until a client enables; a restart by systemd comes back
-INACTIVE too.  SIGTERM: a ramped stop, drives disabled, the job's log finished, exit 0.
-SIGHUP: reload the configuration when idle, refuse (logged) during motion.
+Threads, and what each may do:
+
+* the loop thread (:class:`~rpmctl.jobs.ThreadedEngine`) cycles from start-up to shutdown,
+  at the configured rate, in every mode; it never touches a socket or a file;
+* the socket thread serves every client with one ``selectors`` loop: a bounded number of
+  clients (``max_clients``), a short idle timeout, per-client bounded outboxes (a client
+  that stops reading loses progress messages, counted, and is disconnected after
+  ``max_dropped_messages``); replies from other threads are posted to it through a queue;
+* one job thread at a time plans, checks, opens and closes the log and waits for the loop;
+  identification runs in a worker process;
+* the watchdog thread pings systemd only while the loop cycles.
+
+Start-up is INACTIVE (no torque); ``status`` says ``ready: false`` with the reason until the
+bus is up and the loop holds an estimate from fresh readings of all three drives, and
+``enable`` is refused until then.  SIGTERM: the job stopped (ramped), the drives disabled,
+the log finished, exit 0.  SIGHUP: reload the configuration when idle, refuse during motion.
 """
 
 from __future__ import annotations
 
+import collections
 import grp
 import json
 import logging
 import os
 import queue
+import selectors
 import signal
 import socket
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Optional
+from typing import Callable, Optional
 
 from pydantic import BaseModel, ConfigDict, Field
 
 from . import config as C
+from . import jobs
+from .client import (DEFAULT_SOCKET, PROTOCOL_VERSION, CalibrateRequest, ProtocolError, TrackRequest,
+                     parse_request)
 from .errors import ConfigError, PlanningError, RpmctlError, SafetyFault
-from .loop import ControlLoop, Mode, TrackingStats
-from .recorder import Recorder
-from .rig import build_rig
-from .runner import Runner
+from .loop import Mode
 
 log = logging.getLogger("rpmctl.daemon")
-
-DEFAULT_SOCKET = "/run/rpmctl/control.sock"
-PROTOCOL_VERSION = 1
 
 
 class ServiceConfig(BaseModel):
@@ -49,7 +59,11 @@ class ServiceConfig(BaseModel):
     socket_mode: int = Field(0o660, ge=0, le=0o777)
     socket_group: Optional[str] = None
     log_dir: str = "runs"
-    max_request_bytes: int = Field(65536, ge=256, le=16 * 1024 * 1024)
+    max_request_bytes: int = Field(8 * 1024 * 1024, ge=256, le=64 * 1024 * 1024)
+    max_clients: int = Field(16, ge=1, le=1024)
+    idle_timeout_s: float = Field(10.0, gt=0, le=3600)  # a client with nothing pending and silent this long
+    outbox_messages: int = Field(64, ge=4, le=100_000)  # progress beyond this is dropped (counted)
+    max_dropped_messages: int = Field(40, ge=1, le=1_000_000)  # then the client is disconnected
     status_interval_s: float = Field(1.0, gt=0, le=60)
 
 
@@ -83,31 +97,221 @@ class Notifier:
                 log.debug("sd_notify: %s", err)
 
 
+# ------------------------------------------------------------------ the control socket
+class Conn:
+    """One client: its buffers belong to the socket thread."""
+
+    _ids = 0
+
+    def __init__(self, sock: socket.socket):
+        Conn._ids += 1
+        self.id = Conn._ids
+        self.sock = sock
+        self.inbuf = b""
+        self.out: collections.deque = collections.deque()
+        self.out_off = 0
+        self.last_rx = time.monotonic()
+        self.pending = 0  # replies still to come (a command in progress, a job)
+        self.dropped = 0
+        self.alive = True
+        self.close_after_flush = False
+
+
+class ControlServer:
+    """All clients on one thread with ``selectors``; ``post()`` is the only entry from
+    other threads (a queue the socket thread drains every 10 ms)."""
+
+    def __init__(self, srv: socket.socket, cfg: ServiceConfig, handle: Callable[["Conn", object], None],
+                 on_close: Callable[["Conn"], None]):
+        self.srv = srv
+        self.cfg = cfg
+        self.handle = handle
+        self.on_close = on_close
+        self.sel = selectors.DefaultSelector()
+        self.conns: dict[int, Conn] = {}
+        self._posts: queue.SimpleQueue = queue.SimpleQueue()
+        self.stop = threading.Event()
+        self.refused = 0  # connections refused over the limit
+        self.served = 0
+        self.dropped = 0
+        self.disconnected_slow = 0
+        srv.setblocking(False)
+        self.sel.register(srv, selectors.EVENT_READ, None)
+
+    # -------------------------------------------------------------- other threads
+    def post(self, conn: Optional[Conn], msg: dict, *, droppable: bool = False, final: bool = False) -> None:
+        if conn is not None:
+            self._posts.put((conn, msg, droppable, final))
+
+    # -------------------------------------------------------------- the socket thread
+    def run(self) -> None:
+        last_idle_check = time.monotonic()
+        while not self.stop.is_set():
+            try:
+                events = self.sel.select(timeout=0.01)
+            except OSError:
+                return
+            for key, mask in events:
+                if key.data is None:
+                    self._accept()
+                    continue
+                conn = key.data
+                if mask & selectors.EVENT_READ:
+                    self._read(conn)
+                if conn.alive and mask & selectors.EVENT_WRITE:
+                    self._flush(conn)
+            self._drain_posts()
+            now = time.monotonic()
+            if now - last_idle_check > 0.25:
+                last_idle_check = now
+                for conn in list(self.conns.values()):
+                    if conn.pending <= 0 and not conn.out and now - conn.last_rx > self.cfg.idle_timeout_s:
+                        self._close(conn, "idle")
+        for conn in list(self.conns.values()):
+            self._close(conn, "shutdown")
+        self.sel.close()
+
+    def _accept(self) -> None:
+        while True:
+            try:
+                sock, _ = self.srv.accept()
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError:
+                return
+            sock.setblocking(False)
+            if len(self.conns) >= self.cfg.max_clients:
+                self.refused += 1
+                msg = {"ok": False, "error": f"too many clients: {len(self.conns)} connected, the limit is "
+                                             f"max_clients = {self.cfg.max_clients}; try again later",
+                       "field": None}
+                try:
+                    sock.send((json.dumps(msg) + "\n").encode())
+                except OSError:
+                    pass
+                sock.close()
+                continue
+            conn = Conn(sock)
+            self.served += 1
+            self.conns[conn.id] = conn
+            self.sel.register(sock, selectors.EVENT_READ, conn)
+
+    def _read(self, conn: Conn) -> None:
+        try:
+            data = conn.sock.recv(65536)
+        except (BlockingIOError, InterruptedError):
+            return
+        except OSError:
+            data = b""
+        if not data:
+            self._close(conn, "closed by the client")
+            return
+        conn.last_rx = time.monotonic()
+        conn.inbuf += data
+        limit = self.cfg.max_request_bytes
+        while b"\n" in conn.inbuf and conn.alive:
+            line, conn.inbuf = conn.inbuf.split(b"\n", 1)
+            if len(line) > limit:
+                self._queue(conn, {"ok": False, "error": f"request of {len(line)} bytes exceeds the limit of {limit}"})
+                continue
+            try:
+                req = parse_request(line)
+            except ProtocolError as err:
+                self._queue(conn, err.reply())
+                continue
+            try:
+                self.handle(conn, req)
+            except Exception as err:  # report, never die
+                log.exception("handling %s", getattr(req, "cmd", "?"))
+                self._queue(conn, {"ok": False, "error": f"{getattr(req, 'cmd', '?')}: {err}"})
+        if len(conn.inbuf) > limit:
+            self._queue(conn, {"ok": False, "error": f"request exceeds the limit of {limit} bytes; closing"})
+            conn.inbuf = b""
+            conn.close_after_flush = True
+
+    def _drain_posts(self) -> None:
+        while True:
+            try:
+                conn, msg, droppable, final = self._posts.get_nowait()
+            except queue.Empty:
+                return
+            if final:
+                conn.pending -= 1
+            if conn.alive:
+                self._queue(conn, msg, droppable)
+
+    def _queue(self, conn: Conn, msg: dict, droppable: bool = False) -> None:
+        if droppable and len(conn.out) >= self.cfg.outbox_messages:
+            conn.dropped += 1
+            self.dropped += 1
+            if conn.dropped > self.cfg.max_dropped_messages:
+                self.disconnected_slow += 1
+                self._close(conn, f"not reading: {conn.dropped} messages dropped")
+            return
+        if len(conn.out) >= 4 * self.cfg.outbox_messages:  # replies piling up: the client reads nothing
+            self.disconnected_slow += 1
+            self._close(conn, "not reading its replies")
+            return
+        conn.out.append((json.dumps(msg, default=str) + "\n").encode())
+        self._flush(conn)
+
+    def _flush(self, conn: Conn) -> None:
+        while conn.out:
+            data = conn.out[0]
+            try:
+                n = conn.sock.send(data[conn.out_off:])
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError:
+                self._close(conn, "send failed")
+                return
+            conn.out_off += n
+            if conn.out_off >= len(data):
+                conn.out.popleft()
+                conn.out_off = 0
+            else:
+                break
+        if not conn.alive:
+            return
+        if not conn.out and conn.close_after_flush:
+            self._close(conn, "closed after the reply")
+            return
+        want = selectors.EVENT_READ | (selectors.EVENT_WRITE if conn.out else 0)
+        try:
+            self.sel.modify(conn.sock, want, conn)
+        except (KeyError, ValueError, OSError):
+            pass
+
+    def _close(self, conn: Conn, why: str) -> None:
+        if not conn.alive:
+            return
+        conn.alive = False
+        log.debug("client %d: %s", conn.id, why)
+        self.conns.pop(conn.id, None)
+        try:
+            self.sel.unregister(conn.sock)
+        except (KeyError, ValueError, OSError):
+            pass
+        try:
+            conn.sock.close()
+        except OSError:
+            pass
+        self.on_close(conn)
+
+
 # ------------------------------------------------------------------ the service
 @dataclass
-class Job:
-    kind: str
-    request: dict
-    client: Optional["Client"]
+class JobState:
     id: int
+    kind: str
+    conn: Optional[Conn]
+    stop: jobs.StopFlag = field(default_factory=jobs.StopFlag)
+    started: float = field(default_factory=time.time)
+    log: Optional[str] = None
 
 
-class Client:
-    def __init__(self, daemon: "Daemon", conn: socket.socket):
-        self.daemon = daemon
-        self.conn = conn
-        self.lock = threading.Lock()
-        self.alive = True
-
-    def send(self, obj: dict) -> None:
-        if not self.alive:
-            return
-        data = (json.dumps(obj, default=str) + "\n").encode()
-        try:
-            with self.lock:
-                self.conn.sendall(data)
-        except OSError:
-            self.alive = False
+STATE_NAMES = {"IDLE": "inactive", "ENABLING": "enabling", "HOLD": "holding", "TRACK": "moving",
+               "STOPPING": "stopping", "DISABLING": "disabling", "FAULT": "fault", "RESETTING": "resetting"}
 
 
 class Daemon:
@@ -115,19 +319,20 @@ class Daemon:
         self.cfg = cfg
         self.config_path = config_path
         self.notify = Notifier()
-        self.commands: queue.Queue = queue.Queue()
         self.shutdown = threading.Event()
-        self.flags = {"stop": False, "estop": False}
-        self.holder: Optional[Client] = None  # the client holding motion
-        self.job: Optional[Job] = None
+        self.lock = threading.Lock()  # guards holder, job, last_result, estop, _job_ids
+        self.holder: Optional[Conn] = None  # the client holding motion
+        self.job: Optional[JobState] = None
+        self.last_result: Optional[dict] = None
         self._job_ids = 0
+        self._estop = False
         self._last_cycle = -1
-        self.rig = None
-        self.loop: Optional[ControlLoop] = None
-        self.runner: Optional[Runner] = None
-        self.recorder: Optional[Recorder] = None
+        self.engine: Optional[jobs.ThreadedEngine] = None
+        self.server: Optional[ControlServer] = None
+        self._srv_sock: Optional[socket.socket] = None
+        self._job_thread: Optional[threading.Thread] = None
+        self._commands: queue.Queue = queue.Queue(maxsize=8)
         self.exit_code = 0
-        self._server: Optional[socket.socket] = None
         self.loaded_at = time.time()
         self._load_profiles()
 
@@ -137,300 +342,397 @@ class Daemon:
         self.build = C.load_sim_build(self.cfg.sim_build) if self.profile.bus.simulate else None
 
     def reload(self) -> str:
-        if self.loop is not None and (self.loop.mode not in (Mode.IDLE,) or self.job is not None):
-            msg = f"SIGHUP: reload refused: the robot is in {self.loop.mode.name}" + (" with a job" if self.job else "")
+        loop = self.engine.loop if self.engine else None
+        with self.lock:
+            busy = self.job is not None
+        if loop is not None and (loop.mode is not Mode.IDLE or busy):
+            msg = f"SIGHUP: reload refused: the robot is in {loop.mode.name}" + (" with a job" if busy else "")
             log.warning(msg)
             return msg
+        old = (self.cfg, self.profile, self.build)
         try:
-            cfg = load_service_config(self.config_path) if self.config_path else self.cfg
-            old = (self.cfg, self.profile, self.build)
-            self.cfg = cfg
+            self.cfg = load_service_config(self.config_path) if self.config_path else self.cfg
             self._load_profiles()
         except ConfigError as err:
             self.cfg, self.profile, self.build = old
             log.error("SIGHUP: configuration not reloaded: %s", err)
             return f"reload failed: {err}"
-        self.commands.put(("rebuild", None, None))
+        self._tear_down()
+        self._bring_up()
         self.loaded_at = time.time()
         log.info("SIGHUP: configuration reloaded (%s)", self.profile.source)
         return "reloaded"
 
     # ------------------------------------------------------------ lifecycle
     def _bring_up(self) -> None:
-        self.rig = build_rig(self.profile, self.build, lockstep=False)
-        self.rig.hardware.configure()
-        self.loop = ControlLoop(self.rig.hardware, self.profile, truth=(lambda: self.rig.sim.truth) if self.rig.sim else None)
-        self.loop.listeners.append(self._listener)
-        self.runner = Runner(self.loop, lockstep=False, realtime_setup=self.profile.control.realtime,
-                             rt_priority=self.profile.control.rt_priority, spin_us=self.profile.control.spin_us)
+        rig, loop, runner = jobs.build_machine(self.profile, self.build, lockstep=False)
+        try:
+            rig.hardware.configure()
+        except BaseException:
+            rig.close()
+            raise
+        eng = jobs.ThreadedEngine(rig, loop, runner, self.profile, self.build)
+        loop.listeners.append(self._listener)
+        eng.start()
+        self.engine = eng
 
     def _tear_down(self) -> None:
-        if self.rig is not None:
-            try:
-                if self.loop is not None and self.rig.hardware.state.value in ("active", "fault"):
-                    self.loop.disable(self.runner.now)
-            except Exception as err:
-                log.error("disabling the drives: %s", err)
-            self.rig.close()
-            self.rig = None
+        eng, self.engine = self.engine, None
+        if eng is None:
+            return
+        try:
+            eng.disable()
+        except Exception as err:
+            log.error("disabling the drives: %s", err)
+        eng.stop()
+        eng.rig.close()
 
     def serve(self) -> int:
         self._open_socket()
         for sig in (signal.SIGTERM, signal.SIGINT):
             signal.signal(sig, lambda *_: self.shutdown.set())
         signal.signal(signal.SIGHUP, lambda *_: threading.Thread(target=self.reload, daemon=True).start())
-        threading.Thread(target=self._accept, name="control-socket", daemon=True).start()
+        self.server = ControlServer(self._srv_sock, self.cfg, self._handle, self._client_gone)
+        sock_thread = threading.Thread(target=self.server.run, name="control-socket", daemon=True)
+        sock_thread.start()
         try:
             self._bring_up()
         except Exception as err:
             log.error("start-up failed: %s", err)
             self.notify.send(f"STATUS=start-up failed: {err}")
+            self.server.stop.set()
             self._close_socket()
             raise
-        mode = "simulator" if self.rig.sim else "hardware"
+        mode = "simulator" if self.engine.rig.sim else "hardware"
         self.notify.send(f"READY=1\nSTATUS=inactive ({mode}, {self.profile.name}); socket {self.cfg.socket}")
         log.info("ready: %s, socket %s", mode, self.cfg.socket)
         threading.Thread(target=self._watchdog, name="sd-watchdog", daemon=True).start()
+        threading.Thread(target=self._command_worker, name="commands", daemon=True).start()
         try:
-            self._main_loop()
+            while not self.shutdown.wait(0.2):
+                if self.engine is not None and self.engine.error is not None:
+                    log.error("the control loop failed: %s", self.engine.error)
+                    self.exit_code = 1
+                    break
+            self._graceful_stop()
         finally:
             self.notify.send("STOPPING=1\nSTATUS=stopping")
-            self._finish_job_log()
             self._tear_down()
+            self.server.stop.set()
+            sock_thread.join(5)
             self._close_socket()
         return self.exit_code
 
-    def _main_loop(self) -> None:
-        """The loop thread: cycles continuously; commands and jobs between runs."""
-        while True:
-            if self.shutdown.is_set():
-                self._graceful_stop()
-                return
-            try:
-                kind, arg, client = self.commands.get_nowait()
-            except queue.Empty:
-                self.runner.run(lambda: self.shutdown.is_set() or not self.commands.empty(), max_s=3600)
-                continue
-            self._execute(kind, arg, client)
-
     def _graceful_stop(self) -> None:
-        loop = self.loop
-        if loop.mode in (Mode.TRACK, Mode.HOLD):
-            loop.request_stop(self.runner.now, "SIGTERM")
-            self.runner.run(lambda: loop.mode is not Mode.STOPPING, max_s=5.0)
-        if self.job is not None:
-            self._end_job({"stopped": "SIGTERM"})
-
-    # ------------------------------------------------------------ commands (loop thread)
-    def _execute(self, kind: str, arg: Any, client: Optional[Client]) -> None:
-        loop, now = self.loop, self.runner.now
-        try:
-            if kind == "enable":
-                if loop.mode is Mode.FAULT:
-                    raise SafetyFault("fault_active", f"{loop.fault.reason if loop.fault else 'fault'}: "
-                                                      "reset the fault first (rpmctl reset)")
-                if loop.mode is Mode.IDLE:
-                    loop.enable(now)
-                reply = {"ok": True, "state": self.state_name()}
-            elif kind == "disable":
-                if loop.mode in (Mode.TRACK, Mode.HOLD):
-                    loop.request_stop(now, "disable")
-                    self.runner.run(lambda: loop.mode is not Mode.STOPPING, max_s=5.0)
-                loop.disable(self.runner.now)
-                self.holder = None
-                reply = {"ok": True, "state": self.state_name()}
-            elif kind == "reset":
-                loop.reset_fault(now)
-                self.flags["estop"] = False
-                reply = {"ok": True, "state": self.state_name()}
-            elif kind == "rebuild":
-                self._tear_down()
-                self._bring_up()
-                reply = {"ok": True}
-            elif kind == "track":
-                self._run_track(arg, client)
-                return
-            elif kind == "calibrate":
-                self._run_calibrate(arg, client)
-                return
-            else:
-                reply = {"ok": False, "error": f"unknown command {kind!r}"}
-        except (RpmctlError, Exception) as err:  # report, never die
-            log.error("%s failed: %s", kind, err)
-            reply = {"ok": False, "error": f"{kind}: {err}", "state": self.state_name()}
-        if client is not None:
-            client.send(reply)
-
-    def _run_track(self, req: dict, client: Optional[Client]) -> None:
-        from .jobs import attachments_for, run_metadata
-        from .trajectory import check_plan, plan_trajectory
-
-        loop = self.loop
-        self._job_ids += 1
-        job = Job("track", req, client, self._job_ids)
-        try:
-            traj = C.load_trajectory(req["file"])
-            g = self.profile.geometry.to_geometry()
-            est = loop.last
-            plan = plan_trajectory(traj, (est.x, est.y), g, self.profile.limits)
-            check_plan(plan, g, self.profile.limits, self.profile.control.torque_limit_nm,
-                       self.profile.limits.task_mass_estimate_kg, source=str(traj.source))
-        except (ConfigError, PlanningError, KeyError) as err:
-            client and client.send({"ok": False, "event": "rejected", "error": str(err)})
-            return
-        out = Path(req.get("output") or (Path(self.cfg.log_dir) / f"track-{time.strftime('%Y%m%d-%H%M%S')}-{job.id}.mcap"))
-        self.recorder = Recorder(out, metadata=run_metadata("track", self.profile, self.build),
-                                 attachments=attachments_for(self.profile, self.build, ("trajectory.yaml", traj.source)),
-                                 start_ns=time.time_ns() - int(self.runner.now * 1e9))
-        loop.recorder = self.recorder
-        self.job = job
-        loop.tracking = TrackingStats()
-        loop.peak_torque = 0.0
-        try:
-            if loop.mode is Mode.IDLE:
-                loop.enable(self.runner.now)
-            loop.start_plan(plan, self.runner.now)
-        except (RpmctlError, Exception) as err:
-            self._end_job({"ok": False, "error": str(err)})
-            return
-        client and client.send({"event": "started", "job": job.id, "duration_s": plan.duration, "log": str(out)})
-        self.notify.send(f"STATUS=tracking {traj.name} (job {job.id})")
-        t_start = self.runner.now
-
-        def progress(now):
-            if client is not None:
-                client.send({"event": "progress", "job": job.id, "t": round(now - t_start, 3),
-                             "of": round(plan.duration, 3), "mode": loop.mode.name})
-
-        self.runner.run(lambda: self.shutdown.is_set() or loop.mode is Mode.FAULT or
-                        (loop.mode is Mode.HOLD and (loop.plan_done or loop._stop is not None)),
-                        max_s=plan.duration + 60, progress=progress)
-        if self.shutdown.is_set():
-            self._graceful_stop()
-            return
-        tr = loop.tracking
-        rx, ry = tr.rms()
-        result = {"ok": loop.fault is None, "event": "done", "job": job.id, "log": str(out),
-                  "max_error_mm": [tr.max_ex * 1e3, tr.max_ey * 1e3], "rms_error_mm": [rx * 1e3, ry * 1e3],
-                  "max_torque_nm": loop.peak_torque, "cycles": loop.cycle, "missed_cycles": loop.missed,
-                  "fault": None if loop.fault is None else {"reason": loop.fault.reason, "detail": loop.fault.detail},
-                  "state": self.state_name()}
-        if self.rig.sim is not None:
-            result["true_max_error_mm"] = [tr.true_max_ex * 1e3, tr.true_max_ey * 1e3]
-        self._end_job(result)
-
-    def _run_calibrate(self, req: dict, client: Optional[Client]) -> None:
-        """Collect on the running loop, disable, identify on a worker thread while the loop
-        keeps cycling (no torque), write the calibrated profile."""
-        from .calibration import run as R
-        from .calibration.collect import write_csv
-        from .calibration.params import parse_datum
-        from .jobs import Session, attachments_for, run_metadata
-
-        loop = self.loop
-        self._job_ids += 1
-        job = Job("calibrate", req, client, self._job_ids)
-        try:
-            traj = R.resolve_path(str(req.get("path", "grid")))
-            validation = R.resolve_path(str(req.get("validation", R.VALIDATION)))
-            datum = str(req.get("datum", "mean_length"))
-            parse_datum(datum, self.profile.geometry.to_geometry())
-            output = Path(str(req.get("output") or Path(self.cfg.log_dir) / "calibrated.yaml"))
-            if self.profile.source and output.resolve() == Path(self.profile.source).resolve():
-                raise ConfigError(f"output {output}: refusing to overwrite the nominal profile")
-            settings = R.settings_from_args(bool(req.get("paper_settings")), int(req.get("seed", 1)), None)
-        except (ConfigError, ValueError, TypeError) as err:
-            client and client.send({"ok": False, "event": "rejected", "error": str(err)})
-            return
-        stamp = time.strftime("%Y%m%d-%H%M%S")
-        log_path = Path(self.cfg.log_dir) / f"calibrate-{stamp}-{job.id}.mcap"
-        self.recorder = Recorder(log_path, metadata=run_metadata("calibrate", self.profile, self.build),
-                                 attachments=attachments_for(self.profile, self.build,
-                                                             ("calibration_path.yaml", traj.source)),
-                                 start_ns=time.time_ns() - int(self.runner.now * 1e9))
-        loop.recorder = self.recorder
-        self.job = job
-        session = Session(self.profile, self.rig, loop, self.runner, self.recorder)
-        client and client.send({"event": "started", "job": job.id, "duration_s": None, "log": str(log_path)})
-        t0 = self.runner.now
-
-        def progress(now):
-            client and client.send({"event": "progress", "job": job.id, "t": round(now - t0, 2), "of": 0.0,
-                                    "mode": loop.mode.name})
-
-        try:
-            cal = R._collect(session, traj, 0, progress)
-            val = R._collect(session, validation, 1, progress)
-            loop.disable(self.runner.now)  # no torque while the optimiser runs
-        except (RpmctlError, Exception) as err:
-            self._end_job({"ok": False, "event": "done", "job": job.id, "error": f"calibrate: {err}",
-                           "state": self.state_name()})
-            return
-        csv_path = output.with_suffix(".readings.csv")
-        write_csv(csv_path, [(0, *cal), (1, *val)])
-        box: dict = {}
-
-        def work():
+        with self.lock:
+            job = self.job
+        if job is not None:
+            job.stop.set("signal", "SIGTERM")
+            if self._job_thread is not None:
+                self._job_thread.join(30)
+        elif self.engine is not None and self.engine.loop.mode in (Mode.TRACK, Mode.HOLD):
             try:
-                box["result"] = R.run_identify(cal[0], val[0], self.profile, datum, settings,
-                                               build=self.build, data_sha=R.sha256_of(csv_path),
-                                               data_source=str(csv_path))
-            except Exception as err:  # reported to the client
-                box["error"] = err
+                self.engine.call(lambda lp, now: jobs._stop(lp, now, "SIGTERM"))
+            except Exception as err:
+                log.error("ramped stop: %s", err)
 
-        worker = threading.Thread(target=work, name="identify", daemon=True)
-        worker.start()
-        self.runner.run(lambda: not worker.is_alive() or self.shutdown.is_set(), max_s=600)
-        worker.join()
-        if "error" in box:
-            self._end_job({"ok": False, "event": "done", "job": job.id, "error": f"identify: {box['error']}"})
-            return
-        ident, report = box["result"]
-        R.write_profile(output, R.calibrated_profile(self.profile, ident, report), self.profile.source)
-        self.recorder.add_metadata("calibration_result", {**report["parameters"], "datum": datum})
-        self._end_job({"ok": report["trusted"], "event": "done", "job": job.id, "log": str(log_path),
-                       "output": str(output), "parameters": report["parameters"],
-                       "aj_rmse_rad": report.get("aj_rmse_rad"), "condition_number": report["condition_number"],
-                       "datum": report["datum"]["description"], "warnings": report["warnings"],
-                       "state": self.state_name()})
-
-    def _end_job(self, result: dict) -> None:
-        job = self.job
-        self._finish_job_log()
-        self.job = None
-        if job is not None and job.client is not None:
-            job.client.send(result)
-        self.notify.send(f"STATUS={self.state_name()}")
-
-    def _finish_job_log(self) -> None:
-        if self.recorder is not None:
-            if self.loop is not None:
-                self.loop.recorder = None
-            self.recorder.close()
-            self.recorder = None
-
-    # ------------------------------------------------------------ in-cycle flags
+    # ------------------------------------------------------------ in-cycle (loop thread)
     def _listener(self, loop, now, js, est) -> None:
-        if self.flags["estop"] and loop.mode is not Mode.FAULT:
+        if self._estop and loop.mode is not Mode.FAULT:
+            self._estop = False
             loop.external_fault(now, "estop", "emergency stop requested on the control socket")
-        if self.flags["stop"]:
-            self.flags["stop"] = False
-            loop.request_stop(now, "stop requested on the control socket")
 
+    # ------------------------------------------------------------ requests (socket thread)
+    def _handle(self, conn: Conn, req) -> None:
+        cmd = req.cmd
+        if cmd == "status":
+            self.server._queue(conn, self.status())
+            return
+        if cmd == "estop":  # anyone, always
+            with self.lock:
+                self._estop = True
+                job = self.job
+            if job is not None:
+                job.stop.set("estop")
+            self.server._queue(conn, {"ok": True, "state": "fault"})
+            return
+        if cmd == "stop":
+            with self.lock:
+                job = self.job
+            if job is not None:
+                job.stop.set("client", "stop requested on the control socket")
+            elif self.engine is not None and self.engine.loop.mode is Mode.TRACK:
+                self.engine.post(lambda lp, now: jobs._stop(lp, now, "stop requested on the control socket"))
+            self.server._queue(conn, {"ok": True, "state": self.state_name(),
+                                      "stopping": None if job is None else job.id})
+            return
+        eng = self.engine
+        if eng is None:
+            ready, why = jobs.readiness(None)
+            self.server._queue(conn, {"ok": False, "error": f"{cmd}: not ready: {why}", "ready": False, "not_ready": why})
+            return
+        with self.lock:
+            if self.holder is not None and self.holder is not conn and self.holder.alive:
+                self.server._queue(conn, {"ok": False, "error": f"{cmd}: motion is held by another client"})
+                return
+            if cmd in ("track", "calibrate") and self.job is not None:
+                self.server._queue(conn, {"ok": False, "error": f"{cmd}: busy: job {self.job.id} ({self.job.kind}) "
+                                                                f"is running"})
+                return
+            if cmd in ("enable", "track", "calibrate"):
+                self.holder = conn
+        if cmd in ("track", "calibrate"):
+            refusal = self._cannot_honour(req)
+            if refusal is not None:
+                field_name, text = refusal
+                self.server._queue(conn, {"ok": False, "event": "rejected", "error": f"{cmd}: {text}",
+                                          "field": field_name})
+                return
+            self._start_job(conn, req)
+            return
+        # enable / disable / reset: one command thread waits for the loop; the reply when done
+        try:
+            self._commands.put_nowait((conn, cmd))
+        except queue.Full:
+            self.server._queue(conn, {"ok": False, "error": f"{cmd}: busy: {self._commands.qsize()} commands queued"})
+            return
+        conn.pending += 1
+
+    def _command_worker(self) -> None:
+        while not self.shutdown.is_set():
+            try:
+                conn, cmd = self._commands.get(timeout=0.2)
+            except queue.Empty:
+                continue
+            self._lifecycle_command(conn, cmd)
+
+    def _lifecycle_command(self, conn: Conn, cmd: str) -> None:
+        eng = self.engine
+        try:
+            if cmd == "enable":
+                if eng.loop.mode is Mode.FAULT:
+                    f = eng.loop.fault
+                    raise SafetyFault("fault_active", f"{f.reason if f else 'fault'}: reset the fault first (rpmctl reset)")
+                eng.enable()
+                est = eng.loop.last
+                hold = getattr(eng.loop, "hold", None)
+                reply = {"ok": True, "state": self.state_name(),
+                         "hold_mm": None if hold is None else [round(hold[0] * 1e3, 4), round(hold[1] * 1e3, 4)],
+                         "position_mm": [round(est.x * 1e3, 4), round(est.y * 1e3, 4)]}
+            elif cmd == "disable":
+                with self.lock:
+                    job = self.job
+                if job is not None:
+                    job.stop.set("client", "disable requested on the control socket")
+                eng.disable()
+                with self.lock:
+                    self.holder = None
+                reply = {"ok": True, "state": self.state_name()}
+            else:  # reset
+                eng.reset()
+                with self.lock:
+                    self._estop = False
+                reply = {"ok": True, "state": self.state_name()}
+        except SafetyFault as err:
+            reply = {"ok": False, "error": f"{cmd}: {err}", "reason": err.reason, "state": self.state_name()}
+            if err.reason == "not_ready":
+                reply.update(ready=False, not_ready=err.detail)
+        except Exception as err:  # report, never die
+            log.error("%s failed: %s", cmd, err)
+            reply = {"ok": False, "error": f"{cmd}: {err}", "state": self.state_name()}
+        self.server.post(conn, reply, final=True)
+
+    def _client_gone(self, conn: Conn) -> None:
+        with self.lock:
+            if self.holder is conn:
+                self.holder = None
+
+    # ------------------------------------------------------------ jobs
+    def _cannot_honour(self, req) -> Optional[tuple[str, str]]:
+        """(field, why) for an option of the job that this daemon cannot honour."""
+        if req.profile is not None and req.profile != C.profile_to_dict(self.profile):
+            mine = C.profile_to_dict(self.profile)
+            diff = sorted({k for k in set(mine) | set(req.profile) if mine.get(k) != req.profile.get(k)})
+            return "profile", (f"--profile {req.profile_source or '(sent)'} differs from the daemon's profile "
+                               f"{self.profile.source} in {', '.join(diff)}; the daemon runs every job with its own "
+                               "profile: run with --standalone, or configure the service with that profile")
+        if req.sim_build is not None:
+            if self.build is None:
+                return "sim_build", "--sim-build: the daemon drives real hardware, not the simulator"
+            try:
+                b = C.load_sim_build(req.sim_build)
+            except ConfigError as err:
+                return "sim_build", f"--sim-build {req.sim_build}: {err}"
+            if b.model_dump() != self.build.model_dump():
+                return "sim_build", (f"--sim-build {req.sim_build} is not the daemon's simulated build "
+                                     f"({self.build.name}): run with --standalone")
+        if req.faults:
+            return "faults", "--fault: fault injection is not available through the daemon: run with --standalone"
+        if req.plot is not None:
+            return "plot", ("--plot is not available through the daemon: plot the log afterwards "
+                            "(rpmctl replay LOG --plot FILE), or run with --standalone")
+        for key in ("output", "log"):
+            val = getattr(req, key, None)
+            if val is not None and not os.path.isabs(val):
+                return key, f"{key} must be an absolute path (the client resolves it), got {val!r}"
+        if isinstance(req, CalibrateRequest) and req.line_check:
+            return "line_check", ("the line check after a calibration tracks with the calibrated profile, which "
+                                  "the daemon cannot load: add --no-line-check, or run with --standalone")
+        return None
+
+    def _start_job(self, conn: Conn, req) -> None:
+        with self.lock:
+            self._job_ids += 1
+            job = JobState(self._job_ids, req.cmd, conn)
+            self.job = job
+        conn.pending += 1
+        target = self._track_job if isinstance(req, TrackRequest) else self._calibrate_job
+        self._job_thread = threading.Thread(target=self._job_main, args=(job, target, req),
+                                            name=f"job-{job.id}", daemon=True)
+        self._job_thread.start()
+
+    def _job_main(self, job: JobState, target, req) -> None:
+        """Every job ends in a state the daemon reports: a result, kept for ``status``."""
+        result: dict
+        try:
+            result = target(job, req)
+        except (ConfigError, PlanningError) as err:
+            result = {"ok": False, "event": "rejected", "error": f"{job.kind}: {err}"}
+        except Exception as err:
+            log.exception("job %d (%s) failed", job.id, job.kind)
+            result = {"ok": False, "event": "done", "error": f"{job.kind}: {err}", "outcome": f"faulted ({err})"}
+        result.setdefault("event", "done")
+        result["job"] = job.id
+        result.setdefault("state", self.state_name())
+        with self.lock:
+            self.last_result = {k: result.get(k) for k in ("job", "event", "ok", "outcome", "error", "log")} | {
+                "kind": job.kind}
+            self.job = None
+        log.info("job %d (%s): %s%s", job.id, job.kind, result.get("outcome") or result.get("event"),
+                 f", log {result['log']}" if result.get("log") else "")
+        self.notify.send(f"STATUS={self.state_name()}; job {job.id} {result.get('outcome') or result.get('event')}")
+        self.server.post(job.conn, result, final=True)
+
+    def _progress(self, job: JobState, t0: float, of):
+        def progress(now):
+            self.server.post(job.conn, {"event": "progress", "job": job.id, "t": round(now - t0, 3),
+                                        "of": None if of is None else round(of, 3),
+                                        "mode": self.engine.loop.mode.name}, droppable=True)
+        return progress
+
+    def _open_log(self, job: JobState, kind: str, path: Optional[str], **kw):
+        out = Path(path) if path else jobs.default_log_path(kind, self.cfg.log_dir, f"-{job.id}")
+        try:
+            rec = jobs.open_recorder(kind, self.engine, out, **kw)
+        except OSError as err:
+            raise ConfigError(f"log {out}: cannot write: {err.strerror or err}") from None
+        job.log = str(out)
+        return rec
+
+    def _close_log(self, rec, result: dict) -> None:
+        """Detach and finish the log; a recorder failure is part of the result, never a hang."""
+        try:
+            self.engine.attach(None)
+        except Exception as err:
+            log.error("detaching the recorder: %s", err)
+        try:
+            rec.close()
+        except Exception as err:
+            result["ok"] = False
+            result["recorder_error"] = str(err)
+            result.setdefault("warnings", []).append(f"the log {rec.path} may be incomplete: {err}")
+        result["recorder_dropped"] = rec.dropped
+
+    def _track_job(self, job: JobState, req: TrackRequest) -> dict:
+        eng = self.engine
+        traj = jobs.trajectory_from_text(req.trajectory, req.name)
+        plan, chk = jobs.plan_for(eng, traj)  # off the loop thread; a bad plan: rejected, nothing moved
+        rec = self._open_log(job, "track", req.output, attach=[("trajectory.yaml", req.trajectory.encode())],
+                             extra_metadata={"trajectory": {"name": traj.name, "source": req.name}})
+        eng.attach(rec)
+        self.server.post(job.conn, {"event": "started", "job": job.id, "duration_s": round(plan.duration, 4),
+                                    "log": job.log})
+        self.notify.send(f"STATUS=tracking {traj.name} (job {job.id})")
+        result: dict = {}
+        try:
+            outcome, result = jobs.track_job(eng, plan, chk, rec, progress=self._progress(job, eng.now, plan.duration),
+                                             stop=job.stop, trace=False)
+            result["ok"] = outcome.kind == "completed"
+        finally:
+            self._close_log(rec, result)
+        result.update(log=job.log, drives_after=jobs.drives_report(eng.rig.hardware))
+        return result
+
+    def _trajectory_arg(self, text: str, default_name: str):
+        from .calibration import run as R
+
+        if "\n" not in text and ":" not in text:  # a name: grid, paper, validation_circle ...
+            return R.resolve_path(text)
+        traj = jobs.trajectory_from_text(text, default_name)
+        if traj.samples is None:
+            raise ConfigError(f"{default_name}: samples: a calibration path needs a samples block")
+        return traj
+
+    def _calibrate_job(self, job: JobState, req: CalibrateRequest) -> dict:
+        from .calibration import run as R
+        from .calibration.params import parse_datum
+
+        eng = self.engine
+        traj = self._trajectory_arg(req.path, "calibration path")
+        validation = self._trajectory_arg(req.validation, "validation path")
+        parse_datum(req.datum, self.profile.geometry.to_geometry())
+        settings = R.settings_from_args(req.paper_settings, req.seed, req.maxiter)
+        output = jobs.calibration_output_checked(Path(req.output or Path(self.cfg.log_dir) / "calibrated.yaml"),
+                                                 self.profile)
+        was_inactive = eng.loop.mode is Mode.IDLE
+        rec = self._open_log(job, "calibrate", req.log,
+                             extra_metadata={"calibration": {"path": traj.name, "validation": validation.name}})
+        eng.attach(rec)
+        self.server.post(job.conn, {"event": "started", "job": job.id, "duration_s": None, "log": job.log})
+        result: dict = {}
+        try:
+            col = jobs.calibrate_collect_job(eng, traj, validation, rec, progress=self._progress(job, eng.now, None),
+                                             stop=job.stop)
+            if was_inactive:
+                eng.disable()  # it was off before the job: no torque while the optimiser runs
+            result["outcome"] = str(col.outcome)
+            if col.outcome.kind == "completed":
+                report = jobs.identify_and_write(col, self.profile, self.build, req.datum, settings, output, rec,
+                                                 seed=req.seed)
+                report.pop("_identified_geometry", None)
+                result.update(report)
+            result["ok"] = col.outcome.kind == "completed" and bool(result.get("trusted"))
+        finally:
+            self._close_log(rec, result)
+        loop = eng.loop
+        result.update(log=job.log, drives_after=jobs.drives_report(eng.rig.hardware),
+                      fault=None if loop.fault is None else {"reason": loop.fault.reason, "detail": loop.fault.detail})
+        return result
+
+    # ------------------------------------------------------------ status
     def state_name(self) -> str:
-        if self.loop is None:
+        if self.engine is None:
             return "starting"
-        return {Mode.IDLE: "inactive", Mode.HOLD: "holding", Mode.TRACK: "moving", Mode.STOPPING: "stopping",
-                Mode.FAULT: "fault"}[self.loop.mode]
+        return STATE_NAMES.get(self.engine.loop.mode.name, self.engine.loop.mode.name.lower())
 
     def status(self) -> dict:
-        loop = self.loop
-        st = {"ok": True, "state": self.state_name(), "protocol": PROTOCOL_VERSION,
-              "profile": self.profile.name, "simulator": bool(self.rig and self.rig.sim),
-              "job": None if self.job is None else {"id": self.job.id, "kind": self.job.kind},
-              "motion_held": self.holder is not None}
-        if loop is not None and loop.last is not None:
-            st.update(position_mm=[loop.last.x * 1e3, loop.last.y * 1e3], cycles=loop.cycle, missed_cycles=loop.missed,
+        eng = self.engine
+        loop = eng.loop if eng else None
+        ready, why = jobs.readiness(loop)
+        with self.lock:
+            job, held, last = self.job, self.holder is not None, self.last_result
+        srv = self.server
+        st = {"ok": True, "state": self.state_name(), "ready": ready, "not_ready": why, "protocol": PROTOCOL_VERSION,
+              "profile": self.profile.name, "simulator": bool(eng and eng.rig.sim),
+              "job": None if job is None else {"id": job.id, "kind": job.kind, "log": job.log},
+              "last_result": last, "motion_held": held,
+              "clients": None if srv is None else {"connected": len(srv.conns), "limit": self.cfg.max_clients,
+                                                   "refused": srv.refused, "dropped_messages": srv.dropped,
+                                                   "disconnected_slow": srv.disconnected_slow}}
+        if loop is not None:
+            est = loop.last
+            st.update(position_mm=None if est is None else [round(est.x * 1e3, 4), round(est.y * 1e3, 4)],
+                      cycles=loop.cycle, missed_cycles=loop.missed,
                       fault=None if loop.fault is None else {"reason": loop.fault.reason, "detail": loop.fault.detail})
         return st
 
@@ -439,7 +741,8 @@ class Daemon:
         period = self.notify.watchdog_s / 2 if self.notify.watchdog_s else 1.0
         last_status = 0.0
         while not self.shutdown.wait(period):
-            cycle = self.loop.cycle if self.loop else -1
+            eng = self.engine
+            cycle = eng.loop.cycle if eng else -1
             healthy = cycle > self._last_cycle  # the loop thread is cycling
             self._last_cycle = cycle
             if healthy:
@@ -450,7 +753,7 @@ class Daemon:
                 last_status = time.monotonic()
                 self.notify.send(f"STATUS={self.state_name()}, {cycle} cycles")
 
-    # ------------------------------------------------------------ control socket
+    # ------------------------------------------------------------ the socket file
     def _open_socket(self) -> None:
         path = Path(self.cfg.socket)
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -460,8 +763,6 @@ class Daemon:
                 probe.connect(str(path))
                 probe.close()
                 raise RpmctlError(f"{path}: another rpmctl daemon is listening there")
-            except (ConnectionRefusedError, FileNotFoundError):
-                path.unlink()
             except OSError:
                 path.unlink()
         srv = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
@@ -472,125 +773,14 @@ class Daemon:
                 os.chown(path, -1, grp.getgrnam(self.cfg.socket_group).gr_gid)
             except KeyError:
                 raise ConfigError(f"socket_group = {self.cfg.socket_group!r}: no such group") from None
-        srv.listen(8)
-        srv.settimeout(0.2)
-        self._server = srv
+        srv.listen(64)
+        self._srv_sock = srv
 
     def _close_socket(self) -> None:
-        if self._server is not None:
-            self._server.close()
-            self._server = None
+        if self._srv_sock is not None:
+            self._srv_sock.close()
+            self._srv_sock = None
             try:
                 Path(self.cfg.socket).unlink()
             except OSError:
                 pass
-
-    def _accept(self) -> None:
-        while not self.shutdown.is_set() and self._server is not None:
-            try:
-                conn, _ = self._server.accept()
-            except socket.timeout:
-                continue
-            except OSError:
-                return
-            threading.Thread(target=self._client, args=(Client(self, conn),), daemon=True).start()
-
-    def _client(self, c: Client) -> None:
-        limit = self.cfg.max_request_bytes
-        buf = b""
-        c.conn.settimeout(300)
-        try:
-            while c.alive and not self.shutdown.is_set():
-                try:
-                    data = c.conn.recv(65536)
-                except socket.timeout:
-                    break
-                if not data:
-                    break
-                buf += data
-                while b"\n" in buf:
-                    line, buf = buf.split(b"\n", 1)
-                    if len(line) > limit:
-                        c.send({"ok": False, "error": f"request of {len(line)} bytes exceeds the limit of {limit}"})
-                        continue
-                    self._request(c, line)
-                if len(buf) > limit:
-                    c.send({"ok": False, "error": f"request exceeds the limit of {limit} bytes; closing"})
-                    break
-        except OSError:
-            pass
-        finally:
-            c.alive = False
-            if self.holder is c:
-                self.holder = None
-            try:
-                c.conn.close()
-            except OSError:
-                pass
-
-    MOTION = ("enable", "track", "calibrate")
-
-    def _request(self, c: Client, line: bytes) -> None:
-        try:
-            req = json.loads(line)
-        except (json.JSONDecodeError, UnicodeDecodeError) as err:
-            c.send({"ok": False, "error": f"malformed request: not JSON ({err})"})
-            return
-        if not isinstance(req, dict) or not isinstance(req.get("cmd"), str):
-            c.send({"ok": False, "error": "malformed request: expected an object with a string 'cmd'"})
-            return
-        cmd = req["cmd"]
-        if cmd == "status":
-            c.send(self.status())
-        elif cmd == "estop":  # anyone, always
-            self.flags["estop"] = True
-            c.send({"ok": True, "state": "fault"})
-        elif cmd == "stop":
-            self.flags["stop"] = True
-            c.send({"ok": True})
-        elif cmd in ("enable", "disable", "reset", "track", "calibrate"):
-            if cmd in self.MOTION or cmd == "disable":
-                if self.holder is not None and self.holder is not c and self.holder.alive:
-                    c.send({"ok": False, "error": "motion is held by another client"})
-                    return
-                if cmd in self.MOTION:
-                    self.holder = c
-            if cmd in ("track", "calibrate"):
-                if self.job is not None:
-                    c.send({"ok": False, "error": f"busy: job {self.job.id} ({self.job.kind}) is running"})
-                    return
-                if cmd == "track" and not isinstance(req.get("file"), str):
-                    c.send({"ok": False, "error": "track: 'file' (a trajectory path) is required"})
-                    return
-            self.commands.put((cmd, req, c))
-        elif cmd == "identify":
-            self._identify(c, req)
-        else:
-            c.send({"ok": False, "error": f"unknown cmd {cmd!r}; allowed: status, enable, disable, stop, estop, "
-                                          "reset, track, calibrate, identify"})
-
-    def _identify(self, c: Client, req: dict) -> None:
-        """Offline: no motion, on this client's thread; one job at a time."""
-        from .calibration import run as R
-
-        if self.job is not None:
-            c.send({"ok": False, "error": f"busy: job {self.job.id} ({self.job.kind}) is running"})
-            return
-        data = req.get("data")
-        if not isinstance(data, str):
-            c.send({"ok": False, "error": "identify: 'data' (a log or CSV path) is required"})
-            return
-        self._job_ids += 1
-        self.job = Job("identify", req, c, self._job_ids)
-        try:
-            sets = R.read_readings(Path(data))
-            settings = R.settings_from_args(False, int(req.get("seed", 1)), None)
-            _, rep = R.run_identify(sets[0], sets.get(1), self.profile, str(req.get("datum", "mean_length")), settings,
-                                    data_sha=R.sha256_of(data), data_source=data,
-                                    progress=lambda k, f: c.send({"event": "progress", "generation": k, "objective": f}))
-            c.send({"ok": True, "event": "done", "parameters": rep["parameters"], "aj_rmse_rad": rep.get("aj_rmse_rad"),
-                    "condition_number": rep["condition_number"], "trusted": rep["trusted"]})
-        except (RpmctlError, OSError, ValueError) as err:
-            c.send({"ok": False, "error": f"identify: {err}"})
-        finally:
-            self.job = None

@@ -1,29 +1,46 @@
-"""Jobs: a whole run from profiles to a finished log and a summary.
+"""Jobs: the one job runner for ``track``, ``calibrate``, ``enable-test`` and ``replay``,
+used by the standalone commands and by the daemon.
 
-Used by the CLI standalone and by the daemon.  Every job: build the rig, open the
-recorder, configure the hardware, read the measured pose, plan and check the whole
-motion before any torque, enable, run, stop, disable; the log is finished and the
-hardware released in ``finally``, whatever happened.
+A job never cycles the loop itself and never runs on the loop thread: it plans and checks
+the motion, opens and closes its log, hands the loop a ready plan (``loop.submit``) and
+waits for its outcome through an :class:`Engine`:
+
+* :class:`InlineEngine` (standalone): the job's thread steps the runner while it waits
+  (lockstep: deterministic; real time: planning happens before the drives are enabled, so
+  nothing pauses with torque on);
+* :class:`ThreadedEngine` (the daemon): the loop thread cycles from start-up to shutdown;
+  commands for the loop (enable, disable, reset, a recorder to attach) are queued and taken
+  by a loop listener at the next cycle; the job thread only waits.
+
+Every job ends with an ``outcome`` (``completed`` / ``faulted (reason)`` / ``stopped
+(signal|client|estop)``), ``drives_after`` (the HAL's ``drives_report()``) and ``null``
+for figures without data; the exit code follows the outcome (:func:`exit_code`).
+Identification runs in a worker process (:func:`identify_in_worker`).
 """
 
 from __future__ import annotations
 
+import concurrent.futures as cf
 import datetime as _dt
 import logging
+import multiprocessing
 import platform
+import queue
 import threading
-from dataclasses import dataclass
+import time
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Optional
+from typing import Any, Callable, Optional
 
 import yaml
 
 from rpmctl_hal.sim.faults import FaultEvent, FaultScript
+from rpmctl_hal.types import Lifecycle
 
 from . import __version__
 from .config import RobotProfile, SimBuildModel, Trajectory
-from .errors import ConfigError, SafetyFault
-from .loop import ControlLoop, Mode
+from .errors import ConfigError, RpmctlError, SafetyFault
+from .loop import ControlLoop, Mode, TrackingStats
 from .recorder import Recorder
 from .rig import Rig, build_rig
 from .runner import Runner
@@ -31,10 +48,13 @@ from .trajectory import Plan, check_plan, plan_trajectory
 
 log = logging.getLogger(__name__)
 
+EXIT_OK, EXIT_FAULT, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
+ENABLE_TIMEOUT_S = 10.0
 
-def default_log_path(kind: str) -> Path:
+
+def default_log_path(kind: str, folder: str | Path = "runs", suffix: str = "") -> Path:
     stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
-    return Path("runs") / f"{kind}-{stamp}.mcap"
+    return Path(folder) / f"{kind}-{stamp}{suffix}.mcap"
 
 
 def _file_bytes(path) -> bytes:
@@ -44,6 +64,7 @@ def _file_bytes(path) -> bytes:
         return b""
 
 
+# ------------------------------------------------------------------ log metadata
 def run_metadata(kind: str, profile: RobotProfile, build: Optional[SimBuildModel], extra: dict | None = None):
     md = {
         "rpmctl": {"job": kind, "python": platform.python_version(), "host": platform.node()},
@@ -75,28 +96,140 @@ def run_metadata(kind: str, profile: RobotProfile, build: Optional[SimBuildModel
 
 
 def attachments_for(profile: RobotProfile, build: Optional[SimBuildModel], *others) -> list:
-    """The profiles used, attached to the log as they were read."""
+    """The profiles used, attached to the log as they were read; ``others``: (name, path or bytes)."""
     out = [("profile.yaml", yaml.safe_dump(profile.model_dump(mode="json", exclude_none=True), sort_keys=False).encode(),
             "application/yaml")]
     if build is not None:
         out.append(("sim_build.yaml", yaml.safe_dump(build.model_dump(mode="json"), sort_keys=False).encode(),
                     "application/yaml"))
-    for name, path in others:
-        data = _file_bytes(path)
+    for name, src in others:
+        data = src if isinstance(src, bytes) else _file_bytes(src)
         if data:
             out.append((name, data, "application/yaml"))
     return out
 
 
-@dataclass
-class Session:
-    """An open rig with a loop, a recorder and a runner: the pieces every job shares."""
+# ------------------------------------------------------------------ the loop's requests
+def _enable(loop: ControlLoop, now: float) -> None:
+    """Refused (SafetyFault not_ready) unless a fresh estimate exists; holds the measured pose."""
+    loop.request_enable(now)
 
-    profile: RobotProfile
+
+def _stop(loop: ControlLoop, now: float, why: str) -> None:
+    loop.request_stop(why)
+
+
+MOTION_MODES = ("ENABLING", "HOLD", "TRACK", "STOPPING")
+
+
+def readiness(loop: Optional[ControlLoop]) -> tuple[bool, Optional[str]]:
+    """(ready, why not): whether the loop can serve motion now (enabled already, or an
+    enable would be accepted: a recent estimate from fresh readings of all three drives)."""
+    if loop is None:
+        return False, "starting: the bus is not up yet"
+    snap = loop.snapshot()
+    mode = snap.get("mode")
+    if mode in MOTION_MODES:
+        return True, None
+    if mode == "FAULT":
+        f = snap.get("fault") or {}
+        return False, f"fault: {f.get('reason')}: {f.get('detail')}; reset it first (rpmctl reset)"
+    if mode != "IDLE":
+        return False, f"the loop is in {mode}"
+    return bool(snap.get("ready")), snap.get("not_ready")
+
+
+def drives_report(hw) -> list[dict]:
+    """Per drive: node, name, CiA 402 state read back and every EMCY code received (hex)."""
+    try:
+        if hasattr(hw, "drives_report"):
+            return hw.drives_report()
+        return [{"node_id": d["node_id"], "name": d["name"], "state": d["state"], "emcy": None}
+                for d in hw.describe()]
+    except Exception as err:  # a report, never a reason to lose the job's result
+        return [{"error": f"drives report failed: {err}"}]
+
+
+# ------------------------------------------------------------------ engines
+class Engine:
+    """How a job talks to the loop; the job logic is written once against this."""
+
     rig: Rig
     loop: ControlLoop
     runner: Runner
-    recorder: Recorder
+    profile: RobotProfile
+    build: Optional[SimBuildModel]
+
+    @property
+    def now(self) -> float:
+        return self.runner.now
+
+    def call(self, fn: Callable[[ControlLoop, float], Any]) -> Any:
+        raise NotImplementedError
+
+    def wait(self, done: Callable[[], bool], max_s: float, *, progress=None, stop=None, on_stop=None) -> bool:
+        raise NotImplementedError
+
+    # built on the two above
+    def attach(self, recorder: Optional[Recorder]) -> None:
+        def swap(loop, now):
+            loop.recorder = recorder
+        self.call(swap)
+
+    def enable(self) -> None:
+        """Enable through the loop and wait until it holds the measured pose."""
+        loop = self.loop
+        if loop.mode is Mode.FAULT:
+            raise SafetyFault("fault_active", f"{loop.fault.reason if loop.fault else 'fault'}: reset the fault first")
+        if loop.mode.name in MOTION_MODES[1:]:
+            return
+        loop.request_result = None
+        self.call(_enable)
+        refused = []
+
+        def done():
+            if loop.mode in (Mode.HOLD, Mode.FAULT):
+                return True
+            if loop.mode is Mode.IDLE and loop.request_result and not loop._req_enable:
+                refused.append(loop.request_result)
+                return True
+            return False
+
+        self.wait(done, ENABLE_TIMEOUT_S)
+        if refused:
+            raise SafetyFault("not_ready", refused[0])
+        if loop.mode is not Mode.HOLD:
+            raise loop.fault or SafetyFault("enable_timeout", f"not holding after {ENABLE_TIMEOUT_S} s ({loop.mode.name})")
+
+    def disable(self, max_s: float = 15.0) -> None:
+        loop = self.loop
+        if loop.mode is Mode.IDLE and self.rig.hardware.state is Lifecycle.INACTIVE:
+            return
+        if loop.mode is Mode.FAULT:
+            return  # the quick stop holds; a reset ends it
+        self.call(lambda lp, now: lp.request_disable(now))
+        self.wait(lambda: loop.mode in (Mode.IDLE, Mode.FAULT), max_s)
+
+    def reset(self) -> None:
+        loop = self.loop
+        if loop.mode is not Mode.FAULT:
+            return
+        loop.request_result = None
+        self.call(lambda lp, now: lp.request_reset(now))
+        self.wait(lambda: loop.mode is Mode.IDLE or (loop.mode is Mode.FAULT and bool(loop.request_result)),
+                  ENABLE_TIMEOUT_S)
+        if loop.mode is not Mode.IDLE:
+            raise loop.fault or SafetyFault("reset_failed", loop.request_result or "the fault reset did not complete")
+
+
+class InlineEngine(Engine):
+    """The caller's thread steps the loop while it waits (standalone commands)."""
+
+    def __init__(self, rig: Rig, loop: ControlLoop, runner: Runner, profile: RobotProfile, build=None):
+        self.rig, self.loop, self.runner, self.profile, self.build = rig, loop, runner, profile, build
+
+    def call(self, fn):
+        return fn(self.loop, self.runner.now)
 
     def cycles(self, n: int) -> None:
         k = [0]
@@ -107,15 +240,136 @@ class Session:
 
         self.runner.run(until)
 
-    def release(self) -> None:
-        """Disable the drives and release the bus (the log stays open).  Idempotent."""
+    def wait(self, done, max_s, *, progress=None, stop=None, on_stop=None) -> bool:
+        if done():
+            return True
+        self.runner.run(done, max_s=max_s, progress=progress, stop=stop, on_stop=on_stop)
+        return done()
+
+
+class ThreadedEngine(Engine):
+    """The loop thread cycles for the engine's life; calls are taken by a listener."""
+
+    def __init__(self, rig: Rig, loop: ControlLoop, runner: Runner, profile: RobotProfile, build=None):
+        self.rig, self.loop, self.runner, self.profile, self.build = rig, loop, runner, profile, build
+        self._calls: queue.SimpleQueue = queue.SimpleQueue()
+        self.shutdown = threading.Event()
+        self.thread: Optional[threading.Thread] = None
+        self.error: Optional[BaseException] = None
+        loop.listeners.append(self._take)
+
+    def _take(self, loop, now, js, est) -> None:
+        """Loop thread, every cycle: at most one queued call (each is non-blocking)."""
         try:
-            if self.rig.hardware.state.value in ("active", "fault"):
-                self.loop.disable(self.runner.now)
+            fn, fut = self._calls.get_nowait()
+        except queue.Empty:
+            return
+        try:
+            fut.set_result(fn(loop, now))
+        except BaseException as err:  # handed to the caller
+            fut.set_exception(err)
+
+    def start(self) -> None:
+        def run():
+            try:
+                self.runner.run(self.shutdown.is_set, max_s=10 * 365 * 86400.0)
+            except BaseException as err:
+                self.error = err
+                log.exception("the loop thread ended")
+
+        self.thread = threading.Thread(target=run, name="control-loop", daemon=True)
+        self.thread.start()
+
+    def stop(self) -> None:
+        self.shutdown.set()
+        if self.thread is not None:
+            self.thread.join(10)
+
+    def post(self, fn, fut: Optional[cf.Future] = None) -> cf.Future:
+        """Queue ``fn(loop, now)`` for the next cycle without waiting."""
+        fut = fut or cf.Future()
+        self._calls.put((fn, fut))
+        return fut
+
+    def call(self, fn, timeout_s: float = 5.0):
+        if self.thread is None or not self.thread.is_alive():
+            raise RpmctlError("the control loop is not running")
+        return self.post(fn).result(timeout_s)
+
+    def wait(self, done, max_s, *, progress=None, stop=None, on_stop=None) -> bool:
+        t_end = time.monotonic() + max_s
+        last = 0.0
+        stopped = False
+        while not done():
+            if self.shutdown.is_set() or time.monotonic() > t_end:
+                return False
+            if stop is not None and stop.is_set() and not stopped:
+                stopped = True
+                if on_stop:
+                    on_stop(self.now)
+            if progress is not None and time.monotonic() - last >= 0.25:
+                last = time.monotonic()
+                progress(self.now)
+            time.sleep(0.005)
+        return True
+
+
+# ------------------------------------------------------------------ building the pieces
+def build_machine(profile: RobotProfile, build: Optional[SimBuildModel], *, lockstep: Optional[bool] = None,
+                  faults: tuple[str, ...] = (), trace_capacity: int = 0):
+    """Rig, loop and runner from profiles (the hardware configured)."""
+    try:
+        script = FaultScript(FaultEvent.parse(s) for s in faults)
+    except ValueError as err:
+        raise ConfigError(f"--fault: {err}") from None
+    if faults and not profile.bus.simulate:
+        host_side = all(FaultEvent.parse(s).kind in ("loop_stall", "send_error") for s in faults)
+        if not host_side:
+            raise ConfigError("--fault: drive-side fault injection needs the simulator (bus.simulate: true)")
+    rig = build_rig(profile, build, lockstep=lockstep, faults=script)
+    try:
+        loop = ControlLoop(rig.hardware, profile, truth=(lambda: rig.sim.truth) if rig.sim else None,
+                           trace_capacity=trace_capacity)
+        runner = Runner(loop, lockstep=rig.lockstep, realtime_setup=profile.control.realtime,
+                        rt_priority=profile.control.rt_priority, spin_us=profile.control.spin_us)
+    except BaseException:
+        rig.close()
+        raise
+    return rig, loop, runner
+
+
+def open_recorder(kind: str, engine: Engine, path: Path, *, attach=(), extra_metadata=None) -> Recorder:
+    build = engine.build if engine.rig.sim is not None else None
+    return Recorder(path, metadata=run_metadata(kind, engine.profile, build, extra_metadata),
+                    attachments=attachments_for(engine.profile, build, *attach),
+                    start_ns=time.time_ns() - int(engine.now * 1e9),
+                    queue_size=50_000 if engine.rig.lockstep else 200_000, backpressure=engine.rig.lockstep)
+
+
+@dataclass
+class Standalone:
+    """A standalone job's machine: configured hardware, an inline engine, the job's log
+    recording from the first cycle.  ``close()`` disables, releases the bus, finishes the log."""
+
+    engine: Engine
+    recorder: Recorder
+    drives_after: Optional[list] = None
+
+    def release(self) -> None:
+        """Disable the drives, read their report, release the bus (the log stays open).  Idempotent."""
+        eng = self.engine
+        if eng.rig.hardware.state is Lifecycle.FINALIZED:
+            return
+        try:
+            if eng.loop.mode is not Mode.IDLE or eng.rig.hardware.state is not Lifecycle.INACTIVE:
+                eng.disable()
         except Exception as err:  # still release the bus and finish the log
             log.error("disabling the drives failed: %s", err)
         finally:
-            self.rig.close()
+            if isinstance(eng, ThreadedEngine):
+                eng.stop()
+            self.drives_after = drives_report(eng.rig.hardware)
+            eng.rig.close()
 
     def close(self) -> None:
         try:
@@ -124,117 +378,393 @@ class Session:
             self.recorder.close()
 
 
-def open_session(kind: str, profile: RobotProfile, build: Optional[SimBuildModel], *, output: Optional[Path],
-                 lockstep: Optional[bool] = None, faults: tuple[str, ...] = (), trace_capacity: int = 0,
-                 extra_metadata: dict | None = None, attach=()) -> Session:
+def open_standalone(kind: str, profile: RobotProfile, build: Optional[SimBuildModel], *, output: Optional[Path],
+                    lockstep: Optional[bool] = None, faults: tuple[str, ...] = (), trace_capacity: int = 0,
+                    extra_metadata: dict | None = None, attach=()) -> Standalone:
+    rig, loop, runner = build_machine(profile, build, lockstep=lockstep, faults=faults, trace_capacity=trace_capacity)
+    # lockstep: the job's thread steps the loop (the simulated clock stands still between
+    # steps); real time: the loop thread cycles from configure to release (drives watch SYNC)
+    eng = (InlineEngine if rig.lockstep else ThreadedEngine)(rig, loop, runner, profile, build)
     try:
-        script = FaultScript(FaultEvent.parse(s) for s in faults)
-    except ValueError as err:
-        raise ConfigError(f"--fault: {err}") from None
-    if faults and not profile.bus.simulate:
-        raise ConfigError("--fault: fault injection needs the simulator (bus.simulate: true)")
-    rig = build_rig(profile, build, lockstep=lockstep, faults=script)
-    path = Path(output) if output else default_log_path(kind)
-    try:
-        rec = Recorder(path, metadata=run_metadata(kind, profile, build, extra_metadata),
-                       attachments=attachments_for(profile, build, *attach),
-                       queue_size=50_000 if rig.lockstep else 200_000, backpressure=rig.lockstep)
+        rec = open_recorder(kind, eng, Path(output) if output else default_log_path(kind), attach=attach,
+                            extra_metadata=extra_metadata)
     except BaseException:
         rig.close()
         raise
-    loop = ControlLoop(rig.hardware, profile, recorder=rec, truth=(lambda: rig.sim.truth) if rig.sim else None,
-                       trace_capacity=trace_capacity)
-    runner = Runner(loop, lockstep=rig.lockstep, realtime_setup=profile.control.realtime,
-                    rt_priority=profile.control.rt_priority, spin_us=profile.control.spin_us)
-    s = Session(profile, rig, loop, runner, rec)
+    loop.recorder = rec
+    s = Standalone(eng, rec)
     try:
         rig.hardware.configure()
         rec.event(0.0, "info", f"hardware configured ({'lockstep simulator' if rig.lockstep else 'real time'})")
-        s.cycles(5)  # a measured pose and warm joint-rate filter before anything moves
+        if isinstance(eng, ThreadedEngine):
+            eng.start()
+        c0 = loop.cycle
+        eng.wait(lambda: loop.cycle - c0 >= 5, 5.0)  # a measured pose and a warm joint-rate filter first
     except BaseException:
         s.close()
         raise
     return s
 
 
+# ------------------------------------------------------------------ outcomes
+@dataclass
+class Outcome:
+    kind: str  # completed / faulted / stopped
+    detail: Optional[str] = None  # the fault's reason, or signal / client / estop
+
+    def __str__(self) -> str:
+        return self.kind if self.detail is None else f"{self.kind} ({self.detail})"
+
+    @property
+    def exit_code(self) -> int:
+        if self.kind == "completed":
+            return EXIT_OK
+        if self.kind == "stopped" and self.detail == "signal":
+            return EXIT_INTERRUPTED
+        return EXIT_FAULT
+
+
+def exit_code(summary: dict) -> int:
+    """The exit code a summary's ``outcome`` gives: completed 0, faulted 1, stopped by a
+    signal 130, stopped by a client or an emergency stop 1."""
+    out = str(summary.get("outcome", "completed"))
+    if out == "completed":
+        return EXIT_OK
+    if out == "stopped (signal)":
+        return EXIT_INTERRUPTED
+    return EXIT_FAULT
+
+
+class StopFlag:
+    """Why a job was asked to stop: set by a signal handler, a client or the daemon's estop."""
+
+    def __init__(self):
+        self.event = threading.Event()
+        self.why: Optional[str] = None
+        self.message: Optional[str] = None  # what the loop's "ramped stop" event says
+
+    def set(self, why: str, message: Optional[str] = None) -> None:
+        if self.why is None:
+            self.why = why
+            self.message = message or why
+        self.event.set()
+
+    def is_set(self) -> bool:
+        return self.event.is_set()
+
+
+def _outcome(loop: ControlLoop, stop: Optional[StopFlag], fault_at_start) -> Outcome:
+    fault = loop.fault if loop.fault is not fault_at_start else None
+    if fault is not None and fault.reason == "estop":
+        return Outcome("stopped", "estop")
+    if fault is not None:
+        return Outcome("faulted", fault.reason)
+    if stop is not None and stop.why is not None:
+        return Outcome("stopped", stop.why)
+    return Outcome("completed")
+
+
+# ------------------------------------------------------------------ following a plan
+def follow(engine: Engine, plan: Plan, *, progress=None, stop: Optional[StopFlag] = None,
+           post_fault_s: float = 0.3, listener: Optional[Callable] = None) -> None:
+    """Enable if needed, hand the loop the plan, wait until it is done, stopped or faulted."""
+    loop = engine.loop
+    engine.enable()
+    if listener is not None:
+        engine.call(lambda lp, now: lp.listeners.append(listener))
+    try:
+        ticket = loop.submit(plan)
+        fault_at = [None]
+
+        def done():
+            snap = loop.snapshot()
+            mode = snap["mode"]
+            if mode == "FAULT":
+                if fault_at[0] is None:
+                    fault_at[0] = engine.now
+                return engine.now - fault_at[0] >= post_fault_s or not isinstance(engine, InlineEngine)
+            if snap["plan_seq"] != ticket:
+                if snap.get("submission_seq") == ticket and snap.get("submission"):
+                    raise RpmctlError(f"the loop refused the plan: {snap['submission']}")
+                return mode not in MOTION_MODES  # disabled before it started
+            return mode not in ("TRACK", "STOPPING")  # finished or stopped: HOLD (or disabled)
+
+        ok = engine.wait(done, plan.duration + 60.0, progress=progress, stop=stop.event if stop else None,
+                         on_stop=lambda now: _stop(loop, now, stop.message or "signal"))
+        if not ok and loop.mode is not Mode.FAULT:
+            raise RpmctlError(f"{plan.name}: the plan did not finish within {plan.duration + 60.0:.0f} s "
+                              f"(mode {loop.mode.name})")
+    finally:
+        if listener is not None:
+            engine.call(lambda lp, now: lp.listeners.remove(listener) if listener in lp.listeners else None)
+
+
+def plan_for(engine: Engine, traj: Trajectory, start=None) -> tuple[Plan, Any]:
+    """Plan and check a trajectory from ``start`` (default: the measured pose), off the loop."""
+    profile = engine.profile
+    g = profile.geometry.to_geometry()
+    if start is None:
+        est = engine.loop.last
+        if est is None:
+            raise RpmctlError("no measured pose yet")
+        start = (est.x, est.y)
+    plan = plan_trajectory(traj, start, g, profile.limits)
+    chk = check_plan(plan, g, profile.limits, profile.control.torque_limit_nm, profile.limits.task_mass_estimate_kg,
+                     source=str(traj.source or traj.name))
+    return plan, chk
+
+
+def _reset_stats(engine: Engine, plan: Plan, trace: bool) -> None:
+    def reset(loop, now):
+        if hasattr(loop, "reset_stats"):
+            loop.reset_stats()
+        else:
+            loop.tracking = TrackingStats()
+            loop.peak_torque = 0.0
+            loop.saturated_cycles = 0
+        if trace:
+            from .loop import Trace
+
+            loop.trace = Trace(int(plan.duration / engine.profile.period_s) + 100)
+    engine.call(reset)
+
+
 @dataclass
 class TrackResult:
     summary: dict
     fault: Optional[SafetyFault]
+    outcome: Outcome = field(default_factory=lambda: Outcome("completed"))
     trace: object = None
     log: Optional[Path] = None
     sim_history: Optional[list] = None  # per simulated drive: [(sim time, CiA 402 state), ...]
 
 
-def run_plan(session: Session, plan: Plan, *, progress=None, stop: Optional[threading.Event] = None,
-             post_fault_s: float = 0.3) -> None:
-    """Enable, follow the plan, hold, stop on request; a fault ends it (after logging the stop)."""
-    loop, runner = session.loop, session.runner
-    loop.enable(runner.now)
-    loop.start_plan(plan, runner.now)
-    fault_at = [None]
+def track_job(engine: Engine, plan: Plan, chk, recorder: Recorder, *, progress=None,
+              stop: Optional[StopFlag] = None, trace: bool = False) -> tuple[Outcome, dict]:
+    """The body of a track job on a running machine, with a planned and checked plan:
+    follow it; the outcome and the summary's figures (the caller adds what it owns)."""
+    loop = engine.loop
+    recorder.event(engine.now, "info", f"plan checked: {plan.duration:.3f} s, max {chk.max_speed_m_s:.3f} m/s, "
+                                       f"margin {chk.min_margin:.3f}")
+    record_plan(recorder, plan)
+    _reset_stats(engine, plan, trace)
+    fault0 = loop.fault
+    cycles0, missed0 = loop.cycle, loop.missed
+    follow(engine, plan, progress=progress, stop=stop)
+    outcome = _outcome(loop, stop, fault0)
+    return outcome, figures(engine, plan, outcome, loop.cycle - cycles0, loop.missed - missed0)
 
-    def until():
-        if loop.mode is Mode.FAULT:
-            if fault_at[0] is None:
-                fault_at[0] = runner.now
-            return runner.now - fault_at[0] >= post_fault_s
-        return loop.mode is Mode.HOLD and (loop.plan_done or loop._stop is not None)
 
-    runner.run(until, max_s=plan.duration + 60.0, progress=progress, stop=stop,
-               on_stop=lambda now: loop.request_stop(now, "signal"))
+def trajectory_from_text(text: str, name: str) -> Trajectory:
+    """A trajectory sent as content (by a client to the daemon), validated like a file."""
+    from . import config as C
+
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as err:
+        raise ConfigError(f"{name}: not valid YAML: {getattr(err, 'problem', err)}") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"{name}: (top level): expected a mapping of keys")
+    return C._validate(Trajectory, data, name).model_copy(update={"source": name})
+
+
+def record_plan(recorder: Recorder, plan: Plan, name: str = "plan") -> None:
+    """The plan's phases as a metadata record (plots shade them and align runs on the path)."""
+    recorder.add_metadata(name, {
+        "name": plan.name, "duration_s": f"{plan.duration:.6f}",
+        "phases": ",".join(p.name for p in plan.phases),
+        "phase_starts_s": ",".join(f"{p.t0:.6f}" for p in plan.phases),
+        "path_phases": ",".join(str(i) for i, p in enumerate(plan.phases) if p.is_path)})
+
+
+def _mm(v) -> Optional[float]:
+    return None if v is None else round(v * 1e3, 6)
+
+
+def figures(engine: Engine, plan: Plan, outcome: Outcome, cycles: int, missed: int) -> dict:
+    loop = engine.loop
+    tr = loop.tracking
+    have = tr.n > 0
+    rms = tr.rms() if have else (None, None)
+    out = {
+        "trajectory": plan.name,
+        "outcome": str(outcome),
+        "duration_s": round(plan.duration, 4),
+        "path_cycles": tr.n,
+        "max_error_mm": [_mm(tr.max_ex), _mm(tr.max_ey)] if have else None,
+        "rms_error_mm": [_mm(rms[0]), _mm(rms[1])] if have else None,
+        "max_torque_nm": round(loop.peak_torque, 4) if cycles else None,
+        "saturated_cycles": loop.saturated_cycles,
+        "cycles": cycles,
+        "missed_cycles": missed,
+        "mode": "lockstep simulator" if engine.rig.lockstep else ("simulator (real time)" if engine.rig.sim else "hardware"),
+        "fault": None if loop.fault is None else {"reason": loop.fault.reason, "detail": loop.fault.detail,
+                                                  "cycle": loop.fault_cycle},
+    }
+    if engine.rig.sim is not None:
+        thave = tr.true_n > 0
+        trms = tr.true_rms() if thave else (None, None)
+        out["true_max_error_mm"] = [_mm(tr.true_max_ex), _mm(tr.true_max_ey)] if thave else None
+        out["true_rms_error_mm"] = [_mm(trms[0]), _mm(trms[1])] if thave else None
+    return out
 
 
 def track(profile: RobotProfile, build: Optional[SimBuildModel], traj: Trajectory, *, output=None,
           lockstep: Optional[bool] = None, faults=(), progress: Optional[Callable] = None,
-          stop: Optional[threading.Event] = None) -> TrackResult:
-    geometry = profile.geometry.to_geometry()
-    session = open_session("track", profile, build, output=output, lockstep=lockstep, faults=faults,
-                           trace_capacity=0, attach=[("trajectory.yaml", traj.source)],
-                           extra_metadata={"trajectory": {"name": traj.name, "source": str(traj.source)}})
-    fault = None
+          stop: Optional[StopFlag] = None) -> TrackResult:
+    """``rpmctl track`` standalone: a machine of its own for one job."""
+    s = open_standalone("track", profile, build, output=output, lockstep=lockstep, faults=faults,
+                        attach=[("trajectory.yaml", traj.source)],
+                        extra_metadata={"trajectory": {"name": traj.name, "source": str(traj.source)}})
     try:
-        est = session.loop.last
-        plan = plan_trajectory(traj, (est.x, est.y))
-        check = check_plan(plan, geometry, profile.limits, profile.control.torque_limit_nm,
-                           profile.limits.task_mass_estimate_kg, source=str(traj.source or traj.name))
-        from .loop import Trace
-
-        session.loop.trace = Trace(int(plan.duration / profile.period_s) + 100)
-        session.recorder.event(session.runner.now, "info", f"plan checked: {plan.duration:.3f} s, "
-                               f"max {check.max_speed_m_s:.3f} m/s, margin {check.min_margin:.3f}")
-        run_plan(session, plan, progress=progress, stop=stop)
-        fault = session.loop.fault
+        plan, chk = plan_for(s.engine, traj)
+        outcome, summary = track_job(s.engine, plan, chk, s.recorder, progress=progress, stop=stop)
     finally:
-        session.close()
-    stats = session.runner.finish()
-    history = [list(d.history) for d in session.rig.sim.drives] if session.rig.sim is not None else None
-    return TrackResult(summarise(session, stats, plan), fault, session.loop.trace, session.recorder.path, history)
+        s.close()
+    stats = s.engine.runner.finish()
+    summary.update(cycles=stats.cycles, missed_cycles=stats.missed, loop=stats.as_dict(),
+                   recorder_dropped=s.recorder.dropped, log=str(s.recorder.path), drives_after=s.drives_after)
+    rig = s.engine.rig
+    history = [list(d.history) for d in rig.sim.drives] if rig.sim is not None else None
+    return TrackResult(summary, s.engine.loop.fault, outcome, s.engine.loop.trace, s.recorder.path, history)
 
 
-def summarise(session: Session, stats, plan: Plan) -> dict:
-    loop = session.loop
-    tr = loop.tracking
-    rms = tr.rms()
-    out = {
-        "trajectory": plan.name,
-        "duration_s": round(plan.duration, 4),
-        "path_cycles": tr.n,
-        "max_error_mm": [round(tr.max_ex * 1e3, 6), round(tr.max_ey * 1e3, 6)],
-        "rms_error_mm": [round(rms[0] * 1e3, 6), round(rms[1] * 1e3, 6)],
-        "max_torque_nm": round(loop.peak_torque, 4),
-        "saturated_cycles": loop.saturated_cycles,
-        "cycles": stats.cycles,
-        "missed_cycles": stats.missed,
-        "loop": stats.as_dict(),
-        "recorder_dropped": session.recorder.dropped,
-        "log": str(session.recorder.path),
-        "mode": "lockstep simulator" if session.rig.lockstep else ("simulator (real time)" if session.rig.sim else "hardware"),
-        "fault": None if loop.fault is None else {"reason": loop.fault.reason, "detail": loop.fault.detail,
-                                                  "cycle": loop.fault_cycle},
-    }
-    if session.rig.sim is not None:
-        trms = tr.true_rms()
-        out["true_max_error_mm"] = [round(tr.true_max_ex * 1e3, 6), round(tr.true_max_ey * 1e3, 6)]
-        out["true_rms_error_mm"] = [round(trms[0] * 1e3, 6), round(trms[1] * 1e3, 6)]
-    return out
+# ------------------------------------------------------------------ enable test
+def enable_test_job(engine: Engine, hold_s: float = 1.0) -> dict:
+    """Enable through the loop (its checks on), hold the measured pose for ``hold_s``, disable."""
+    loop = engine.loop
+    steps = []
+    fault0 = loop.fault
+    stale = [0]
+
+    def count(lp, now, js, est):
+        stale[0] += 3 - sum(js.fresh)
+
+    try:
+        engine.enable()
+        steps.append({"step": "enable", "states": [d.get("state") for d in drives_report(engine.rig.hardware)]})
+        engine.call(lambda lp, now: lp.listeners.append(count))
+        t0, c0 = engine.now, loop.cycle
+        engine.wait(lambda: engine.now - t0 >= hold_s or loop.mode is Mode.FAULT, hold_s + 5.0)
+        engine.call(lambda lp, now: lp.listeners.remove(count))
+        n = loop.cycle - c0
+        steps.append({"step": f"hold for {hold_s:g} s", "cycles": n, "stale_tpdos": stale[0],
+                      "stale_pct": round(100.0 * stale[0] / max(3 * n, 1), 2),
+                      "position_rad": list(loop.last_state.position) if loop.last_state else None})
+        engine.disable()
+    except SafetyFault:
+        pass
+    report = drives_report(engine.rig.hardware)
+    steps.append({"step": "disable", "states": [d.get("state") for d in report]})
+    outcome = _outcome(loop, None, fault0)
+    ok = outcome.kind == "completed" and all(d.get("state") == "SWITCH ON DISABLED" for d in report)
+    return {"steps": steps, "outcome": str(outcome), "ok": ok,
+            "fault": None if loop.fault is None else {"reason": loop.fault.reason, "detail": loop.fault.detail}}
+
+
+# ------------------------------------------------------------------ identification in a worker process
+_progress_q = None
+
+
+def _worker_init(q) -> None:
+    global _progress_q
+    _progress_q = q
+
+
+def _worker_progress(k, fun) -> None:
+    try:
+        _progress_q.put_nowait((k, fun))
+    except (queue.Full, AttributeError):
+        pass
+
+
+def _identify_in_worker(args: tuple, kwargs: dict):
+    from .calibration import run as R
+
+    return R.run_identify(*args, **kwargs, progress=_worker_progress)
+
+
+def identify_in_worker(*args, progress: Optional[Callable] = None, **kwargs):
+    """``calibration.run.run_identify`` in a worker process (spawned: the loop's process keeps
+    one busy thread); DE progress comes back through a bounded queue."""
+    ctx = multiprocessing.get_context("spawn")
+    q = ctx.Queue(maxsize=64)
+    with cf.ProcessPoolExecutor(max_workers=1, mp_context=ctx, initializer=_worker_init, initargs=(q,)) as ex:
+        fut = ex.submit(_identify_in_worker, args, kwargs)
+        while True:
+            try:
+                return fut.result(timeout=0.1)
+            except cf.TimeoutError:
+                pass
+            finally:
+                while True:
+                    try:
+                        k, fun = q.get_nowait()
+                    except (queue.Empty, OSError, ValueError):
+                        break
+                    if progress is not None:
+                        progress(k, fun)
+
+
+# ------------------------------------------------------------------ calibration
+@dataclass
+class CalibrationCollected:
+    cal: tuple
+    val: tuple
+    outcome: Outcome
+
+
+def calibrate_collect_job(engine: Engine, traj: Trajectory, validation: Trajectory, recorder: Recorder, *,
+                          progress=None, stop: Optional[StopFlag] = None) -> CalibrationCollected:
+    """Drive the calibration path and the validation path (both planned before the first
+    moves: the second from the first's end) and collect the averaged readings."""
+    from .calibration.collect import Collector
+
+    loop = engine.loop
+    plan1, _ = plan_for(engine, traj)
+    plan2, _ = plan_for(engine, validation, start=plan1.end)
+    fault0 = loop.fault
+    readings = []
+    for set_id, plan in ((0, plan1), (1, plan2)):
+        col = Collector(plan, set_id, recorder)
+        record_plan(recorder, plan, "plan" if set_id == 0 else "plan_validation")
+        _reset_stats(engine, plan, False)
+        follow(engine, plan, progress=progress, stop=stop, listener=col)
+        col.finish_all(engine.now)
+        outcome = _outcome(loop, stop, fault0)
+        if outcome.kind != "completed":
+            return CalibrationCollected((), (), outcome)
+        if not col.complete:
+            raise RpmctlError(f"calibration path {plan.name}: stopped before every station was sampled "
+                              f"({int((col.n > 0).sum())} of {len(col.n)})")
+        readings.append(col.readings())
+    return CalibrationCollected(readings[0], readings[1], Outcome("completed"))
+
+
+def calibration_output_checked(output: Path, profile: RobotProfile) -> Path:
+    """Where the calibrated profile goes; never over the nominal profile."""
+    output = Path(output)
+    if profile.source and output.resolve() == Path(profile.source).resolve():
+        raise ConfigError(f"--output {output}: refusing to overwrite the nominal profile; choose another file")
+    return output
+
+
+def identify_and_write(collected: CalibrationCollected, profile: RobotProfile, build, datum: str, settings,
+                       output: Path, recorder: Optional[Recorder], progress=None, *, seed=None) -> dict:
+    """Readings CSV, identification in a worker process, the calibrated profile; the report."""
+    from .calibration import run as R
+    from .calibration.collect import write_csv
+
+    csv_path = output.with_suffix(".readings.csv")
+    write_csv(csv_path, [(0, *collected.cal), (1, *collected.val)])
+    ident, report = identify_in_worker(collected.cal[0], collected.val[0], profile, datum, settings,
+                                       build=build if profile.bus.simulate else None,
+                                       data_sha=R.sha256_of(csv_path), data_source=str(csv_path), progress=progress)
+    if recorder is not None:
+        recorder.add_metadata("calibration_result", {**report["parameters"], "datum": datum, "seed": seed,
+                                                     "maxiter": settings.maxiter})
+    R.write_profile(output, R.calibrated_profile(profile, ident, report), profile.source)
+    report["readings_csv"] = str(csv_path)
+    report["output"] = str(output)
+    report["_identified_geometry"] = ident.geometry
+    return report

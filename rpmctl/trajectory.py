@@ -188,6 +188,11 @@ class Phase:
     profile: Optional[Profile1D]
     hold: tuple[float, float] = (0.0, 0.0)
 
+    @property
+    def is_path(self) -> bool:
+        """Part of the trajectory itself (tracking errors count), not the approach or a settle."""
+        return self.name.startswith("path")
+
 
 @dataclass(frozen=True)
 class Window:
@@ -335,10 +340,10 @@ def _sampled(plan: Plan, traj: Trajectory, segs: list[Segment]) -> Plan:
     prev = 0.0
     for j, s in enumerate(stations):
         for piece in sub_segments(prev, s):
-            plan.move(f"to{j}", piece, make_profile(piece.length, m.kind, m.max_velocity_m_s, m.max_acceleration_m_s2, m.max_jerk_m_s3))
+            plan.move(f"path.to{j}", piece, make_profile(piece.length, m.kind, m.max_velocity_m_s, m.max_acceleration_m_s2, m.max_jerk_m_s3))
         p = point_at(s)
-        plan.dwell(f"settle{j}", p, smp.settle_s)
-        w = plan.dwell(f"sample{j}", p, smp.average_s)
+        plan.dwell(f"path.settle{j}", p, smp.settle_s)
+        w = plan.dwell(f"path.sample{j}", p, smp.average_s)
         plan.windows.append(Window(j, w.t0, w.t0 + w.duration, (float(p[0]), float(p[1]))))
         prev = s
     plan.dwell("final", plan.end, traj.settle_s)
@@ -354,9 +359,9 @@ def plan_points(points: Sequence, traj: Trajectory, start, name="points") -> Pla
     for j, p in enumerate(pts):
         if j > 0:
             seg = Line(pts[j - 1], p)
-            plan.move(f"to{j}", seg, make_profile(seg.length, m.kind, m.max_velocity_m_s, m.max_acceleration_m_s2, m.max_jerk_m_s3))
-        plan.dwell(f"settle{j}", p, smp.settle_s)
-        w = plan.dwell(f"sample{j}", p, smp.average_s)
+            plan.move(f"path.to{j}", seg, make_profile(seg.length, m.kind, m.max_velocity_m_s, m.max_acceleration_m_s2, m.max_jerk_m_s3))
+        plan.dwell(f"path.settle{j}", p, smp.settle_s)
+        w = plan.dwell(f"path.sample{j}", p, smp.average_s)
         plan.windows.append(Window(j, w.t0, w.t0 + w.duration, p))
     plan.dwell("final", plan.end, traj.settle_s)
     return plan

@@ -205,7 +205,7 @@ def test_identify_bad_inputs(tmp_path, capsys):
     assert "not a readings CSV" in capsys.readouterr().err
     junk = tmp_path / "x.mcap"
     junk.write_bytes(b"not an mcap file at all")
-    assert main(["identify", str(junk)]) == 1
+    assert main(["identify", str(junk)]) == 2  # an unusable input: a usage error
     assert "not an MCAP file" in capsys.readouterr().err
 
 

@@ -18,6 +18,7 @@ from hypothesis import strategies as st
 from mcap.reader import make_reader
 
 from rpmctl.client import DaemonClient
+from rpmctl.client import wait_ready as wait_ready_
 
 ROOT = Path(__file__).resolve().parent.parent
 RPMCTL = [sys.executable, "-m", "rpmctl.cli"]
@@ -61,14 +62,15 @@ class NotifySocket:
 def daemon(tmp_path):
     procs = []
 
-    def start(config="250hz", extra_env=None):
+    def start(config="250hz", extra_env=None, service=None, wait_ready=True):
         """config: a service config file, "250hz" (the test profile: more slack for a loaded
         machine) or None (the built-in default: nominal profile at 1 kHz)."""
         sock = tmp_path / "control.sock"
         if config == "250hz":
             config = tmp_path / "svc.yaml"
             config.write_text(yaml.safe_dump({"profile": str(ROOT / "tests/data/profile-service.yaml"),
-                                              "socket": str(sock), "log_dir": str(tmp_path)}))
+                                              "socket": str(sock), "log_dir": str(tmp_path),
+                                              "max_request_bytes": 65536, **(service or {})}))
         notify = NotifySocket(tmp_path / f"notify{len(procs)}.sock")
         env = dict(os.environ, PYTHONPATH=str(ROOT), NOTIFY_SOCKET=notify.path, WATCHDOG_USEC="400000")
         env.update(extra_env or {})
@@ -76,6 +78,8 @@ def daemon(tmp_path):
         p = subprocess.Popen(args, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         procs.append((p, notify))
         assert notify.wait_for("READY=1"), p.stderr.read() if p.poll() is not None else "no READY=1"
+        if wait_ready:
+            wait_ready_(str(sock), 20.0)
         return p, notify, str(sock)
 
     yield start
@@ -92,6 +96,36 @@ def ask(sock, req):
         return c.request(req)
     finally:
         c.close()
+
+
+def ok(reply, **expect):
+    """The reply says ok (else fail with its error, not a KeyError), with these values."""
+    assert reply.get("ok") is True, f"refused or failed: {reply.get('error') or reply}"
+    for k, v in expect.items():
+        assert reply.get(k) == v, f"{k} = {reply.get(k)!r}, expected {v!r}; reply {reply}"
+    return reply
+
+
+def track_req(path, **kw):
+    """A track request as the CLI sends it: the trajectory's content."""
+    path = Path(path)
+    return {"cmd": "track", "name": path.name, "trajectory": path.read_text(), **kw}
+
+
+def job_replies(c, req):
+    """Send a job; its replies up to the final one (done, rejected or a refusal)."""
+    c.send(req)
+    got = []
+    for r in c.replies():
+        got.append(r)
+        if r.get("event") in ("done", "rejected") or (r.get("ok") is False and "event" not in r):
+            break
+    return got
+
+
+def started(got):
+    assert got and got[0].get("event") == "started", f"the job did not start: {got[-1] if got else 'no reply'}"
+    return got[0]
 
 
 def long_line(tmp_path, repeats):
@@ -113,22 +147,19 @@ def test_ready_watchdog_status_and_inactive_start(daemon):
 
 def test_jobs_over_the_control_socket(daemon, tmp_path):
     p, notify, sock = daemon()
-    assert ask(sock, {"cmd": "enable"})["state"] == "holding"
     c = DaemonClient(sock, timeout=60)
-    c.send({"cmd": "track", "file": str(ROOT / "profiles/trajectories/line.yaml"), "output": str(tmp_path / "j.mcap")})
-    got = []
-    for r in c.replies():
-        got.append(r)
-        if r.get("event") == "done" or r.get("ok") is False:
-            break
-    c.close()
-    assert got[0]["event"] == "started" and any(r.get("event") == "progress" for r in got)
-    done = got[-1]
-    assert done["ok"] and done["fault"] is None and max(done["max_error_mm"]) < 1.5
+    ok(c.request({"cmd": "enable"}), state="holding")
+    got = job_replies(c, track_req(ROOT / "profiles/trajectories/line.yaml", output=str(tmp_path / "j.mcap")))
+    started(got)
+    assert any(r.get("event") == "progress" for r in got)
+    done = ok(got[-1], event="done", outcome="completed", fault=None)
+    assert max(done["max_error_mm"]) < 1.5 and done["path_cycles"] > 100
+    assert [d["state"] for d in done["drives_after"]] == ["OPERATION ENABLED"] * 3
     with open(tmp_path / "j.mcap", "rb") as f:
         assert make_reader(f).get_summary() is not None
-    assert ask(sock, {"cmd": "status"})["state"] == "holding"  # enabled and idle: holds position
-    assert ask(sock, {"cmd": "disable"})["state"] == "inactive"
+    ok(ask(sock, {"cmd": "status"}), state="holding")  # enabled and idle: holds position
+    ok(c.request({"cmd": "disable"}), state="inactive")
+    c.close()
 
 
 def test_bad_requests_never_harm_the_daemon(daemon):
@@ -138,8 +169,11 @@ def test_bad_requests_never_harm_the_daemon(daemon):
     f = raw.makefile("rwb")
     for line, needle in ((b"this is not json\n", b"malformed request"), (b"[1, 2]\n", b"expected an object"),
                          (b'{"cmd": 7}\n', b"expected an object"), (b'{"cmd": "fly"}\n', b"unknown cmd"),
-                         (b'{"cmd": "track"}\n', b"'file'"),
-                         (b'{"cmd": "track", "file": "/nonexistent.yaml"}\n', b"cannot read")):
+                         (b'{"cmd": "track"}\n', b"key 'name' is required"),
+                         (b'{"cmd": "track", "file": "/nonexistent.yaml"}\n', b"unknown key 'file'"),
+                         (b'{"cmd": "enable", "speed": "max", "__class__": 1}\n', b"unknown key 'speed'"),
+                         (b'{"cmd": "calibrate", "path": "grid", "seed": "x"}\n', b"key 'seed'"),
+                         (b'{"cmd": "track", "name": "x", "trajectory": "path: [1"}\n', b"not valid YAML")):
         f.write(line)
         f.flush()
         assert needle in f.readline(), line
@@ -190,19 +224,18 @@ def fuzz_daemon(tmp_path_factory):
 def test_one_client_holds_motion(daemon, tmp_path):
     p, notify, sock = daemon()
     a = DaemonClient(sock, timeout=60)
-    a.send({"cmd": "track", "file": long_line(tmp_path, 3), "output": str(tmp_path / "a.mcap")})
-    first = next(a.replies())
-    assert first["event"] == "started"
+    a.send(track_req(long_line(tmp_path, 3), output=str(tmp_path / "a.mcap")))
+    started([next(a.replies())])
     r = ask(sock, {"cmd": "enable"})
-    assert not r["ok"] and "held by another client" in r["error"]
+    assert not r["ok"] and "held by another client" in r["error"], r
     st = ask(sock, {"cmd": "status"})
-    assert st["state"] == "moving", st.get("fault")
-    assert ask(sock, {"cmd": "estop"})["ok"]  # anyone may stop the robot
+    assert st["state"] in ("moving", "enabling", "holding"), st.get("fault")
+    ok(ask(sock, {"cmd": "estop"}))  # anyone may stop the robot
     for r in a.replies():
         if r.get("event") == "done":
             break
     a.close()
-    assert r["fault"]["reason"] == "estop"
+    assert r["fault"]["reason"] == "estop" and r["outcome"] == "stopped (estop)", r
     assert ask(sock, {"cmd": "status"})["state"] == "fault"
     assert ask(sock, {"cmd": "enable"})["ok"] is False  # a fault needs an explicit reset
     assert ask(sock, {"cmd": "reset"})["state"] == "inactive"
@@ -212,7 +245,7 @@ def test_sigterm_during_motion(daemon, tmp_path):
     p, notify, sock = daemon()
     log = tmp_path / "t.mcap"
     a = DaemonClient(sock, timeout=60)
-    a.send({"cmd": "track", "file": long_line(tmp_path, 20), "output": str(log)})
+    a.send(track_req(long_line(tmp_path, 20), output=str(log)))
     first = next(a.replies())
     assert first.get("event") == "started", (first, ask(sock, {"cmd": "status"}).get("fault"))
     time.sleep(1.5)
@@ -259,14 +292,12 @@ def test_daemon_and_simulator_in_separate_processes(daemon, tmp_path):
         p, notify, sock = daemon(config=cfg)
         st = ask(sock, {"cmd": "status"})
         assert st["simulator"] is False and st["state"] == "inactive"
-        assert ask(sock, {"cmd": "enable"})["state"] == "holding"
         c = DaemonClient(sock, timeout=60)
-        c.send({"cmd": "track", "file": str(ROOT / "profiles/trajectories/line.yaml")})
-        for r in c.replies():
-            if r.get("event") == "done":
-                break
+        ok(c.request({"cmd": "enable"}), state="holding")
+        got = job_replies(c, track_req(ROOT / "profiles/trajectories/line.yaml"))
         c.close()
-        assert r["ok"], r
+        started(got)
+        ok(got[-1], outcome="completed")
     finally:
         sim.terminate()
         sim.wait(10)
@@ -275,16 +306,13 @@ def test_daemon_and_simulator_in_separate_processes(daemon, tmp_path):
 def test_calibrate_through_the_daemon(daemon, tmp_path):
     p, notify, sock = daemon()
     c = DaemonClient(sock, timeout=120)
-    c.send({"cmd": "calibrate", "path": str(ROOT / "tests/data/calibration_mini.yaml"),
-            "validation": str(ROOT / "tests/data/validation_mini.yaml"), "output": str(tmp_path / "cal.yaml")})
-    got = []
-    for r in c.replies():
-        got.append(r)
-        if r.get("event") in ("done", "rejected"):
-            break
+    got = job_replies(c, {"cmd": "calibrate", "path": (ROOT / "tests/data/calibration_mini.yaml").read_text(),
+                          "validation": (ROOT / "tests/data/validation_mini.yaml").read_text(),
+                          "output": str(tmp_path / "cal.yaml")})
     c.close()
+    started(got)
     done = got[-1]
-    assert got[0]["event"] == "started" and done["event"] == "done", done
+    assert done["event"] == "done" and done["outcome"] == "completed", done
     assert "error" not in done, done
     assert set(done["parameters"]) >= {"l_a1_mm", "dq_a3_rad"} and (tmp_path / "cal.yaml").exists()
     assert done["aj_rmse_rad"]["identified"] < done["aj_rmse_rad"]["nominal"]

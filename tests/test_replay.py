@@ -93,7 +93,7 @@ def test_a_log_of_another_program_is_refused(tmp_path):
 
 def test_missing_topic_is_named(tmp_path, capsys):
     _write_log(tmp_path / "few.mcap")
-    assert main(["replay", str(tmp_path / "few.mcap")]) == 1
+    assert main(["replay", str(tmp_path / "few.mcap")]) == 2  # an unusable input log: a usage error
     err = capsys.readouterr().err
     assert "/reference" in err and "/command" in err and "missing" in err
 
@@ -101,7 +101,7 @@ def test_missing_topic_is_named(tmp_path, capsys):
 def test_damaged_file(tmp_path, capsys):
     p = tmp_path / "junk.mcap"
     p.write_bytes(b"\x89MCAP0\r\n" + b"\xff" * 100)
-    assert main(["replay", str(p)]) == 1
+    assert main(["replay", str(p)]) == 2
     assert "not an MCAP file" in capsys.readouterr().err
 
 

@@ -15,10 +15,7 @@ import yaml
 
 from .. import config as C
 from .. import kinematics as K
-from ..errors import ConfigError, RpmctlError
-from ..loop import Mode
-from ..trajectory import check_plan, plan_trajectory
-from .collect import Collector
+from ..errors import ConfigError
 from .identify import DESettings, Identification, identify
 from .params import NAMES, UNITS, keyed, parse_datum, satisfy_datum, to_vector
 
@@ -40,53 +37,6 @@ def settings_from_args(paper: bool, seed: int, maxiter: Optional[int]) -> DESett
     if paper:
         return DESettings.paper(seed=seed, maxiter=maxiter or 5000)
     return DESettings(seed=seed, maxiter=maxiter or DESettings.maxiter)
-
-
-# ------------------------------------------------------------------ collection on the robot
-def _collect(session, traj: C.Trajectory, set_id: int, progress=None, stop=None):
-    from ..jobs import run_plan
-
-    loop = session.loop
-    geometry = session.profile.geometry.to_geometry()
-    est = loop.last
-    plan = plan_trajectory(traj, (est.x, est.y), geometry, session.profile.limits)
-    check_plan(plan, geometry, session.profile.limits, session.profile.control.torque_limit_nm,
-               session.profile.limits.task_mass_estimate_kg, source=str(traj.source))
-    col = Collector(plan, set_id, session.recorder)
-    loop.listeners.append(col)
-    try:
-        if loop.mode is Mode.IDLE:
-            run_plan(session, plan, progress=progress, stop=stop)
-        else:  # already enabled (second path of a calibration): just follow it
-            loop.start_plan(plan, session.runner.now)
-            session.runner.run(lambda: loop.mode is Mode.FAULT or (loop.mode is Mode.HOLD and loop.plan_done),
-                               max_s=plan.duration + 60, progress=progress, stop=stop,
-                               on_stop=lambda now: loop.request_stop(now, "signal"))
-    finally:
-        loop.listeners.remove(col)
-    col.finish_all(session.runner.now)
-    if loop.fault is not None:
-        raise loop.fault
-    if not col.complete:
-        raise RpmctlError(f"calibration path {traj.name}: stopped before every station was sampled "
-                          f"({int((col.n > 0).sum())} of {len(col.n)})")
-    return col.readings()
-
-
-def collect(profile, build, traj, validation, *, log_path=None, progress=None, stop=None):
-    """Drive the calibration path and the validation circle; return readings and the log path."""
-    from ..jobs import open_session
-
-    session = open_session("calibrate", profile, build, output=log_path,
-                           attach=[("calibration_path.yaml", traj.source), ("validation_path.yaml", validation.source)],
-                           extra_metadata={"calibration": {"path": traj.name, "validation": validation.name}})
-    try:
-        cal = _collect(session, traj, 0, progress, stop)
-        val = _collect(session, validation, 1, progress, stop)
-    except BaseException:
-        session.close()
-        raise
-    return session, cal, val
 
 
 # ------------------------------------------------------------------ readings from files
