@@ -32,7 +32,8 @@ from rpmctl.runner import Runner
 
 ROOT = Path(__file__).resolve().parent.parent
 RPMCTL = [sys.executable, "-m", "rpmctl.cli"]
-STOPPED = (cia402.State.QUICK_STOP_ACTIVE, cia402.State.SWITCH_ON_DISABLED, cia402.State.FAULT)
+STOPPED = (cia402.State.QUICK_STOP_ACTIVE, cia402.State.FAULT_REACTION_ACTIVE, cia402.State.SWITCH_ON_DISABLED,
+           cia402.State.FAULT)  # a drive that faulted itself stops by its own fault reaction (0x605E)
 
 
 def long_line(tmp_path, repeats=4):
