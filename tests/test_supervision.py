@@ -459,3 +459,52 @@ def test_request_disable_ramps_then_disables(profile):
     msgs = [m for _, _, m in rec.events]
     assert msgs[-3:] == ["stopped at (290.00, 250.00) mm", "disabling the drives", "drives disabled"]
     assert all(c.torque == (0.0, 0.0, 0.0) for c in loop.hw.commands[-1:])
+
+
+# ------------------------------------------------------------------ closure on the simulator
+def wrong_joint2(profile, key, value):
+    drives = list(profile.drives)
+    drives[1] = drives[1].model_copy(update={key: value})
+    return profile.model_copy(update={"drives": tuple(drives)})
+
+
+def test_a_wrong_gear_is_refused_at_configure_naming_the_joint(profile, build):
+    """drives.yaml says 51:1 for joint 2, the drive's 0x6091 says 50:1: the HAL refuses first."""
+    from rpmctl_hal.errors import HalInitError
+    from rpmctl.rig import build_rig
+
+    rig = build_rig(wrong_joint2(profile, "gear_ratio", 51), build)
+    try:
+        with pytest.raises(HalInitError, match=r"node 2: .*joint2.*gear_ratio = 51"):
+            rig.hardware.configure()
+        assert rig.sim.states() == (cia402.State.SWITCH_ON_DISABLED,) * 3
+    finally:
+        rig.close()
+
+
+@pytest.mark.parametrize("key,value", [("zero_offset_counts", 131072), ("direction", -1)])
+def test_a_wrong_drives_yaml_is_refused_before_any_drive_is_enabled(profile, build, key, value):
+    """Joint 2 described wrongly (a zero offset one motor turn off: a lost turn; the
+    direction flipped); the simulated Table I build keeps its own drive parameters.  Nothing
+    the drives report gives it away: only the redundant encoder does."""
+    from rpmctl.rig import build_rig
+
+    wrong = wrong_joint2(profile, key, value)
+    rig = build_rig(wrong, build)
+    try:
+        rig.hardware.configure()
+        loop = ControlLoop(rig.hardware, wrong)
+        runner = Runner(loop, lockstep=True)
+        runner.run(lambda: loop.cycle >= 5)
+        with pytest.raises(SafetyFault) as e:
+            loop.request_enable(runner.now)
+        assert e.value.reason == "not_ready"
+        assert e.value.detail.startswith("closure check failed: the three encoders disagree on the end-effector "
+                                         "point by ")
+        assert "chain 2 misses the point of chains 3 and 1 by" in e.value.detail
+        assert loop.snapshot()["closure_mm"] > profile.limits.closure_tolerance_mm
+        runner.run(lambda: loop.cycle >= 10)
+        assert loop.mode is Mode.IDLE and rig.hardware.state is Lifecycle.INACTIVE
+        assert rig.sim.states() == (cia402.State.SWITCH_ON_DISABLED,) * 3  # nothing was enabled
+    finally:
+        rig.close()
