@@ -46,6 +46,22 @@ class GeometryModel(BaseModel):
         return Geometry.from_mm(self.base_mm, self.active_link_mm, self.passive_link_mm, self.encoder_bias_rad, self.working_mode)
 
 
+class ReactionsModel(BaseModel):
+    """The drive's own reactions, written at commissioning and read back.  The defaults
+    are the safe ones: a lost master (heartbeat, SYNC, bus off, NMT leaving OPERATIONAL)
+    faults the drive, which then stops on its quick-stop ramp; never "keep the last torque"."""
+
+    model_config = _frozen()
+    abort_connection_option: int = Field(1, ge=1, le=3, description="0x6007: 1 fault, 2 disable voltage, 3 quick stop "
+                                                                    "(0 = keep the last torque is refused)")
+    quick_stop_option: int = Field(2, ge=0, le=8, description="0x605A: 2 quick-stop ramp then SWITCH ON DISABLED; "
+                                                              "6 the same, then stay in QUICK STOP ACTIVE")
+    shutdown_option: int = Field(0, ge=0, le=1, description="0x605B: 0 power off, 1 slow down then off")
+    disable_operation_option: int = Field(1, ge=0, le=1, description="0x605C: 0 power off, 1 slow down then off")
+    fault_reaction_option: int = Field(2, ge=0, le=4, description="0x605E: 2 quick-stop ramp")
+    communication_error: int = Field(0, ge=0, le=2, description="0x1029 sub1: 0 PRE-OPERATIONAL, 1 no change, 2 STOPPED")
+
+
 class DriveModel(BaseModel):
     model_config = _frozen()
     name: str = Field(min_length=1, max_length=32)
@@ -56,6 +72,8 @@ class DriveModel(BaseModel):
     max_torque_permille: int = Field(1000, ge=1, le=32767, description="0x6072")
     direction: Literal[1, -1] = 1
     zero_offset_counts: int = Field(0, ge=-(2**31), le=2**31 - 1)
+    polarity: int = Field(0, ge=0, le=255, description="0x607E the drive must show (bit 7 position, bit 6 velocity)")
+    reactions: ReactionsModel = ReactionsModel()
 
 
 class BusModel(BaseModel):
@@ -80,6 +98,10 @@ class BusModel(BaseModel):
     )
     tpdo_wait_fraction: float = Field(0.5, gt=0, le=0.9, description="share of the period read() waits for TPDOs")
     stale_cycles_fault: int = Field(3, ge=1, le=100)
+    eds: Optional[str] = Field(None, min_length=1, description="the drives' EDS, relative to this profile's folder "
+                               "(default drive.eds beside the profile)")
+    sim_build: Optional[str] = Field(None, min_length=1, description="the simulated build (bus.simulate), relative to "
+                                     "this profile's folder or a built-in name (default table1)")
 
     @field_validator("tpdo_fields")
     @classmethod
@@ -138,6 +160,8 @@ class RobotProfile(BaseModel):
     provenance: Optional[dict[str, Any]] = None
     source: Optional[str] = Field(None, exclude=True)
     sha256: Optional[str] = Field(None, exclude=True)
+    eds_file: Optional[str] = Field(None, exclude=True, description="bus.eds resolved (absolute)")
+    sim_build_file: Optional[str] = Field(None, exclude=True, description="bus.sim_build resolved (absolute)")
 
     @model_validator(mode="after")
     def _unique_nodes(self):
@@ -172,6 +196,32 @@ class DynamicsModel(BaseModel):
     coulomb_smoothing_rad_s: float = Field(0.02, ge=0.005, le=1, description="tanh smoothing of Coulomb friction")
 
 
+class SimDriveModel(BaseModel):
+    """One simulated drive as built: its own units and parameters, never the master's.
+
+    The drive model (which objects exist, the default PDO set, the option codes' factory
+    values) is its EDS: a name relative to the build file's folder, else a built-in model
+    in ``rpmctl_profiles/sim`` (``drive-a.eds``, ``drive-b.eds``)."""
+
+    model_config = _frozen()
+    node_id: int = Field(ge=1, le=127)
+    eds: str = Field("drive-a.eds", min_length=1)
+    counts_per_rev: int = Field(131072, ge=16, le=2**24, description="encoder increments per motor revolution (0x608F)")
+    gear_ratio: float = Field(50, ge=1, le=1000, description="motor revolutions per joint revolution")
+    motor_rated_torque_mnm: float = Field(640, gt=0, le=1e6, description="0x6076")
+    max_torque_permille: int = Field(3000, ge=1, le=32767, description="0x6072 at power-on")
+    direction: Literal[1, -1] = Field(1, description="sign of 0x6064 against the joint angle (polarity 0)")
+    zero_offset_counts: int = Field(0, ge=-(2**31), le=2**31 - 1, description="0x6064 at joint angle 0")
+    quick_stop_time_s: float = Field(0.1, gt=0, le=10, description="the drive's stop ramp: time to standstill")
+    quick_stop_damping_nm_s: float = Field(30.0, gt=0, le=1e4, description="joint side, while it brakes")
+    sync_loss_periods: int = Field(20, ge=2, le=1000, description="with 0x1006 set: SYNC missing this many periods "
+                                   "while enabled is a communication error (EMCY 0x8700)")
+    eds_file: Optional[str] = Field(None, exclude=True)
+
+
+_NOMINAL_SIM_DRIVES = (SimDriveModel(node_id=1), SimDriveModel(node_id=2), SimDriveModel(node_id=3))
+
+
 class SimBuildModel(BaseModel):
     model_config = _frozen()
     name: str = "sim"
@@ -181,8 +231,16 @@ class SimBuildModel(BaseModel):
     initial_position_mm: tuple[float, float] = (290.0, 250.0)
     vendor_id: int = Field(0x0000_05A1, ge=0, le=2**32 - 1)
     product_code: int = Field(0x402, ge=0, le=2**32 - 1)
+    drives: tuple[SimDriveModel, SimDriveModel, SimDriveModel] = _NOMINAL_SIM_DRIVES
     source: Optional[str] = Field(None, exclude=True)
     sha256: Optional[str] = Field(None, exclude=True)
+
+    @model_validator(mode="after")
+    def _unique_nodes(self):
+        ids = [d.node_id for d in self.drives]
+        if len(set(ids)) != 3:
+            raise ValueError(f"drives: node ids must be distinct, got {ids}")
+        return self
 
 
 # ------------------------------------------------------------------- trajectories
@@ -329,56 +387,137 @@ def _validate(model, data: dict, source: str):
 
 
 def default_profile_path() -> Path:
+    """$RPMCTL_PROFILE, else the deployed /etc/rpmctl/robot.yaml, else the built-in nominal profile."""
     env = os.environ.get("RPMCTL_PROFILE")
     if env:
         return Path(env)
-    for cand in (Path("profiles/robot.yaml"), PROFILES_DIR / "robot.yaml", Path("/etc/rpmctl/robot.yaml")):
+    for cand in (Path("/etc/rpmctl/robot.yaml"), PROFILES_DIR / "robot.yaml"):
         if cand.exists():
             return cand
-    return Path("profiles/robot.yaml")
+    return PROFILES_DIR / "robot.yaml"
+
+
+DEFAULT_SIM_BUILD = "table1"
 
 
 def default_sim_build_path() -> Path:
-    for cand in (Path("profiles/sim/table1.yaml"), PROFILES_DIR / "sim" / "table1.yaml"):
-        if cand.exists():
-            return cand
-    return Path("profiles/sim/table1.yaml")
+    return PROFILES_DIR / "sim" / f"{DEFAULT_SIM_BUILD}.yaml"
 
 
-def resolve_named(name_or_path: str, folder: str, suffix: str = ".yaml") -> Path:
-    """A file path, or the name of a file in ``profiles/<folder>``."""
-    p = Path(name_or_path)
-    if p.exists() or p.suffix in (".yaml", ".yml", ".csv", ".mcap"):
+def builtin_names(folder: str, suffix: str = ".yaml") -> list[str]:
+    """The built-in files of ``rpmctl_profiles/<folder>`` by name (for messages)."""
+    root = PROFILES_DIR / folder
+    return sorted(p.name[: -len(suffix)] for p in root.glob(f"*{suffix}")) if root.is_dir() else []
+
+
+def resolve_named(name_or_path: str, folder: str, suffix: str = ".yaml", base: Union[str, Path, None] = None) -> Path:
+    """A file path, or the name of a built-in file in ``rpmctl_profiles/<folder>``.
+
+    A relative path is taken against ``base`` (the folder of the file that names it), or
+    the working directory when a user typed it; a bare name that is no such file is a
+    built-in (``line`` -> ``<PROFILES_DIR>/trajectories/line.yaml``)."""
+    p = Path(name_or_path).expanduser()
+    if p.is_absolute():
         return p
-    for root in (Path("profiles"), PROFILES_DIR):
-        cand = root / folder / (name_or_path + suffix)
-        if cand.exists():
-            return cand
-    return p
+    here = Path(base) / p if base is not None else p
+    if here.exists():
+        return here
+    builtin = PROFILES_DIR / folder / (name_or_path if name_or_path.endswith(suffix) else name_or_path + suffix)
+    if len(p.parts) == 1 and builtin.exists():
+        return builtin
+    return here
+
+
+_EDS_CHECKED: dict[tuple[str, float], None] = {}
+
+
+def check_eds(path: Path, where: str) -> None:
+    """A missing or malformed EDS is a ConfigError naming the file and who names it."""
+    if not path.is_file():
+        raise ConfigError(f"{where}: EDS {path} not found", field="bus.eds")
+    key = (str(path), path.stat().st_mtime)
+    if key in _EDS_CHECKED:
+        return
+    from rpmctl_hal.canopen.commission import load_od
+    from rpmctl_hal.errors import HalConfigError
+
+    try:
+        load_od(str(path), 1)
+    except HalConfigError as err:
+        raise ConfigError(f"{where}: {err}", field="bus.eds") from None
+    _EDS_CHECKED[key] = None
+
+
+def _profile_eds(path: Path, bus: dict) -> Path:
+    folder = path.resolve().parent
+    named = bus.get("eds") if isinstance(bus, dict) else None
+    if isinstance(named, str) and named:
+        return (folder / Path(named).expanduser()).resolve()
+    beside = folder / "drive.eds"
+    if beside.exists():
+        return beside
+    simulate = bus.get("simulate", True) if isinstance(bus, dict) else True
+    if simulate is True:
+        # the built-in simulated drives are described by the built-in EDS
+        return PROFILES_DIR / "drive.eds"
+    return beside  # missing: reported below
 
 
 def load_profile(path: Union[str, Path, None] = None) -> RobotProfile:
     path = Path(path) if path is not None else default_profile_path()
     data, raw = _read_yaml(path)
+    folder = path.resolve().parent
     drives = data.get("drives")
     if isinstance(drives, str):
-        dpath = (path.parent / drives).resolve()
+        dpath = (folder / Path(drives).expanduser()).resolve()
+        if not dpath.is_file():
+            raise ConfigError(f"{path}: drives = {drives!r}: drives file {dpath} not found", field="drives")
         ddata, _ = _read_yaml(dpath)
         if "drives" not in ddata:
-            raise ConfigError(f"{dpath}: drives: required key is missing")
+            raise ConfigError(f"{dpath}: drives: required key is missing", field="drives")
         data = {**data, "drives": ddata["drives"]}
         src = f"{path} (drives from {dpath})"
     else:
         src = str(path)
     prof = _validate(RobotProfile, data, src)
-    return prof.model_copy(update={"source": str(path), "sha256": hashlib.sha256(raw).hexdigest()})
+    bus = data.get("bus") if isinstance(data.get("bus"), dict) else {}
+    eds = _profile_eds(path, bus)
+    check_eds(eds, f"{path}: bus.eds")
+    sim_build = None
+    if prof.bus.sim_build is not None:
+        sim_build = resolve_named(prof.bus.sim_build, "sim", base=folder).resolve()
+        if not sim_build.is_file():
+            raise ConfigError(f"{path}: bus.sim_build = {prof.bus.sim_build!r}: {sim_build} not found; built-in "
+                              f"builds: {', '.join(builtin_names('sim'))}", field="bus.sim_build")
+    return prof.model_copy(update={"source": str(path), "sha256": hashlib.sha256(raw).hexdigest(),
+                                   "eds_file": str(eds), "sim_build_file": str(sim_build) if sim_build else None})
 
 
-def load_sim_build(path: Union[str, Path, None] = None) -> SimBuildModel:
-    path = resolve_named(str(path), "sim") if path is not None else default_sim_build_path()
+def load_sim_build(path: Union[str, Path, None] = None, profile: Optional[RobotProfile] = None) -> SimBuildModel:
+    """A simulated build: a file, a built-in name, else the profile's ``bus.sim_build``,
+    else the built-in default.  Each drive's EDS resolves against the build's folder."""
+    if path is not None:
+        p = resolve_named(str(path), "sim")
+        if not p.exists():
+            raise ConfigError(f"--sim-build {path!r}: no such file or built-in build; built-in builds: "
+                              f"{', '.join(builtin_names('sim'))}", field="--sim-build")
+        path = p
+    elif profile is not None and profile.sim_build_file:
+        path = Path(profile.sim_build_file)
+    else:
+        path = default_sim_build_path()
     data, raw = _read_yaml(path)
     b = _validate(SimBuildModel, data, str(path))
-    return b.model_copy(update={"source": str(path), "sha256": hashlib.sha256(raw).hexdigest()})
+    folder = path.resolve().parent
+    drives = []
+    for k, d in enumerate(b.drives):
+        eds = resolve_named(d.eds, "sim", suffix=".eds", base=folder)
+        if not eds.is_file() and "drives" not in data:
+            eds = PROFILES_DIR / "sim" / d.eds  # a build without a drives block: the built-in model
+        check_eds(eds.resolve() if eds.exists() else eds, f"{path}: drives[{k}].eds")
+        drives.append(d.model_copy(update={"eds_file": str(eds.resolve())}))
+    return b.model_copy(update={"source": str(path), "sha256": hashlib.sha256(raw).hexdigest(),
+                                "drives": tuple(drives)})
 
 
 def load_trajectory(path: Union[str, Path]) -> Trajectory:
@@ -389,5 +528,13 @@ def load_trajectory(path: Union[str, Path]) -> Trajectory:
 
 
 def profile_to_dict(p: RobotProfile) -> dict:
-    """A self-contained profile (drives inline) for writing a calibrated copy."""
-    return p.model_dump(mode="json", exclude_none=True)
+    """A self-contained profile (drives inline) for writing a calibrated copy: the files it
+    names (EDS, simulated build) are written as the absolute paths they resolved to, so the
+    copy finds them wherever it is saved."""
+    d = p.model_dump(mode="json", exclude_none=True)
+    bus = d.setdefault("bus", {})
+    if p.eds_file:
+        bus["eds"] = p.eds_file
+    if p.sim_build_file:
+        bus["sim_build"] = p.sim_build_file
+    return d

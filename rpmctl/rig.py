@@ -10,27 +10,20 @@ import itertools
 import logging
 import os
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Optional
 
 from rpmctl_hal.base import Hardware
-from rpmctl_hal.canopen.hardware import CanopenConfig, CanopenHardware, DriveSpec
+from rpmctl_hal.canopen.hardware import CanopenConfig, CanopenHardware, DriveSpec, Reactions
 from rpmctl_hal.sim.drives import SimDriveSpec, SimSettings, SimulatedDrives
 from rpmctl_hal.sim.faults import FaultScript
 from rpmctl_hal.sim.physics import ChainParams, RobotPhysics
 from rpmctl_hal.units import JointUnits
 
-from .config import PROFILES_DIR, RobotProfile, SimBuildModel
+from .config import RobotProfile, SimBuildModel
+from .errors import ConfigError
 
 log = logging.getLogger(__name__)
 _channel_counter = itertools.count()
-
-
-def eds_path() -> str:
-    for cand in (Path("profiles/drive.eds"), PROFILES_DIR / "drive.eds"):
-        if cand.exists():
-            return str(cand)
-    raise FileNotFoundError("profiles/drive.eds not found")
 
 
 def joint_units(profile: RobotProfile) -> tuple[JointUnits, JointUnits, JointUnits]:
@@ -57,9 +50,13 @@ def canopen_config(profile: RobotProfile, *, lockstep: bool, channel: Optional[s
                    faults: Optional[FaultScript] = None) -> CanopenConfig:
     b = profile.bus
     units = joint_units(profile)
+    if not profile.eds_file:
+        raise ConfigError(f"{profile.source or profile.name}: no EDS resolved (load the profile with load_profile)",
+                          field="bus.eds")
     return CanopenConfig(
-        drives=tuple(DriveSpec(d.node_id, d.name, u, d.max_torque_permille) for d, u in zip(profile.drives, units)),
-        eds=eds_path(),
+        drives=tuple(DriveSpec(d.node_id, d.name, u, d.max_torque_permille, _reactions(d), d.polarity)
+                     for d, u in zip(profile.drives, units)),
+        eds=profile.eds_file,
         period_s=profile.period_s,
         bus_kwargs=bus_kwargs(profile, channel),
         lockstep=lockstep,
@@ -75,11 +72,24 @@ def canopen_config(profile: RobotProfile, *, lockstep: bool, channel: Optional[s
     )
 
 
+def _reactions(d) -> Reactions:
+    r = d.reactions
+    return Reactions(abort_connection=r.abort_connection_option, quick_stop=r.quick_stop_option,
+                     shutdown=r.shutdown_option, disable_operation=r.disable_operation_option,
+                     fault_reaction=r.fault_reaction_option, communication_error=r.communication_error)
+
+
+def sim_units(build: SimBuildModel) -> tuple[JointUnits, JointUnits, JointUnits]:
+    """The simulated drives' own units: from the build, never from the master's drives.yaml."""
+    return tuple(JointUnits(d.counts_per_rev, d.gear_ratio, d.motor_rated_torque_mnm, d.direction, d.zero_offset_counts)
+                 for d in build.drives)
+
+
 def build_physics(profile: RobotProfile, build: SimBuildModel, x0_m=None) -> RobotPhysics:
     g = build.geometry.to_geometry()
     dyn = build.dynamics
     chains = []
-    for i, d in enumerate(profile.drives):
+    for i, d in enumerate(build.drives):  # the build's own gear: the physics is the build's
         J = float(dyn.rotor_inertia_kg_m2 * d.gear_ratio**2 + dyn.active_link_inertia_kg_m2
                   + 0.5 * dyn.passive_link_mass_kg * float(g.active[i]) ** 2)
         chains.append(ChainParams(float(g.base[i, 0]), float(g.base[i, 1]), float(g.active[i]), float(g.passive[i]),
@@ -91,8 +101,15 @@ def build_physics(profile: RobotProfile, build: SimBuildModel, x0_m=None) -> Rob
 
 def build_simulator(profile: RobotProfile, build: SimBuildModel, *, clock: str, bus_kwargs_: dict,
                     faults: Optional[FaultScript] = None, x0_m=None, bus=None) -> SimulatedDrives:
-    units = joint_units(profile)
-    specs = tuple(SimDriveSpec(d.node_id, u, d.max_torque_permille) for d, u in zip(profile.drives, units))
+    units = sim_units(build)
+    specs = tuple(SimDriveSpec(d.node_id, u, eds=d.eds_file or "", max_torque_permille=d.max_torque_permille,
+                               quick_stop_time_s=d.quick_stop_time_s, quick_stop_damping_nm_s=d.quick_stop_damping_nm_s,
+                               sync_loss_periods=d.sync_loss_periods)
+                  for d, u in zip(build.drives, units))
+    missing = [d.node_id for d in build.drives if not d.eds_file]
+    if missing:
+        raise ConfigError(f"{build.source or build.name}: drives {missing}: no EDS resolved (load the build with "
+                          "load_sim_build)", field="drives")
     settings = SimSettings(
         period_s=profile.period_s,
         clock=clock,
@@ -100,9 +117,8 @@ def build_simulator(profile: RobotProfile, build: SimBuildModel, *, clock: str, 
         encoder_noise_rad=build.encoder.noise_rad,
         seed=build.encoder.seed,
         vendor_id=build.vendor_id,
-        product_code=build.product_code,
     )
-    return SimulatedDrives(specs, build_physics(profile, build, x0_m), settings, eds_path(), bus=bus,
+    return SimulatedDrives(specs, build_physics(profile, build, x0_m), settings, bus=bus,
                            bus_kwargs=bus_kwargs_, faults=faults)
 
 
@@ -148,7 +164,7 @@ def build_rig(profile: RobotProfile, build: Optional[SimBuildModel] = None, *, l
         if build is None:
             from .config import load_sim_build
 
-            build = load_sim_build()
+            build = load_sim_build(profile=profile)
         lockstep = True if lockstep is None else lockstep
         hub = LoopbackHub()
         sim = build_simulator(profile, build, clock="lockstep" if lockstep else "realtime", bus_kwargs_={},
@@ -160,7 +176,7 @@ def build_rig(profile: RobotProfile, build: Optional[SimBuildModel] = None, *, l
         if build is None:
             from .config import load_sim_build
 
-            build = load_sim_build()
+            build = load_sim_build(profile=profile)
         lockstep = True if lockstep is None else lockstep
         if profile.bus.interface == "virtual":
             channel = f"{profile.bus.channel}-{os.getpid()}-{next(_channel_counter)}"

@@ -115,6 +115,10 @@ def test_torque_reaches_the_drive_in_per_mille(make):
     hw.configure()
     hw.activate()
     cycles(hw, 3, (3.2, -1.6, 0.0))
+    hw.read(3e-3)  # a synchronous RPDO takes effect at the next SYNC
+    t0 = time.monotonic()
+    while [d.target_permille for d in rig.sim.drives] != [100, -50, 0] and time.monotonic() - t0 < 1.0:
+        time.sleep(0.001)  # threaded transports: the simulator's thread may still be on it
     assert [d.target_permille for d in rig.sim.drives] == [100, -50, 0]
 
 
@@ -124,7 +128,7 @@ def test_emcy_becomes_a_drive_fault_event_with_code_and_meaning(make):
     hw.configure()
     hw.activate()
     events = []
-    for k in range(30):
+    for k in range(150):  # the drive's fault reaction (0x605E = 2: quick-stop ramp, 0.1 s), then FAULT
         js = hw.read(k * 1e-3)
         events += js.events
         if hw.state is Lifecycle.ACTIVE:
@@ -157,18 +161,21 @@ def test_drives_stop_by_themselves_when_the_master_falls_silent(make, profile):
     cycles(hw, 3, (0.0, 0.0, 0.0))
     hw.stop_heartbeat()
     realtime = make.transport == "virtual-realtime"
+    t_silent = rig.sim.sim_time  # the simulated clock: in real time it follows the wall clock
     t0 = time.monotonic()
     k = 3
-    while time.monotonic() - t0 < 3.0 and rig.sim.states() != (cia402.State.FAULT,) * 3:
+    while time.monotonic() - t0 < 10.0 and rig.sim.states() != (cia402.State.FAULT,) * 3:
         k += 1
         hw.read(k * 1e-3)
         if realtime:
             time.sleep(0.001)
-    elapsed = (time.monotonic() - t0) if realtime else (k - 3) * 1e-3
     limit = profile.bus.master_heartbeat_ms * profile.bus.heartbeat_timeout_factor / 1000
     assert rig.sim.states() == (cia402.State.FAULT,) * 3
     assert all(d.error_code == 0x8130 for d in rig.sim.drives)
-    assert limit - profile.bus.master_heartbeat_ms / 1000 - 0.01 < elapsed < limit + 0.2
+    for d in rig.sim.drives:  # the drive's own reaction (0x6007 = 1: fault; 0x605E: ramp) began on time
+        reacted = next(t for t, s in d.history if s is cia402.State.FAULT_REACTION_ACTIVE and t >= t_silent)
+        elapsed = reacted - t_silent
+        assert limit - profile.bus.master_heartbeat_ms / 1000 - 0.01 < elapsed < limit + 0.2, elapsed
 
 
 def test_lost_drive_heartbeat_is_reported(make, profile):

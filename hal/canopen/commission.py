@@ -1,7 +1,28 @@
-"""Commissioning one CiA 402 drive by SDO: everything written is read back and reported.
+"""Commissioning one CiA 402 drive by SDO: every write is read back and reported.
 
 Called by :meth:`CanopenHardware.configure` after the NMT reset, with the drive in
-PRE-OPERATIONAL.  The report (plain dicts) is what ``rpmctl drives --json`` shows.
+PRE-OPERATIONAL (its default PDO set valid, its option codes at their factory values).
+The order, and why:
+
+1. identity (0x1018), device type (0x1000), CST supported (0x6502);
+2. units: 0x6076 rated torque must match the profile; 0x608F encoder resolution, 0x6091
+   gear and 0x607E polarity, where the drive has them, must not contradict the profile's
+   counts_per_rev, gear_ratio and polarity (refused with the joint named);
+3. every RPDO/TPDO communication object the drive has (the EDS's, and probed by SDO until
+   the first that does not exist) other than RPDO1/TPDO1 is disabled (COB-ID bit 31);
+4. RPDO1 and TPDO1 remapped in the CiA 301 order (invalid, sub0 = 0, entries, sub0 = n,
+   transmission type 1, valid; TPDO COB-IDs with bit 30 = 1: no RTR);
+5. the drive's own reactions: 0x6007 abort connection, 0x605A quick stop, 0x605B/0x605C
+   shutdown/disable operation, 0x605E fault reaction, 0x1029 error behaviour;
+6. SYNC timing where the drive has it: 0x1006 communication cycle period, 0x60C2
+   interpolation time period;
+7. 0x6072 max torque, heartbeats (0x1017 producer, 0x1016 consumer of the master),
+   target torque 0, mode 10 (CST) confirmed on 0x6061.
+
+A missing object is reported in ``missing`` with its severity; where safety depends on it
+(0x1016, 0x6007, the PDO objects) it is an error (HalInitError).  The report is plain dicts:
+``rpmctl drives --json`` shows it and :func:`rpmctl_hal.canopen.pdo.bus_load_from_report`
+counts exactly the frames it expects.
 """
 
 from __future__ import annotations
@@ -13,6 +34,7 @@ import time
 from pathlib import Path
 
 import canopen
+from canopen.sdo import SdoAbortedError, SdoCommunicationError
 
 from ..errors import HalConfigError, HalInitError
 from . import pdo
@@ -21,6 +43,18 @@ log = logging.getLogger(__name__)
 
 CST_MODE = 10
 CST_SUPPORTED_BIT = 1 << 9
+ABSENT_CODES = (0x06020000, 0x06090011)  # object / sub-index does not exist
+MAX_PDOS = 512
+NO_RTR = 1 << 30
+
+REACTIONS = (  # (index, sub, struct code, name, Reactions attribute, severity when missing)
+    (0x6007, 0, "<h", "abort connection option code", "abort_connection", "error"),
+    (0x605A, 0, "<h", "quick stop option code", "quick_stop", "warning"),
+    (0x605B, 0, "<h", "shutdown option code", "shutdown", "info"),
+    (0x605C, 0, "<h", "disable operation option code", "disable_operation", "info"),
+    (0x605E, 0, "<h", "fault reaction option code", "fault_reaction", "warning"),
+    (0x1029, 1, "<B", "error behaviour: communication error", "communication_error", "warning"),
+)
 
 
 def load_od(eds: str, node_id: int):
@@ -31,7 +65,8 @@ def load_od(eds: str, node_id: int):
         raise HalConfigError(f"{eds}: EDS file not found")
     try:
         od = canopen.import_od(str(p), node_id)
-    except (configparser.Error, KeyError, ValueError, TypeError, UnicodeDecodeError, OSError, IndexError) as err:
+    except (configparser.Error, KeyError, ValueError, TypeError, UnicodeDecodeError, OSError, IndexError,
+            AttributeError) as err:
         raise HalConfigError(f"{eds}: not a valid EDS: {type(err).__name__}: {err}") from err
     for need in (0x1000, 0x1018, 0x6040, 0x6041):
         if need not in od:
@@ -39,61 +74,253 @@ def load_od(eds: str, node_id: int):
     return od
 
 
+def interpolation_period(period_s: float) -> tuple[int, int]:
+    """0x60C2 (value, index) with value * 10**index = period, value an UNSIGNED8."""
+    for exp in (-3, -4, -5, -6):
+        v = period_s / 10.0**exp
+        if abs(v - round(v)) < 1e-6 and 1 <= round(v) <= 255:
+            return int(round(v)), exp
+    return max(1, min(255, int(round(period_s / 1e-4)))), -4
+
+
+class _Commissioner:
+    def __init__(self, hw, spec, node):
+        self.hw, self.spec, self.node = hw, spec, node
+        self.rep: dict = {"node_id": spec.node_id, "name": spec.name, "written": [], "read": [], "missing": [],
+                          "warnings": [], "pdos_disabled": [], "tpdos_per_sync": [], "rpdos_per_sync": []}
+
+    # ---------------------------------------------------------------- SDO primitives
+    def step(self, index: int, sub: int, name: str) -> str:
+        return f"{name} (0x{index:04X}" + (f" sub {sub})" if sub else ")")
+
+    def exists(self, index: int, sub: int = 0) -> bool:
+        """Probe by SDO upload: the drive, not the EDS, says what exists."""
+        try:
+            self.node.sdo.upload(index, sub)
+            return True
+        except SdoAbortedError as err:
+            if err.code in ABSENT_CODES:
+                return False
+            return True  # exists but not readable now: the write will tell
+        except (SdoCommunicationError, OSError) as err:
+            raise HalInitError(f"SDO failed: {err}", self.node.id, f"probing 0x{index:04X}") from err
+
+    def up(self, index: int, sub: int, fmt: str, name: str):
+        return self.hw._up(self.node, index, sub, fmt, self.step(index, sub, name))
+
+    def read(self, index: int, sub: int, fmt: str, name: str):
+        v = self.up(index, sub, fmt, name)
+        self.rep["read"].append({"object": f"0x{index:04X}", "sub": sub, "name": name, "value": _show(v)})
+        return v
+
+    def write(self, index: int, sub: int, fmt: str, value: int, name: str, why: str = "") -> int:
+        step = self.step(index, sub, name)
+        self.hw._down(self.node, index, sub, fmt, value, step)
+        back = self.hw._up(self.node, index, sub, fmt, step + " read back")
+        self.rep["written"].append({"object": f"0x{index:04X}", "sub": sub, "name": name, "written": _show(value),
+                                    "read_back": _show(back), "ok": back == value, **({"why": why} if why else {})})
+        if back != value:
+            raise HalInitError(f"wrote {_show(value)}, read back {_show(back)}", self.node.id, step)
+        return back
+
+    def missing(self, index: int, sub: int, name: str, severity: str, consequence: str) -> None:
+        self.rep["missing"].append({"object": f"0x{index:04X}", "sub": sub, "name": name, "severity": severity,
+                                    "consequence": consequence})
+        msg = f"node {self.node.id} ({self.spec.name}): {name} (0x{index:04X}) missing: {consequence}"
+        if severity == "error":
+            raise HalInitError(f"{name} (0x{index:04X}) missing: {consequence}", self.node.id, self.step(index, sub, name))
+        if severity == "warning":
+            self.rep["warnings"].append(msg)
+            log.warning("%s", msg)
+
+    # ---------------------------------------------------------------- the steps
+    def identity(self) -> None:
+        node = self.node
+        ident = {}
+        for sub, key in ((1, "vendor_id"), (2, "product_code"), (3, "revision"), (4, "serial")):
+            ident[key] = self.up(0x1018, sub, "<I", "identity")
+        self.rep["identity_raw"] = ident
+        self.rep["identity"] = {k: f"0x{v:08X}" for k, v in ident.items()}
+        devtype = self.up(0x1000, 0, "<I", "device type")
+        self.rep["device_type"] = f"0x{devtype:08X}"
+        if devtype & 0xFFFF != 402:
+            self.rep["warnings"].append(f"node {node.id}: device type 0x{devtype:08X} is not a CiA 402 profile")
+        modes = self.up(0x6502, 0, "<I", "supported modes")
+        self.rep["supported_modes_raw"] = modes
+        if not modes & CST_SUPPORTED_BIT:
+            raise HalInitError(
+                f"drive does not support cyclic synchronous torque: 0x6502 = 0x{modes:08X}, bit 9 clear",
+                node.id, "supported modes (0x6502)")
+
+    def units(self) -> None:
+        spec, node, joint = self.spec, self.node, f"{self.spec.name} (node {self.node.id})"
+        u = spec.units
+        rated = self.read(0x6076, 0, "<I", "motor rated torque")
+        want = u.motor_rated_torque_mnm
+        if abs(rated - want) > 0.01 * want:
+            raise HalInitError(
+                f"0x6076 motor rated torque is {rated} mN*m but the profile says {want:g} mN*m: torque units "
+                f"would be wrong; fix drives.motor_rated_torque_mnm of {spec.name}", node.id,
+                "motor rated torque (0x6076)")
+        if self.exists(0x608F, 1):
+            inc = self.read(0x608F, 1, "<I", "encoder increments")
+            revs = self.read(0x608F, 2, "<I", "motor revolutions") if self.exists(0x608F, 2) else 1
+            per_rev = inc / revs if revs else float("nan")
+            if abs(per_rev - u.counts_per_rev) > 1e-6 * u.counts_per_rev:
+                raise HalInitError(
+                    f"joint {joint}: 0x608F says {inc}/{revs} = {per_rev:g} encoder increments per motor revolution, "
+                    f"drives.yaml counts_per_rev = {u.counts_per_rev}", node.id, "position encoder resolution (0x608F)")
+        else:
+            self.missing(0x608F, 0, "position encoder resolution", "info",
+                         "counts_per_rev cannot be checked against the drive (the closure check still applies)")
+        if self.exists(0x6091, 1):
+            m = self.read(0x6091, 1, "<I", "gear ratio: motor revolutions")
+            sh = self.read(0x6091, 2, "<I", "gear ratio: shaft revolutions") if self.exists(0x6091, 2) else 1
+            g = m / sh if sh else float("nan")
+            if not (abs(g - 1.0) < 1e-9 or abs(g - u.gear_ratio) <= 1e-6 * u.gear_ratio):
+                raise HalInitError(
+                    f"joint {joint}: 0x6091 says a gear of {m}:{sh} = {g:g}, drives.yaml gear_ratio = {u.gear_ratio:g}",
+                    node.id, "gear ratio (0x6091)")
+            if abs(g - 1.0) < 1e-9 and abs(u.gear_ratio - 1.0) > 1e-9:
+                self.rep["warnings"].append(f"node {node.id}: 0x6091 is 1:1 (the drive does not know the gear); "
+                                            "gear_ratio is checked by the closure check only")
+        else:
+            self.missing(0x6091, 0, "gear ratio", "info", "gear_ratio cannot be checked against the drive")
+        if self.exists(0x607E, 0):
+            pol = self.read(0x607E, 0, "<B", "polarity")
+            want_pol = getattr(spec, "polarity", 0)
+            if (pol & 0xC0) != (want_pol & 0xC0):
+                raise HalInitError(
+                    f"joint {joint}: 0x607E polarity is 0x{pol:02X} (position {'inverted' if pol & 0x80 else 'normal'}, "
+                    f"velocity {'inverted' if pol & 0x40 else 'normal'}) but drives.yaml expects 0x{want_pol:02X}: "
+                    "the sign of 0x6064 against 0x6071 would not be the profile's direction", node.id, "polarity (0x607E)")
+
+    def pdos(self) -> None:
+        hw, node = self.hw, self.node
+        od = node.object_dictionary
+        for base, kind in ((0x1400, "RPDO"), (0x1800, "TPDO")):
+            listed = [k for k in range(MAX_PDOS) if base + k in od]
+            last_listed = max(listed) if listed else -1
+            found = []
+            for k in range(MAX_PDOS):
+                if self.exists(base + k, 1):
+                    found.append(k)
+                elif k > last_listed:
+                    break  # past the EDS's and the first that does not exist
+            if 0 not in found:
+                self.missing(base, 1, f"{kind}1 communication parameter", "error", f"rpmctl needs {kind}1")
+            for k in listed:
+                if k not in found:
+                    self.rep["warnings"].append(f"node {node.id}: the EDS lists {kind}{k + 1} (0x{base + k:04X}) "
+                                                "but the drive does not have it")
+            for k in found:
+                if k == 0:
+                    continue
+                idx = base + k
+                cob = self.up(idx, 1, "<I", f"{kind}{k + 1} COB-ID")
+                was_valid = not cob & pdo.PDO_DISABLED
+                if was_valid:
+                    self.write(idx, 1, "<I", cob | pdo.PDO_DISABLED, f"{kind}{k + 1} COB-ID",
+                               why="not used by rpmctl: disabled (bit 31)")
+                self.rep["pdos_disabled"].append({"pdo": f"{kind}{k + 1}", "object": f"0x{idx:04X}",
+                                                  "cob_id": f"0x{(cob | pdo.PDO_DISABLED):08X}",
+                                                  "was_valid": was_valid})
+        # RPDO1 / TPDO1: the CiA 301 order
+        rpdo_layout = pdo.PdoLayout(pdo.RPDO_FIELDS)
+        for comm, mapping, cob, layout, kind in (
+            (pdo.RPDO1_COMM, pdo.RPDO1_MAP, pdo.RPDO1_BASE + node.id, rpdo_layout, "RPDO1"),
+            (pdo.TPDO1_COMM, pdo.TPDO1_MAP, (pdo.TPDO1_BASE + node.id) | NO_RTR, hw._tpdo, "TPDO1"),
+        ):
+            self.write(comm, 1, "<I", cob | pdo.PDO_DISABLED, f"{kind} COB-ID", why="remap step 1: invalid")
+            self.write(mapping, 0, "<B", 0, f"{kind} number of mapped objects", why="remap step 2: count 0")
+            for k, entry in enumerate(layout.mappings, start=1):
+                self.write(mapping, k, "<I", entry, f"{kind} mapped object {k}", why=f"remap step 3: {layout.fields[k - 1]}")
+            self.write(mapping, 0, "<B", len(layout.mappings), f"{kind} number of mapped objects", why="remap step 4")
+            self.write(comm, 2, "<B", pdo.SYNCHRONOUS, f"{kind} transmission type", why="remap step 5: every SYNC")
+            if kind == "TPDO1":
+                for sub, nm in ((3, "inhibit time"), (5, "event timer")):
+                    if self.exists(comm, sub):
+                        self.write(comm, sub, "<H", 0, f"TPDO1 {nm}", why="no frames beyond one per SYNC")
+            self.write(comm, 1, "<I", cob, f"{kind} COB-ID",
+                       why="remap step 6: valid" + (", bit 30 = 1 (no RTR)" if kind == "TPDO1" else ""))
+        self.rep["tpdos_per_sync"] = [{"pdo": "TPDO1", "cob_id": f"0x{pdo.TPDO1_BASE + node.id:03X}",
+                                       "bytes": hw._tpdo.size, "fields": list(hw._tpdo.fields), "transmission_type": 1}]
+        self.rep["rpdos_per_sync"] = [{"pdo": "RPDO1", "cob_id": f"0x{pdo.RPDO1_BASE + node.id:03X}",
+                                       "bytes": rpdo_layout.size, "fields": list(rpdo_layout.fields),
+                                       "transmission_type": 1}]
+
+    def reactions(self) -> None:
+        r = self.spec.reactions
+        for index, sub, fmt, name, attr, severity in REACTIONS:
+            if self.exists(index, sub):
+                self.write(index, sub, fmt, getattr(r, attr), name, why="the drive's own reaction (drives.yaml)")
+            else:
+                consequence = {
+                    0x6007: "what the drive does when the master is lost is unknown; rpmctl requires a stop",
+                    0x605A: "the quick stop behaviour is the drive's fixed one",
+                    0x605E: "the fault reaction is the drive's fixed one",
+                    0x1029: "the NMT reaction to a communication error is the drive's fixed one",
+                }.get(index, "the drive's fixed behaviour applies")
+                self.missing(index, sub, name, severity, consequence)
+
+    def sync_timing(self) -> None:
+        cfg = self.hw.config
+        period_us = int(round(cfg.period_s * 1e6))
+        if self.exists(0x1006, 0):
+            self.write(0x1006, 0, "<I", period_us, "communication cycle period",
+                       why="the drive supervises SYNC: a missing SYNC is a communication error (0x6007)")
+        else:
+            self.missing(0x1006, 0, "communication cycle period", "info",
+                         "the drive does not supervise SYNC; the heartbeat consumer is the only watch on the master")
+        if self.exists(0x60C2, 1):
+            v, e = interpolation_period(cfg.period_s)
+            self.write(0x60C2, 1, "<B", v, "interpolation time period value", why=f"{v} x 10^{e} s = the loop period")
+            self.write(0x60C2, 2, "<b", e, "interpolation time index")
+        else:
+            self.missing(0x60C2, 0, "interpolation time period", "info", "the drive assumes its own cycle time")
+
+    def drive_limits_and_heartbeat(self) -> None:
+        cfg, spec = self.hw.config, self.spec
+        self.write(0x6072, 0, "<H", spec.max_torque_permille, "max torque")
+        consumer_ms = int(round(cfg.master_heartbeat_ms * cfg.heartbeat_timeout_factor))
+        self.write(0x1017, 0, "<H", cfg.drive_heartbeat_ms, "producer heartbeat time")
+        if not self.exists(0x1016, 1):
+            self.missing(0x1016, 1, "consumer heartbeat time", "error",
+                         "the drive cannot watch the master: a dead host would leave it running")
+        self.write(0x1016, 1, "<I", (cfg.master_node_id << 16) | consumer_ms, "consumer heartbeat time",
+                   why=f"watch master node {cfg.master_node_id}: {consumer_ms} ms")
+
+    def mode(self) -> None:
+        cfg, node = self.hw.config, self.node
+        self.write(0x6071, 0, "<h", 0, "target torque")
+        self.hw._down(node, 0x6060, 0, "<b", CST_MODE, "mode of operation (0x6060)")
+        deadline = time.monotonic() + cfg.state_timeout_s
+        while True:
+            shown = self.up(0x6061, 0, "<b", "mode display")
+            if shown == CST_MODE:
+                break
+            if time.monotonic() > deadline:
+                raise HalInitError(f"0x6061 shows mode {shown}, not {CST_MODE} (cyclic synchronous torque)",
+                                   node.id, "mode of operation (0x6060)")
+            time.sleep(0.005)
+        self.rep["written"].append({"object": "0x6060", "sub": 0, "name": "modes of operation", "written": CST_MODE,
+                                    "read_back": shown, "ok": True, "why": "cyclic synchronous torque (0x6061 confirms)"})
+        self.rep["position_counts"] = self.up(0x6064, 0, "<i", "position actual")
+        self.rep["statusword"] = self.up(0x6041, 0, "<H", "statusword")
+
+
+def _show(v):
+    return f"0x{v:08X}" if isinstance(v, int) and v > 0xFFFF else v
+
+
 def commission_drive(hw, i: int, spec, node) -> dict:
-    cfg = hw.config
-    up, down = hw._up, hw._down
-    rep: dict = {"node_id": spec.node_id, "name": spec.name, "written": [], "missing": [], "warnings": [],
-                 "pdos_disabled": [], "tpdos_per_sync": [], "rpdos_per_sync": []}
-    ident = {}
-    for sub, key in ((1, "vendor_id"), (2, "product_code"), (3, "revision"), (4, "serial")):
-        ident[key] = up(node, 0x1018, sub, "<I", "identity (0x1018)")
-    rep["identity_raw"] = ident
-    rep["identity"] = {k: f"0x{v:08X}" for k, v in ident.items()}
-    modes = up(node, 0x6502, 0, "<I", "supported modes (0x6502)")
-    rep["supported_modes_raw"] = modes
-    if not modes & CST_SUPPORTED_BIT:
-        raise HalInitError(
-            f"drive does not support cyclic synchronous torque: 0x6502 = 0x{modes:08X}, bit 9 clear",
-            node.id, "supported modes (0x6502)")
-    rated = up(node, 0x6076, 0, "<I", "motor rated torque (0x6076)")
-    want = spec.units.motor_rated_torque_mnm
-    if abs(rated - want) > 0.01 * want:
-        raise HalInitError(
-            f"0x6076 motor rated torque is {rated} mN*m but the profile says {want:g} mN*m: torque units "
-            "would be wrong; fix drives.motor_rated_torque_mnm", node.id, "motor rated torque (0x6076)")
-    down(node, 0x6072, 0, "<H", spec.max_torque_permille, "max torque (0x6072)")
-
-    step = "PDO mapping"
-    for comm, mapping, cob, layout in (
-        (pdo.RPDO1_COMM, pdo.RPDO1_MAP, pdo.RPDO1_BASE + node.id, pdo.PdoLayout(pdo.RPDO_FIELDS)),
-        (pdo.TPDO1_COMM, pdo.TPDO1_MAP, pdo.TPDO1_BASE + node.id, hw._tpdo),
-    ):
-        down(node, comm, 1, "<I", cob | pdo.PDO_DISABLED, step)
-        down(node, mapping, 0, "<B", 0, step)
-        for k, entry in enumerate(layout.mappings, start=1):
-            down(node, mapping, k, "<I", entry, step)
-        down(node, mapping, 0, "<B", len(layout.mappings), step)
-        down(node, comm, 2, "<B", pdo.SYNCHRONOUS, step)
-        down(node, comm, 1, "<I", cob, step)
-    rep["tpdos_per_sync"] = [{"cob_id": f"0x{pdo.TPDO1_BASE + node.id:03X}", "bytes": hw._tpdo.size,
-                              "fields": list(hw._tpdo.fields)}]
-    rep["rpdos_per_sync"] = [{"cob_id": f"0x{pdo.RPDO1_BASE + node.id:03X}", "bytes": 4, "fields": list(pdo.RPDO_FIELDS)}]
-
-    consumer_ms = int(round(cfg.master_heartbeat_ms * cfg.heartbeat_timeout_factor))
-    down(node, 0x1017, 0, "<H", cfg.drive_heartbeat_ms, "heartbeat producer (0x1017)")
-    down(node, 0x1016, 1, "<I", (cfg.master_node_id << 16) | consumer_ms, "heartbeat consumer (0x1016)")
-
-    down(node, 0x6071, 0, "<h", 0, "target torque (0x6071)")
-    down(node, 0x6060, 0, "<b", CST_MODE, "mode of operation (0x6060)")
-    deadline = time.monotonic() + cfg.state_timeout_s
-    while True:
-        shown = up(node, 0x6061, 0, "<b", "mode display (0x6061)")
-        if shown == CST_MODE:
-            break
-        if time.monotonic() > deadline:
-            raise HalInitError(f"0x6061 shows mode {shown}, not {CST_MODE} (cyclic synchronous torque)",
-                               node.id, "mode of operation (0x6060)")
-        time.sleep(0.005)
-    rep["position_counts"] = up(node, 0x6064, 0, "<i", "position actual (0x6064)")
-    rep["statusword"] = up(node, 0x6041, 0, "<H", "statusword (0x6041)")
-    return rep
+    c = _Commissioner(hw, spec, node)
+    c.identity()
+    c.units()
+    c.pdos()
+    c.reactions()
+    c.sync_timing()
+    c.drive_limits_and_heartbeat()
+    c.mode()
+    c.rep["tpdo_frames_per_sync"] = len(c.rep["tpdos_per_sync"])
+    return c.rep

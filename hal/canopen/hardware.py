@@ -58,7 +58,7 @@ class Reactions:
     The defaults are the safe ones: a lost master (heartbeat, SYNC, bus off, NMT leaving
     OPERATIONAL) is a quick stop, never "keep the last torque"."""
 
-    abort_connection: int = 3  # 0x6007: 0 nothing, 1 fault, 2 disable voltage, 3 quick stop
+    abort_connection: int = 1  # 0x6007: 0 nothing, 1 fault (then 0x605E), 2 disable voltage, 3 quick stop
     quick_stop: int = 2  # 0x605A: 2 = quick-stop ramp, then SWITCH ON DISABLED
     shutdown: int = 0  # 0x605B: 0 = power stage off
     disable_operation: int = 1  # 0x605C: 1 = slow down, then off
@@ -73,6 +73,7 @@ class DriveSpec:
     units: JointUnits
     max_torque_permille: int = 3000
     reactions: Reactions = Reactions()
+    polarity: int = 0  # 0x607E the drive must show
 
 
 @dataclass(frozen=True)
@@ -175,6 +176,7 @@ class CanopenHardware(Hardware):
         self._escalated = False
         self._send_error = tuple(config.send_error)
         self._send_broken = False
+        self._synchronous_bus = False
         self._keepalive: Optional[threading.Thread] = None
         self._keepalive_stop = threading.Event()
         self._hb_msg = can.Message(arbitration_id=pdo.HEARTBEAT_BASE + config.master_node_id, data=bytes([0x05]),
@@ -199,6 +201,7 @@ class CanopenHardware(Hardware):
             raise HalInitError(f"cannot open the CAN bus {cfg.bus_kwargs or '(python-can configuration)'}: {err}", step="bus") from err
         if hasattr(net.bus, "attach"):  # the lockstep loopback delivers in the sender's thread
             net.bus.attach(net.listeners)
+            self._synchronous_bus = True  # TPDOs are in when send(SYNC) returns: never wait for one
         self.network = net
         for i, spec in enumerate(cfg.drives):
             node = canopen.RemoteNode(spec.node_id, ods[i])
@@ -347,9 +350,12 @@ class CanopenHardware(Hardware):
         sample_time = now if cfg.lockstep else time.monotonic()
         timeout = cfg.lockstep_timeout_s if cfg.lockstep else cfg.tpdo_wait_fraction * cfg.period_s
         arrived = self._arrived_seq
+        nmt = self._hb_state
         with self._cond:
-            if not (arrived[0] == seq and arrived[1] == seq and arrived[2] == seq):
-                self._cond.wait_for(lambda: arrived[0] == seq and arrived[1] == seq and arrived[2] == seq, timeout)
+            if not (arrived[0] == seq and arrived[1] == seq and arrived[2] == seq) and not self._synchronous_bus:
+                # wait for the TPDOs of the drives that can send one (OPERATIONAL by their heartbeat)
+                self._cond.wait_for(lambda: all(arrived[i] == seq or nmt[i] != NMT_OPERATIONAL for i in range(3)),
+                                    timeout)
             vals = list(self._values)  # the callback replaces whole tuples
             fresh = (arrived[0] == seq, arrived[1] == seq, arrived[2] == seq)
         self._fresh = fresh
@@ -471,7 +477,7 @@ class CanopenHardware(Hardware):
         return "; ".join(parts)
 
     def _on_transition(self, state: Lifecycle) -> None:
-        if state is Lifecycle.RESETTING:
+        if state in (Lifecycle.RESETTING, Lifecycle.ENABLING):
             # a drive that fell to PRE-OPERATIONAL (0x1029) takes no RPDO: start it again (one frame, no SDO)
             for i, node in enumerate(self.nodes):
                 if self._hb_state[i] not in (None, NMT_OPERATIONAL):
@@ -483,7 +489,7 @@ class CanopenHardware(Hardware):
             self._hb_lost_reported = [False] * len(self.nodes)
             self._fault_t0 = None
             self._escalated = False
-        elif state is Lifecycle.ENABLING:
+        if state is Lifecycle.ENABLING:
             self._qs_since = [None] * len(self.nodes)
 
     def _any_enabled(self) -> bool:
@@ -546,7 +552,7 @@ class CanopenHardware(Hardware):
             try:
                 self.deactivate()
             except HalOperationError as err:
-                log.error("shutdown: disable failed: %s", err)
+                log.warning("shutdown: disable failed: %s", err)
                 if self._send_broken:
                     return False
         self._final_disable = True

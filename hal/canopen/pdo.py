@@ -52,6 +52,8 @@ FIELDS: dict[str, Field] = {
         Field("position_actual", 0x6064, 0, "i"),
         Field("velocity_actual", 0x606C, 0, "i"),
         Field("torque_actual", 0x6077, 0, "h"),
+        Field("mode_of_operation", 0x6060, 0, "b"),
+        Field("mode_display", 0x6061, 0, "b"),
     )
 }
 BY_MAPPING = {f.mapping: f for f in FIELDS.values()}

@@ -1,14 +1,29 @@
 """Three simulated CiA 402 servo drives on a python-can bus, over the robot's physics.
 
-Each drive is a canopen ``LocalNode`` over the same EDS the master loads: NMT (boot-up,
-reset, start), SDO (the whole object dictionary, with live values for the statusword,
-position, torque, mode display), heartbeat production (0x1017) and consumption (0x1016:
-the drive faults with EMCY 0x8130 when the master falls silent), EMCY.  The cyclic
-frames are raw: on SYNC the simulator applies the latched torques, advances the shared
-physics and sends each drive's TPDO packed with the mapping the master wrote by SDO.
+Each drive is a real drive model, not the master's mirror: a canopen ``LocalNode`` over
+its *own* EDS (the drive model: which objects exist, the factory defaults, the default
+PDO set) and its own parameters from the simulated build (units, gear, counts, direction,
+zero offset, 0x6076).  It behaves as REAL-DRIVES.md says a drive does:
 
-Two clocks: ``lockstep`` advances the physics by exactly one period per SYNC, so a run
-is deterministic; ``realtime`` advances it by the wall time since the previous SYNC.
+- boot: PRE-OPERATIONAL with the default PDO set valid; on NMT START every valid TPDO
+  sends (synchronous ones every n-th SYNC, event-driven ones when their data changes);
+- CiA 301 remap rules with the real SDO abort codes (entries only while the PDO is invalid
+  and sub0 = 0; mappable objects only; at most 64 bits; sub0 never beyond the entries
+  written; a valid PDO's COB-ID cannot change; TPDO COB-ID bit 30 = 0 refused when the
+  model supports no RTR);
+- a synchronous RPDO is applied at the next SYNC, an event-driven one at once;
+- heartbeat consumer (0x1016), SYNC supervision (0x1006 > 0, where the model has it), NMT
+  leaving OPERATIONAL while enabled: EMCY, then 0x1029 (NMT reaction) and 0x6007 (abort
+  connection: nothing / fault / disable voltage / quick stop);
+- quick stop per 0x605A (ramp, then SWITCH ON DISABLED or stay in QUICK STOP ACTIVE; 0 = off
+  at once), disable operation 0x605C and shutdown 0x605B (slow down first when 1), fault
+  reaction 0x605E (FAULT REACTION ACTIVE with a ramp, or power off at once);
+- FAULT is left only on a rising edge of controlword bit 7, once the cause is gone.
+
+Two clocks: ``lockstep`` advances the physics by exactly one period per SYNC (a run is
+deterministic; :meth:`SimulatedDrives.advance` lets time pass without SYNC, as a stalled
+master would); ``realtime`` advances it by the wall time since the previous SYNC, with a
+watchdog thread for the consumers.
 """
 
 from __future__ import annotations
@@ -40,12 +55,38 @@ CST_MODE = 10
 SUPPORTED_MODES = {8: 1 << 7, 9: 1 << 8, CST_MODE: 1 << 9}  # csp, csv, cst
 SUPPORTED_MODES_WORD = sum(SUPPORTED_MODES.values())
 
+# SDO abort codes (CiA 301)
+ABORT_UNSUPPORTED = 0x06010000  # unsupported access to an object
+ABORT_NO_OBJECT = 0x06020000
+ABORT_NOT_MAPPABLE = 0x06040041
+ABORT_PDO_LENGTH = 0x06040042  # the number and length of the objects would exceed the PDO length
+ABORT_PARAM_INCOMPATIBLE = 0x06040043  # general parameter incompatibility
+ABORT_VALUE_RANGE = 0x06090030  # value range of parameter exceeded
+ABORT_DEVICE_STATE = 0x08000022
+EMCY_HEARTBEAT = 0x8130
+EMCY_SYNC = 0x8700  # vendor-specific "sync controller" communication error
+EMCY_PDO_LENGTH = 0x8210
+EMCY_COMMUNICATION = 0x8100  # NMT left OPERATIONAL while enabled
+COMM_ERROR_REGISTER = 0x11  # generic + communication
+
+NMT_OPERATIONAL, NMT_PRE_OPERATIONAL, NMT_STOPPED = "OPERATIONAL", "PRE-OPERATIONAL", "STOPPED"
+POWER_ENABLED = (State.OPERATION_ENABLED, State.QUICK_STOP_ACTIVE)
+DEVICE_OBJECTS = (0x1018, 0x6076, 0x608F, 0x6091)  # properties of the device: survive a reset
+
 
 @dataclass(frozen=True)
 class SimDriveSpec:
+    """One drive as built (from the simulated build, never from the master's profile)."""
+
     node_id: int
     units: JointUnits
+    eds: str = ""  # the drive model's EDS
     max_torque_permille: int = 3000
+    quick_stop_time_s: float = 0.1
+    quick_stop_damping_nm_s: float = 30.0
+    sync_loss_periods: int = 20
+    rtr_supported: Optional[bool] = None  # None: from the EDS (defaults without bit 30 mean RTR allowed)
+    knows_gear: bool = True  # 0x6091 shows the mechanical gear (else 1:1)
 
 
 @dataclass(frozen=True)
@@ -56,10 +97,8 @@ class SimSettings:
     encoder_noise_rad: float = 0.0
     seed: int = 1
     vendor_id: int = 0x05A1
-    product_code: int = 0x402
+    product_code: Optional[int] = None  # None: the EDS's
     revision: int = 1
-    quick_stop_time_s: float = 0.1
-    quick_stop_damping_nm_s: float = 30.0
     watchdog_period_s: float = 0.005
 
     def __post_init__(self):
@@ -68,10 +107,24 @@ class SimSettings:
 
 
 @dataclass
+class _Pdo:
+    number: int  # 0-based
+    cob: int
+    layout: pdo.PdoLayout
+    struct: struct.Struct
+    transmission: int
+    msg: Optional[can.Message] = None
+    last: Optional[bytes] = None
+    counter: int = 0
+
+
+@dataclass
 class _Drive:
     spec: SimDriveSpec
     node: canopen.LocalNode
     index: int
+    n_rpdo: int = 0
+    n_tpdo: int = 0
     state: State = State.SWITCH_ON_DISABLED
     controlword: int = 0
     mode: int = 0
@@ -81,16 +134,20 @@ class _Drive:
     counts: int = 0
     velocity_counts: int = 0
     torque_permille: int = 0
-    tpdo: Optional[struct.Struct] = None
-    tpdo_fields: tuple[str, ...] = ()
-    rpdo: Optional[struct.Struct] = None
-    rpdo_fields: tuple[str, ...] = ()
-    tpdo_cob: int = 0
-    tpdo_msg: Optional[can.Message] = None
+    polarity: int = 0
+    rpdos: dict = field(default_factory=dict)  # cob -> _Pdo
+    tpdos: list = field(default_factory=list)
+    rx_latched: list = field(default_factory=list)  # synchronous RPDO data for the next SYNC
+    nmt_prev: str = "INITIALISING"
     consumer_node: int = 0
     consumer_time_s: float = 0.0
     last_master_hb: Optional[float] = None
-    quick_stop_until: float = 0.0
+    hb_lost: bool = False
+    last_sync: Optional[float] = None
+    sync_lost: bool = False
+    fault_cause: Optional[str] = None  # "heartbeat", "sync", "mechanical", None (gone)
+    brake_until: Optional[float] = None  # braking on the drive's own ramp until then
+    after_brake: Optional[State] = None
     drop_tpdo: int = 0
     glitch_rad: float = 0.0
     torque_cap_permille: Optional[int] = None
@@ -98,10 +155,25 @@ class _Drive:
     hb_period_s: float = 0.0  # lockstep: heartbeats produced on the simulated clock
     hb_next: float = 0.0
     hb_silenced: bool = False
+    emcy_sent: list = field(default_factory=list)  # codes, for tests
+    rtr_supported: bool = False
 
     @property
     def nmt_state(self) -> str:
         return self.node.nmt.state
+
+    @property
+    def rpdo_fields(self) -> tuple[str, ...]:
+        """The fields of RPDO1 (for tests)."""
+        for p in self.rpdos.values():
+            if p.number == 0:
+                return p.layout.fields
+        return ()
+
+    def option(self, index: int, default: int = 0) -> int:
+        if index not in self.node.object_dictionary:
+            return default
+        return struct.unpack("<h", self.node.get_data(index, 0))[0]
 
 
 class SimulatedDrives:
@@ -112,7 +184,7 @@ class SimulatedDrives:
         drives: tuple[SimDriveSpec, SimDriveSpec, SimDriveSpec],
         physics: RobotPhysics,
         settings: SimSettings,
-        eds: str | Path,
+        eds: str | Path | None = None,
         bus: Optional[can.BusABC] = None,
         bus_kwargs: Optional[dict] = None,
         faults: Optional[FaultScript] = None,
@@ -122,7 +194,7 @@ class SimulatedDrives:
         self.faults = faults or FaultScript()
         self._bus_kwargs = dict(bus_kwargs or {"interface": "virtual", "channel": "rpmctl"})
         self._bus = bus
-        self._eds = str(eds)
+        self._default_eds = str(eds) if eds is not None else None
         self._specs = drives
         self._lock = threading.RLock()
         self._rng = np.random.default_rng(settings.seed)
@@ -130,12 +202,14 @@ class SimulatedDrives:
         self.drives: list[_Drive] = []
         self.cycle = 0
         self.sim_time = 0.0
+        self.sync_count = 0
         self._last_sync_wall: Optional[float] = None
         self._watchdog: Optional[threading.Thread] = None
         self._stopping = threading.Event()
         self.truth = (0.0, physics.x, physics.y, 0.0, 0.0)
         self.mechanical_fault: Optional[str] = None
         self.on_cycle: Optional[Callable[[int], None]] = None
+        self.frames_after_sync: list[int] = []  # TPDOs sent by the last SYNC, per drive (tests)
 
     # ------------------------------------------------------------- set-up
     def start(self) -> "SimulatedDrives":
@@ -146,21 +220,31 @@ class SimulatedDrives:
             net.bus.attach(net.listeners)
         self.network = net
         for i, spec in enumerate(self._specs):
-            node = canopen.LocalNode(spec.node_id, canopen.import_od(self._eds, spec.node_id))
+            eds = spec.eds or self._default_eds
+            if not eds:
+                raise ValueError(f"simulated drive node {spec.node_id}: no EDS (drive model) given")
+            node = canopen.LocalNode(spec.node_id, canopen.import_od(str(eds), spec.node_id))
             net.add_node(node)
             d = _Drive(spec=spec, node=node, index=i, max_permille=spec.max_torque_permille)
+            d.n_rpdo = sum(1 for k in range(512) if 0x1400 + k in node.object_dictionary)
+            d.n_tpdo = sum(1 for k in range(512) if 0x1800 + k in node.object_dictionary)
+            if spec.rtr_supported is None:
+                d.rtr_supported = not all(
+                    node.object_dictionary[0x1800 + k][1].default & 0x40000000 for k in range(d.n_tpdo)
+                    if 0x1800 + k in node.object_dictionary)
+            else:
+                d.rtr_supported = spec.rtr_supported
             self._factory_defaults(d)
             node.add_read_callback(self._make_read_cb(d))
             node.add_write_callback(self._make_write_cb(d))
-            net.subscribe(pdo.RPDO1_BASE + spec.node_id, self._make_rpdo_cb(d))
             self.drives.append(d)
         net.subscribe(pdo.NMT_COB_ID, self._on_nmt)
         net.subscribe(pdo.SYNC_COB_ID, self._on_sync)
         self._sample_encoders()
         for d in self.drives:
             self._boot(d)
-        if not self.lockstep:  # in lockstep the consumer is checked on every SYNC instead
-            self._watchdog = threading.Thread(target=self._watch, name="sim-heartbeat-consumer", daemon=True)
+        if not self.lockstep:  # in lockstep the consumer is checked on every SYNC / advance() instead
+            self._watchdog = threading.Thread(target=self._watch, name="sim-supervision", daemon=True)
             self._watchdog.start()
         return self
 
@@ -169,7 +253,7 @@ class SimulatedDrives:
         return self.settings.clock == "lockstep"
 
     def _clock(self) -> float:
-        """Heartbeat time: the simulated clock in lockstep (deterministic, and no thread can
+        """Supervision time: the simulated clock in lockstep (deterministic, and no thread can
         starve), the wall clock in real time."""
         return self.sim_time if self.lockstep else time.monotonic()
 
@@ -192,44 +276,64 @@ class SimulatedDrives:
     def __exit__(self, *exc):
         self.stop()
 
-    def _factory_defaults(self, d: _Drive) -> None:
-        node, s = d.node, self.settings
-        # identity and the motor's rated torque are properties of the device: they survive a reset
-        keep = {i: node.data_store[i] for i in (0x1018, 0x6076) if i in node.data_store}
-        node.data_store.clear()
-        node.data_store.update(keep)
-        put = node.set_data
-        if 0x1018 not in keep:
-            put(0x1018, 1, struct.pack("<I", s.vendor_id))
-            put(0x1018, 2, struct.pack("<I", s.product_code))
-            put(0x1018, 3, struct.pack("<I", s.revision))
-            put(0x1018, 4, struct.pack("<I", 0x1000 + d.spec.node_id))
-        if 0x6076 not in keep:
-            put(0x6076, 0, struct.pack("<I", int(round(d.spec.units.motor_rated_torque_mnm))))
-        put(0x6072, 0, struct.pack("<H", d.spec.max_torque_permille))
-        d.state = State.SWITCH_ON_DISABLED
-        d.controlword = 0
-        d.mode = 0
-        d.target_permille = 0
-        d.max_permille = d.spec.max_torque_permille
-        d.error_code = 0
-        d.tpdo = d.rpdo = None
+    def _factory_defaults(self, d: _Drive, communication_only: bool = False) -> None:
+        node, s, spec = d.node, self.settings, d.spec
+        if communication_only:  # NMT reset communication: 0x1000-0x1FFF only
+            for i in [i for i in node.data_store if 0x1000 <= i < 0x2000 and i != 0x1018]:
+                del node.data_store[i]
+        else:
+            keep = {i: node.data_store[i] for i in DEVICE_OBJECTS if i in node.data_store}
+            node.data_store.clear()
+            node.data_store.update(keep)
+            od = node.object_dictionary
+            put = node.set_data
+            if 0x1018 not in keep:
+                put(0x1018, 1, struct.pack("<I", s.vendor_id))
+                if s.product_code is not None:
+                    put(0x1018, 2, struct.pack("<I", s.product_code))
+                put(0x1018, 3, struct.pack("<I", s.revision))
+                put(0x1018, 4, struct.pack("<I", 0x1000 + spec.node_id))
+            if 0x6076 not in keep:
+                put(0x6076, 0, struct.pack("<I", int(round(spec.units.motor_rated_torque_mnm))))
+            if 0x608F in od and 0x608F not in keep:
+                node.data_store.setdefault(0x608F, {})[1] = struct.pack("<I", spec.units.counts_per_rev)
+                node.data_store[0x608F][2] = struct.pack("<I", 1)
+            if 0x6091 in od and 0x6091 not in keep:
+                g = spec.units.gear_ratio if spec.knows_gear else 1
+                num, den = (int(round(g)), 1) if abs(g - round(g)) < 1e-9 else (int(round(g * 1000)), 1000)
+                node.data_store.setdefault(0x6091, {})[1] = struct.pack("<I", num)
+                node.data_store[0x6091][2] = struct.pack("<I", den)
+            put(0x6072, 0, struct.pack("<H", spec.max_torque_permille))
+            d.state = State.SWITCH_ON_DISABLED
+            d.controlword = 0
+            d.mode = 0
+            d.target_permille = 0
+            d.max_permille = spec.max_torque_permille
+            d.error_code = 0
+            d.polarity = 0
+            d.fault_cause = None
+            d.brake_until = None
+            d.after_brake = None
+        d.rpdos, d.tpdos, d.rx_latched = {}, [], []
+        d.consumer_node = 0
         d.consumer_time_s = 0.0
         d.last_master_hb = None
+        d.hb_lost = False
+        d.last_sync = None
+        d.sync_lost = False
         d.hb_period_s = 0.0
 
     def _boot(self, d: _Drive) -> None:
         d.node.nmt.send_command(129)  # INITIALISING: sends the boot-up message
         d.node.nmt.send_command(128)  # automatically to PRE-OPERATIONAL
+        d.nmt_prev = d.nmt_state
 
     # ------------------------------------------------------------- object dictionary
     def _make_read_cb(self, d: _Drive):
         def cb(index, subindex, od):
             if index == 0x6041:
                 return self._statusword(d)
-            if index == 0x6061:
-                return d.mode
-            if index == 0x6060:
+            if index in (0x6061, 0x6060):
                 return d.mode
             if index == 0x6064:
                 return d.counts
@@ -251,20 +355,43 @@ class SimulatedDrives:
 
         return cb
 
+    def _u32(self, d: _Drive, index: int, sub: int) -> int:
+        return struct.unpack("<I", d.node.get_data(index, sub))[0]
+
     def _make_write_cb(self, d: _Drive):
         def cb(index, subindex, od, data):
             with self._lock:
+                if 0x1400 <= index < 0x1C00:
+                    self._pdo_write(d, index, subindex, data)
+                    return
                 if index == 0x6040:
                     self._controlword(d, struct.unpack("<H", data)[0])
                 elif index == 0x6060:
                     mode = struct.unpack("<b", data)[0]
                     if mode not in SUPPORTED_MODES:
-                        raise SdoAbortedError(0x06090030)  # value range exceeded
+                        raise SdoAbortedError(ABORT_VALUE_RANGE)
                     d.mode = mode
                 elif index == 0x6071:
                     d.target_permille = struct.unpack("<h", data)[0]
                 elif index == 0x6072:
                     d.max_permille = struct.unpack("<H", data)[0]
+                elif index == 0x607E:
+                    d.polarity = data[0]
+                elif index in (0x6007,):
+                    if struct.unpack("<h", data)[0] not in (0, 1, 2, 3):
+                        raise SdoAbortedError(ABORT_VALUE_RANGE)
+                elif index == 0x605A:
+                    if struct.unpack("<h", data)[0] not in range(0, 9):
+                        raise SdoAbortedError(ABORT_VALUE_RANGE)
+                elif index in (0x605B, 0x605C):
+                    if struct.unpack("<h", data)[0] not in (0, 1):
+                        raise SdoAbortedError(ABORT_VALUE_RANGE)
+                elif index == 0x605E:
+                    if struct.unpack("<h", data)[0] not in range(0, 5):
+                        raise SdoAbortedError(ABORT_VALUE_RANGE)
+                elif index == 0x1029 and subindex == 1:
+                    if data[0] not in (0, 1, 2):
+                        raise SdoAbortedError(ABORT_VALUE_RANGE)
                 elif index == 0x1017:
                     ms = struct.unpack("<H", data)[0]
                     if self.lockstep:
@@ -277,77 +404,298 @@ class SimulatedDrives:
                     v = struct.unpack("<I", data)[0]
                     d.consumer_node = (v >> 16) & 0x7F
                     d.consumer_time_s = (v & 0xFFFF) / 1000.0
-                    d.last_master_hb = None
+                    d.last_master_hb = None  # the consumer starts with the first heartbeat heard
+                    d.hb_lost = False
                     if d.consumer_node:
                         self.network.subscribe(pdo.HEARTBEAT_BASE + d.consumer_node, self._on_master_heartbeat)
-                elif index in (pdo.TPDO1_MAP, pdo.RPDO1_MAP, pdo.TPDO1_COMM, pdo.RPDO1_COMM):
-                    if d.nmt_state == "OPERATIONAL":
-                        raise SdoAbortedError(0x08000022)  # not in the present device state
-                    d.tpdo = d.rpdo = None  # rebuilt on NMT start
+                elif index == 0x1006:
+                    d.last_sync = None
+                    d.sync_lost = False
 
         return cb
 
-    def _read_mapping(self, d: _Drive, comm: int, mapping: int):
-        get = d.node.get_data
-        cob = struct.unpack("<I", get(comm, 1))[0]
-        n = get(mapping, 0)[0]
-        entries = [struct.unpack("<I", get(mapping, k))[0] for k in range(1, n + 1)]
-        layout = pdo.PdoLayout.from_mappings(entries)
-        return cob, layout
+    # ------------------------------------------------------------- PDOs (CiA 301 rules)
+    def _pdo_write(self, d: _Drive, index: int, sub: int, data: bytes) -> None:
+        is_map = index >= 0x1600 and (index < 0x1800 or index >= 0x1A00)
+        is_tpdo = index >= 0x1800
+        comm = index - 0x200 if is_map else index
+        valid = not self._u32(d, comm, 1) & pdo.PDO_DISABLED
+        if is_map:
+            mapping = index
+            if sub == 0:
+                n = data[0]
+                if valid:
+                    raise SdoAbortedError(ABORT_UNSUPPORTED)  # mapping of a valid PDO
+                if n > 8:
+                    raise SdoAbortedError(ABORT_PDO_LENGTH)
+                bits = 0
+                for k in range(1, n + 1):
+                    e = self._u32(d, mapping, k)
+                    if e == 0:
+                        raise SdoAbortedError(ABORT_PARAM_INCOMPATIBLE)  # sub0 beyond the entries written
+                    bits += e & 0xFF
+                if bits > 64:
+                    raise SdoAbortedError(ABORT_PDO_LENGTH)
+                return
+            if valid or d.node.get_data(mapping, 0)[0] != 0:
+                raise SdoAbortedError(ABORT_UNSUPPORTED)  # entries only while invalid and sub0 = 0
+            e = struct.unpack("<I", data)[0]
+            if e == 0:
+                return
+            oi, os_, ob = e >> 16, (e >> 8) & 0xFF, e & 0xFF
+            od = d.node.object_dictionary
+            if oi not in od:
+                raise SdoAbortedError(ABORT_NOT_MAPPABLE)
+            var = od[oi]
+            if not isinstance(var, canopen.objectdictionary.ODVariable):
+                if os_ not in var:
+                    raise SdoAbortedError(ABORT_NOT_MAPPABLE)
+                var = var[os_]
+            elif os_ != 0:
+                raise SdoAbortedError(ABORT_NOT_MAPPABLE)
+            if not getattr(var, "pdo_mappable", False) or len(var) != ob:
+                raise SdoAbortedError(ABORT_NOT_MAPPABLE)
+            if (not is_tpdo and not var.writable) or (is_tpdo and not var.readable):
+                raise SdoAbortedError(ABORT_NOT_MAPPABLE)
+            if e not in pdo.BY_MAPPING:  # the simulator packs only the table's objects
+                raise SdoAbortedError(ABORT_NOT_MAPPABLE)
+            return
+        # communication parameter
+        if sub == 1:
+            new = struct.unpack("<I", data)[0]
+            old = self._u32(d, comm, 1)
+            if new & (1 << 29):
+                raise SdoAbortedError(ABORT_VALUE_RANGE)  # 29-bit identifiers not supported
+            if valid and not new & pdo.PDO_DISABLED and (new & 0x7FF) != (old & 0x7FF):
+                raise SdoAbortedError(ABORT_VALUE_RANGE)  # the COB-ID of a valid PDO cannot change
+            if is_tpdo and not new & (1 << 30) and not d.rtr_supported:
+                raise SdoAbortedError(ABORT_VALUE_RANGE)  # no RTR: bit 30 must be 1
+            self._store_and_rebuild(d, index, sub, data)
+            return
+        if sub == 2:
+            t = data[0]
+            ok = t <= 240 or t in ((254, 255) if not is_tpdo else (252, 253, 254, 255))
+            if not ok:
+                raise SdoAbortedError(ABORT_VALUE_RANGE)
+            self._store_and_rebuild(d, index, sub, data)
 
-    def _start_pdos(self, d: _Drive) -> None:
-        tcob, tl = self._read_mapping(d, pdo.TPDO1_COMM, pdo.TPDO1_MAP)
-        rcob, rl = self._read_mapping(d, pdo.RPDO1_COMM, pdo.RPDO1_MAP)
-        d.tpdo = tl.struct if not tcob & pdo.PDO_DISABLED and tl.fields else None
-        d.tpdo_fields = tl.fields
-        d.tpdo_cob = tcob & 0x7FF
-        d.tpdo_msg = can.Message(arbitration_id=d.tpdo_cob, data=bytes(tl.size), is_extended_id=False)
-        d.rpdo = rl.struct if not rcob & pdo.PDO_DISABLED and rl.fields else None
-        d.rpdo_fields = rl.fields
+    def _store_and_rebuild(self, d: _Drive, index: int, sub: int, data: bytes) -> None:
+        """A communication parameter changed: in OPERATIONAL it takes effect at once (the
+        store happens after the write callbacks, so store here first)."""
+        if d.nmt_state == NMT_OPERATIONAL:
+            d.node.data_store.setdefault(index, {})[sub] = bytes(data)
+            self._build_pdos(d)
+
+    def _read_pdo(self, d: _Drive, comm: int):
+        cob = self._u32(d, comm, 1)
+        if cob & pdo.PDO_DISABLED:
+            return None
+        ttype = d.node.get_data(comm, 2)[0]
+        mapping = comm + 0x200
+        n = d.node.get_data(mapping, 0)[0]
+        entries = [self._u32(d, mapping, k) for k in range(1, n + 1)]
+        layout = pdo.PdoLayout.from_mappings(entries)
+        return cob & 0x7FF, layout, ttype
+
+    def _build_pdos(self, d: _Drive) -> None:
+        """The valid PDOs, read back from the dictionary (on NMT START and on changes while OPERATIONAL)."""
+        net = self.network
+        for cob in list(d.rpdos):
+            net.unsubscribe(cob, self._rpdo_cb_for(d))
+        d.rpdos, d.tpdos, d.rx_latched = {}, [], []
+        for k in range(d.n_rpdo):
+            r = self._read_pdo(d, 0x1400 + k)
+            if r is None:
+                continue
+            cob, layout, ttype = r
+            d.rpdos[cob] = _Pdo(k, cob, layout, layout.struct, ttype)
+            net.subscribe(cob, self._rpdo_cb_for(d))
+        for k in range(d.n_tpdo):
+            r = self._read_pdo(d, 0x1800 + k)
+            if r is None:
+                continue
+            cob, layout, ttype = r
+            if ttype in (252, 253):
+                continue  # RTR only: never sent by itself
+            d.tpdos.append(_Pdo(k, cob, layout, layout.struct, ttype,
+                                can.Message(arbitration_id=cob, data=bytes(layout.size), is_extended_id=False)))
+
+    def _rpdo_cb_for(self, d: _Drive):
+        cb = getattr(d, "_rpdo_cb", None)
+        if cb is None:
+            def cb(can_id, data, timestamp, d=d):
+                self._on_rpdo(d, can_id, data)
+            d._rpdo_cb = cb
+        return cb
+
+    def _on_rpdo(self, d: _Drive, can_id: int, data) -> None:
+        p = d.rpdos.get(can_id)
+        if p is None or d.nmt_state != NMT_OPERATIONAL:
+            return
+        try:
+            values = p.struct.unpack(bytes(data))
+        except struct.error:
+            with self._lock:
+                self._emcy(d, EMCY_PDO_LENGTH, 0x11)
+            return
+        with self._lock:
+            if p.transmission <= 240:
+                d.rx_latched.append((p.layout.fields, values))  # applied at the next SYNC
+            else:
+                self._apply_rpdo(d, p.layout.fields, values)
+
+    def _apply_rpdo(self, d: _Drive, fields, values) -> None:
+        for name, v in zip(fields, values):
+            if name == "target_torque":
+                d.target_permille = v
+            elif name == "controlword":
+                self._controlword(d, v)
+            elif name == "mode_of_operation":
+                if v in SUPPORTED_MODES:
+                    d.mode = v
 
     # ------------------------------------------------------------- CiA 402 (drive side)
     def _statusword(self, d: _Drive) -> int:
-        return cia402.encode_status(d.state)
+        extra = cia402.SW_TARGET_REACHED if d.state is State.QUICK_STOP_ACTIVE and d.brake_until is None else 0
+        return cia402.encode_status(d.state, extra)
 
     def _set_state(self, d: _Drive, new: State) -> None:
         if new is not d.state:
             d.history.append((self.sim_time, new))
-            if new is State.QUICK_STOP_ACTIVE:
-                d.quick_stop_until = self.sim_time + self.settings.quick_stop_time_s
             d.state = new
+
+    def _brake(self, d: _Drive, after: Optional[State]) -> None:
+        d.brake_until = self.sim_time + d.spec.quick_stop_time_s
+        d.after_brake = after
 
     def _controlword(self, d: _Drive, cw: int) -> None:
         prev = d.controlword
         d.controlword = cw
-        new = cia402.next_state(d.state, cw, prev)
-        if new is State.SWITCH_ON_DISABLED and d.state is State.FAULT:
-            d.error_code = 0
-            d.node.emcy.reset()
+        st = d.state
+        if st is State.FAULT:
+            if cw & cia402.CW_FAULT_RESET_BIT and not prev & cia402.CW_FAULT_RESET_BIT:
+                if self._cause_active(d):
+                    log.info("node %d: fault reset refused: the cause (%s) is still there", d.spec.node_id, d.fault_cause)
+                    return
+                d.error_code = 0
+                d.fault_cause = None
+                if self.network is not None:
+                    d.node.emcy.reset()
+                self._set_state(d, State.SWITCH_ON_DISABLED)
+            return
+        if st is State.FAULT_REACTION_ACTIVE:
+            return
+        if d.after_brake is not None and st is State.OPERATION_ENABLED:
+            return  # slowing down for 0x605B/0x605C: the transition completes after the ramp
+        new = cia402.next_state(st, cw, prev)
+        if new is st:
+            return
+        if st is State.OPERATION_ENABLED and new is State.QUICK_STOP_ACTIVE:
+            self._quick_stop(d)
+            return
+        if st is State.OPERATION_ENABLED and new is State.SWITCHED_ON and d.option(0x605C, 1) == 1:
+            self._brake(d, State.SWITCHED_ON)  # disable operation: slow down, then off
+            return
+        if st is State.OPERATION_ENABLED and new is State.READY_TO_SWITCH_ON and d.option(0x605B, 0) == 1:
+            self._brake(d, State.READY_TO_SWITCH_ON)
+            return
+        if st is State.QUICK_STOP_ACTIVE:
+            d.brake_until = d.after_brake = None
         self._set_state(d, new)
 
-    def fault(self, d: _Drive, code: int, register: int = 0x01) -> None:
-        """Drive-side fault: EMCY, FAULT, torque off."""
+    def _quick_stop(self, d: _Drive) -> None:
+        opt = d.option(0x605A, 2)
+        if opt == 0:
+            self._set_state(d, State.SWITCH_ON_DISABLED)  # disable at once: the motor coasts
+            return
+        self._set_state(d, State.QUICK_STOP_ACTIVE)
+        self._brake(d, State.SWITCH_ON_DISABLED if opt <= 4 else None)
+
+    def _cause_active(self, d: _Drive) -> bool:
+        c = d.fault_cause
+        if c == "heartbeat":
+            return d.hb_lost
+        if c == "sync":
+            return d.sync_lost
+        if c == "mechanical":
+            return self.mechanical_fault is not None
+        return False
+
+    def _emcy(self, d: _Drive, code: int, register: int) -> None:
+        d.emcy_sent.append(code)
+        if self.network is not None:
+            d.node.emcy.send(code, register)
+
+    def fault(self, d: _Drive, code: int, register: int = 0x01, cause: Optional[str] = None) -> None:
+        """Drive-side fault: EMCY, then the fault reaction (0x605E), then FAULT."""
         with self._lock:
-            if d.state is State.FAULT:
+            if d.state in (State.FAULT, State.FAULT_REACTION_ACTIVE):
                 return
             d.error_code = code
-            self._set_state(d, State.FAULT)
+            d.fault_cause = cause
+            self._emcy(d, code, register)
+            if d.state in POWER_ENABLED and d.option(0x605E, 2) != 0:
+                self._set_state(d, State.FAULT_REACTION_ACTIVE)
+                self._brake(d, State.FAULT)
+            else:
+                d.brake_until = d.after_brake = None
+                self._set_state(d, State.FAULT)  # power off at once
             d.target_permille = 0
-            if self.network is not None:
-                d.node.emcy.send(code, register)
+
+    def _communication_error(self, d: _Drive, code: int, cause: str) -> None:
+        """Heartbeat or SYNC lost: EMCY, the abort connection option (0x6007), then 0x1029."""
+        log.warning("node %d: communication error 0x%04X (%s)", d.spec.node_id, code, cause)
+        opt = d.option(0x6007, 1)
+        enabled = d.state in POWER_ENABLED
+        if opt == 1 and d.state not in (State.FAULT, State.FAULT_REACTION_ACTIVE):
+            self.fault(d, code, COMM_ERROR_REGISTER, cause=cause)
+        else:
+            self._emcy(d, code, COMM_ERROR_REGISTER)
+            if enabled and opt == 2:
+                d.brake_until = d.after_brake = None
+                self._set_state(d, State.SWITCH_ON_DISABLED)
+            elif enabled and opt == 3 and d.state is State.OPERATION_ENABLED:
+                self._quick_stop(d)
+            # opt 0: nothing; the motor keeps its last torque target
+        self._error_behaviour(d)
+
+    def _error_behaviour(self, d: _Drive) -> None:
+        """0x1029 sub1: 0 -> PRE-OPERATIONAL (if OPERATIONAL), 1 -> no change, 2 -> STOPPED."""
+        eb = d.node.get_data(0x1029, 1)[0] if 0x1029 in d.node.object_dictionary else 0
+        if eb == 0 and d.nmt_state == NMT_OPERATIONAL:
+            self._nmt_self(d, 128)
+        elif eb == 2:
+            self._nmt_self(d, 2)
+
+    def _nmt_self(self, d: _Drive, code: int) -> None:
+        d.node.nmt.send_command(code)
+        d.nmt_prev = d.nmt_state
+        d.rx_latched = []
+        if self.lockstep and d.hb_period_s > 0 and self.network is not None:
+            self.network.send_message(pdo.HEARTBEAT_BASE + d.spec.node_id, bytes([d.node.nmt._state]))
 
     def _applied_torque(self, d: _Drive, joint_velocity: float) -> tuple[float, int]:
         u = d.spec.units
+        braking = d.brake_until is not None or (d.state is State.QUICK_STOP_ACTIVE)
+        if d.state in (State.OPERATION_ENABLED, State.QUICK_STOP_ACTIVE, State.FAULT_REACTION_ACTIVE) and braking:
+            tau = -d.spec.quick_stop_damping_nm_s * joint_velocity
+            cap = d.max_permille * u.nm_per_permille
+            tau = max(-cap, min(cap, tau))
+            return tau, u.nm_to_permille(tau)
         if d.state is State.OPERATION_ENABLED and d.mode == CST_MODE:
             cap = d.max_permille if d.torque_cap_permille is None else min(d.max_permille, d.torque_cap_permille)
             p = max(-cap, min(cap, d.target_permille))
             return u.permille_to_nm(p), p
-        if d.state is State.QUICK_STOP_ACTIVE:
-            tau = -self.settings.quick_stop_damping_nm_s * joint_velocity
-            cap = d.max_permille * u.nm_per_permille
-            tau = max(-cap, min(cap, tau))
-            return tau, u.nm_to_permille(tau)
         return 0.0, 0
+
+    def _update_timers(self) -> None:
+        for d in self.drives:
+            if d.brake_until is not None and self.sim_time >= d.brake_until - 1e-12:
+                after = d.after_brake
+                d.brake_until = None
+                d.after_brake = None
+                if after is not None:
+                    self._set_state(d, after)
 
     # ------------------------------------------------------------- bus callbacks
     def _on_nmt(self, can_id, data, timestamp):
@@ -357,20 +705,32 @@ class SimulatedDrives:
             if node_id not in (0, d.spec.node_id):
                 continue
             with self._lock:
+                prev = d.nmt_prev
                 if cmd in (129, 130):
                     d.node.nmt.stop_heartbeat()
-                    self._factory_defaults(d)
+                    self._factory_defaults(d, communication_only=(cmd == 130))
                     self._boot(d)
-                elif cmd == 1:
+                    continue
+                now_state = d.nmt_state
+                d.nmt_prev = now_state
+                if cmd == 1:
                     try:
-                        self._start_pdos(d)
+                        self._build_pdos(d)
                     except (ValueError, KeyError, SdoAbortedError) as err:
                         log.warning("node %d: bad PDO mapping: %s", d.spec.node_id, err)
-                        self.fault(d, 0x8210)  # PDO not processed due to length error
-                elif cmd in (2, 128):
+                        self.fault(d, EMCY_PDO_LENGTH)
+                elif prev == NMT_OPERATIONAL and now_state != NMT_OPERATIONAL:
+                    d.rx_latched = []
+                    # leaving OPERATIONAL while enabled: the abort connection option (0x6007)
                     if d.state is State.OPERATION_ENABLED:
-                        self._set_state(d, State.QUICK_STOP_ACTIVE)
-                if self.lockstep and d.hb_period_s > 0 and cmd not in (129, 130):
+                        opt = d.option(0x6007, 1)
+                        if opt == 1:
+                            self.fault(d, EMCY_COMMUNICATION, COMM_ERROR_REGISTER)
+                        elif opt == 2:
+                            self._set_state(d, State.SWITCH_ON_DISABLED)
+                        elif opt == 3:
+                            self._quick_stop(d)
+                if self.lockstep and d.hb_period_s > 0:
                     announce.append(d)
         # in lockstep heartbeats follow the simulated clock; a state change is announced at once
         for d in announce:
@@ -382,24 +742,7 @@ class SimulatedDrives:
         for d in self.drives:
             if d.consumer_node == node_id and d.consumer_time_s > 0:
                 d.last_master_hb = now
-
-    def _make_rpdo_cb(self, d: _Drive):
-        def cb(can_id, data, timestamp):
-            if d.rpdo is None or d.nmt_state != "OPERATIONAL":
-                return
-            try:
-                values = d.rpdo.unpack(bytes(data))
-            except struct.error:
-                return
-            with self._lock:
-                for name, v in zip(d.rpdo_fields, values):
-                    if name == "target_torque":
-                        d.target_permille = v
-                    elif name == "controlword":
-                        if v != d.controlword:
-                            self._controlword(d, v)
-
-        return cb
+                d.hb_lost = False
 
     def _on_sync(self, can_id, data, timestamp):
         if can_id != pdo.SYNC_COB_ID:
@@ -415,43 +758,25 @@ class SimulatedDrives:
                 self._last_sync_wall = now
             for ev in self.faults.due(self.cycle, self.sim_time):
                 self._inject(ev)
-            w = self.physics.joint_velocities() if any(d.state is State.QUICK_STOP_ACTIVE for d in self.drives) else (0.0, 0.0, 0.0)
-            taus = []
+            # the interval since the last SYNC, with what the drives applied then
+            self._step_physics(dt)
+            # synchronous RPDOs received since the last SYNC take effect now
             for d in self.drives:
-                tau, p = self._applied_torque(d, w[d.index])
-                d.torque_permille = p
-                taus.append(tau)
-            if self.mechanical_fault is None:
-                n = max(1, int(math.ceil(dt / s.period_s - 1e-9)))
-                try:
-                    for _ in range(n):
-                        self.physics.step(taus, dt / n)
-                except PhysicsError as err:
-                    self.mechanical_fault = str(err)
-                    for d in self.drives:
-                        self.fault(d, 0x8612)
-            self.sim_time += dt
-            for d in self.drives:
-                if d.state is State.QUICK_STOP_ACTIVE and self.sim_time >= d.quick_stop_until:
-                    self._set_state(d, State.SWITCH_ON_DISABLED)
+                if d.rx_latched:
+                    latched, d.rx_latched = d.rx_latched, []
+                    for fields, values in latched:
+                        self._apply_rpdo(d, fields, values)
+            self._update_timers()
             self._sample_encoders()
+            clock = self._clock()
+            for d in self.drives:
+                d.last_sync = clock
+                d.sync_lost = False
             frames = []
             if self.lockstep:
-                self._check_consumers(self.sim_time)
-                for d in self.drives:
-                    if d.hb_period_s > 0 and not d.hb_silenced and self.sim_time >= d.hb_next - 1e-12:
-                        d.hb_next += d.hb_period_s
-                        frames.append(can.Message(arbitration_id=pdo.HEARTBEAT_BASE + d.spec.node_id,
-                                                  data=bytes([d.node.nmt._state]), is_extended_id=False))
-            for d in self.drives:
-                if d.tpdo is None or d.nmt_state != "OPERATIONAL":
-                    continue
-                if d.drop_tpdo > 0:
-                    d.drop_tpdo -= 1
-                    continue
-                msg = d.tpdo_msg
-                msg.data = self._pack_tpdo(d)
-                frames.append(msg)
+                self._supervise(self.sim_time)
+                frames += self._heartbeats()
+            frames += self._tpdo_frames(sync=True)
             net = self.network
         with net.send_lock:
             for msg in frames:
@@ -459,9 +784,75 @@ class SimulatedDrives:
         if self.on_cycle is not None:
             self.on_cycle(self.cycle)
 
-    def _pack_tpdo(self, d: _Drive) -> bytes:
+    def _step_physics(self, dt: float) -> None:
+        s = self.settings
+        moving = any(d.brake_until is not None or d.state is State.QUICK_STOP_ACTIVE for d in self.drives)
+        w = self.physics.joint_velocities() if moving else (0.0, 0.0, 0.0)
+        taus = []
+        for d in self.drives:
+            tau, p = self._applied_torque(d, w[d.index])
+            d.torque_permille = p
+            taus.append(tau)
+        if self.mechanical_fault is None:
+            n = max(1, int(math.ceil(dt / s.period_s - 1e-9)))
+            try:
+                for _ in range(n):
+                    self.physics.step(taus, dt / n)
+            except PhysicsError as err:
+                self.mechanical_fault = str(err)
+                for d in self.drives:
+                    self.fault(d, 0x8612, cause="mechanical")
+        self.sim_time += dt
+
+    def _heartbeats(self) -> list:
+        frames = []
+        for d in self.drives:
+            if d.hb_period_s > 0 and not d.hb_silenced and self.sim_time >= d.hb_next - 1e-12:
+                d.hb_next += d.hb_period_s
+                if d.hb_next < self.sim_time:
+                    d.hb_next = self.sim_time + d.hb_period_s
+                frames.append(can.Message(arbitration_id=pdo.HEARTBEAT_BASE + d.spec.node_id,
+                                          data=bytes([d.node.nmt._state]), is_extended_id=False))
+        return frames
+
+    def _tpdo_frames(self, sync: bool) -> list:
+        frames = []
+        counts = []
+        for d in self.drives:
+            n = 0
+            if d.nmt_state == NMT_OPERATIONAL:
+                for p in d.tpdos:
+                    t = p.transmission
+                    data = self._pack_tpdo(d, p)
+                    if 1 <= t <= 240:
+                        if not sync:
+                            continue
+                        p.counter += 1
+                        if p.counter < t:
+                            continue
+                        p.counter = 0
+                    elif t == 0:
+                        if not sync or data == p.last:
+                            continue
+                    else:  # 254/255: on change of the data
+                        if data == p.last:
+                            continue
+                    p.last = data
+                    if p.number == 0 and d.drop_tpdo > 0 and 1 <= t <= 240:
+                        d.drop_tpdo -= 1
+                        continue
+                    msg = p.msg
+                    msg.data = data
+                    frames.append(msg)
+                    n += 1
+            counts.append(n)
+        if sync:
+            self.frames_after_sync = counts
+        return frames
+
+    def _pack_tpdo(self, d: _Drive, p: _Pdo) -> bytes:
         vals = []
-        for name in d.tpdo_fields:
+        for name in p.layout.fields:
             if name == "statusword":
                 vals.append(self._statusword(d))
             elif name == "position_actual":
@@ -470,9 +861,11 @@ class SimulatedDrives:
                 vals.append(d.velocity_counts)
             elif name == "torque_actual":
                 vals.append(d.torque_permille)
+            elif name == "mode_display":
+                vals.append(d.mode)
             else:
                 vals.append(0)
-        return d.tpdo.pack(*vals)
+        return p.struct.pack(*vals)
 
     def _sample_encoders(self) -> None:
         th = self.physics.joint_angles()
@@ -485,10 +878,33 @@ class SimulatedDrives:
             q = th[i] - bias[i] + eps[i] + d.glitch_rad
             u = d.spec.units
             c = u.rad_to_counts(q)
+            if d.polarity & 0x80:
+                c = -c
             d.counts = max(-(2**31), min(2**31 - 1, c))
-            d.velocity_counts = int(round(u.direction * w[i] * u.counts_per_rad))
+            v = int(round(u.direction * w[i] * u.counts_per_rad))
+            d.velocity_counts = -v if d.polarity & 0x40 else v
         p = self.physics
         self.truth = (self.sim_time, p.x, p.y, p.vx, p.vy)
+
+    # ------------------------------------------------------------- time without SYNC
+    def advance(self, seconds: float) -> None:
+        """Let simulated time pass without SYNC (a stalled master, in lockstep): the drives
+        keep applying what they last applied, brake on their own ramps, produce heartbeats
+        and supervise the master (heartbeat consumer, SYNC with 0x1006 set)."""
+        if not self.lockstep:
+            raise RuntimeError("advance() is for the lockstep clock; in real time, wait")
+        steps = max(1, int(round(seconds / self.settings.period_s)))
+        for _ in range(steps):
+            with self._lock:
+                self._step_physics(self.settings.period_s)
+                self._update_timers()
+                self._sample_encoders()
+                self._supervise(self.sim_time)
+                frames = self._heartbeats() + self._tpdo_frames(sync=False)
+                net = self.network
+            with net.send_lock:
+                for msg in frames:
+                    net.bus.send(msg)
 
     # ------------------------------------------------------------- faults
     def _inject(self, ev: FaultEvent) -> None:
@@ -511,22 +927,28 @@ class SimulatedDrives:
         if ev.kind == "bus_error":
             # an error frame as a controller reports it (CAN_ERR_CRTL / CAN_ERR_BUSOFF)
             err_id = 0x040 if ev.code == 0x40 else 0x004
-            msg = can.Message(arbitration_id=err_id, is_error_frame=True, data=bytes([0, ev.code & 0xFF, 0, 0, 0, 0, 0, 0]))
+            data1 = 0 if ev.code == 0x40 else (ev.code & 0xFF or 0x30)
+            msg = can.Message(arbitration_id=err_id, is_error_frame=True, data=bytes([0, data1, 0, 0, 0, 0, 0, 0]))
             self.network.bus.send(msg)
 
     def _watch(self) -> None:
         while not self._stopping.wait(self.settings.watchdog_period_s):
-            self._check_consumers(time.monotonic())
+            with self._lock:
+                self._supervise(time.monotonic())
 
-    def _check_consumers(self, now: float) -> None:
-        """Each drive's heartbeat consumer (0x1016): fault with 0x8130 when the master is silent."""
+    def _supervise(self, now: float) -> None:
+        """Heartbeat consumer (0x1016) and SYNC supervision (0x1006 > 0, while OPERATIONAL)."""
         for d in self.drives:
-            if d.consumer_time_s <= 0 or d.last_master_hb is None:
-                continue
-            if now - d.last_master_hb > d.consumer_time_s and d.state is not State.FAULT:
-                log.warning("node %d: master heartbeat lost (%.0f ms)", d.spec.node_id, d.consumer_time_s * 1e3)
-                self.fault(d, 0x8130, register=0x11)
-                d.last_master_hb = None
+            if d.consumer_time_s > 0 and d.last_master_hb is not None and not d.hb_lost:
+                if now - d.last_master_hb > d.consumer_time_s + 1e-9:
+                    d.hb_lost = True
+                    self._communication_error(d, EMCY_HEARTBEAT, "heartbeat")
+            if 0x1006 in d.node.object_dictionary and d.last_sync is not None and not d.sync_lost \
+                    and d.nmt_state == NMT_OPERATIONAL and d.state in POWER_ENABLED:  # SYNC is watched while enabled
+                period_us = self._u32(d, 0x1006, 0)
+                if period_us and now - d.last_sync > d.spec.sync_loss_periods * period_us * 1e-6 + 1e-9:
+                    d.sync_lost = True
+                    self._communication_error(d, EMCY_SYNC, "sync")
 
     # ------------------------------------------------------------- views
     def states(self) -> tuple[State, State, State]:
