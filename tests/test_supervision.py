@@ -508,3 +508,32 @@ def test_a_wrong_drives_yaml_is_refused_before_any_drive_is_enabled(profile, bui
         assert rig.sim.states() == (cia402.State.SWITCH_ON_DISABLED,) * 3  # nothing was enabled
     finally:
         rig.close()
+
+
+def test_a_flipped_joint1_hides_at_the_start_pose_and_is_caught_once_moving(profile, build):
+    """Chain 1's base is on y = 250 mm: at the start pose (290, 250) its mirror image is a
+    consistent reading (closure 2.3 mm, let through).  With the direction flipped the torque is
+    flipped too, so holding is stable; the continuous closure check stops the first motion."""
+    from rpmctl.rig import build_rig
+    from rpmctl.trajectory import plan_trajectory
+
+    wrong = profile.model_copy(update={"drives": (
+        profile.drives[0].model_copy(update={"direction": -1}),) + tuple(profile.drives[1:])})
+    rig = build_rig(wrong, build)
+    try:
+        rig.hardware.configure()
+        loop = ControlLoop(rig.hardware, wrong)
+        runner = Runner(loop, lockstep=True)
+        runner.run(lambda: loop.cycle >= 5)
+        assert 2.0 < loop.snapshot()["closure_mm"] < 2.5 and loop.not_ready is None
+        loop.enable(runner.now)
+        runner.run(lambda: False, max_s=0.2)
+        assert loop.mode is Mode.HOLD and loop.peak_torque < 0.01  # holds still
+        loop.submit(plan_trajectory(C.load_trajectory("line"), (loop.last.x, loop.last.y)))
+        runner.run(lambda: loop.mode is Mode.FAULT or loop.plan_done, max_s=3.0)
+        assert loop.fault is not None and loop.fault.reason == "closure", loop.fault
+        assert "chain 1 misses the point of chains 2 and 3 by" in loop.fault.detail
+        x, y = rig.sim.truth[1:3]
+        assert math.hypot(x - 0.29, y - 0.25) < 0.03  # stopped early in the approach
+    finally:
+        rig.close()
