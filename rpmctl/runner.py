@@ -14,8 +14,9 @@ Real-time set-up (when permitted): SCHED_FIFO for the loop thread, mlockall,
 ``/dev/cpu_dma_latency`` held at 0, the garbage collector frozen and disabled, a short GIL
 switch interval.  What was refused is reported, never fatal.  It is done once per
 :class:`RealtimeSession`, which lives across runs (the daemon holds one for its life, a
-standalone job one per job): a run starts no set-up pause.  ``collect()`` runs the garbage
-collector only while no drive can produce torque.
+standalone job one per job): a run starts no set-up pause.  The garbage collector runs only
+while no drive can produce torque: every ``gc_interval_s`` of loop time in real time (when
+the drives are disabled then), or on request (``collect_garbage()``).
 
 Pauses between runs: while torque is possible (the loop's ``torque_possible()``) the time
 between two runs is not left out: it arrives as missed cycles and as one long gap, which
@@ -205,7 +206,7 @@ class Runner:
     def __init__(self, loop, *, lockstep: bool, realtime_setup: bool = True, rt_priority: int = 80,
                  capacity: int = 2_000_000, clock_ns: Callable[[], int] = time.monotonic_ns,
                  sleep: Callable[[float], None] = time.sleep, spin_us: float = 0.0,
-                 realtime: Optional[RealtimeSession] = None, faults=()):
+                 realtime: Optional[RealtimeSession] = None, faults=(), gc_interval_s: float = 60.0):
         self.loop = loop
         self.period = loop.period
         self.lockstep = lockstep
@@ -229,6 +230,9 @@ class Runner:
         else:
             self._rt, self._own_rt = RealtimeSession(rt_priority, self.realtime_setup), True
         self._stalls = [e for e in faults if getattr(e, "kind", None) == "loop_stall"]
+        self.gc_interval_s = gc_interval_s  # real time: collect this often while no drive can produce torque
+        self._next_gc = gc_interval_s
+        self.stats_gc = 0
         if hasattr(loop, "_driver"):
             loop._driver = self  # the loop's blocking wrappers (enable(), disable()) cycle through here
 
@@ -354,6 +358,10 @@ class Runner:
                 c0 = time.perf_counter()
                 loop.step(self.now, late * 1e-9, missed)
                 self._push(late * 1e-3, time.perf_counter() - c0)
+                if self.now >= self._next_gc:
+                    self._next_gc = self.now + self.gc_interval_s
+                    if self._rt.is_open and self.collect_garbage():  # only with every drive disabled
+                        self.stats_gc += 1
                 if self._after_step(st, stop, on_stop, until, progress):
                     break
 

@@ -537,3 +537,19 @@ def test_a_flipped_joint1_hides_at_the_start_pose_and_is_caught_once_moving(prof
         assert math.hypot(x - 0.29, y - 0.25) < 0.03  # stopped early in the approach
     finally:
         rig.close()
+
+
+def test_garbage_is_collected_only_while_every_drive_is_disabled(profile, monkeypatch):
+    collected = []
+    monkeypatch.setattr(RealtimeSession, "collect", lambda self: collected.append(loop.mode))
+    t, clock, sleep = fake_clock()
+    loop, rec = make(at_pose(400), profile)
+    session = RealtimeSession(enabled=False).open()
+    r = Runner(loop, lockstep=False, realtime=session, clock_ns=clock, sleep=sleep, gc_interval_s=0.05)
+    r.run(lambda: loop.cycle >= 120)  # IDLE (the recorded drives show OPERATION ENABLED: torque possible)
+    assert collected == []
+    idle, _ = make(at_pose(400, sw=SOD), profile)
+    loop = idle
+    r2 = Runner(idle, lockstep=False, realtime=session, clock_ns=clock, sleep=sleep, gc_interval_s=0.05)
+    r2.run(lambda: idle.cycle >= 120)
+    assert collected == [Mode.IDLE, Mode.IDLE] and r2.stats_gc == 2
