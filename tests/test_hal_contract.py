@@ -16,6 +16,14 @@ from rpmctl import kinematics as K
 from rpmctl.rig import build_rig
 from rpmctl_hal.canopen.hardware import CanopenHardware
 
+@pytest.fixture(params=["table1", "table1-b"])
+def build(request):
+    """Every contract test on both drive models (sim/drive-a.eds and sim/drive-b.eds)."""
+    from rpmctl.config import load_sim_build
+
+    return load_sim_build(request.param)
+
+
 TRANSPORTS = {
     "loopback-lockstep": dict(lockstep=True, transport="loopback"),
     "virtual-lockstep": dict(lockstep=True, transport="bus"),

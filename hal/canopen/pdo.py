@@ -122,3 +122,45 @@ def bus_load(rate_hz: float, bitrate: int, tpdo: PdoLayout, *, drives: int = 3, 
     bits = rate_hz * cycle_bits(tpdo, drives=drives, worst_case_stuffing=worst_case_stuffing)
     bits += heartbeat_hz * (drives + 1) * frame_bits(1, worst_case_stuffing)
     return bits / bitrate
+
+
+def frames_per_sync(report: list[dict]) -> dict:
+    """From ``hw.commissioning_report()``: the frames each SYNC causes, per drive and in all."""
+    per_drive = {d["node_id"]: {"tpdo": len(d.get("tpdos_per_sync", ())), "rpdo": len(d.get("rpdos_per_sync", ()))}
+                 for d in report}
+    return {"per_drive": per_drive, "sync": 1,
+            "tpdo": sum(v["tpdo"] for v in per_drive.values()), "rpdo": sum(v["rpdo"] for v in per_drive.values())}
+
+
+def cycle_bits_from_report(report: list[dict], worst_case_stuffing: bool = True) -> int:
+    """One control cycle as commissioned: SYNC, then exactly the RPDOs and TPDOs the report
+    lists for each drive (their sizes as mapped)."""
+    bits = frame_bits(0, worst_case_stuffing)
+    for d in report:
+        for p in list(d.get("tpdos_per_sync", ())) + list(d.get("rpdos_per_sync", ())):
+            bits += frame_bits(int(p["bytes"]), worst_case_stuffing)
+    return bits
+
+
+def bus_load_from_report(report: list[dict], rate_hz: float, bitrate: int, *, heartbeat_hz: float = 20.0,
+                         master_heartbeat_hz: float | None = None, worst_case_stuffing: bool = True) -> float:
+    """Fraction of the bus taken by the cyclic frames the commissioning report expects, plus
+    the heartbeats (every drive's at ``heartbeat_hz``, the master's at ``master_heartbeat_hz``,
+    default the same).  ``rpmctl check`` / ``rpmctl drives`` count exactly these frames."""
+    bits = rate_hz * cycle_bits_from_report(report, worst_case_stuffing)
+    mhb = heartbeat_hz if master_heartbeat_hz is None else master_heartbeat_hz
+    bits += (heartbeat_hz * len(report) + mhb) * frame_bits(1, worst_case_stuffing)
+    return bits / bitrate
+
+
+def planned_report(node_ids, tpdo_fields=DEFAULT_TPDO_FIELDS) -> list[dict]:
+    """The per-SYNC frames the master commissions (the ``tpdos_per_sync`` /
+    ``rpdos_per_sync`` part of a commissioning report), computed without a bus: what
+    ``rpmctl check`` counts before any drive is connected."""
+    t, r = PdoLayout(tuple(tpdo_fields)), PdoLayout(RPDO_FIELDS)
+    return [{"node_id": n,
+             "tpdos_per_sync": [{"pdo": "TPDO1", "cob_id": f"0x{TPDO1_BASE + n:03X}", "bytes": t.size,
+                                 "fields": list(t.fields), "transmission_type": SYNCHRONOUS}],
+             "rpdos_per_sync": [{"pdo": "RPDO1", "cob_id": f"0x{RPDO1_BASE + n:03X}", "bytes": r.size,
+                                 "fields": list(r.fields), "transmission_type": SYNCHRONOUS}]}
+            for n in node_ids]

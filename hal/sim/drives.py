@@ -71,7 +71,8 @@ COMM_ERROR_REGISTER = 0x11  # generic + communication
 
 NMT_OPERATIONAL, NMT_PRE_OPERATIONAL, NMT_STOPPED = "OPERATIONAL", "PRE-OPERATIONAL", "STOPPED"
 POWER_ENABLED = (State.OPERATION_ENABLED, State.QUICK_STOP_ACTIVE)
-DEVICE_OBJECTS = (0x1018, 0x6076, 0x608F, 0x6091)  # properties of the device: survive a reset
+# properties of the device, or parameters its installer stored (0x1010): they survive a reset
+DEVICE_OBJECTS = (0x1018, 0x6076, 0x608F, 0x6091, 0x607E)
 
 
 @dataclass(frozen=True)
@@ -310,7 +311,7 @@ class SimulatedDrives:
             d.target_permille = 0
             d.max_permille = spec.max_torque_permille
             d.error_code = 0
-            d.polarity = 0
+            d.polarity = node.data_store.get(0x607E, {}).get(0, b"\x00")[0]
             d.fault_cause = None
             d.brake_until = None
             d.after_brake = None

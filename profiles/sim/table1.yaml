@@ -26,3 +26,11 @@ dynamics:
   # tanh smoothing of the Coulomb term: stiff enough to hold, soft enough for RK4 at 1 kHz
   coulomb_smoothing_rad_s: 0.02
 initial_position_mm: [290, 250]
+# The drives as built: each drive model's EDS (which objects it has, its default PDO set and
+# option codes) and the drive's own units.  Nothing here comes from the master's drives.yaml:
+# a profile that disagrees with these is wrong, and the checks before torque must say so.
+drives:
+  - &drive {node_id: 1, eds: drive-a.eds, counts_per_rev: 131072, gear_ratio: 50, motor_rated_torque_mnm: 640,
+            max_torque_permille: 3000, direction: 1, zero_offset_counts: 0, quick_stop_time_s: 0.1}
+  - {<<: *drive, node_id: 2}
+  - {<<: *drive, node_id: 3}
