@@ -628,8 +628,8 @@ class ControlLoop:
 
     def _closure_text(self, est: Estimate, c) -> str:
         worst = min(c)
-        chains = "; ".join(f"chain {i + 1} misses the point of chains {(i + 1) % 3 + 1} and {(i + 2) % 3 + 1} by "
-                           f"{c[i] * 1e3:.2f} mm" for i in range(3))
+        others = ("2 and 3", "1 and 3", "1 and 2")
+        chains = "; ".join(f"chain {i + 1} misses the point of chains {others[i]} by {c[i] * 1e3:.2f} mm" for i in range(3))
         return (f"the three encoders disagree on the end-effector point by {worst * 1e3:.2f} mm at "
                 f"O = ({est.x * 1e3:.1f}, {est.y * 1e3:.1f}) mm (limits.closure_tolerance_mm = "
                 f"{self._closure_tol * 1e3:g}): {chains}; check each joint's zero_offset_counts, gear_ratio "

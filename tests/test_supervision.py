@@ -308,7 +308,7 @@ def test_closure_refuses_a_wrong_gear_before_any_torque(profile):
     msg = str(e.value)
     assert msg.startswith(f"not_ready: closure check failed: the three encoders disagree on the end-effector "
                           f"point by {r.min():.2f} mm")
-    assert f"chain 2 misses the point of chains 3 and 1 by {r[1]:.2f} mm" in msg
+    assert f"chain 2 misses the point of chains 1 and 3 by {r[1]:.2f} mm" in msg
     assert "limits.closure_tolerance_mm = 5" in msg and "gear_ratio" in msg
     assert r.min() > 10  # measured: 12.9 mm at the start pose
     assert loop.hw.state is Lifecycle.INACTIVE and loop.hw.commands == []
@@ -501,7 +501,7 @@ def test_a_wrong_drives_yaml_is_refused_before_any_drive_is_enabled(profile, bui
         assert e.value.reason == "not_ready"
         assert e.value.detail.startswith("closure check failed: the three encoders disagree on the end-effector "
                                          "point by ")
-        assert "chain 2 misses the point of chains 3 and 1 by" in e.value.detail
+        assert "chain 2 misses the point of chains 1 and 3 by" in e.value.detail
         assert loop.snapshot()["closure_mm"] > profile.limits.closure_tolerance_mm
         runner.run(lambda: loop.cycle >= 10)
         assert loop.mode is Mode.IDLE and rig.hardware.state is Lifecycle.INACTIVE
