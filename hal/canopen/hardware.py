@@ -526,10 +526,13 @@ class CanopenHardware(Hardware):
         if self._fault_t0 is None:
             self._fault_t0 = now
             return
-        if now - self._fault_t0 > self.config.state_timeout_s and self._any_enabled():
+        states, fresh = self._drive_states(), self._fresh
+        unconfirmed = [spec.node_id for spec, s, f in zip(self.config.drives, states, fresh)
+                       if s is S.OPERATION_ENABLED or not f]
+        if now - self._fault_t0 > self.config.state_timeout_s and unconfirmed:
             self._escalated = True
-            log.error("fault reaction: a drive still shows OPERATION ENABLED %.3f s after the quick stop; escalating",
-                      now - self._fault_t0)
+            log.error("fault reaction: nodes %s do not confirm the stop %.3f s after the quick stop "
+                      "(OPERATION ENABLED or no TPDO); escalating by SDO, then NMT", unconfirmed, now - self._fault_t0)
             if self.config.lockstep:
                 self._escalate()
             else:  # SDO must not block the cycle

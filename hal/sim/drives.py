@@ -146,7 +146,7 @@ class _Drive:
     hb_lost: bool = False
     last_sync: Optional[float] = None
     sync_lost: bool = False
-    fault_cause: Optional[str] = None  # "heartbeat", "sync", "mechanical", None (gone)
+    fault_causes: set = field(default_factory=set)  # "heartbeat", "sync", "mechanical": FAULT stays while one lasts
     brake_until: Optional[float] = None  # braking on the drive's own ramp until then
     after_brake: Optional[State] = None
     drop_tpdo: int = 0
@@ -312,7 +312,7 @@ class SimulatedDrives:
             d.max_permille = spec.max_torque_permille
             d.error_code = 0
             d.polarity = node.data_store.get(0x607E, {}).get(0, b"\x00")[0]
-            d.fault_cause = None
+            d.fault_causes = set()
             d.brake_until = None
             d.after_brake = None
         d.rpdos, d.tpdos, d.rx_latched = {}, [], []
@@ -576,10 +576,11 @@ class SimulatedDrives:
         if st is State.FAULT:
             if cw & cia402.CW_FAULT_RESET_BIT and not prev & cia402.CW_FAULT_RESET_BIT:
                 if self._cause_active(d):
-                    log.info("node %d: fault reset refused: the cause (%s) is still there", d.spec.node_id, d.fault_cause)
+                    log.info("node %d: fault reset refused: the cause (%s) is still there", d.spec.node_id,
+                             ", ".join(sorted(d.fault_causes)))
                     return
                 d.error_code = 0
-                d.fault_cause = None
+                d.fault_causes = set()
                 if self.network is not None:
                     d.node.emcy.reset()
                 self._set_state(d, State.SWITCH_ON_DISABLED)
@@ -613,14 +614,8 @@ class SimulatedDrives:
         self._brake(d, State.SWITCH_ON_DISABLED if opt <= 4 else None)
 
     def _cause_active(self, d: _Drive) -> bool:
-        c = d.fault_cause
-        if c == "heartbeat":
-            return d.hb_lost
-        if c == "sync":
-            return d.sync_lost
-        if c == "mechanical":
-            return self.mechanical_fault is not None
-        return False
+        active = {"heartbeat": d.hb_lost, "sync": d.sync_lost, "mechanical": self.mechanical_fault is not None}
+        return any(active.get(c, False) for c in d.fault_causes)
 
     def _emcy(self, d: _Drive, code: int, register: int) -> None:
         d.emcy_sent.append(code)
@@ -630,10 +625,11 @@ class SimulatedDrives:
     def fault(self, d: _Drive, code: int, register: int = 0x01, cause: Optional[str] = None) -> None:
         """Drive-side fault: EMCY, then the fault reaction (0x605E), then FAULT."""
         with self._lock:
+            if cause is not None:
+                d.fault_causes.add(cause)
             if d.state in (State.FAULT, State.FAULT_REACTION_ACTIVE):
                 return
             d.error_code = code
-            d.fault_cause = cause
             self._emcy(d, code, register)
             if d.state in POWER_ENABLED and d.option(0x605E, 2) != 0:
                 self._set_state(d, State.FAULT_REACTION_ACTIVE)
@@ -648,7 +644,10 @@ class SimulatedDrives:
         log.warning("node %d: communication error 0x%04X (%s)", d.spec.node_id, code, cause)
         opt = d.option(0x6007, 1)
         enabled = d.state in POWER_ENABLED
-        if opt == 1 and d.state not in (State.FAULT, State.FAULT_REACTION_ACTIVE):
+        if d.state in (State.FAULT, State.FAULT_REACTION_ACTIVE):
+            d.fault_causes.add(cause)  # already faulted: one more cause to be gone before a reset
+            self._emcy(d, code, COMM_ERROR_REGISTER)
+        elif opt == 1:
             self.fault(d, code, COMM_ERROR_REGISTER, cause=cause)
         else:
             self._emcy(d, code, COMM_ERROR_REGISTER)

@@ -1,0 +1,524 @@
+"""The simulator is a real drive, and the master configures it completely (issue 12), on
+both simulated drive models; the HAL side of supervision (issue 13).  Lockstep loopback
+unless the test says otherwise: deterministic and fast."""
+
+import struct
+import textwrap
+from pathlib import Path
+
+import can
+import pytest
+import yaml
+from canopen.sdo import SdoAbortedError
+
+from rpmctl import config as C
+from rpmctl.errors import ConfigError
+from rpmctl.rig import build_rig
+from rpmctl_hal import cia402
+from rpmctl_hal.canopen import pdo
+from rpmctl_hal.errors import HalInitError, HalOperationError
+from rpmctl_hal.sim.faults import FaultEvent, FaultScript
+from rpmctl_hal.sim.loopback import LoopbackHub
+from rpmctl_hal.types import ZERO_COMMAND, HalEventKind, JointCommand, Lifecycle
+from rpmctl_profiles import PROFILES_DIR
+
+S = cia402.State
+BUILDS = ["table1", "table1-b"]
+ROOT = Path(__file__).resolve().parent.parent
+
+
+@pytest.fixture(params=BUILDS)
+def build(request):
+    return C.load_sim_build(request.param)
+
+
+@pytest.fixture
+def rigs():
+    made = []
+    yield made
+    for r in made:
+        r.close()
+
+
+def make_rig(rigs, profile, build, events=(), **kw):
+    rig = build_rig(profile, build, lockstep=True, faults=FaultScript(events), **kw)
+    rigs.append(rig)
+    return rig
+
+
+def profile_with(tmp_path, edit) -> C.RobotProfile:
+    """The nominal profile with drives inline, edited, loaded from a folder of its own."""
+    d = yaml.safe_load((PROFILES_DIR / "robot.yaml").read_text())
+    d["drives"] = yaml.safe_load((PROFILES_DIR / "drives.yaml").read_text())["drives"]
+    d["bus"]["eds"] = str(PROFILES_DIR / "drive.eds")
+    edit(d)
+    p = tmp_path / "robot.yaml"
+    p.write_text(yaml.safe_dump(d))
+    return C.load_profile(p)
+
+
+def cycle(hw, k, torque=(0.0, 0.0, 0.0), period=1e-3):
+    js = hw.read(k * period)
+    hw.write(JointCommand(torque) if hw.state is Lifecycle.ACTIVE else ZERO_COMMAND)
+    return js
+
+
+# ------------------------------------------------------------------ boot and PDOs
+def test_default_pdo_set_is_on_at_boot_and_one_tpdo_per_sync_after_commissioning(profile, build, rigs):
+    """Before the master configures them, the drives boot with their default PDOs valid
+    and send several TPDOs per SYNC; after commissioning exactly one per drive."""
+    hub = LoopbackHub()
+    from rpmctl.rig import build_simulator
+
+    sim = build_simulator(profile, build, clock="lockstep", bus_kwargs_={}, bus=hub.bus(channel="sim"))
+    sim.start()
+    try:
+        raw = hub.bus(channel="raw")
+        seen = []
+        raw.attach([type("L", (can.Listener,), {"on_message_received": lambda self, m: seen.append(m.arbitration_id)})()])
+        raw.send(can.Message(arbitration_id=0, data=bytes([1, 0]), is_extended_id=False))  # NMT start all
+        for _ in range(3):
+            raw.send(can.Message(arbitration_id=0x80, data=b"", is_extended_id=False))
+        default = sim.frames_after_sync
+        assert min(default) >= 2, default  # the defaults carry more than the master uses
+        raw.shutdown()
+    finally:
+        sim.stop()
+    rig = make_rig(rigs, profile, build)
+    hw = rig.hardware
+    hw.configure()
+    for k in range(5):
+        cycle(hw, k)
+        assert rig.sim.frames_after_sync == [1, 1, 1]
+    rep = hw.commissioning_report()
+    assert [r["tpdo_frames_per_sync"] for r in rep] == [1, 1, 1]
+    disabled = {p["pdo"] for p in rep[0]["pdos_disabled"]}
+    n_tpdo, n_rpdo = rig.sim.drives[0].n_tpdo, rig.sim.drives[0].n_rpdo
+    assert disabled == {f"TPDO{k}" for k in range(2, n_tpdo + 1)} | {f"RPDO{k}" for k in range(2, n_rpdo + 1)}
+    for d in rig.sim.drives:  # every other communication object of the drive is invalid
+        for k in range(1, d.n_tpdo):
+            assert struct.unpack("<I", d.node.get_data(0x1800 + k, 1))[0] & pdo.PDO_DISABLED
+        for k in range(1, d.n_rpdo):
+            assert struct.unpack("<I", d.node.get_data(0x1400 + k, 1))[0] & pdo.PDO_DISABLED
+
+
+def test_master_probes_pdos_the_eds_does_not_list(profile, rigs):
+    """drive-b has 8 TPDOs (TPDO5 valid at boot); the master's EDS lists 4: probing finds it."""
+    rig = make_rig(rigs, profile, C.load_sim_build("table1-b"))
+    rig.hardware.configure()
+    rep = rig.hardware.commissioning_report()[0]
+    tpdo5 = next(p for p in rep["pdos_disabled"] if p["pdo"] == "TPDO5")
+    assert tpdo5["was_valid"] and tpdo5["object"] == "0x1804"
+
+
+def test_every_write_is_read_back_and_reactions_are_configured(profile, build, rigs):
+    rig = make_rig(rigs, profile, build)
+    rig.hardware.configure()
+    for rep, d in zip(rig.hardware.commissioning_report(), rig.sim.drives):
+        assert rep["written"] and all(w["ok"] and w["written"] == w["read_back"] for w in rep["written"])
+        objs = {w["object"] for w in rep["written"]}
+        assert {"0x6007", "0x605A", "0x605E", "0x1029", "0x1016", "0x1017", "0x6072", "0x1400", "0x1600",
+                "0x1800", "0x1A00"} <= objs
+        assert d.option(0x6007) == 1  # a lost master faults the drive (drive-b's factory value was 0)
+        assert d.option(0x605A) == 2 and d.option(0x605E) == 2
+        od = d.node.object_dictionary
+        for index in (0x1006, 0x60C2, 0x605B, 0x608F, 0x6091):
+            assert (f"0x{index:04X}" in objs or f"0x{index:04X}" in {r["object"] for r in rep["read"]}) == (index in od) \
+                or index in (0x608F, 0x6091)
+            if index not in od:
+                assert f"0x{index:04X}" in {m["object"] for m in rep["missing"]}
+        if 0x1006 in od:
+            assert struct.unpack("<I", d.node.get_data(0x1006, 0))[0] == 1000
+        tcob = struct.unpack("<I", d.node.get_data(0x1800, 1))[0]
+        assert tcob & (1 << 30) and not tcob & pdo.PDO_DISABLED
+
+
+# ------------------------------------------------------------------ CiA 301 remap rules
+def test_a_remap_out_of_order_is_refused_with_the_real_abort_codes(profile, rigs):
+    rig = make_rig(rigs, profile, C.load_sim_build("table1"))
+    hw = rig.hardware
+    hw.configure()
+    sdo = hw.nodes[0].sdo
+
+    def abort(index, sub, data):
+        with pytest.raises(SdoAbortedError) as exc:
+            sdo.download(index, sub, data)
+        return exc.value.code
+
+    u32 = lambda v: struct.pack("<I", v)  # noqa: E731
+    # TPDO1 is valid: no entry, no count
+    assert abort(0x1A00, 1, u32(0x60410010)) == 0x06010000
+    assert abort(0x1A00, 0, bytes([1])) == 0x06010000
+    # the COB-ID of a valid PDO cannot change; bit 30 = 0 (RTR) is refused by this model
+    assert abort(0x1800, 1, u32(0x40000190)) == 0x06090030
+    sdo.download(0x1800, 1, u32(0xC0000181))  # step 1: invalid
+    assert abort(0x1A00, 1, u32(0x60410010)) == 0x06010000  # entries only with count 0
+    sdo.download(0x1A00, 0, bytes([0]))
+    assert abort(0x1A00, 1, u32(0x60720010)) == 0x06040041  # 0x6072 is not mappable
+    assert abort(0x1A00, 1, u32(0x60640010)) == 0x06040041  # wrong length for 0x6064
+    for k, e in enumerate((0x60640020, 0x606C0020, 0x60770010), start=1):
+        sdo.download(0x1A00, k, u32(e))
+    assert abort(0x1A00, 0, bytes([4])) == 0x06040043  # more entries than written
+    sdo.download(0x1A00, 3, u32(0x60410010))
+    sdo.download(0x1A00, 4, u32(0x60410010))
+    assert abort(0x1A00, 0, bytes([4])) == 0x06040042  # 96 bits > 64
+    assert abort(0x1800, 1, u32(0x00000181)) == 0x06090030  # no RTR on this model
+    assert abort(0x1800, 2, bytes([245])) == 0x06090030  # reserved transmission type
+
+
+def test_drive_b_accepts_rtr(profile, rigs):
+    rig = make_rig(rigs, profile, C.load_sim_build("table1-b"))
+    hw = rig.hardware
+    hw.configure()
+    sdo = hw.nodes[0].sdo
+    sdo.download(0x1800, 1, struct.pack("<I", 0x80000181))
+    sdo.download(0x1800, 1, struct.pack("<I", 0x00000181))  # bit 30 = 0: RTR allowed here
+
+
+# ------------------------------------------------------------------ units and identity
+def test_wrong_gear_or_counts_in_drives_yaml_is_refused_before_enabling(tmp_path, rigs):
+    build = C.load_sim_build("table1")  # drive-a has 0x608F and 0x6091
+    prof = profile_with(tmp_path, lambda d: d["drives"][1].update(gear_ratio=51))
+    rig = make_rig(rigs, prof, build)
+    with pytest.raises(HalInitError, match=r"node 2: gear ratio \(0x6091\): joint joint2 .*51") as exc:
+        rig.hardware.configure()
+    assert exc.value.node == 2
+    assert all(s is S.SWITCH_ON_DISABLED for s in rig.sim.states())  # nothing was enabled
+    prof = profile_with(tmp_path, lambda d: d["drives"][2].update(counts_per_rev=65536))
+    rig = make_rig(rigs, prof, build)
+    with pytest.raises(HalInitError, match=r"node 3: position encoder resolution \(0x608F\).*131072.*65536"):
+        rig.hardware.configure()
+
+
+def test_drive_b_cannot_tell_the_gear_and_says_so(tmp_path, rigs):
+    """No 0x608F / 0x6091 on drive-b: configure succeeds, the report says what could not be
+    checked (the closure check before torque is the loop's)."""
+    prof = profile_with(tmp_path, lambda d: d["drives"][1].update(gear_ratio=51))
+    rig = make_rig(rigs, prof, C.load_sim_build("table1-b"))
+    rig.hardware.configure()
+    missing = {m["object"]: m for m in rig.hardware.commissioning_report()[1]["missing"]}
+    assert "0x6091" in missing and "0x608F" in missing and "0x1006" in missing
+    assert "gear_ratio" in missing["0x6091"]["consequence"]
+
+
+def test_polarity_that_contradicts_the_profile_is_refused(profile, build, rigs):
+    rig = make_rig(rigs, profile, build)
+    rig.sim.drives[0].node.set_data(0x607E, 0, bytes([0x80]))  # an installer inverted position
+    with pytest.raises(HalInitError, match=r"node 1: polarity \(0x607E\).*0x80"):
+        rig.hardware.configure()
+
+
+# ------------------------------------------------------------------ the cycle drives the state machine
+def test_controlword_by_rpdo_acts_one_sync_later_and_the_stop_sequence_completes(profile, build, rigs):
+    rig = make_rig(rigs, profile, build)
+    hw = rig.hardware
+    hw.configure()
+    hw.read(0.0)
+    hw.write(ZERO_COMMAND)
+    hw.begin_enable()
+    assert hw.state is Lifecycle.ENABLING
+    js = hw.read(1e-3)
+    hw.write(ZERO_COMMAND)  # SHUTDOWN in the RPDO...
+    assert rig.sim.drives[0].state is S.SWITCH_ON_DISABLED  # ...not applied yet: it waits for the SYNC
+    assert rig.sim.drives[0].rx_latched
+    hw.read(2e-3)  # the SYNC applies it; its TPDO confirms
+    assert rig.sim.states() == (S.READY_TO_SWITCH_ON,) * 3
+    k = 2
+    while hw.state is Lifecycle.ENABLING:
+        k += 1
+        cycle(hw, k)
+    assert hw.state is Lifecycle.ACTIVE and rig.sim.states() == (S.OPERATION_ENABLED,) * 3
+    assert k <= 6  # one transition per SYNC: SHUTDOWN, SWITCH ON, ENABLE OPERATION
+    for _ in range(5):
+        k += 1
+        cycle(hw, k, (1.0, -1.0, 0.5))
+    hw.begin_disable()
+    while hw.state is Lifecycle.DISABLING:
+        k += 1
+        cycle(hw, k)
+    assert hw.state is Lifecycle.INACTIVE and rig.sim.states() == (S.SWITCH_ON_DISABLED,) * 3
+    assert js.sample_time == 1e-3  # lockstep: the loop's clock
+
+
+def test_torque_outside_active_is_refused(profile, rigs):
+    rig = make_rig(rigs, profile, C.load_sim_build("table1"))
+    hw = rig.hardware
+    hw.configure()
+    hw.read(0.0)
+    hw.begin_enable()
+    with pytest.raises(Exception, match="only allowed in active"):
+        hw.write(JointCommand((0.5, 0.0, 0.0)))
+
+
+def test_enabling_times_out_into_fault_with_a_reason(profile, rigs):
+    rig = make_rig(rigs, profile, C.load_sim_build("table1"))
+    hw = rig.hardware
+    hw.configure()
+    rig.sim.drives[2].node.nmt.send_command(128)  # node 3 falls to PRE-OPERATIONAL behind the master's back
+    rig.sim.drives[2].node.nmt._state = 127
+    hw.begin_enable()
+    k = 0
+    while hw.state is Lifecycle.ENABLING and k < 2000:
+        k += 1
+        rig.sim.drives[2].node.nmt._state = 127  # and stays there (ignores NMT start)
+        cycle(hw, k)
+    assert hw.state is Lifecycle.FAULT
+    assert "did not complete within 0.5 s" in hw.fault_reason and "node 3" in hw.fault_reason
+
+
+# ------------------------------------------------------------------ the drives' own reactions
+def test_a_stalled_master_stops_the_drives_by_their_own_reaction(profile, build, rigs):
+    """No SYNC, no heartbeat (the loop stalled): within the consumer time the drives fault
+    (0x6007 = 1, written by the master) and stop on their ramp; the torque is not held."""
+    rig = make_rig(rigs, profile, build)
+    hw = rig.hardware
+    hw.configure()
+    hw.activate()
+    for k in range(10):
+        cycle(hw, 100 + k, (1.5, -1.0, 0.5))
+    assert [d.target_permille for d in rig.sim.drives] != [0, 0, 0]
+    rig.sim.advance(0.5)
+    assert rig.sim.states() == (S.FAULT,) * 3
+    assert all(0x8130 in d.emcy_sent for d in rig.sim.drives)
+    assert all(d.torque_permille == 0 for d in rig.sim.drives)
+    if 0x1006 in rig.sim.drives[0].node.object_dictionary:  # drive-a watches SYNC too, and noticed first
+        assert all(d.emcy_sent[0] == 0x8700 for d in rig.sim.drives)
+    # the master hears the EMCYs and reports them
+    hw.read(1.0)
+    report = hw.drives_report()
+    assert all("0x8130" in d["emcy"] for d in report) and all(d["state"] == "FAULT" for d in report)
+
+
+def test_without_the_masters_configuration_drive_b_keeps_its_torque(profile, rigs):
+    """What a real drive with 0x6007 = 0 does: the hazard the commissioning removes."""
+    rig = make_rig(rigs, profile, C.load_sim_build("table1-b"))
+    hw = rig.hardware
+    hw.configure()
+    hw.activate()
+    for k in range(5):
+        cycle(hw, 100 + k, (1.6, 0.0, 0.0))
+    hw.nodes[0].sdo.download(0x6007, 0, struct.pack("<h", 0))  # back to the factory value
+    rig.sim.advance(0.5)
+    d = rig.sim.drives[0]
+    assert d.state is S.OPERATION_ENABLED and d.nmt_state == "PRE-OPERATIONAL"  # 0x1029 = 0
+    assert d.torque_permille == 50  # the last torque, held open-loop
+    assert rig.sim.drives[1].state is S.FAULT  # configured by rpmctl: stopped
+
+
+def test_sync_loss_is_watched_only_where_0x1006_exists(profile, build, rigs):
+    rig = make_rig(rigs, profile, build)
+    hw = rig.hardware
+    hw.configure()
+    hw.activate()
+    for k in range(5):
+        cycle(hw, 100 + k)
+    rig.sim.advance(0.05)  # 50 periods without SYNC, well inside the heartbeat consumer time
+    has_1006 = 0x1006 in rig.sim.drives[0].node.object_dictionary
+    assert all((0x8700 in d.emcy_sent) == has_1006 for d in rig.sim.drives)
+    assert all((d.state in (S.FAULT_REACTION_ACTIVE, S.FAULT)) == has_1006 for d in rig.sim.drives)
+
+
+@pytest.mark.parametrize("option,final", [(2, S.SWITCH_ON_DISABLED), (6, S.QUICK_STOP_ACTIVE)])
+def test_group_fault_reaction_follows_the_quick_stop_option(tmp_path, build, rigs, option, final):
+    prof = profile_with(tmp_path, lambda d: [x.update(reactions={"quick_stop_option": option}) for x in d["drives"]])
+    rig = make_rig(rigs, prof, build)
+    hw = rig.hardware
+    hw.configure()
+    hw.activate()
+    for k in range(5):
+        cycle(hw, 100 + k, (1.0, 1.0, 1.0))
+    hw.mark_fault("test: group fault reaction")
+    assert hw.state is Lifecycle.FAULT and hw.fault_reason == "test: group fault reaction"
+    for k in range(300):
+        cycle(hw, 200 + k)
+    assert rig.sim.states() == (final,) * 3
+    hw.reset()  # from QUICK STOP ACTIVE too: DISABLE VOLTAGE
+    assert hw.state is Lifecycle.INACTIVE and rig.sim.states() == (S.SWITCH_ON_DISABLED,) * 3
+
+
+def test_fault_is_left_only_once_the_cause_is_gone(profile, build, rigs):
+    rig = make_rig(rigs, profile, build)
+    hw = rig.hardware
+    hw.configure()
+    hw.activate()
+    for k in range(5):
+        cycle(hw, 100 + k)
+    rig.sim.advance(0.5)  # the master falls silent: 0x8130, FAULT, PRE-OPERATIONAL (0x1029 = 0)
+    hw.mark_fault("master stalled")
+    d = rig.sim.drives[0]
+    assert d.state is S.FAULT and "heartbeat" in d.fault_causes
+    d.hb_lost = True  # the heartbeat is back only when the drive hears it: reset now fails...
+    rig.sim._controlword(d, 0x00)
+    rig.sim._controlword(d, 0x80)
+    assert d.state is S.FAULT
+    hw.reset()  # ...the cycling reset sends the heartbeat, restarts NMT, and gives the edge
+    assert hw.state is Lifecycle.INACTIVE and rig.sim.states() == (S.SWITCH_ON_DISABLED,) * 3
+    hw.activate()
+    assert rig.sim.states() == (S.OPERATION_ENABLED,) * 3
+
+
+def test_nmt_leaving_operational_while_enabled_is_an_abort_connection(profile, build, rigs):
+    rig = make_rig(rigs, profile, build)
+    hw = rig.hardware
+    hw.configure()
+    hw.activate()
+    hw.nodes[1].nmt.send_command(0x80)
+    assert rig.sim.drives[1].state in (S.FAULT_REACTION_ACTIVE, S.FAULT)
+    assert rig.sim.drives[1].error_code == 0x8100
+
+
+# ------------------------------------------------------------------ host-side failures
+def test_send_error_raises_and_the_drives_stop_by_themselves(profile, build, rigs):
+    rig = make_rig(rigs, profile, build, events=[FaultEvent("send_error", at_cycle=20)])
+    hw = rig.hardware
+    hw.configure()
+    hw.activate()
+    k = 0
+    with pytest.raises(HalOperationError, match="injected send_error"):
+        for k in range(100, 200):
+            cycle(hw, k, (1.0, 0.0, 0.0))
+    hw.mark_fault("send failed")  # never raises, although nothing can be sent
+    assert hw.state is Lifecycle.FAULT
+    hw.shutdown()  # cannot confirm the drives are off: supervision stays on
+    assert all(d.consumer_time_s > 0 for d in rig.sim.drives)
+    rig.sim.advance(0.5)
+    assert rig.sim.states() == (S.FAULT,) * 3 and all(0x8130 in d.emcy_sent for d in rig.sim.drives)
+
+
+def test_shutdown_clears_supervision_only_after_the_drives_confirm(profile, build, rigs):
+    rig = make_rig(rigs, profile, build)
+    hw = rig.hardware
+    hw.configure()
+    hw.activate()
+    for k in range(5):
+        cycle(hw, 100 + k, (0.5, 0.5, 0.5))
+    hw.shutdown()
+    assert rig.sim.states() == (S.SWITCH_ON_DISABLED,) * 3
+    assert all(d.consumer_time_s == 0 for d in rig.sim.drives)
+    assert all(d.nmt_state == "PRE-OPERATIONAL" for d in rig.sim.drives)
+
+
+def test_error_frames_by_severity(profile, rigs):
+    rig = make_rig(rigs, profile, C.load_sim_build("table1"), events=[
+        FaultEvent("bus_error", at_cycle=2, code=0x30), FaultEvent("bus_error", at_cycle=3, code=0x40)])
+    hw = rig.hardware
+    hw.configure()
+    events = []
+    for k in range(6):
+        events += cycle(hw, k).events
+    bus = [(e.message, e.severity) for e in events if e.kind is HalEventKind.BUS_ERROR]
+    assert ("error passive", "warning") in bus and ("bus off", "fault") in bus
+    hw._events.append(type(events[0])(HalEventKind.BUS_ERROR, None, 0x100, "controller restarted", "info"))
+    from rpmctl_hal.canopen.hardware import _ErrorFrames
+
+    out = []
+    ef = _ErrorFrames(out.append, {})
+    for cid, d1, want in ((0x020, 0, "info"), (0x100, 0, "info"), (0x004, 0x04, "info"), (0x004, 0x10, "warning"),
+                          (0x040, 0, "fault")):
+        ef.on_message_received(can.Message(arbitration_id=cid, is_error_frame=True, data=bytes([0, d1, 0, 0, 0, 0, 0, 0])))
+        assert out[-1].severity == want
+
+
+def test_bus_load_counts_the_commissioned_frames(profile, build, rigs):
+    rig = make_rig(rigs, profile, build)
+    rig.hardware.configure()
+    rep = rig.hardware.commissioning_report()
+    planned = pdo.planned_report([d.node_id for d in profile.drives], profile.bus.tpdo_fields)
+    load = pdo.bus_load_from_report(rep, 1000, 1_000_000, heartbeat_hz=10)
+    assert load == pytest.approx(pdo.bus_load_from_report(planned, 1000, 1_000_000, heartbeat_hz=10))
+    assert load == pytest.approx(0.6876, abs=1e-4)
+    assert pdo.frames_per_sync(rep)["tpdo"] == 3
+
+
+# ------------------------------------------------------------------ files beside the profile
+def test_profile_set_copied_to_a_folder_of_its_own_runs_from_anywhere(tmp_path, monkeypatch, rigs):
+    folder = tmp_path / "etc-rpmctl"
+    folder.mkdir()
+    for f in ("robot.yaml", "drives.yaml", "drive.eds"):
+        (folder / f).write_bytes((PROFILES_DIR / f).read_bytes())
+    elsewhere = tmp_path / "var-lib"
+    elsewhere.mkdir()
+    monkeypatch.chdir(elsewhere)
+    prof = C.load_profile(folder / "robot.yaml")
+    assert prof.eds_file == str(folder / "drive.eds")
+    rig = make_rig(rigs, prof, None)  # the built-in simulated build, as package data
+    rig.hardware.configure()
+    rig.hardware.activate()
+    assert rig.sim.states() == (S.OPERATION_ENABLED,) * 3
+
+
+def test_bad_or_missing_eds_is_a_config_error_naming_the_file(tmp_path):
+    folder = tmp_path / "p"
+    folder.mkdir()
+    (folder / "drives.yaml").write_bytes((PROFILES_DIR / "drives.yaml").read_bytes())
+    robot = yaml.safe_load((PROFILES_DIR / "robot.yaml").read_text())
+    robot["bus"].update(simulate=False, interface="socketcan", channel="can0")
+    (folder / "robot.yaml").write_text(yaml.safe_dump(robot))
+    with pytest.raises(ConfigError, match=r"drive\.eds not found"):
+        C.load_profile(folder / "robot.yaml")  # a bus profile needs its EDS beside it
+    (folder / "drive.eds").write_text("[FileInfo]\nthis is = not\n[1000\n")
+    with pytest.raises(ConfigError, match=r"robot\.yaml: bus\.eds: .*drive\.eds: not a valid EDS"):
+        C.load_profile(folder / "robot.yaml")
+    (folder / "drive.eds").write_text("[FileInfo]\nFileName=x\n")
+    with pytest.raises(ConfigError, match="not a CiA 402 drive EDS"):
+        C.load_profile(folder / "robot.yaml")
+    robot["bus"]["eds"] = "nope.eds"
+    (folder / "robot.yaml").write_text(yaml.safe_dump(robot))
+    with pytest.raises(ConfigError, match=r"nope\.eds not found"):
+        C.load_profile(folder / "robot.yaml")
+
+
+def test_missing_drives_file_and_sim_build_files(tmp_path):
+    robot = yaml.safe_load((PROFILES_DIR / "robot.yaml").read_text())
+    (tmp_path / "robot.yaml").write_text(yaml.safe_dump(robot))
+    with pytest.raises(ConfigError, match=r"drives file .*drives\.yaml not found"):
+        C.load_profile(tmp_path / "robot.yaml")
+    build = yaml.safe_load((PROFILES_DIR / "sim" / "table1.yaml").read_text())
+    build["drives"][0]["eds"] = "mine.eds"
+    (tmp_path / "b.yaml").write_text(yaml.safe_dump(build))
+    with pytest.raises(ConfigError, match=r"b\.yaml: drives\[0\]\.eds: EDS .*mine\.eds not found"):
+        C.load_sim_build(tmp_path / "b.yaml")
+    (tmp_path / "mine.eds").write_bytes((PROFILES_DIR / "sim" / "drive-b.eds").read_bytes())
+    b = C.load_sim_build(tmp_path / "b.yaml")  # resolved beside the build, whatever the working directory
+    assert b.drives[0].eds_file == str(tmp_path / "mine.eds")
+    with pytest.raises(ConfigError, match="built-in builds: .*table1"):
+        C.load_sim_build("tabel1")
+
+
+def test_a_profile_names_its_simulated_build(tmp_path, rigs):
+    d = yaml.safe_load((PROFILES_DIR / "robot.yaml").read_text())
+    d["drives"] = str(PROFILES_DIR / "drives.yaml")
+    d["bus"]["sim_build"] = "table1-b"
+    (tmp_path / "robot.yaml").write_text(yaml.safe_dump(d))
+    prof = C.load_profile(tmp_path / "robot.yaml")
+    assert prof.sim_build_file == str(PROFILES_DIR / "sim" / "table1-b.yaml")
+    assert C.load_sim_build(profile=prof).name == "table1-b"
+
+
+# ------------------------------------------------------------------ --fault specs
+@pytest.mark.parametrize("spec,message", [
+    ("drive_fault@abc", r"'abc' is neither a cycle number"),
+    ("drive_fault@2000:node=7", r"node=7 is not a configured drive; the drives are nodes 1, 2, 3"),
+    ("drive_fault@2000:node=200", r"node=200 out of range; a CANopen node id is 1\.\.127"),
+    ("drive_fault@99999999999", r"cycle 99999999999 out of range"),
+    ("drive_falt@10", r"unknown fault kind 'drive_falt' \(did you mean 'drive_fault'\?\)"),
+    ("drive_fault@10:nod=2", r"key 'nod' does not apply to drive_fault \(did you mean 'node'\?\)"),
+    ("drive_fault@10:code=xyz", r"code='xyz' is not an integer"),
+    ("loop_stall@1.0s", r"loop_stall needs value="),
+    ("loop_stall@1.0s:value=100", r"value=100 out of range for loop_stall; allowed 0.0001\.\.60 s"),
+    ("send_error@1.5s:node=1", r"send_error takes no keys"),
+    ("drive_fault@-3s", r"time '-3s' out of range"),
+    ("drive_fault", r"missing the time"),
+    ("drive_fault@10:node", r"'node' is not key=value"),
+])
+def test_fault_specs_are_validated_with_messages_that_explain(spec, message):
+    with pytest.raises(ValueError, match=message) as exc:
+        FaultEvent.parse(spec, nodes=(1, 2, 3))
+    assert str(exc.value).startswith(f"--fault {spec!r}")
+
+
+def test_fault_specs_that_are_fine():
+    assert FaultEvent.parse("drive_fault@2000:node=2,code=0x2310") == FaultEvent("drive_fault", at_cycle=2000, node=2,
+                                                                                 code=0x2310)
+    assert FaultEvent.parse("loop_stall@1.0s:value=1.0").value == 1.0
+    assert FaultEvent.parse("send_error@1.5s").at_time_s == 1.5
