@@ -68,7 +68,7 @@ class TrackRequest(_Request):
     profile: Optional[dict] = None  # the client's profile (profile_to_dict) when it chose one
     profile_source: Optional[str] = Field(None, max_length=4096)
     sim_build: Optional[str] = Field(None, max_length=4096)
-    faults: tuple[str, ...] = ()
+    faults: list[str] = []
     plot: Optional[str] = Field(None, max_length=4096)
     realtime: bool = False
 
@@ -86,7 +86,7 @@ class CalibrateRequest(_Request):
     profile: Optional[dict] = None
     profile_source: Optional[str] = Field(None, max_length=4096)
     sim_build: Optional[str] = Field(None, max_length=4096)
-    faults: tuple[str, ...] = ()
+    faults: list[str] = []
     plot: Optional[str] = Field(None, max_length=4096)
     line_check: bool = False
 
@@ -221,7 +221,7 @@ def wait_ready(path: str, timeout_s: float, *, poll_s: float = 0.1) -> dict:
             last = ask(path, {"cmd": "status"}, timeout=max(1.0, min(10.0, timeout_s)))
         except RpmctlError as err:
             last = {"ready": False, "not_ready": str(err)}
-        if last.get("ready"):
+        if last.get("ready") or last.get("state") == "fault":  # a fault: the command's reply says why
             return last
         if time.monotonic() >= t_end:
             raise RpmctlError(f"the daemon at {path} is not ready after {timeout_s:g} s: "

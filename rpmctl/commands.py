@@ -601,20 +601,19 @@ def cmd_serve(args) -> int:
 
 
 def _simple(args, cmd: str) -> int:
-    from .client import DaemonClient, socket_path
+    from .client import DaemonClient, socket_path, wait_ready
 
-    c = DaemonClient(socket_path(args))
-    try:
+    path = socket_path(args)
+    if cmd == "enable":  # a motion command waits until the daemon can serve it
+        wait_ready(path, float(getattr(args, "wait_ready", None) or 30.0))
+    with DaemonClient(path, timeout=60.0) as c:
         r = c.request({"cmd": cmd})
-    finally:
-        c.close()
     if args.json:
         _print_json(r)
+    elif not r.get("ok", False):
+        print(f"rpmctl {cmd}: {r.get('error')}", file=sys.stderr)
     else:
-        if not r.get("ok", False):
-            print(f"rpmctl {cmd}: {r.get('error')}", file=sys.stderr)
-        else:
-            print(" ".join(f"{k}={v}" for k, v in r.items() if k != "ok"))
+        print(" ".join(f"{k}={v}" for k, v in r.items() if k != "ok" and v is not None) or "ok")
     return 0 if r.get("ok") else 1
 
 

@@ -65,6 +65,8 @@ class ServiceConfig(BaseModel):
     outbox_messages: int = Field(64, ge=4, le=100_000)  # progress beyond this is dropped (counted)
     max_dropped_messages: int = Field(40, ge=1, le=1_000_000)  # then the client is disconnected
     status_interval_s: float = Field(1.0, gt=0, le=60)
+    progress_interval_s: float = Field(0.25, ge=0.001, le=60)  # a job's progress messages
+    client_send_buffer_bytes: Optional[int] = Field(None, ge=1024, le=16 * 1024 * 1024)  # SO_SNDBUF; None: the system's
 
 
 def load_service_config(path: Optional[str]) -> ServiceConfig:
@@ -180,6 +182,8 @@ class ControlServer:
             except OSError:
                 return
             sock.setblocking(False)
+            if self.cfg.client_send_buffer_bytes:
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, self.cfg.client_send_buffer_bytes)
             if len(self.conns) >= self.cfg.max_clients:
                 self.refused += 1
                 msg = {"ok": False, "error": f"too many clients: {len(self.conns)} connected, the limit is "
@@ -372,6 +376,7 @@ class Daemon:
             rig.close()
             raise
         eng = jobs.ThreadedEngine(rig, loop, runner, self.profile, self.build)
+        eng.progress_interval_s = self.cfg.progress_interval_s
         loop.listeners.append(self._listener)
         eng.start()
         self.engine = eng
@@ -385,6 +390,7 @@ class Daemon:
         except Exception as err:
             log.error("disabling the drives: %s", err)
         eng.stop()
+        eng.runner.close()
         eng.rig.close()
 
     def serve(self) -> int:

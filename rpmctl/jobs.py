@@ -250,6 +250,8 @@ class InlineEngine(Engine):
 class ThreadedEngine(Engine):
     """The loop thread cycles for the engine's life; calls are taken by a listener."""
 
+    progress_interval_s = 0.25
+
     def __init__(self, rig: Rig, loop: ControlLoop, runner: Runner, profile: RobotProfile, build=None):
         self.rig, self.loop, self.runner, self.profile, self.build = rig, loop, runner, profile, build
         self._calls: queue.SimpleQueue = queue.SimpleQueue()
@@ -307,7 +309,7 @@ class ThreadedEngine(Engine):
                 stopped = True
                 if on_stop:
                     on_stop(self.now)
-            if progress is not None and time.monotonic() - last >= 0.25:
+            if progress is not None and time.monotonic() - last >= self.progress_interval_s:
                 last = time.monotonic()
                 progress(self.now)
             time.sleep(0.005)
@@ -319,19 +321,18 @@ def build_machine(profile: RobotProfile, build: Optional[SimBuildModel], *, lock
                   faults: tuple[str, ...] = (), trace_capacity: int = 0):
     """Rig, loop and runner from profiles (the hardware configured)."""
     try:
-        script = FaultScript(FaultEvent.parse(s) for s in faults)
+        events = [FaultEvent.parse(s, nodes=tuple(d.node_id for d in profile.drives)) for s in faults]
     except ValueError as err:
-        raise ConfigError(f"--fault: {err}") from None
-    if faults and not profile.bus.simulate:
-        host_side = all(FaultEvent.parse(s).kind in ("loop_stall", "send_error") for s in faults)
-        if not host_side:
-            raise ConfigError("--fault: drive-side fault injection needs the simulator (bus.simulate: true)")
+        raise ConfigError(f"--fault: {err}", field="--fault") from None
+    script = FaultScript(events)
+    if events and not profile.bus.simulate and not all(e.kind in ("loop_stall", "send_error") for e in events):
+        raise ConfigError("--fault: drive-side fault injection needs the simulator (bus.simulate: true)", field="--fault")
     rig = build_rig(profile, build, lockstep=lockstep, faults=script)
     try:
         loop = ControlLoop(rig.hardware, profile, truth=(lambda: rig.sim.truth) if rig.sim else None,
                            trace_capacity=trace_capacity)
         runner = Runner(loop, lockstep=rig.lockstep, realtime_setup=profile.control.realtime,
-                        rt_priority=profile.control.rt_priority, spin_us=profile.control.spin_us)
+                        rt_priority=profile.control.rt_priority, spin_us=profile.control.spin_us, faults=events)
     except BaseException:
         rig.close()
         raise
@@ -375,7 +376,10 @@ class Standalone:
         try:
             self.release()
         finally:
-            self.recorder.close()
+            try:
+                self.engine.runner.finish()  # closes the runner's real-time session (gc back on)
+            finally:
+                self.recorder.close()
 
 
 def open_standalone(kind: str, profile: RobotProfile, build: Optional[SimBuildModel], *, output: Optional[Path],
@@ -469,7 +473,14 @@ def follow(engine: Engine, plan: Plan, *, progress=None, stop: Optional[StopFlag
            post_fault_s: float = 0.3, listener: Optional[Callable] = None) -> None:
     """Enable if needed, hand the loop the plan, wait until it is done, stopped or faulted."""
     loop = engine.loop
-    engine.enable()
+    try:
+        engine.enable()
+    except SafetyFault:
+        if loop.mode is Mode.FAULT or (stop is not None and stop.is_set()):
+            return  # an emergency stop or a fault came first: the outcome says which
+        raise
+    if stop is not None and stop.is_set():
+        return  # stopped before the plan started
     if listener is not None:
         engine.call(lambda lp, now: lp.listeners.append(listener))
     try:

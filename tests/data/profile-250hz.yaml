@@ -10,8 +10,8 @@ geometry:
 drives: ../../profiles/drives.yaml
 control:
   rate_hz: 250
-  kp_n_per_m: [35000, 35000]
-  kv_n_s_per_m: [300, 300]
+  kp_n_per_m: [10000, 10000]  # stable with the synchronous RPDO applied at the next SYNC (one more period of delay)
+  kv_n_s_per_m: [150, 150]
   velocity_filter_hz: 60
   torque_limit_nm: [40, 40, 40]
   realtime: true
