@@ -449,18 +449,24 @@ def check_eds(path: Path, where: str) -> None:
 
 
 def _profile_eds(path: Path, bus: dict) -> Path:
+    """bus.eds against the profile's folder; by default ``drive.eds`` beside the profile."""
     folder = path.resolve().parent
     named = bus.get("eds") if isinstance(bus, dict) else None
     if isinstance(named, str) and named:
         return (folder / Path(named).expanduser()).resolve()
-    beside = folder / "drive.eds"
-    if beside.exists():
-        return beside
-    simulate = bus.get("simulate", True) if isinstance(bus, dict) else True
-    if simulate is True:
-        # the built-in simulated drives are described by the built-in EDS
-        return PROFILES_DIR / "drive.eds"
-    return beside  # missing: reported below
+    return folder / "drive.eds"
+
+
+def profile_eds(profile: "RobotProfile") -> Path:
+    """The profile's EDS, checked: a missing or malformed file is a ConfigError naming it.
+    Checked where the drives are used (rpmctl check talks to no drive and needs none)."""
+    if not profile.eds_file:
+        raise ConfigError(f"{profile.source or profile.name}: bus.eds: no EDS resolved (load the profile with "
+                          "load_profile)", field="bus.eds")
+    eds = Path(profile.eds_file)
+    check_eds(eds, f"{profile.source or profile.name}: bus.eds" + ("" if profile.bus.eds else " (default: drive.eds "
+                                                                    "beside the profile)"))
+    return eds
 
 
 def load_profile(path: Union[str, Path, None] = None) -> RobotProfile:
@@ -482,7 +488,6 @@ def load_profile(path: Union[str, Path, None] = None) -> RobotProfile:
     prof = _validate(RobotProfile, data, src)
     bus = data.get("bus") if isinstance(data.get("bus"), dict) else {}
     eds = _profile_eds(path, bus)
-    check_eds(eds, f"{path}: bus.eds")
     sim_build = None
     if prof.bus.sim_build is not None:
         sim_build = resolve_named(prof.bus.sim_build, "sim", base=folder).resolve()

@@ -19,7 +19,7 @@ from rpmctl_hal.sim.faults import FaultScript
 from rpmctl_hal.sim.physics import ChainParams, RobotPhysics
 from rpmctl_hal.units import JointUnits
 
-from .config import RobotProfile, SimBuildModel
+from .config import RobotProfile, SimBuildModel, profile_eds
 from .errors import ConfigError
 
 log = logging.getLogger(__name__)
@@ -50,13 +50,11 @@ def canopen_config(profile: RobotProfile, *, lockstep: bool, channel: Optional[s
                    faults: Optional[FaultScript] = None) -> CanopenConfig:
     b = profile.bus
     units = joint_units(profile)
-    if not profile.eds_file:
-        raise ConfigError(f"{profile.source or profile.name}: no EDS resolved (load the profile with load_profile)",
-                          field="bus.eds")
+    eds = profile_eds(profile)  # a missing or malformed EDS: ConfigError naming the file
     return CanopenConfig(
         drives=tuple(DriveSpec(d.node_id, d.name, u, d.max_torque_permille, _reactions(d), d.polarity)
                      for d, u in zip(profile.drives, units)),
-        eds=profile.eds_file,
+        eds=str(eds),
         period_s=profile.period_s,
         bus_kwargs=bus_kwargs(profile, channel),
         lockstep=lockstep,
@@ -158,6 +156,7 @@ def build_rig(profile: RobotProfile, build: Optional[SimBuildModel] = None, *, l
     channel = None
     if transport not in ("loopback", "bus"):
         raise ValueError(f"transport must be 'loopback' or 'bus', got {transport!r}")
+    profile_eds(profile)  # before anything starts: a missing or malformed EDS is a ConfigError
     if profile.bus.simulate and transport == "loopback" and profile.bus.interface == "virtual":
         from rpmctl_hal.sim.loopback import LoopbackHub
 
@@ -185,5 +184,10 @@ def build_rig(profile: RobotProfile, build: Optional[SimBuildModel] = None, *, l
         sim.start()
     else:
         lockstep = False
-    hw = CanopenHardware(canopen_config(profile, lockstep=bool(lockstep), channel=channel, faults=faults))
+    try:
+        hw = CanopenHardware(canopen_config(profile, lockstep=bool(lockstep), channel=channel, faults=faults))
+    except BaseException:
+        if sim is not None:
+            sim.stop()
+        raise
     return Rig(hw, sim, bool(lockstep))

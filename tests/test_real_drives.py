@@ -454,18 +454,23 @@ def test_bad_or_missing_eds_is_a_config_error_naming_the_file(tmp_path):
     robot = yaml.safe_load((PROFILES_DIR / "robot.yaml").read_text())
     robot["bus"].update(simulate=False, interface="socketcan", channel="can0")
     (folder / "robot.yaml").write_text(yaml.safe_dump(robot))
+    prof = C.load_profile(folder / "robot.yaml")  # rpmctl check needs no EDS...
     with pytest.raises(ConfigError, match=r"drive\.eds not found"):
-        C.load_profile(folder / "robot.yaml")  # a bus profile needs its EDS beside it
+        build_rig(prof)  # ...the drives do: it must be beside the profile
     (folder / "drive.eds").write_text("[FileInfo]\nthis is = not\n[1000\n")
-    with pytest.raises(ConfigError, match=r"robot\.yaml: bus\.eds: .*drive\.eds: not a valid EDS"):
-        C.load_profile(folder / "robot.yaml")
+    with pytest.raises(ConfigError, match=r"robot\.yaml: bus\.eds .*drive\.eds: not a valid EDS"):
+        build_rig(C.load_profile(folder / "robot.yaml"))
     (folder / "drive.eds").write_text("[FileInfo]\nFileName=x\n")
     with pytest.raises(ConfigError, match="not a CiA 402 drive EDS"):
-        C.load_profile(folder / "robot.yaml")
+        build_rig(C.load_profile(folder / "robot.yaml"))
     robot["bus"]["eds"] = "nope.eds"
     (folder / "robot.yaml").write_text(yaml.safe_dump(robot))
     with pytest.raises(ConfigError, match=r"nope\.eds not found"):
-        C.load_profile(folder / "robot.yaml")
+        build_rig(C.load_profile(folder / "robot.yaml"))
+    robot["bus"].update(simulate=True, interface="virtual", eds=None)  # the simulator needs it too
+    (folder / "robot.yaml").write_text(yaml.safe_dump(robot))
+    with pytest.raises(ConfigError, match=r"drive\.eds"):
+        build_rig(C.load_profile(folder / "robot.yaml"))
 
 
 def test_missing_drives_file_and_sim_build_files(tmp_path):
