@@ -527,3 +527,32 @@ def test_fault_specs_that_are_fine():
                                                                                  code=0x2310)
     assert FaultEvent.parse("loop_stall@1.0s:value=1.0").value == 1.0
     assert FaultEvent.parse("send_error@1.5s").at_time_s == 1.5
+
+
+# ------------------------------------------------------------------ real time: who feeds the consumers
+def test_only_the_cycle_feeds_the_drives_while_enabled_and_the_keepalive_only_between_runs(profile, rigs):
+    """Real time on python-can's virtual bus (threads, wall clock).  INACTIVE with the
+    keep-alive: the drives stay healthy without any cycle.  ACTIVE and the loop stops
+    cycling: nothing else sends the heartbeat, the drives fault on their own (0x8130)."""
+    import time
+
+    rig = build_rig(profile, C.load_sim_build("table1-b"), lockstep=False, transport="bus")
+    rigs.append(rig)
+    hw = rig.hardware
+    hw.configure()
+    hw.keepalive_between_runs(True)
+    for k in range(5):
+        js = hw.read(time.monotonic())
+        hw.write(ZERO_COMMAND)
+        time.sleep(0.001)
+    assert js.sample_time == pytest.approx(time.monotonic(), abs=0.5)  # real time: time.monotonic()
+    time.sleep(0.8)  # > 0.25 s consumer time, no cycle: the keep-alive feeds the consumers
+    assert rig.sim.states() == (S.SWITCH_ON_DISABLED,) * 3 and not any(d.hb_lost for d in rig.sim.drives)
+    hw.activate()
+    assert hw.state is Lifecycle.ACTIVE
+    t0 = time.monotonic()
+    time.sleep(0.8)  # the loop "hangs" with the drives enabled
+    assert all(d.hb_lost for d in rig.sim.drives), "something kept the drives alive"
+    assert all(s in (S.FAULT, S.FAULT_REACTION_ACTIVE) for s in rig.sim.states())
+    assert all(0x8130 in d.emcy_sent for d in rig.sim.drives)
+    assert time.monotonic() - t0 < 2.0
