@@ -504,8 +504,7 @@ def load_sim_build(path: Union[str, Path, None] = None, profile: Optional[RobotP
     if path is not None:
         p = resolve_named(str(path), "sim")
         if not p.exists():
-            raise ConfigError(f"--sim-build {path!r}: no such file or built-in build; built-in builds: "
-                              f"{', '.join(builtin_names('sim'))}", field="--sim-build")
+            raise _unknown_name("simulated build", str(path), "sim", "--sim-build")
         path = p
     elif profile is not None and profile.sim_build_file:
         path = Path(profile.sim_build_file)
@@ -525,8 +524,23 @@ def load_sim_build(path: Union[str, Path, None] = None, profile: Optional[RobotP
                                 "drives": tuple(drives)})
 
 
-def load_trajectory(path: Union[str, Path]) -> Trajectory:
-    path = resolve_named(str(path), "trajectories")
+def _unknown_name(what: str, name: str, folder: str, option: str) -> ConfigError:
+    import difflib
+
+    names = builtin_names(folder)
+    close = difflib.get_close_matches(name, names, n=1)
+    hint = f" (did you mean {close[0]!r}?)" if close else ""
+    return ConfigError(f"{option} {name!r}: no such file and no built-in {what} of that name{hint}; "
+                       f"built-in: {', '.join(names)}", field=option)
+
+
+def load_trajectory(path: Union[str, Path], base: Union[str, Path, None] = None) -> Trajectory:
+    """A trajectory file, or a built-in name (``line``); a relative path named by another
+    file resolves against that file's folder (``base``)."""
+    name = str(path)
+    path = resolve_named(name, "trajectories", base=base)
+    if not path.exists() and len(Path(name).parts) == 1 and Path(name).suffix not in (".yaml", ".yml"):
+        raise _unknown_name("trajectory", name, "trajectories", "trajectory")
     data, _ = _read_yaml(path)
     t = _validate(Trajectory, data, str(path))
     return t.model_copy(update={"source": str(path)})

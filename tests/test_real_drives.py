@@ -486,8 +486,10 @@ def test_missing_drives_file_and_sim_build_files(tmp_path):
     (tmp_path / "mine.eds").write_bytes((PROFILES_DIR / "sim" / "drive-b.eds").read_bytes())
     b = C.load_sim_build(tmp_path / "b.yaml")  # resolved beside the build, whatever the working directory
     assert b.drives[0].eds_file == str(tmp_path / "mine.eds")
-    with pytest.raises(ConfigError, match="built-in builds: .*table1"):
+    with pytest.raises(ConfigError, match=r"--sim-build 'tabel1'.*\(did you mean 'table1'\?\); built-in: .*table1-b"):
         C.load_sim_build("tabel1")
+    with pytest.raises(ConfigError, match=r"trajectory 'lien'.*\(did you mean 'line'\?\)"):
+        C.load_trajectory("lien")
 
 
 def test_a_profile_names_its_simulated_build(tmp_path, rigs):
