@@ -299,7 +299,10 @@ def test_host_death_the_drives_stop_by_themselves(tmp_path):
     port = 29600 + os.getpid() % 300
     prof = yaml.safe_load(open("profiles/robot.yaml"))
     prof["drives"] = str(ROOT / "profiles" / "drives.yaml")
-    prof["control"].update(rate_hz=250, velocity_filter_hz=60)
+    prof["bus"]["eds"] = str(ROOT / "profiles" / "drive.eds")  # the profile is written elsewhere
+    # 250 Hz: the drives apply the RPDO at the next SYNC (4 ms later), and the paper's gains
+    # (tuned at 1 kHz) are unstable with that delay; these hold and track the line
+    prof["control"].update(rate_hz=250, velocity_filter_hz=60, kp_n_per_m=[10000, 10000], kv_n_s_per_m=[120, 120])
     prof["bus"].update(interface="socketcand", channel="can0", options={"host": "127.0.0.1", "port": port,
                                                                          "tcp_tune": True}, simulate=False,
                        tpdo_wait_fraction=0.8, stale_cycles_fault=10)  # frames cross processes over TCP
@@ -325,14 +328,15 @@ def test_host_death_the_drives_stop_by_themselves(tmp_path):
         d = yaml.safe_load(open("profiles/trajectories/line.yaml"))
         d["repeats"] = 30
         traj.write_text(yaml.safe_dump(d))
+        ctl_err = open(tmp_path / "ctl-stderr.txt", "w+")
         ctl = subprocess.Popen(RPMCTL + ["track", str(traj), "--profile", str(pfile), "--output",
                                          str(tmp_path / "h.mcap"), "--standalone"], cwd=ROOT, env=_env(),
-                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                               stdout=subprocess.DEVNULL, stderr=ctl_err)
         enabled = 0
         seen = []
         while enabled < 3:
             line = next_line(30)
-            assert line is not None, seen[-5:]
+            assert line is not None, (seen[-5:], open(tmp_path / "ctl-stderr.txt").read()[-2000:])
             seen.append(line)
             enabled += "OPERATION ENABLED" in line
         time.sleep(1.0)
@@ -340,11 +344,19 @@ def test_host_death_the_drives_stop_by_themselves(tmp_path):
         t_kill = time.monotonic()
         ctl.wait(5)
         faults = {}
+        after = []
         while len(faults) < 3 and time.monotonic() - t_kill < 3.0:
             line = next_line(0.5)
-            if line and "FAULT error 0x8130" in line:
-                faults[line.split()[2]] = float(line.split()[0])
-        assert len(faults) == 3, seen[-5:]
+            if line:
+                after.append(line)
+            # "<sim time> node <n>: FAULT REACTION ACTIVE error 0x8700": the drive's own state report.
+            # Whichever supervision fires first (SYNC loss 0x8700 after a few periods with 0x1006
+            # set, or the heartbeat consumer 0x8130): the drive stops by itself.
+            words = line.split() if line else []
+            if (len(words) > 3 and words[0].replace(".", "", 1).isdigit() and "FAULT" in line
+                    and ("0x8130" in line or "0x8700" in line)):
+                faults.setdefault(words[2], float(words[0]))
+        assert len(faults) == 3, (seen[-5:], after)
         consumer = prof["bus"]["master_heartbeat_ms"] * prof["bus"]["heartbeat_timeout_factor"] / 1000
         for t in faults.values():
             assert t - t_kill < consumer + 0.15
