@@ -157,6 +157,7 @@ class _Drive:
     hb_next: float = 0.0
     hb_silenced: bool = False
     emcy_sent: list = field(default_factory=list)  # codes, for tests
+    sync_period_us: int = 0  # 0x1006 as written (0: SYNC not supervised)
     rtr_supported: bool = False
 
     @property
@@ -323,6 +324,7 @@ class SimulatedDrives:
         d.last_sync = None
         d.sync_lost = False
         d.hb_period_s = 0.0
+        d.sync_period_us = 0
 
     def _boot(self, d: _Drive) -> None:
         d.node.nmt.send_command(129)  # INITIALISING: sends the boot-up message
@@ -410,6 +412,7 @@ class SimulatedDrives:
                     if d.consumer_node:
                         self.network.subscribe(pdo.HEARTBEAT_BASE + d.consumer_node, self._on_master_heartbeat)
                 elif index == 0x1006:
+                    d.sync_period_us = struct.unpack("<I", data)[0]
                     d.last_sync = None
                     d.sync_lost = False
 
@@ -943,10 +946,10 @@ class SimulatedDrives:
                 if now - d.last_master_hb > d.consumer_time_s + 1e-9:
                     d.hb_lost = True
                     self._communication_error(d, EMCY_HEARTBEAT, "heartbeat")
-            if 0x1006 in d.node.object_dictionary and d.last_sync is not None and not d.sync_lost \
-                    and d.nmt_state == NMT_OPERATIONAL and d.state in POWER_ENABLED:  # SYNC is watched while enabled
-                period_us = self._u32(d, 0x1006, 0)
-                if period_us and now - d.last_sync > d.spec.sync_loss_periods * period_us * 1e-6 + 1e-9:
+            period_us = d.sync_period_us  # 0x1006 (only a model that has it can be written)
+            if period_us and d.last_sync is not None and not d.sync_lost and d.state in POWER_ENABLED \
+                    and d.nmt_state == NMT_OPERATIONAL:  # SYNC is watched while enabled
+                if now - d.last_sync > d.spec.sync_loss_periods * period_us * 1e-6 + 1e-9:
                     d.sync_lost = True
                     self._communication_error(d, EMCY_SYNC, "sync")
 
