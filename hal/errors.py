@@ -27,6 +27,11 @@ class HalInitError(HalError):
         super().__init__(prefix + message)
 
 
+class ProfileMismatch(HalInitError, HalConfigError):
+    """The drive contradicts the profile (rated torque, encoder resolution, gear, polarity):
+    the profile is wrong, so it is a configuration error too (exit 2), naming the joint."""
+
+
 class HalOperationError(HalError):
     """A failure while running (bus error, call in the wrong lifecycle state)."""
 

@@ -36,7 +36,7 @@ from pathlib import Path
 import canopen
 from canopen.sdo import SdoAbortedError, SdoCommunicationError
 
-from ..errors import HalConfigError, HalInitError
+from ..errors import HalConfigError, HalInitError, ProfileMismatch
 from . import pdo
 
 log = logging.getLogger(__name__)
@@ -158,7 +158,7 @@ class _Commissioner:
         rated = self.read(0x6076, 0, "<I", "motor rated torque")
         want = u.motor_rated_torque_mnm
         if abs(rated - want) > 0.01 * want:
-            raise HalInitError(
+            raise ProfileMismatch(
                 f"0x6076 motor rated torque is {rated} mN*m but the profile says {want:g} mN*m: torque units "
                 f"would be wrong; fix drives.motor_rated_torque_mnm of {spec.name}", node.id,
                 "motor rated torque (0x6076)")
@@ -167,7 +167,7 @@ class _Commissioner:
             revs = self.read(0x608F, 2, "<I", "motor revolutions") if self.exists(0x608F, 2) else 1
             per_rev = inc / revs if revs else float("nan")
             if abs(per_rev - u.counts_per_rev) > 1e-6 * u.counts_per_rev:
-                raise HalInitError(
+                raise ProfileMismatch(
                     f"joint {joint}: 0x608F says {inc}/{revs} = {per_rev:g} encoder increments per motor revolution, "
                     f"drives.yaml counts_per_rev = {u.counts_per_rev}", node.id, "position encoder resolution (0x608F)")
         else:
@@ -178,7 +178,7 @@ class _Commissioner:
             sh = self.read(0x6091, 2, "<I", "gear ratio: shaft revolutions") if self.exists(0x6091, 2) else 1
             g = m / sh if sh else float("nan")
             if not (abs(g - 1.0) < 1e-9 or abs(g - u.gear_ratio) <= 1e-6 * u.gear_ratio):
-                raise HalInitError(
+                raise ProfileMismatch(
                     f"joint {joint}: 0x6091 says a gear of {m}:{sh} = {g:g}, drives.yaml gear_ratio = {u.gear_ratio:g}",
                     node.id, "gear ratio (0x6091)")
             if abs(g - 1.0) < 1e-9 and abs(u.gear_ratio - 1.0) > 1e-9:
@@ -190,7 +190,7 @@ class _Commissioner:
             pol = self.read(0x607E, 0, "<B", "polarity")
             want_pol = getattr(spec, "polarity", 0)
             if (pol & 0xC0) != (want_pol & 0xC0):
-                raise HalInitError(
+                raise ProfileMismatch(
                     f"joint {joint}: 0x607E polarity is 0x{pol:02X} (position {'inverted' if pol & 0x80 else 'normal'}, "
                     f"velocity {'inverted' if pol & 0x40 else 'normal'}) but drives.yaml expects 0x{want_pol:02X}: "
                     "the sign of 0x6064 against 0x6071 would not be the profile's direction", node.id, "polarity (0x607E)")
