@@ -1,8 +1,9 @@
 """Estimator and task-space PD: the per-cycle numerics, in plain floats.
 
 Estimator: O by forward kinematics of all three encoders; joint rates by differencing
-the encoder angles (wrapped), through a first-order low-pass of cut-off
-``velocity_filter_hz`` (0 = raw); Odot = S^+ thdot with the 2x2 normal equations.
+the encoder angles (wrapped) over the time between their samples (the SYNC times, not the
+loop's schedule), through a first-order low-pass of cut-off ``velocity_filter_hz`` (0 =
+raw) discretised for that interval; Odot = S^+ thdot with the 2x2 normal equations.
 
 Controller (the paper's): F = Kp e + Kv edot, tau = S (S^T S)^-1 F, the minimum-norm
 torques with S^T tau = F.  Saturation scales the whole torque vector so that no joint
@@ -34,7 +35,8 @@ class Estimator:
     def __init__(self, geometry: Geometry, period_s: float, filter_hz: float):
         self.kin = CycleKinematics(geometry)
         self.period = period_s
-        self.alpha = 1.0 if filter_hz <= 0 else period_s / (period_s + 1.0 / (TWO_PI * filter_hz))
+        self.tau = 0.0 if filter_hz <= 0 else 1.0 / (TWO_PI * filter_hz)
+        self.alpha = period_s / (period_s + self.tau)  # at the nominal period
         self._prev = None
         self._w = [0.0, 0.0, 0.0]
 
@@ -43,13 +45,17 @@ class Estimator:
         self._w = [0.0, 0.0, 0.0]
 
     def update(self, q, dt: float | None = None) -> Estimate:
+        """``dt``: the time since the previous reading was sampled (default: the period)."""
         q0, q1, q2 = q
         x, y, S, margin = self.kin.forward_jacobian(q0, q1, q2)
         w = self._w
         p = self._prev
         if p is not None:
-            inv_h = 1.0 / (dt or self.period)
-            a = self.alpha
+            h = dt or self.period
+            inv_h = 1.0 / h
+            # the low-pass for this interval (a jittered clock is no bias); on the nominal
+            # period exactly the precomputed constant, so lockstep runs and replays repeat bit for bit
+            a = self.alpha if abs(h - self.period) <= 1e-9 else h / (h + self.tau)
             d0, d1, d2 = q0 - p[0], q1 - p[1], q2 - p[2]
             # a jump by a whole turn is a wrap of the reading, not motion
             if not (-math.pi < d0 < math.pi):
