@@ -294,6 +294,19 @@ class ControlLoop:
         """A small dict for other threads, published at the end of every cycle (never mutated)."""
         return self._snapshot
 
+    def reset_stats(self) -> None:
+        """Start a job's statistics afresh (tracking errors, peak torque, saturation, longest gap);
+        call on the loop's thread (a listener) or while it does not cycle."""
+        self.tracking = TrackingStats()
+        self.peak_torque = 0.0
+        self.saturated_cycles = 0
+        self.max_gap_s = 0.0
+
+    @property
+    def enable_pending(self) -> bool:
+        """An accepted request_enable that the loop has not taken yet."""
+        return self._req_enable
+
     @property
     def ready(self) -> bool:
         return self.not_ready is None and self.mode is Mode.IDLE

@@ -553,3 +553,12 @@ def test_garbage_is_collected_only_while_every_drive_is_disabled(profile, monkey
     r2 = Runner(idle, lockstep=False, realtime=session, clock_ns=clock, sleep=sleep, gc_interval_s=0.05)
     r2.run(lambda: idle.cycle >= 120)
     assert collected == [Mode.IDLE, Mode.IDLE] and r2.stats_gc == 2
+
+
+def test_reset_stats_starts_a_job_afresh(profile):
+    loop, rec, k = enabled(at_pose(30), profile)
+    loop.peak_torque, loop.saturated_cycles, loop.max_gap_s = 3.0, 7, 0.02
+    loop.tracking.add(0.001, 0.002)
+    loop.reset_stats()
+    assert (loop.peak_torque, loop.saturated_cycles, loop.max_gap_s, loop.tracking.n) == (0.0, 0, 0.0, 0)
+    assert loop.enable_pending is False
