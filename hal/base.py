@@ -137,7 +137,11 @@ class Hardware(abc.ABC):
     def _run_transition(self, what: str) -> None:
         start = self._state
         target = TRANSITION_TARGET[start]
-        self._cycle_until(lambda: self._state not in TRANSITION_TARGET, 4 * self._state_timeout_s() + 1.0, what)
+        try:
+            self._cycle_until(lambda: self._state not in TRANSITION_TARGET, 4 * self._state_timeout_s() + 1.0, what)
+        except HalOperationError as err:  # the bus failed mid-transition: the group fault reaction
+            self.mark_fault(f"{what}: {err}")
+            raise
         if self._state is target:
             return
         if self._state is L.FAULT:
