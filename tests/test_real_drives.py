@@ -558,3 +558,23 @@ def test_only_the_cycle_feeds_the_drives_while_enabled_and_the_keepalive_only_be
     assert all(s in (S.FAULT, S.FAULT_REACTION_ACTIVE) for s in rig.sim.states())
     assert all(0x8130 in d.emcy_sent for d in rig.sim.drives)
     assert time.monotonic() - t0 < 2.0
+
+
+def test_the_simulator_takes_its_units_from_the_build_not_from_drives_yaml(tmp_path, rigs):
+    """A zero offset or direction in drives.yaml that the build does not have shows up as a
+    wrong reading (for the closure check to catch), not as a simulator that agrees."""
+    build = C.load_sim_build("table1")
+    good = profile_with(tmp_path, lambda d: None)
+    rig = make_rig(rigs, good, build)
+    rig.hardware.configure()
+    q_good = cycle(rig.hardware, 1).position
+    (tmp_path / "b").mkdir()
+    bad = profile_with(tmp_path / "b", lambda d: (d["drives"][0].update(zero_offset_counts=100_000),
+                                                   d["drives"][2].update(direction=-1)))
+    rig = make_rig(rigs, bad, build)
+    rig.hardware.configure()
+    q_bad = cycle(rig.hardware, 1).position
+    u = rig.hardware.config.drives[0].units
+    assert q_bad[0] == pytest.approx(q_good[0] - 100_000 / u.counts_per_rad, abs=1e-6)
+    assert q_bad[1] == pytest.approx(q_good[1], abs=1e-9)
+    assert q_bad[2] == pytest.approx(-q_good[2], abs=1e-6)
