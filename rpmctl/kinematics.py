@@ -371,24 +371,12 @@ class CycleKinematics:
         ax, ay, la, lb2, bias = self.ax, self.ay, self.la, self.lb2, self.bias
         cos, sin, sqrt = math.cos, math.sin, math.sqrt
         t0, t1, t2 = q0 + bias[0], q1 + bias[1], q2 + bias[2]
-        bx = (ax[0] + la[0] * cos(t0), ax[1] + la[1] * cos(t1), ax[2] + la[2] * cos(t2))
-        by = (ay[0] + la[0] * sin(t0), ay[1] + la[1] * sin(t1), ay[2] + la[2] * sin(t2))
-        out = [0.0, 0.0, 0.0]
-        for i, j, k in ((0, 1, 2), (1, 2, 0), (2, 0, 1)):
-            dx, dy = bx[k] - bx[j], by[k] - by[j]
-            d = math.hypot(dx, dy)
-            a = (lb2[j] - lb2[k] + d * d) / (2.0 * d)
-            h2 = lb2[j] - a * a
-            if h2 < 0.0:
-                out[i] = math.inf
-                continue
-            h = sqrt(h2)
-            ex, ey = dx / d, dy / d
-            mx, my = bx[j] + a * ex, by[j] + a * ey
-            if (x - mx) * -ey + (y - my) * ex < 0.0:
-                h = -h
-            out[i] = abs(math.hypot(mx - h * ey - bx[i], my + h * ex - by[i]) - sqrt(lb2[i]))
-        return out[0], out[1], out[2]
+        bx0, by0 = ax[0] + la[0] * cos(t0), ay[0] + la[0] * sin(t0)
+        bx1, by1 = ax[1] + la[1] * cos(t1), ay[1] + la[1] * sin(t1)
+        bx2, by2 = ax[2] + la[2] * cos(t2), ay[2] + la[2] * sin(t2)
+        return (_miss(bx1, by1, lb2[1], bx2, by2, lb2[2], bx0, by0, lb2[0], x, y),
+                _miss(bx2, by2, lb2[2], bx0, by0, lb2[0], bx1, by1, lb2[1], x, y),
+                _miss(bx0, by0, lb2[0], bx1, by1, lb2[1], bx2, by2, lb2[2], x, y))
 
     @staticmethod
     def velocity(S, w0: float, w1: float, w2: float):
@@ -413,3 +401,21 @@ class CycleKinematics:
         gx = (m11 * fx - m01 * fy) * idet
         gy = (m00 * fy - m01 * fx) * idet
         return s00 * gx + s01 * gy, s10 * gx + s11 * gy, s20 * gx + s21 * gy
+
+
+def _miss(jx, jy, j2, kx, ky, k2, ix, iy, i2, x, y) -> float:
+    """How far circle i misses the intersection of circles j and k nearest (x, y)."""
+    dx, dy = kx - jx, ky - jy
+    d2 = dx * dx + dy * dy
+    d = math.sqrt(d2)
+    a = (j2 - k2 + d2) / (2.0 * d)
+    h2 = j2 - a * a
+    if h2 < 0.0:
+        return math.inf
+    ex, ey = dx / d, dy / d
+    mx, my = jx + a * ex, jy + a * ey
+    h = math.sqrt(h2)
+    if (x - mx) * -ey + (y - my) * ex < 0.0:
+        h = -h
+    px, py = mx - h * ey - ix, my + h * ex - iy
+    return abs(math.sqrt(px * px + py * py) - math.sqrt(i2))

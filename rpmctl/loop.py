@@ -208,7 +208,7 @@ class ControlLoop:
         self._ticket = 0
         self._disable_after_stop = False
         self._driver = None  # a Runner registers itself: the blocking wrappers (enable(), ...) cycle through it
-        self._snapshot: dict = {}
+        self._snap: tuple = ()
         # safety state
         self._stale = [0, 0, 0]
         self._fresh_streak = 0
@@ -291,8 +291,31 @@ class ControlLoop:
         return ticket
 
     def snapshot(self) -> dict:
-        """A small dict for other threads, published at the end of every cycle (never mutated)."""
-        return self._snapshot
+        """A small dict for other threads: the state at the end of the last cycle (consistent:
+        the loop publishes one immutable tuple per cycle; the dict is built here, by the caller)."""
+        (mode, now, cycle, missed, est, clo, f, not_ready, plan_seq, plan_done_seq, sub, stop, request, sw,
+         hw_state, max_gap) = self._snap
+        dec = cia402.decode_status
+        return {
+            "mode": mode.name,
+            "now": now,
+            "cycle": cycle,
+            "missed": missed,
+            "pose_m": None if est is None else (est.x, est.y),
+            "closure_mm": None if clo is None else min(clo) * 1e3,
+            "fault": None if f is None else {"reason": f.reason, "detail": f.detail},
+            "ready": mode is Mode.IDLE and not_ready is None,
+            "not_ready": not_ready if mode is Mode.IDLE else f"the loop is in {mode.name}",
+            "plan_seq": plan_seq,
+            "plan_done_seq": plan_done_seq,
+            "submission": None if sub is None or sub[1] else sub[2],
+            "submission_seq": None if sub is None else sub[0],
+            "stop": stop,
+            "request": request,
+            "drives": None if sw is None else (dec(sw[0]).value, dec(sw[1]).value, dec(sw[2]).value),
+            "hardware": hw_state.value,
+            "max_gap_s": max_gap,
+        }
 
     def reset_stats(self) -> None:
         """Start a job's statistics afresh (tracking errors, peak torque, saturation, longest gap);
@@ -791,32 +814,11 @@ class ControlLoop:
             self._group_fault(now, reason, detail)
 
     def _publish(self, now) -> None:
-        est, js, f = self.last, self.last_state, self.fault
-        drives = None
-        if js is not None:
-            dec = cia402.decode_status
-            drives = (dec(js.statusword[0]).value, dec(js.statusword[1]).value, dec(js.statusword[2]).value)
-        sub = self.submission_result
-        self._snapshot = {
-            "mode": self.mode.name,
-            "now": now,
-            "cycle": self.cycle,
-            "missed": self.missed,
-            "pose_m": None if est is None else (est.x, est.y),
-            "closure_mm": None if self.last_closure is None else min(self.last_closure) * 1e3,
-            "fault": None if f is None else {"reason": f.reason, "detail": f.detail},
-            "ready": self.mode is Mode.IDLE and self.not_ready is None,
-            "not_ready": self.not_ready if self.mode is Mode.IDLE else f"the loop is in {self.mode.name}",
-            "plan_seq": self.plan_seq,
-            "plan_done_seq": self.plan_done_seq,
-            "submission": None if sub is None or sub[1] else sub[2],
-            "submission_seq": None if sub is None else sub[0],
-            "stop": self.stop_reason,
-            "request": self.request_result,
-            "drives": drives,
-            "hardware": self.hw.state.value,
-            "max_gap_s": self.max_gap_s,
-        }
+        """One immutable tuple per cycle (an atomic reference swap); snapshot() builds the dict."""
+        js = self.last_state
+        self._snap = (self.mode, now, self.cycle, self.missed, self.last, self.last_closure, self.fault,
+                      self.not_ready, self.plan_seq, self.plan_done_seq, self.submission_result, self.stop_reason,
+                      self.request_result, None if js is None else js.statusword, self.hw.state, self.max_gap_s)
 
     # ================================================================ recording
     def _event(self, now, level, message):
