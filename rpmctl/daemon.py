@@ -117,6 +117,7 @@ class Conn:
         self.dropped = 0
         self.alive = True
         self.close_after_flush = False
+        self.last_drained = time.monotonic()  # the last time its outbox was empty
 
 
 class ControlServer:
@@ -169,6 +170,9 @@ class ControlServer:
                 for conn in list(self.conns.values()):
                     if conn.pending <= 0 and not conn.out and now - conn.last_rx > self.cfg.idle_timeout_s:
                         self._close(conn, "idle")
+                    elif conn.out and now - conn.last_drained > self.cfg.idle_timeout_s:
+                        self.disconnected_slow += 1
+                        self._close(conn, f"not reading its replies for {self.cfg.idle_timeout_s:g} s")
         for conn in list(self.conns.values()):
             self._close(conn, "shutdown")
         self.sel.close()
@@ -212,8 +216,13 @@ class ControlServer:
             return
         conn.last_rx = time.monotonic()
         conn.inbuf += data
+        self._process(conn)
+
+    def _process(self, conn: Conn) -> None:
+        """Requests while the client reads its replies: with a full outbox its requests wait
+        (and it stops being read), so a client that floods and never reads costs nothing."""
         limit = self.cfg.max_request_bytes
-        while b"\n" in conn.inbuf and conn.alive:
+        while b"\n" in conn.inbuf and conn.alive and len(conn.out) < self.cfg.outbox_messages:
             line, conn.inbuf = conn.inbuf.split(b"\n", 1)
             if len(line) > limit:
                 self._queue(conn, {"ok": False, "error": f"request of {len(line)} bytes exceeds the limit of {limit}"})
@@ -228,7 +237,7 @@ class ControlServer:
             except Exception as err:  # report, never die
                 log.exception("handling %s", getattr(req, "cmd", "?"))
                 self._queue(conn, {"ok": False, "error": f"{getattr(req, 'cmd', '?')}: {err}"})
-        if len(conn.inbuf) > limit:
+        if conn.alive and len(conn.inbuf) > limit and b"\n" not in conn.inbuf:
             self._queue(conn, {"ok": False, "error": f"request exceeds the limit of {limit} bytes; closing"})
             conn.inbuf = b""
             conn.close_after_flush = True
@@ -280,7 +289,14 @@ class ControlServer:
         if not conn.out and conn.close_after_flush:
             self._close(conn, "closed after the reply")
             return
-        want = selectors.EVENT_READ | (selectors.EVENT_WRITE if conn.out else 0)
+        if not conn.out:
+            conn.last_drained = time.monotonic()
+            if b"\n" in conn.inbuf:  # requests that waited for the replies to be read
+                self._process(conn)
+                if not conn.alive:
+                    return
+        reading = len(conn.out) < self.cfg.outbox_messages
+        want = (selectors.EVENT_READ if reading else 0) | (selectors.EVENT_WRITE if conn.out else 0)
         try:
             self.sel.modify(conn.sock, want, conn)
         except (KeyError, ValueError, OSError):
@@ -336,6 +352,7 @@ class Daemon:
         self._srv_sock: Optional[socket.socket] = None
         self._job_thread: Optional[threading.Thread] = None
         self._commands: queue.Queue = queue.Queue(maxsize=8)
+        self.worker: Optional[jobs.IdentifyWorker] = None
         self.exit_code = 0
         self.loaded_at = time.time()
         self._load_profiles()
@@ -368,7 +385,19 @@ class Daemon:
         return "reloaded"
 
     # ------------------------------------------------------------ lifecycle
+    @staticmethod
+    def _warm_imports() -> None:
+        """Import what jobs need before the loop thread starts: a C extension's module
+        initialisation holds the GIL for tens of milliseconds (measured: a 49 ms SYNC gap at
+        the first calibrate when scipy was imported by the job thread)."""
+        import scipy.optimize  # noqa: F401
+
+        from .calibration import collect, params, run  # noqa: F401
+
     def _bring_up(self) -> None:
+        self._warm_imports()
+        if self.worker is None:  # before the loop runs (and before mlockall): no fork with torque on
+            self.worker = jobs.IdentifyWorker().start()
         rig, loop, runner = jobs.build_machine(self.profile, self.build, lockstep=False)
         try:
             rig.hardware.configure()
@@ -427,6 +456,8 @@ class Daemon:
             self.server.stop.set()
             sock_thread.join(5)
             self._close_socket()
+            if self.worker is not None:
+                self.worker.close()
         return self.exit_code
 
     def _graceful_stop(self) -> None:
@@ -488,6 +519,11 @@ class Daemon:
             if cmd in ("enable", "track", "calibrate"):
                 self.holder = conn
         if cmd in ("track", "calibrate"):
+            if eng.loop.mode is Mode.FAULT:
+                f = eng.loop.fault
+                self.server._queue(conn, {"ok": False, "event": "rejected", "error": f"{cmd}: fault active "
+                                          f"({f.reason if f else 'fault'}): reset it first (rpmctl reset)"})
+                return
             refusal = self._cannot_honour(req)
             if refusal is not None:
                 field_name, text = refusal
@@ -651,6 +687,7 @@ class Daemon:
 
     def _track_job(self, job: JobState, req: TrackRequest) -> dict:
         eng = self.engine
+        since = eng.loop.cycle
         traj = jobs.trajectory_from_text(req.trajectory, req.name)
         plan, chk = jobs.plan_for(eng, traj)  # off the loop thread; a bad plan: rejected, nothing moved
         rec = self._open_log(job, "track", req.output, attach=[("trajectory.yaml", req.trajectory.encode())],
@@ -662,7 +699,7 @@ class Daemon:
         result: dict = {}
         try:
             outcome, result = jobs.track_job(eng, plan, chk, rec, progress=self._progress(job, eng.now, plan.duration),
-                                             stop=job.stop, trace=False)
+                                             stop=job.stop, trace=False, since_cycle=since)
             result["ok"] = outcome.kind == "completed"
         finally:
             self._close_log(rec, result)
@@ -704,7 +741,7 @@ class Daemon:
             result["outcome"] = str(col.outcome)
             if col.outcome.kind == "completed":
                 report = jobs.identify_and_write(col, self.profile, self.build, req.datum, settings, output, rec,
-                                                 seed=req.seed)
+                                                 seed=req.seed, worker=self.worker)
                 report.pop("_identified_geometry", None)
                 result.update(report)
             result["ok"] = col.outcome.kind == "completed" and bool(result.get("trusted"))

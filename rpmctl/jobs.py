@@ -457,8 +457,9 @@ class StopFlag:
         return self.event.is_set()
 
 
-def _outcome(loop: ControlLoop, stop: Optional[StopFlag], fault_at_start) -> Outcome:
-    fault = loop.fault if loop.fault is not fault_at_start else None
+def _outcome(loop: ControlLoop, stop: Optional[StopFlag], since_cycle: int) -> Outcome:
+    """The job's outcome: a fault raised since the job began (cycle ``since_cycle``), a stop."""
+    fault = loop.fault if loop.fault is not None and (loop.fault_cycle or 0) >= since_cycle else None
     if fault is not None and fault.reason == "estop":
         return Outcome("stopped", "estop")
     if fault is not None:
@@ -551,18 +552,19 @@ class TrackResult:
 
 
 def track_job(engine: Engine, plan: Plan, chk, recorder: Recorder, *, progress=None,
-              stop: Optional[StopFlag] = None, trace: bool = False) -> tuple[Outcome, dict]:
+              stop: Optional[StopFlag] = None, trace: bool = False,
+              since_cycle: Optional[int] = None) -> tuple[Outcome, dict]:
     """The body of a track job on a running machine, with a planned and checked plan:
     follow it; the outcome and the summary's figures (the caller adds what it owns)."""
     loop = engine.loop
     recorder.event(engine.now, "info", f"plan checked: {plan.duration:.3f} s, max {chk.max_speed_m_s:.3f} m/s, "
                                        f"margin {chk.min_margin:.3f}")
+    since = loop.cycle if since_cycle is None else since_cycle
     record_plan(recorder, plan)
     _reset_stats(engine, plan, trace)
-    fault0 = loop.fault
     cycles0, missed0 = loop.cycle, loop.missed
     follow(engine, plan, progress=progress, stop=stop)
-    outcome = _outcome(loop, stop, fault0)
+    outcome = _outcome(loop, stop, since)
     return outcome, figures(engine, plan, outcome, loop.cycle - cycles0, loop.missed - missed0)
 
 
@@ -628,8 +630,9 @@ def track(profile: RobotProfile, build: Optional[SimBuildModel], traj: Trajector
                         attach=[("trajectory.yaml", traj.source)],
                         extra_metadata={"trajectory": {"name": traj.name, "source": str(traj.source)}})
     try:
+        since = s.engine.loop.cycle
         plan, chk = plan_for(s.engine, traj)
-        outcome, summary = track_job(s.engine, plan, chk, s.recorder, progress=progress, stop=stop)
+        outcome, summary = track_job(s.engine, plan, chk, s.recorder, progress=progress, stop=stop, since_cycle=since)
     finally:
         s.close()
     stats = s.engine.runner.finish()
@@ -645,7 +648,7 @@ def enable_test_job(engine: Engine, hold_s: float = 1.0) -> dict:
     """Enable through the loop (its checks on), hold the measured pose for ``hold_s``, disable."""
     loop = engine.loop
     steps = []
-    fault0 = loop.fault
+    since = loop.cycle
     stale = [0]
 
     def count(lp, now, js, est):
@@ -667,7 +670,7 @@ def enable_test_job(engine: Engine, hold_s: float = 1.0) -> dict:
         pass
     report = drives_report(engine.rig.hardware)
     steps.append({"step": "disable", "states": [d.get("state") for d in report]})
-    outcome = _outcome(loop, None, fault0)
+    outcome = _outcome(loop, None, since)
     ok = outcome.kind == "completed" and all(d.get("state") == "SWITCH ON DISABLED" for d in report)
     return {"steps": steps, "outcome": str(outcome), "ok": ok,
             "fault": None if loop.fault is None else {"reason": loop.fault.reason, "detail": loop.fault.detail}}
@@ -695,26 +698,62 @@ def _identify_in_worker(args: tuple, kwargs: dict):
     return R.run_identify(*args, **kwargs, progress=_worker_progress)
 
 
-def identify_in_worker(*args, progress: Optional[Callable] = None, **kwargs):
-    """``calibration.run.run_identify`` in a worker process (spawned: the loop's process keeps
-    one busy thread); DE progress comes back through a bounded queue."""
-    ctx = multiprocessing.get_context("spawn")
-    q = ctx.Queue(maxsize=64)
-    with cf.ProcessPoolExecutor(max_workers=1, mp_context=ctx, initializer=_worker_init, initargs=(q,)) as ex:
-        fut = ex.submit(_identify_in_worker, args, kwargs)
+def _warm() -> bool:
+    from .calibration import run  # noqa: F401
+
+    return True
+
+
+class IdentifyWorker:
+    """A worker process for identification, with a bounded progress queue.
+
+    The daemon starts it before its loop runs (spawning later, with torque on, costs the
+    loop a SYNC gap: measured 67 ms on the wire); a standalone job makes one for the job."""
+
+    def __init__(self):
+        self._ctx = multiprocessing.get_context("spawn")
+        self._q = self._ctx.Queue(maxsize=64)
+        self._ex = cf.ProcessPoolExecutor(max_workers=1, mp_context=self._ctx, initializer=_worker_init,
+                                          initargs=(self._q,))
+
+    def start(self) -> "IdentifyWorker":
+        self._ex.submit(_warm).result(120)  # the process exists and has imported everything
+        return self
+
+    def run(self, args: tuple, kwargs: dict, progress: Optional[Callable] = None):
+        fut = self._ex.submit(_identify_in_worker, args, kwargs)
         while True:
             try:
                 return fut.result(timeout=0.1)
             except cf.TimeoutError:
                 pass
             finally:
-                while True:
-                    try:
-                        k, fun = q.get_nowait()
-                    except (queue.Empty, OSError, ValueError):
-                        break
-                    if progress is not None:
-                        progress(k, fun)
+                self._drain(progress)
+
+    def _drain(self, progress) -> None:
+        while True:
+            try:
+                k, fun = self._q.get_nowait()
+            except (queue.Empty, OSError, ValueError):
+                return
+            if progress is not None:
+                progress(k, fun)
+
+    def close(self) -> None:
+        self._ex.shutdown(wait=True, cancel_futures=True)
+        self._q.close()
+
+
+def identify_in_worker(*args, progress: Optional[Callable] = None, worker: Optional[IdentifyWorker] = None, **kwargs):
+    """``calibration.run.run_identify`` in a worker process (the loop's process keeps one
+    busy thread); DE progress comes back through a bounded queue."""
+    if worker is not None:
+        return worker.run(args, kwargs, progress)
+    w = IdentifyWorker()
+    try:
+        return w.run(args, kwargs, progress)
+    finally:
+        w.close()
 
 
 # ------------------------------------------------------------------ calibration
@@ -732,9 +771,9 @@ def calibrate_collect_job(engine: Engine, traj: Trajectory, validation: Trajecto
     from .calibration.collect import Collector
 
     loop = engine.loop
+    since = loop.cycle
     plan1, _ = plan_for(engine, traj)
     plan2, _ = plan_for(engine, validation, start=plan1.end)
-    fault0 = loop.fault
     readings = []
     for set_id, plan in ((0, plan1), (1, plan2)):
         col = Collector(plan, set_id, recorder)
@@ -742,7 +781,7 @@ def calibrate_collect_job(engine: Engine, traj: Trajectory, validation: Trajecto
         _reset_stats(engine, plan, False)
         follow(engine, plan, progress=progress, stop=stop, listener=col)
         col.finish_all(engine.now)
-        outcome = _outcome(loop, stop, fault0)
+        outcome = _outcome(loop, stop, since)
         if outcome.kind != "completed":
             return CalibrationCollected((), (), outcome)
         if not col.complete:
@@ -761,7 +800,8 @@ def calibration_output_checked(output: Path, profile: RobotProfile) -> Path:
 
 
 def identify_and_write(collected: CalibrationCollected, profile: RobotProfile, build, datum: str, settings,
-                       output: Path, recorder: Optional[Recorder], progress=None, *, seed=None) -> dict:
+                       output: Path, recorder: Optional[Recorder], progress=None, *, seed=None,
+                       worker: Optional[IdentifyWorker] = None) -> dict:
     """Readings CSV, identification in a worker process, the calibrated profile; the report."""
     from .calibration import run as R
     from .calibration.collect import write_csv
@@ -770,7 +810,8 @@ def identify_and_write(collected: CalibrationCollected, profile: RobotProfile, b
     write_csv(csv_path, [(0, *collected.cal), (1, *collected.val)])
     ident, report = identify_in_worker(collected.cal[0], collected.val[0], profile, datum, settings,
                                        build=build if profile.bus.simulate else None,
-                                       data_sha=R.sha256_of(csv_path), data_source=str(csv_path), progress=progress)
+                                       data_sha=R.sha256_of(csv_path), data_source=str(csv_path), progress=progress,
+                                       worker=worker)
     if recorder is not None:
         recorder.add_metadata("calibration_result", {**report["parameters"], "datum": datum, "seed": seed,
                                                      "maxiter": settings.maxiter})

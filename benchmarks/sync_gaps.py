@@ -1,0 +1,232 @@
+"""SYNC gaps on the wire while a drive is OPERATION ENABLED, across a daemon session.
+
+The simulated robot runs in its own process (``rpmctl sim --listen``), the daemon on a
+socketcand profile at 250 Hz, and a sniffer (a third socketcand client of the same hub)
+records every frame with the hub's own timestamp.  The session: ``enable``, two ``track``
+jobs back to back, a ``calibrate`` (small paths; identification in its worker process
+while the robot holds), ``disable``.  Reported: the largest gap between two SYNC frames
+while any drive's last TPDO statusword said OPERATION ENABLED, in periods (target <= 5),
+and the gap distribution.
+
+    .venv/bin/python -m benchmarks.sync_gaps [--repeats 1]
+
+``measure()`` is also used by tests/test_service_sync_gaps.py.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import yaml
+
+ROOT = Path(__file__).resolve().parent.parent
+RPMCTL = [sys.executable, "-m", "rpmctl.cli"]
+RATE_HZ = 250
+
+
+def _free_port() -> int:
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    return port
+
+
+class Sniffer:
+    """Every frame on the hub: (hub timestamp, id, data)."""
+
+    def __init__(self, port: int):
+        import can
+
+        self.bus = can.Bus(interface="socketcand", channel="can0", host="127.0.0.1", port=port)
+        self.frames: list[tuple[float, int, bytes]] = []
+        self._stop = threading.Event()
+        self._t = threading.Thread(target=self._run, daemon=True)
+        self._t.start()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            m = self.bus.recv(0.1)
+            if m is not None:
+                self.frames.append((m.timestamp, m.arbitration_id, bytes(m.data)))
+
+    def close(self) -> None:
+        self._stop.set()
+        self._t.join(2)
+        self.bus.shutdown()
+
+
+def analyse(frames, period_s: float, nodes=(1, 2, 3)) -> dict:
+    """Largest SYNC gap while any drive was OPERATION ENABLED (by its last TPDO statusword)."""
+    from rpmctl_hal import cia402
+
+    state = {n: None for n in nodes}
+    last_sync = None
+    gaps = []
+    gaps_raw, times = [], []
+    worst = (0.0, None)
+    enabled_seen = 0
+    for t, cid, data in sorted(frames, key=lambda f: f[0]):
+        if 0x181 <= cid <= 0x1FF and cid - 0x180 in state and len(data) >= 2:
+            state[cid - 0x180] = cia402.decode_status(int.from_bytes(data[:2], "little"))
+        elif cid == 0x080:
+            enabled = any(s is cia402.State.OPERATION_ENABLED for s in state.values())
+            if last_sync is not None and enabled:
+                g = t - last_sync
+                gaps.append(g)
+                gaps_raw.append(g)
+                times.append(t)
+                enabled_seen += 1
+                if g > worst[0]:
+                    worst = (g, t)
+            last_sync = t
+    gaps.sort()
+    n = len(gaps)
+
+    def pct(p):
+        return round(gaps[min(n - 1, int(p / 100 * n))] / period_s, 2) if n else None
+
+    top = sorted(((g, t) for g, t in zip(gaps_raw, times)), reverse=True)[:5]
+    return {"worst_at": [(round(g / period_s, 1), t) for g, t in top], "sync_gaps_with_torque": n, "max_gap_ms": round(worst[0] * 1e3, 2),
+            "max_gap_periods": round(worst[0] / period_s, 2), "p50_periods": pct(50), "p99_periods": pct(99),
+            "p999_periods": pct(99.9), "gaps_over_5_periods": sum(1 for g in gaps if g > 5 * period_s),
+            "frames": len(frames)}
+
+
+def _phase_of(t: float, marks: dict) -> str:
+    name, t0 = "before enable", None
+    for k, v in marks.items():
+        if t >= v:
+            name, t0 = k, v
+    return name if t0 is None else f"{name} +{t - t0:.2f} s"
+
+
+def _ask(sock, req, timeout=60.0):
+    from rpmctl.client import ask
+
+    return ask(sock, req, timeout)
+
+
+def _job(sock, req, timeout=300.0) -> dict:
+    from rpmctl.client import DaemonClient
+
+    with DaemonClient(sock, timeout) as c:
+        c.send(req)
+        for r in c.replies():
+            if r.get("event") in ("done", "rejected") or (r.get("ok") is False and "event" not in r):
+                return r
+    raise RuntimeError("the daemon closed the connection")
+
+
+def measure(tmp: Path, *, slow_client: bool = False, max_stall_s: float | None = None) -> dict:
+    """One session; the figures and each job's outcome."""
+    from rpmctl.client import wait_ready
+
+    tmp = Path(tmp)
+    port = _free_port()
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    sim = subprocess.Popen(RPMCTL + ["sim", "--listen", f"127.0.0.1:{port}"], cwd=ROOT, env=env,
+                           stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    daemon = None
+    sniffer = None
+    try:
+        if "ready" not in sim.stdout.readline():
+            raise RuntimeError("rpmctl sim did not start")
+        sniffer = Sniffer(port)
+        prof = yaml.safe_load(open(ROOT / "profiles/robot.yaml"))
+        prof["drives"] = str(ROOT / "profiles/drives.yaml")
+        prof["bus"]["eds"] = str((ROOT / "profiles" / prof["bus"].get("eds", "drive.eds")).resolve())
+        prof["control"].update(rate_hz=RATE_HZ, velocity_filter_hz=60, kp_n_per_m=[10000, 10000],
+                               kv_n_s_per_m=[150, 150])
+        if max_stall_s is not None:  # a test on a loaded machine: the session, not the stall fault
+            prof.setdefault("limits", {}).update(max_stall_s=max_stall_s, missed_cycle_streak=50,
+                                                 encoder_jump_factor=10.0, following_error_mm=40,
+                                                 following_error_per_m_s_mm=50)
+        prof["bus"].update(interface="socketcand", channel="can0", simulate=False,
+                           options={"host": "127.0.0.1", "port": port, "tcp_tune": True},
+                           tpdo_wait_fraction=0.8, stale_cycles_fault=10)
+        pf = tmp / "robot-socketcand.yaml"
+        pf.write_text(yaml.safe_dump(prof))
+        sock = str(tmp / "gaps.sock")
+        cfg = tmp / "svc.yaml"
+        cfg.write_text(yaml.safe_dump({"profile": str(pf), "socket": sock, "log_dir": str(tmp)}))
+        daemon = subprocess.Popen(RPMCTL + ["serve", "--config", str(cfg)], cwd=ROOT, env=env,
+                                  stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        wait_ready(sock, 60.0)
+        line = (ROOT / "profiles/trajectories/line.yaml").read_text()
+        results = {}
+        t0 = time.monotonic()
+        marks = {"enable": time.time()}
+        results["enable"] = _ask(sock, {"cmd": "enable"})
+        stalled = None
+        if slow_client:  # a client that starts nothing, asks for status and never reads again
+            stalled = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+            stalled.connect(sock)
+            stalled.sendall(b'{"cmd": "status"}\n' * 2000)
+        for k in (1, 2):
+            marks[f"track{k}"] = time.time()
+            r = _job(sock, {"cmd": "track", "name": "line.yaml", "trajectory": line,
+                            "output": str(tmp / f"track{k}.mcap")})
+            results[f"track{k}"] = r.get("outcome") or r.get("error")
+        marks["calibrate"] = time.time()
+        r = _job(sock, {"cmd": "calibrate", "path": (ROOT / "tests/data/calibration_mini.yaml").read_text(),
+                        "validation": (ROOT / "tests/data/validation_mini.yaml").read_text(),
+                        "output": str(tmp / "cal.yaml"), "log": str(tmp / "cal.mcap")})
+        results["calibrate"] = r.get("outcome") or r.get("error")
+        marks["disable"] = time.time()
+        results["disable"] = _ask(sock, {"cmd": "disable"})
+        marks["end"] = time.time()
+        time.sleep(0.5)
+        status = _ask(sock, {"cmd": "status"})
+        wall = time.monotonic() - t0
+        if stalled is not None:
+            stalled.close()
+    finally:
+        if sniffer is not None:
+            sniffer.close()
+        if daemon is not None:
+            daemon.terminate()
+            try:
+                daemon.wait(20)
+            except subprocess.TimeoutExpired:
+                daemon.kill()
+        sim.terminate()
+        try:
+            sim.wait(10)
+        except subprocess.TimeoutExpired:
+            sim.kill()
+    out = analyse(sniffer.frames, 1.0 / RATE_HZ)
+    out["worst_at"] = [(g, _phase_of(t, marks)) for g, t in out["worst_at"]]
+    out.update(session_s=round(wall, 1), jobs=results, daemon_missed_cycles=status.get("missed_cycles"),
+               daemon_fault=status.get("fault"))
+    return out
+
+
+def main() -> int:
+    import argparse
+
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--repeats", type=int, default=1)
+    ap.add_argument("--slow-client", action="store_true", help="a client that stops reading, during the session")
+    args = ap.parse_args()
+    worst = 0.0
+    for k in range(args.repeats):
+        with tempfile.TemporaryDirectory() as tmp:
+            r = measure(Path(tmp), slow_client=args.slow_client)
+        print(json.dumps(r), flush=True)
+        worst = max(worst, r["max_gap_periods"])
+    print(f"largest SYNC gap with a drive OPERATION ENABLED: {worst} periods (target <= 5): "
+          + ("met" if worst <= 5 else "NOT MET"))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
