@@ -3,7 +3,6 @@ both simulated drive models; the HAL side of supervision (issue 13).  Lockstep l
 unless the test says otherwise: deterministic and fast."""
 
 import struct
-import textwrap
 from pathlib import Path
 
 import can

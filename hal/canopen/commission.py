@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import configparser
 import logging
-import struct
 import time
 from pathlib import Path
 

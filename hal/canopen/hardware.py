@@ -33,7 +33,7 @@ from canopen.sdo import SdoAbortedError, SdoCommunicationError
 
 from .. import cia402
 from ..base import Hardware
-from ..errors import DriveFault, HalConfigError, HalInitError, HalOperationError
+from ..errors import DriveFault, HalInitError, HalOperationError
 from ..types import HalEvent, HalEventKind, JointCommand, JointState, Lifecycle
 from ..units import JointUnits
 from . import pdo
@@ -94,7 +94,6 @@ class CanopenConfig:
     lockstep_timeout_s: float = 0.25
     state_timeout_s: float = 0.5
     stop_settle_s: float = 0.3  # shutdown from a quick stop: wait this long before disable voltage
-    sync_window_factor: float = 0.0  # 0x1006 is written as the period; unused unless > 0
     send_error: tuple = ()  # FaultEvents of kind send_error (host-side injection, loop clock)
 
 
@@ -696,4 +695,4 @@ class CanopenHardware(Hardware):
         return [{k: v for k, v in rep.items() if not k.endswith("_raw")} for rep in self.commissioning]
 
 
-__all__ = ["CanopenHardware", "CanopenConfig", "DriveSpec", "Reactions", "HalConfigError"]
+__all__ = ["CanopenHardware", "CanopenConfig", "DriveSpec", "Reactions"]

@@ -188,7 +188,6 @@ def render(model: DriveModelEds, file_name: str) -> str:
                                                         (2, ("Interpolation time index", I8, "rw", -3))])
     objs = sorted(w.objects)
     mandatory = [o for o in objs if o in (0x1000, 0x1001, 0x1018)]
-    optional = [o for o in objs if o not in mandatory and o < 0x6000 or o in (0x6007,)]
     optional = [o for o in objs if o not in mandatory]
     head = [
         "[FileInfo]", f"FileName={file_name}", "FileVersion=1", "FileRevision=0", "EDSVersion=4.0",
