@@ -328,8 +328,7 @@ def test_closure_is_watched_while_holding(profile):
     good = [reading(q, k * 1e-3) for k in range(10)]
     slipped = [reading(q + np.array([0.0, 0.0, 0.05]), (10 + k) * 1e-3) for k in range(10)]  # a lost 2.9 deg
     loop, rec, k = enabled(good + slipped, profile)
-    loop.limits = loop.limits.model_copy(update={"encoder_jump_factor": 100.0})
-    loop._jump = 1e9  # not the encoder-jump check: the closure must see it
+    loop._jump = 1e9  # a jump this size also trips the encoder-jump check: here the closure must see it
     for j in range(k, 12):
         loop.step(j * 1e-3)
     assert loop.fault.reason == "closure"
