@@ -63,6 +63,7 @@ class Hardware(abc.ABC):
         self.fault_reason: Optional[str] = None
         self._transition_t0: Optional[float] = None
         self._last_now: Optional[float] = None
+        self._last_mono: Optional[float] = None  # time.monotonic() at the last read()
 
     # ---------------------------------------------------------------- lifecycle
     @property
@@ -153,21 +154,23 @@ class Hardware(abc.ABC):
         clock continued from the loop's last ``now``, in real time on time.monotonic()."""
         period, lockstep = self._cycle_period()
         now = self._last_now if self._last_now is not None else 0.0
+        # real time: continue the loop's clock (whatever its origin) by the wall time elapsed
+        offset = (now - self._last_mono) if self._last_mono is not None else 0.0
         if not lockstep:
-            now = time.monotonic()
+            now = time.monotonic() + offset
         t_end = now + limit_s
         wall_end = time.monotonic() + limit_s + 2.0  # a guard whatever the clock
         while not done():
             if lockstep:
                 now = now + period
             else:
-                now = time.monotonic()
+                now = time.monotonic() + offset
             if now > t_end or time.monotonic() > wall_end:
                 return
             self.read(now)
             self.write(ZERO_COMMAND)
             if not lockstep:
-                time.sleep(max(0.0, now + period - time.monotonic()))
+                time.sleep(max(0.0, now - offset + period - time.monotonic()))
 
     def shutdown(self) -> None:
         """Stop everything and release the bus; safe to call twice, from any state.
@@ -222,6 +225,7 @@ class Hardware(abc.ABC):
         if st not in CONFIGURED:
             raise LifecycleError(f"read() in state {st.value}; configure() first")
         self._last_now = now
+        self._last_mono = time.monotonic()
         js = self._read(now)
         st = self._state
         if st in TRANSITION_TARGET:

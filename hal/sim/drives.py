@@ -755,9 +755,9 @@ class SimulatedDrives:
             s = self.settings
             if s.clock == "lockstep":
                 dt = s.period_s
-            else:
+            else:  # the wall time since the physics last advanced (the watchdog advances it in a stall)
                 now = time.monotonic()
-                dt = s.period_s if self._last_sync_wall is None else min(now - self._last_sync_wall, 20 * s.period_s)
+                dt = s.period_s if self._last_sync_wall is None else max(1e-6, min(now - self._last_sync_wall, 0.5))
                 self._last_sync_wall = now
             for ev in self.faults.due(self.cycle, self.sim_time):
                 self._inject(ev)
@@ -935,9 +935,20 @@ class SimulatedDrives:
             self.network.bus.send(msg)
 
     def _watch(self) -> None:
+        """Real time: supervision on the wall clock, and time goes on without SYNC (a real drive
+        keeps applying its torque while the master stalls, and brakes on its own ramps)."""
+        period = self.settings.period_s
         while not self._stopping.wait(self.settings.watchdog_period_s):
             with self._lock:
-                self._supervise(time.monotonic())
+                now = time.monotonic()
+                last = self._last_sync_wall
+                # only a real stall (not a late cycle): the SYNC handler covers ordinary jitter
+                if last is not None and now - last > max(20 * period, 0.02) and self.network is not None:
+                    self._step_physics(min(now - last, 0.5))
+                    self._last_sync_wall = now
+                    self._update_timers()
+                    self._sample_encoders()
+                self._supervise(now)
 
     def _supervise(self, now: float) -> None:
         """Heartbeat consumer (0x1016) and SYNC supervision (0x1006 > 0, while OPERATIONAL)."""
