@@ -111,6 +111,10 @@ class BusModel(BaseModel):
                 raise ValueError(f"must include {need!r}")
         if len(set(v)) != len(v):
             raise ValueError("must not repeat a field")
+        sizes = {"statusword": 2, "position_actual": 4, "torque_actual": 2, "velocity_actual": 4}
+        if sum(sizes[f] for f in v) > 8:
+            raise ValueError(f"{list(v)} need {sum(sizes[f] for f in v)} bytes; one TPDO (a CAN frame) holds 8 "
+                             "(statusword 2, position_actual 4, torque_actual 2, velocity_actual 4)")
         return v
 
 
