@@ -577,3 +577,35 @@ def test_the_simulator_takes_its_units_from_the_build_not_from_drives_yaml(tmp_p
     assert q_bad[0] == pytest.approx(q_good[0] - 100_000 / u.counts_per_rad, abs=1e-6)
     assert q_bad[1] == pytest.approx(q_good[1], abs=1e-9)
     assert q_bad[2] == pytest.approx(-q_good[2], abs=1e-6)
+
+
+def test_group_fault_reaction_escalates_to_sdo_when_a_drive_ignores_the_rpdo(profile, build, rigs):
+    rig = make_rig(rigs, profile, build)
+    hw = rig.hardware
+    hw.configure()
+    hw.activate()
+    for k in range(3):
+        cycle(hw, 100 + k, (0.5, 0.5, 0.5))
+    deaf = rig.sim.drives[0]
+    deaf.rpdos = {}  # a drive that no longer takes its RPDO (but still sends its TPDO)
+    hw.mark_fault("test: escalation")
+    for k in range(700):  # > state_timeout_s: the quick stop goes by SDO
+        cycle(hw, 200 + k)
+    assert deaf.state in (S.QUICK_STOP_ACTIVE, S.SWITCH_ON_DISABLED)
+    assert rig.sim.drives[1].state is S.SWITCH_ON_DISABLED
+
+
+def test_reset_fails_while_the_cause_lasts(profile, build, rigs):
+    rig = make_rig(rigs, profile, build)
+    hw = rig.hardware
+    hw.configure()
+    hw.activate()
+    for k in range(3):
+        cycle(hw, 100 + k)
+    rig.sim.advance(0.5)
+    hw.mark_fault("master stalled")
+    hw.stop_heartbeat()  # the cause (no master heartbeat) is still there
+    with pytest.raises(HalOperationError, match="resetting did not complete"):
+        hw.reset()
+    assert hw.state is Lifecycle.FAULT
+    assert rig.sim.states() == (S.FAULT,) * 3
