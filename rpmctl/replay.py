@@ -1,15 +1,22 @@
-"""``rpmctl replay``: recorded joint states through the live estimator and controller.
+"""``rpmctl replay``: a recorded run through the real :class:`~rpmctl.loop.ControlLoop` again.
 
-The recorded /joint_state messages become JointStates behind the HAL's replay backend;
-every cycle runs the same :class:`~rpmctl.control.Estimator` and
-:class:`~rpmctl.control.TaskPD` as the live loop, with the recorded reference, and the
-recomputed torques are compared with the recorded /command.  With the profile attached to
-the log (the default) and the same rpmctl version they are identical to the bit; with
-another profile or other gains the difference is what that controller would have done.
+The recorded /joint_state messages become JointStates behind the HAL's replay backend and
+the real loop cycles over them, in its modes and with its checks: the run's requests are
+replayed from the recorded events at the cycles they were taken (``enabling the drives``
+-> ``request_enable``, ``tracking ...`` -> ``submit`` of the recorded reference as a plan,
+``ramped stop: why`` -> ``request_stop`` or ``request_disable``, ``fault reset`` ->
+``request_reset``; a recorded fault the loop does not raise by itself from the recorded
+readings is applied after its cycle).  The recomputed torques are compared with the
+recorded /command.  With the profile attached to the log (the default), the same rpmctl
+version and a log recorded in lockstep they are identical to the bit; with another profile
+or other gains the difference is what that controller would have done.  (A real-time log
+differs slightly: the loop differentiates over the SYNC's sample time, which /joint_state
+does not record.)
 """
 
 from __future__ import annotations
 
+import logging
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -18,13 +25,15 @@ from typing import Optional
 import numpy as np
 import yaml
 
-from rpmctl_hal.base import create
-from rpmctl_hal.types import JointCommand, JointState
+from rpmctl_hal import cia402
+from rpmctl_hal.replay import ReplayHardware
+from rpmctl_hal.types import JointState, Lifecycle
 
 from . import config as C
-from .control import Estimator, TaskPD
-from .errors import LogError
+from .errors import LogError, SafetyFault
 from .logs import LogFile
+from .loop import ControlLoop, Mode
+from .trajectory import Reference
 
 NAN = float("nan")
 NEED = ("/joint_state", "/reference", "/command")
@@ -68,38 +77,178 @@ class ReplayResult:
     errors: np.ndarray
 
 
-def replay(path, profile: Optional[C.RobotProfile] = None) -> ReplayResult:
-    t_start = time.perf_counter()
-    lg = LogFile(Path(path), need=NEED, topics=NEED)
-    prof = profile or profile_from_log(lg)
-    states = _states(lg)
-    refs = {d["t"]: d for d in lg.messages("/reference")}
-    cmds = {d["t"]: d for d in lg.messages("/command")}
-    hw = create("replay", states=states)
-    hw.configure()
-    hw.activate()
-    g = prof.geometry.to_geometry()
-    est = Estimator(g, prof.period_s, prof.control.velocity_filter_hz)
-    pd = TaskPD(prof.control.kp_n_per_m, prof.control.kv_n_s_per_m, prof.control.torque_limit_nm)
+_TARGET = {Lifecycle.ENABLING: cia402.State.OPERATION_ENABLED, Lifecycle.DISABLING: cia402.State.SWITCH_ON_DISABLED,
+           Lifecycle.RESETTING: cia402.State.SWITCH_ON_DISABLED}
+
+
+class RecordedDrives(ReplayHardware):
+    """The replay backend whose transitions complete when the recorded statuswords confirm
+    them, at the cycle the live HAL saw them (not at once)."""
+
+    _sw = (0, 0, 0)
+
+    def _read(self, now: float) -> JointState:
+        js = super()._read(now)
+        self._sw = js.statusword
+        return js
+
+    def _transition_check(self, state: Lifecycle):
+        target = _TARGET.get(state)
+        dec = cia402.decode_status
+        return True if target is None or all(dec(sw) is target for sw in self._sw) else None
+
+
+class _Phase:
+    def __init__(self, name: str, is_path: bool):
+        self.name = name
+        self.is_path = is_path
+
+
+class RecordedPlan:
+    """The recorded reference of one TRACK stretch, as a plan the loop follows: ``sample(t)``
+    gives what the live plan gave at that cycle (t = now - plan_t0, computed as the loop does)."""
+
+    def __init__(self, name: str, t_first: float, rows: list[tuple[float, dict]], phases: list[_Phase]):
+        self.name = name
+        self.phases = phases
+        self.windows: list = []
+        self._by_t = {t - t_first: r for t, r in rows}
+        self.duration = rows[-1][0] - t_first
+
+    def sample(self, t: float) -> Reference:
+        r = self._by_t.get(t)
+        if r is None:
+            raise LogError(f"replay: no recorded reference at plan time {t:.6f} s")
+        return Reference(r["x"], r["y"], r["vx"], r["vy"], r["ax"], r["ay"], r["phase"])
+
+    @property
+    def end(self):
+        r = self.sample(self.duration)
+        return r.x, r.y
+
+
+class _Capture:
+    """Stands in for the recorder: keeps the replayed commands and events."""
+
+    dropped = 0
+
+    def __init__(self):
+        self.commands: dict[float, tuple] = {}
+        self.events: list[tuple[float, str]] = []
+
+    def record(self, topic, t, values):
+        if topic == "/command":
+            self.commands[t] = values
+
+    def event(self, t, level, message, name="rpmctl"):
+        self.events.append((t, message))
+
+
+def _phases_from(lg: LogFile, n: int) -> list[_Phase]:
+    md = lg.metadata.get("plan") or {}
+    names = [x for x in md.get("phases", "").split(",") if x]
+    path = {int(x) for x in md.get("path_phases", "").split(",") if x.strip().isdigit()}
+    out = [_Phase(names[i] if i < len(names) else f"phase{i}",
+                  (i in path) if md else (names[i].startswith("path") if i < len(names) else False))
+           for i in range(max(n, len(names)))]
+    return out or [_Phase("phase0", False)]
+
+
+def _requests(lg: LogFile, index: dict[int, int]) -> dict[int, list[tuple[str, str]]]:
+    """Cycle index -> the requests the live run made at that cycle (from its events)."""
+    start = lg.start_ns
+    out: dict[int, list] = {}
+    for m in lg.messages("/events"):
+        ns = m["timestamp"]["sec"] * 1_000_000_000 + m["timestamp"]["nsec"] - start
+        k = index.get(ns)
+        if k is None:
+            continue
+        msg = m["message"]
+        for prefix, kind in (("enabling the drives", "enable"), ("tracking ", "track"), ("ramped stop: ", "stop"),
+                             ("fault reset", "reset"), ("FAULT ", "fault")):
+            if msg.startswith(prefix):
+                out.setdefault(k, []).append((kind, msg[len(prefix):]))
+    return out
+
+
+def _run(loop: ControlLoop, states, requests, refs, *, missed_cycles, phases):
+    """Cycle the loop over the recorded states, making the live run's requests at their cycles."""
     n = len(states)
-    rows = []  # (k, now, recorded tau or None, replayed tau, ex, ey, mode)
-    prev = None
-    period = prof.period_s
-    update, compute, write, read = est.update, pd.compute, hw.write, hw.read
+    diverged: list[str] = []
+    recorded_faults = []
+    prev_missed = 0
     for k in range(n):
         now = states[k].t
-        dt = period if prev is None else max(now - prev, 1e-6)
-        prev = now
-        e = update(read(now).position, dt)
-        r = refs.get(now)
-        if r is None:
-            continue
-        out = compute(e, r["x"], r["y"], r["vx"], r["vy"])
-        write(JointCommand(out.tau))
-        c = cmds.get(now)
-        rows.append((now, (c["tau1"], c["tau2"], c["tau3"]) if c is not None else (NAN, NAN, NAN), out.tau,
-                     out.ex, out.ey, r["mode"]))
+        post_fault = None
+        for kind, arg in requests.get(k, ()):
+            try:
+                if kind == "enable":
+                    loop.request_enable(now)
+                elif kind == "track":
+                    rows = []
+                    j = k
+                    while j < n:  # the TRACK stretch, and the cycle that ends it (HOLD at the plan's end)
+                        r = refs.get(states[j].t)
+                        if r is None:
+                            break
+                        rows.append((states[j].t, r))
+                        if r["mode"] != Mode.TRACK:
+                            break
+                        j += 1
+                    if rows:
+                        loop.submit(RecordedPlan(arg.split(":")[0], now, rows, phases))
+                elif kind == "stop":
+                    if arg == "disable":
+                        loop.request_disable(now)
+                    else:
+                        loop.request_stop(arg)
+                elif kind == "reset":
+                    loop.request_reset(now)
+                elif kind == "fault":
+                    recorded_faults.append(arg)
+                    post_fault = arg
+            except SafetyFault as err:
+                diverged.append(f"t = {now:.6f} s: {kind} refused: {err}")
+        m = missed_cycles.get(now, prev_missed)
+        loop.step(now, 0.0, max(0, m - prev_missed))
+        prev_missed = m
+        if post_fault is not None and loop.mode is not Mode.FAULT:
+            reason, _, detail = post_fault.partition(": ")
+            loop.external_fault(now, reason, f"replayed from the log: {detail}")
+    return diverged, recorded_faults
+
+
+def replay(path, profile: Optional[C.RobotProfile] = None) -> ReplayResult:
+    t_start = time.perf_counter()
+    lg = LogFile(Path(path), need=NEED, topics=NEED + ("/loop",))
+    prof = profile or profile_from_log(lg)
+    states = _states(lg)
+    n = len(states)
+    refs = {d["t"]: d for d in lg.messages("/reference")}
+    cmds = {d["t"]: d for d in lg.messages("/command")}
+    missed_cum = {d["t"]: d["missed"] for d in lg.messages("/loop")}
+    index = {round(s.t * 1e9): k for k, s in enumerate(states)}
+    requests = _requests(lg, index)
+    n_phases = 1 + max((int(r["phase"]) for r in refs.values()), default=0)
+    phases = _phases_from(lg, n_phases)
+    hw = RecordedDrives(states)
+    hw.configure()
+    cap = _Capture()
+    loop = ControlLoop(hw, prof, recorder=cap)
+    loop_log = logging.getLogger("rpmctl.loop")
+    level = loop_log.level
+    loop_log.setLevel(logging.CRITICAL)  # the replayed faults are in the summary, not the journal
+    try:
+        diverged, recorded_faults = _run(loop, states, requests, refs, missed_cycles=missed_cum, phases=phases)
+    finally:
+        loop_log.setLevel(level)
     wall = time.perf_counter() - t_start  # everything: reading, decoding, recomputing
+    rows = []
+    for t, c in cap.commands.items():
+        rc = cmds.get(t)
+        rows.append((t, (rc["tau1"], rc["tau2"], rc["tau3"]) if rc is not None else (NAN, NAN, NAN), c[:3],
+                     c[5], c[6], refs[t]["mode"] if t in refs else -1))
+    rows.sort(key=lambda r: r[0])
     T = np.array([r[0] for r in rows]) if rows else np.zeros(0)
     rec = np.array([r[1] for r in rows]).reshape(-1, 3)
     rep = np.array([r[2] for r in rows]).reshape(-1, 3)
@@ -107,10 +256,13 @@ def replay(path, profile: Optional[C.RobotProfile] = None) -> ReplayResult:
     have = ~np.isnan(rec[:, 0]) & ~np.isnan(rep[:, 0])
     diff = np.abs(rep[have] - rec[have])
     maxdiff = diff.max(axis=0) if diff.size else np.zeros(3)
-    track = err[:, 2] == 2
-    ex, ey = err[track, 0], err[track, 1]
+    missing = sorted(set(cmds) - set(cap.commands))
+    if missing:
+        diverged.append(f"{len(missing)} recorded commands not recomputed (first at t = {missing[0]:.6f} s)")
+    tr = loop.tracking
     duration = (states[-1].t - states[0].t) if n > 1 else 0.0
     md = lg.metadata.get("profile", {})
+    rms = tr.rms() if tr.n else (None, None)
     summary = {
         "log": str(lg.path),
         "profile": "attached to the log" if profile is None else str(prof.source),
@@ -119,15 +271,17 @@ def replay(path, profile: Optional[C.RobotProfile] = None) -> ReplayResult:
         "cycles": n,
         "commands_compared": int(have.sum()),
         "max_abs_diff_nm": [float(v) for v in maxdiff],
-        "identical": bool(have.any() and np.all(diff == 0.0)),
-        "tracking_cycles": int(track.sum()),
-        "max_error_mm": [float(np.abs(ex).max() * 1e3) if ex.size else None, float(np.abs(ey).max() * 1e3) if ey.size else None],
-        "rms_error_mm": [float(np.sqrt(np.mean(ex**2)) * 1e3) if ex.size else None,
-                         float(np.sqrt(np.mean(ey**2)) * 1e3) if ey.size else None],
+        "identical": bool(have.any() and np.all(diff == 0.0) and not missing),
+        "tracking_cycles": tr.n,
+        "max_error_mm": [tr.max_ex * 1e3, tr.max_ey * 1e3] if tr.n else [None, None],
+        "rms_error_mm": [rms[0] * 1e3, rms[1] * 1e3] if tr.n else [None, None],
         "duration_s": round(duration, 6),
         "wall_s": round(wall, 4),
         "speed_x_realtime": round(duration / wall, 1) if wall > 0 else None,
-        "faults": [json_msg for json_msg in (m["message"] for m in lg.messages("/events")) if "FAULT" in json_msg],
+        "faults": [f"FAULT {f}" for f in recorded_faults],
+        "replayed_faults": [m for _, m in cap.events if m.startswith("FAULT")],
+        "final_mode": loop.mode.name,
+        "diverged": diverged,
         "truncated": lg.truncated,
     }
     return ReplayResult(summary, T, rec, rep, err)

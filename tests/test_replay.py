@@ -114,3 +114,25 @@ def test_truncated_file_is_read_up_to_the_break(tmp_path, capsys):
     assert r.summary["identical"] and r.summary["cycles"] > 50
     assert main(["replay", str(p)]) == 0
     assert "WARNING" in capsys.readouterr().out
+
+
+def test_replay_runs_the_real_loop_with_its_modes_and_checks(tmp_path):
+    """The fault log: the loop's own check sees the drive leave OPERATION ENABLED in the
+    recorded statusword; with a tighter following-error limit the loop faults where that
+    controller would have faulted."""
+    s = replay(DATA / "fault.mcap").summary
+    assert s["final_mode"] == "FAULT" and s["diverged"] == []
+    assert any(f.startswith("FAULT drive_disabled: drive 2") for f in s["replayed_faults"]), s["replayed_faults"]
+    s = replay(DATA / "line.mcap").summary
+    assert s["final_mode"] == "IDLE" and s["tracking_cycles"] > 100 and s["diverged"] == []
+    d = C.profile_to_dict(C.load_profile(DATA / "profile-250hz.yaml"))
+    d["limits"]["following_error_mm"] = 0.5
+    d["limits"]["following_error_per_m_s_mm"] = 0.0
+    d["bus"]["eds"] = str((DATA / "../../profiles/drive.eds").resolve())
+    p = tmp_path / "tight.yaml"
+    import yaml
+
+    p.write_text(yaml.safe_dump(d))
+    s = replay(DATA / "line.mcap", C.load_profile(p)).summary
+    assert any("following_error" in f for f in s["replayed_faults"]), s["replayed_faults"]
+    assert s["final_mode"] == "FAULT"

@@ -19,3 +19,4 @@ bus:
   interface: virtual
   channel: rpmctl
   simulate: true
+  eds: ../../profiles/drive.eds

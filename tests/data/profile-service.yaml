@@ -20,6 +20,7 @@ bus:
   interface: virtual
   channel: rpmctl
   simulate: true
+  eds: ../../profiles/drive.eds
   heartbeat_timeout_factor: 5.0   # 500 ms: a loaded CI machine can delay the heartbeat thread
 limits:
   following_error_mm: 40
