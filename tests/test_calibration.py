@@ -136,6 +136,9 @@ def calibrated(tmp_path_factory):
 def test_calibrate_on_the_noisy_table_i_build(calibrated):
     rc, r, out, log, d = calibrated
     assert rc == 0 and r["trusted"]
+    assert r["outcome"] == "completed" and r["fault"] is None
+    assert [(x["node_id"], x["state"], x["emcy"]) for x in r["drives_after"]] == [
+        (1, "SWITCH ON DISABLED", []), (2, "SWITCH ON DISABLED", []), (3, "SWITCH ON DISABLED", [])]
     assert set(r["parameters"]) == {f"{n}_{'rad' if n.startswith('dq') else 'mm'}" for n in NAMES}
     errs = r["errors_vs_build"]
     assert max(abs(v) for k, v in errs.items() if k.endswith("_mm")) <= 0.3

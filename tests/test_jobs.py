@@ -1,0 +1,80 @@
+"""The one job runner: outcomes, exit codes, drives_after and null figures (issues 13 and
+17), the same for the standalone commands and the daemon; lockstep, deterministic."""
+
+import json
+from pathlib import Path
+
+import pytest
+
+from rpmctl import config as C
+from rpmctl import jobs
+from rpmctl.cli import main
+
+ROOT = Path(__file__).resolve().parent.parent
+DATA = ROOT / "tests" / "data"
+
+
+@pytest.fixture(scope="module")
+def p250():
+    return C.load_profile(DATA / "profile-250hz.yaml")
+
+
+def test_a_sampled_trajectory_reports_its_tracking_errors(p250, tmp_path):
+    res = jobs.track(p250, None, C.load_trajectory(DATA / "validation_mini.yaml"), output=tmp_path / "v.mcap")
+    s = res.summary
+    assert s["outcome"] == "completed" and jobs.exit_code(s) == 0
+    assert s["path_cycles"] > 100
+    assert 0.0 < max(s["max_error_mm"]) < 20 and 0.0 < max(s["true_max_error_mm"]) < 20
+
+
+def test_a_fault_is_the_outcome_with_the_drives_after(p250, tmp_path):
+    res = jobs.track(p250, None, C.load_trajectory("line"), output=tmp_path / "f.mcap",
+                     faults=("drive_fault@120:node=2,code=0x2310",))
+    s = res.summary
+    assert s["outcome"] == "faulted (drive_fault)" and jobs.exit_code(s) == 1
+    by_node = {d["node_id"]: d for d in s["drives_after"]}
+    assert "0x2310" in by_node[2]["emcy"] and by_node[1]["emcy"] == []
+    assert all(isinstance(c, str) and c.startswith("0x") for d in s["drives_after"] for c in d["emcy"])
+
+
+def test_a_stop_during_the_approach_has_no_figures(p250, tmp_path):
+    stop = jobs.StopFlag()
+    res = jobs.track(p250, None, C.load_trajectory("line"), output=tmp_path / "s.mcap",
+                     progress=lambda now: stop.set("signal"), stop=stop)
+    s = res.summary
+    assert s["outcome"] == "stopped (signal)" and jobs.exit_code(s) == 130
+    assert s["path_cycles"] == 0 and s["max_error_mm"] is None and s["rms_error_mm"] is None
+    assert s["true_max_error_mm"] is None and s["fault"] is None
+
+
+def test_track_json_carries_outcome_and_drives_after(capsys, tmp_path):
+    rc = main(["track", "line", "--profile", str(DATA / "profile-250hz.yaml"), "--standalone", "--json",
+               "--no-progress", "--output", str(tmp_path / "t.mcap")])
+    s = json.loads(capsys.readouterr().out)
+    assert rc == 0 and s["outcome"] == "completed"
+    assert [d["state"] for d in s["drives_after"]] == ["SWITCH ON DISABLED"] * 3
+    rc = main(["track", "line", "--profile", str(DATA / "profile-250hz.yaml"), "--standalone", "--json",
+               "--no-progress", "--output", str(tmp_path / "f.mcap"), "--fault", "drive_fault@60:node=3,code=0x2310"])
+    s = json.loads(capsys.readouterr().out)
+    assert rc == 1 and s["outcome"] == "faulted (drive_fault)", s["outcome"]
+    assert s["path_cycles"] == 0 and s["max_error_mm"] is None  # faulted in the approach: no path figures
+
+
+def test_the_enable_test_runs_through_the_loop(capsys):
+    rc = main(["drives", "--enable-test", "--json", "--profile", str(DATA / "profile-250hz.yaml")])
+    r = json.loads(capsys.readouterr().out)
+    t = r["enable_test"]
+    assert rc == 0 and t["ok"] and t["outcome"] == "completed", t
+    assert t["steps"][0]["states"] == ["OPERATION ENABLED"] * 3
+    assert t["steps"][1]["cycles"] >= 240 and t["steps"][1]["stale_tpdos"] == 0
+
+
+def test_the_log_records_the_plan(p250, tmp_path):
+    from rpmctl.logs import LogFile
+
+    res = jobs.track(p250, None, C.load_trajectory("line"), output=tmp_path / "p.mcap")
+    md = LogFile(res.log).metadata["plan"]
+    phases = md["phases"].split(",")
+    assert phases[0] == "approach" and phases[-1] == "final"
+    assert [phases[int(i)] for i in md["path_phases"].split(",")] == [p for p in phases if p.startswith("path")]
+    assert float(md["duration_s"]) == pytest.approx(res.summary["duration_s"], abs=1e-3)
