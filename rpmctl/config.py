@@ -72,7 +72,8 @@ class DriveModel(BaseModel):
     max_torque_permille: int = Field(1000, ge=1, le=32767, description="0x6072")
     direction: Literal[1, -1] = 1
     zero_offset_counts: int = Field(0, ge=-(2**31), le=2**31 - 1)
-    polarity: int = Field(0, ge=0, le=255, description="0x607E the drive must show (bit 7 position, bit 6 velocity)")
+    polarity: int = Field(0, ge=0, le=255, description="0x607E the drive must show (bit 7 inverts 0x6064, bit 6 "
+                          "0x606C); direction stays the mechanical sign (the torque's)")
     reactions: ReactionsModel = ReactionsModel()
 
 
@@ -216,6 +217,7 @@ class SimDriveModel(BaseModel):
     max_torque_permille: int = Field(3000, ge=1, le=32767, description="0x6072 at power-on")
     direction: Literal[1, -1] = Field(1, description="sign of 0x6064 against the joint angle (polarity 0)")
     zero_offset_counts: int = Field(0, ge=-(2**31), le=2**31 - 1, description="0x6064 at joint angle 0")
+    polarity: int = Field(0, ge=0, le=255, description="0x607E as the installer stored it (bit 7 inverts 0x6064)")
     quick_stop_time_s: float = Field(0.1, gt=0, le=10, description="the drive's stop ramp: time to standstill")
     quick_stop_damping_nm_s: float = Field(30.0, gt=0, le=1e4, description="joint side, while it brakes")
     sync_loss_periods: int = Field(20, ge=2, le=1000, description="with 0x1006 set: SYNC missing this many periods "

@@ -28,7 +28,8 @@ _channel_counter = itertools.count()
 
 def joint_units(profile: RobotProfile) -> tuple[JointUnits, JointUnits, JointUnits]:
     return tuple(
-        JointUnits(d.counts_per_rev, d.gear_ratio, d.motor_rated_torque_mnm, d.direction, d.zero_offset_counts)
+        JointUnits(d.counts_per_rev, d.gear_ratio, d.motor_rated_torque_mnm, d.direction, d.zero_offset_counts,
+                   d.polarity)
         for d in profile.drives
     )
 
@@ -102,7 +103,7 @@ def build_simulator(profile: RobotProfile, build: SimBuildModel, *, clock: str, 
     units = sim_units(build)
     specs = tuple(SimDriveSpec(d.node_id, u, eds=d.eds_file or "", max_torque_permille=d.max_torque_permille,
                                quick_stop_time_s=d.quick_stop_time_s, quick_stop_damping_nm_s=d.quick_stop_damping_nm_s,
-                               sync_loss_periods=d.sync_loss_periods)
+                               sync_loss_periods=d.sync_loss_periods, polarity=d.polarity)
                   for d, u in zip(build.drives, units))
     missing = [d.node_id for d in build.drives if not d.eds_file]
     if missing:

@@ -609,3 +609,29 @@ def test_reset_fails_while_the_cause_lasts(profile, build, rigs):
         hw.reset()
     assert hw.state is Lifecycle.FAULT
     assert rig.sim.states() == (S.FAULT,) * 3
+
+
+def test_a_build_with_inverted_polarity_needs_a_profile_that_says_so(tmp_path, rigs):
+    data = yaml.safe_load((PROFILES_DIR / "sim" / "table1.yaml").read_text())
+    data["drives"][1]["polarity"] = 0x80  # an installer inverted the position of drive 2
+    for k in range(3):
+        data["drives"][k]["eds"] = str(PROFILES_DIR / "sim" / "drive-a.eds")
+    (tmp_path / "b.yaml").write_text(yaml.safe_dump(data))
+    build = C.load_sim_build(tmp_path / "b.yaml")
+    rig = make_rig(rigs, C.load_profile(PROFILES_DIR / "robot.yaml"), build)
+    with pytest.raises(HalInitError, match=r"node 2: polarity \(0x607E\)"):
+        rig.hardware.configure()
+    (tmp_path / "p").mkdir()
+    prof = profile_with(tmp_path / "p", lambda d: d["drives"][1].update(polarity=0x80))
+    rig = make_rig(rigs, prof, build)
+    hw = rig.hardware
+    hw.configure()  # declared: accepted, and the HAL inverts the position (not the torque)
+    js = cycle(hw, 1)
+    good = make_rig(rigs, C.load_profile(PROFILES_DIR / "robot.yaml"), C.load_sim_build("table1"))
+    good.hardware.configure()
+    assert js.position == pytest.approx(cycle(good.hardware, 1).position, abs=1e-6)
+    hw.activate()
+    for k in range(5):
+        cycle(hw, 10 + k, (0.0, 3.2, 0.0))
+    hw.read(0.1)
+    assert rig.sim.drives[1].target_permille == 100  # the torque keeps the mechanical sign

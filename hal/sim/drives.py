@@ -88,6 +88,7 @@ class SimDriveSpec:
     sync_loss_periods: int = 20
     rtr_supported: Optional[bool] = None  # None: from the EDS (defaults without bit 30 mean RTR allowed)
     knows_gear: bool = True  # 0x6091 shows the mechanical gear (else 1:1)
+    polarity: int = 0  # 0x607E as stored at power-on
 
 
 @dataclass(frozen=True)
@@ -305,6 +306,8 @@ class SimulatedDrives:
                 num, den = (int(round(g)), 1) if abs(g - round(g)) < 1e-9 else (int(round(g * 1000)), 1000)
                 node.data_store.setdefault(0x6091, {})[1] = struct.pack("<I", num)
                 node.data_store[0x6091][2] = struct.pack("<I", den)
+            if 0x607E in od and 0x607E not in keep:
+                node.data_store.setdefault(0x607E, {})[0] = bytes([spec.polarity & 0xFF])
             put(0x6072, 0, struct.pack("<H", spec.max_torque_permille))
             d.state = State.SWITCH_ON_DISABLED
             d.controlword = 0
@@ -879,10 +882,10 @@ class SimulatedDrives:
         for d in self.drives:
             i = d.index
             q = th[i] - bias[i] + eps[i] + d.glitch_rad
-            u = d.spec.units
+            u = d.spec.units  # polarity 0: the mechanics; the drive's 0x607E applies on top
             c = u.rad_to_counts(q)
             if d.polarity & 0x80:
-                c = -c
+                c = 2 * u.zero_offset_counts - c  # 0x6064 inverted about its value at joint angle 0
             d.counts = max(-(2**31), min(2**31 - 1, c))
             v = int(round(u.direction * w[i] * u.counts_per_rad))
             d.velocity_counts = -v if d.polarity & 0x40 else v

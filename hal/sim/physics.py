@@ -20,7 +20,8 @@ equations then reduce, because the Christoffel terms of the S_i cancel, to
 
 which is the issue's M(X) Xddot + C(X, Xdot) Xdot = S^T (tau - friction), with
 friction_i = b_i thdot_i + fc_i tanh(thdot_i / eps).  Integrated with classical RK4 at the
-loop period (energy drift ~1e-13 per second in free motion: see the tests).
+loop period, in scalar closed forms (no numpy, no trigonometric call but one tanh per chain
+per evaluation) (energy drift ~1e-13 per second in free motion: see the tests).
 
 This module deliberately does not import rpmctl's kinematics: the simulated robot is an
 independent implementation that the controller's model is tested against.
@@ -52,7 +53,14 @@ class ChainParams:
 
 
 class RobotPhysics:
-    """The true robot: task-space state (X, Xdot) and continuous joint angles."""
+    """The true robot: task-space state (X, Xdot) and continuous joint angles.
+
+    Per evaluation each chain costs two square roots and one tanh (friction): the elbow
+    direction u(th) = cos(phi + m gamma), sin(...) is expanded from phi = atan2(r) and
+    gamma = acos(cos gamma) without calling either, and u(qb) = (r - la u(th)) / lb.  The
+    angles themselves (one atan2 per chain) are needed only once per step, for the
+    continuous joint angles.
+    """
 
     def __init__(self, chains: tuple[ChainParams, ChainParams, ChainParams], point_mass: float, x0, v0=(0.0, 0.0)):
         self.chains = chains
@@ -67,45 +75,77 @@ class RobotPhysics:
         self._w = [0.0, 0.0, 0.0]
         self._update_joints()
 
+    @property
+    def chains(self) -> tuple[ChainParams, ChainParams, ChainParams]:
+        return self._chains
+
+    @chains.setter
+    def chains(self, chains) -> None:
+        """The per-chain constants of the cyclic code, as plain floats (set again when chains change)."""
+        chains = tuple(chains)
+        for c in chains:
+            if c.mode not in (1.0, -1.0):
+                raise ValueError(f"working mode must be +1 or -1, not {c.mode}")
+        self._chains = chains
+        self._k = tuple((c.ax, c.ay, c.la, c.lb, c.mode, c.la * c.la - c.lb * c.lb, 0.5 / c.la, 1.0 / c.lb,
+                         c.inertia, c.viscous, c.coulomb, 1.0 / c.eps) for c in chains)
+
     # ----------------------------------------------------------- kinematics
-    def _chain(self, c: ChainParams, x: float, y: float):
-        rx, ry = x - c.ax, y - c.ay
+    def _chain(self, i: int, x: float, y: float):
+        """cos th, sin th, cos qb, sin qb, sin(qb - th), cos(qb - th) of chain i at O = (x, y)."""
+        ax, ay, la, lb, m, d2, h2la, ilb = self._k[i][:8]
+        rx, ry = x - ax, y - ay
         L2 = rx * rx + ry * ry
         L = math.sqrt(L2)
-        cosg = (c.la * c.la + L2 - c.lb * c.lb) / (2.0 * c.la * L)
+        iL = 1.0 / L
+        cosg = (d2 + L2) * h2la * iL
         if not -1.0 < cosg < 1.0:
             raise PhysicsError(f"chain cannot close at ({x * 1e3:.2f}, {y * 1e3:.2f}) mm")
-        th = math.atan2(ry, rx) + c.mode * math.acos(cosg)
-        ct, st = math.cos(th), math.sin(th)
-        ux, uy = rx - c.la * ct, ry - c.la * st  # O - B, length lb
-        qb = math.atan2(uy, ux)
-        cq, sq = math.cos(qb), math.sin(qb)
-        sn = math.sin(qb - th)
-        cs = math.cos(qb - th)
-        return th, ct, st, cq, sq, sn, cs
+        sing = m * math.sqrt(1.0 - cosg * cosg)
+        cp, sp = rx * iL, ry * iL
+        ct, st = cp * cosg - sp * sing, sp * cosg + cp * sing
+        return ct, st, (rx - la * ct) * ilb, (ry - la * st) * ilb, (ry * ct - rx * st) * ilb, \
+            (rx * ct + ry * st - la) * ilb
 
     def _angles(self, x, y):
-        return tuple(self._chain(c, x, y)[0] for c in self.chains)
+        """th_i = atan2(r_i) + mode_i acos(cos gamma_i): the branch the continuous angles start on."""
+        out = []
+        for ax, ay, la, lb, m, d2, h2la, ilb in (k[:8] for k in self._k):
+            self._chain(len(out), x, y)  # raises if the chain cannot close
+            rx, ry = x - ax, y - ay
+            L2 = rx * rx + ry * ry
+            out.append(math.atan2(ry, rx) + m * math.acos((d2 + L2) * h2la / math.sqrt(L2)))
+        return tuple(out)
 
     # ----------------------------------------------------------- dynamics
     def _eval(self, x, y, vx, vy, tau):
         """Xddot and the powers (thdot . tau, thdot . friction) at one state."""
-        m = self.point_mass
-        m00 = m01 = m11 = 0.0
-        m00 = m11 = m
-        fx = fy = 0.0
-        p_in = p_fr = 0.0
-        for c, t in zip(self.chains, tau):
-            th, ct, st, cq, sq, sn, cs = self._chain(c, x, y)
-            k = 1.0 / (c.la * sn)
-            s0, s1 = cq * k, sq * k  # row of S
-            kb = 1.0 / (c.lb * -sn)  # 1 / (lb sin(th - qb))
-            b0, b1 = ct * kb, st * kb  # row of the passive-joint Jacobian
+        sqrt, tanh = math.sqrt, math.tanh
+        m00 = m11 = self.point_mass
+        m01 = fx = fy = p_in = p_fr = 0.0
+        for (ax, ay, la, lb, m, d2, h2la, ilb, J, visc, coul, ieps), t in zip(self._k, tau):
+            rx = x - ax
+            ry = y - ay
+            L2 = rx * rx + ry * ry
+            L = sqrt(L2)
+            iL = 1.0 / L
+            cosg = (d2 + L2) * h2la * iL
+            if not -1.0 < cosg < 1.0:
+                raise PhysicsError(f"chain cannot close at ({x * 1e3:.2f}, {y * 1e3:.2f}) mm")
+            sing = m * sqrt(1.0 - cosg * cosg)
+            cp = rx * iL
+            sp = ry * iL
+            ct = cp * cosg - sp * sing  # u(th)
+            st = sp * cosg + cp * sing
+            lsn = ry * ct - rx * st  # lb sin(qb - th)
+            k = lb / (la * lsn)  # 1 / (la sin(qb - th))
+            s0 = (rx - la * ct) * ilb * k  # row of S: u(qb) / (la sin(qb - th))
+            s1 = (ry - la * st) * ilb * k
+            kb = -1.0 / lsn  # 1 / (lb sin(th - qb))
             w = s0 * vx + s1 * vy  # thdot
-            wb = b0 * vx + b1 * vy  # qbdot
-            conv = (c.la * cs * w * w + c.lb * wb * wb) * k
-            fr = c.viscous * w + c.coulomb * math.tanh(w / c.eps)
-            J = c.inertia
+            wb = (ct * vx + st * vy) * kb  # qbdot
+            conv = ((rx * ct + ry * st - la) * ilb * la * w * w + lb * wb * wb) * k
+            fr = visc * w + coul * tanh(w * ieps)
             m00 += J * s0 * s0
             m01 += J * s0 * s1
             m11 += J * s1 * s1
@@ -119,15 +159,16 @@ class RobotPhysics:
 
     def step(self, tau, dt: float) -> None:
         """Advance by dt with joint torques tau (held constant over the step), RK4."""
+        ev = self._eval
         x, y, vx, vy = self.x, self.y, self.vx, self.vy
-        a1x, a1y, p1, q1 = self._eval(x, y, vx, vy, tau)
+        a1x, a1y, p1, q1 = ev(x, y, vx, vy, tau)
         h = 0.5 * dt
         x2, y2, vx2, vy2 = x + h * vx, y + h * vy, vx + h * a1x, vy + h * a1y
-        a2x, a2y, p2, q2 = self._eval(x2, y2, vx2, vy2, tau)
+        a2x, a2y, p2, q2 = ev(x2, y2, vx2, vy2, tau)
         x3, y3, vx3, vy3 = x + h * vx2, y + h * vy2, vx + h * a2x, vy + h * a2y
-        a3x, a3y, p3, q3 = self._eval(x3, y3, vx3, vy3, tau)
+        a3x, a3y, p3, q3 = ev(x3, y3, vx3, vy3, tau)
         x4, y4, vx4, vy4 = x + dt * vx3, y + dt * vy3, vx + dt * a3x, vy + dt * a3y
-        a4x, a4y, p4, q4 = self._eval(x4, y4, vx4, vy4, tau)
+        a4x, a4y, p4, q4 = ev(x4, y4, vx4, vy4, tau)
         s = dt / 6.0
         self.x = x + s * (vx + 2 * vx2 + 2 * vx3 + vx4)
         self.y = y + s * (vy + 2 * vy2 + 2 * vy3 + vy4)
@@ -143,11 +184,12 @@ class RobotPhysics:
         prev = self._th
         w = self._w
         x, y, vx, vy = self.x, self.y, self.vx, self.vy
-        for i, c in enumerate(self.chains):
-            th, _, _, cq, sq, sn, _ = self._chain(c, x, y)
-            d = th - prev[i]
-            prev[i] += d - 2.0 * math.pi * round(d / (2.0 * math.pi))
-            w[i] = (cq * vx + sq * vy) / (c.la * sn)
+        two_pi = 2.0 * math.pi
+        for i in range(3):
+            ct, st, cq, sq, sn, _ = self._chain(i, x, y)
+            d = math.atan2(st, ct) - prev[i]
+            prev[i] += d - two_pi * round(d / two_pi)
+            w[i] = (cq * vx + sq * vy) / (self._k[i][2] * sn)
 
     # ----------------------------------------------------------- views
     @property
@@ -172,8 +214,8 @@ class RobotPhysics:
         vx = self.vx if vx is None else vx
         vy = self.vy if vy is None else vy
         T = 0.5 * self.point_mass * (vx * vx + vy * vy)
-        for c in self.chains:
-            _, _, _, cq, sq, sn, _ = self._chain(c, x, y)
+        for i, c in enumerate(self.chains):
+            _, _, cq, sq, sn, _ = self._chain(i, x, y)
             w = (cq * vx + sq * vy) / (c.la * sn)
             T += 0.5 * c.inertia * w * w
         return T
@@ -184,8 +226,8 @@ class RobotPhysics:
 
     def jacobian(self, X) -> np.ndarray:
         rows = []
-        for c in self.chains:
-            _, _, _, cq, sq, sn, _ = self._chain(c, X[0], X[1])
+        for i, c in enumerate(self.chains):
+            _, _, cq, sq, sn, _ = self._chain(i, X[0], X[1])
             rows.append((cq / (c.la * sn), sq / (c.la * sn)))
         return np.array(rows)
 
