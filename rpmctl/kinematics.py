@@ -306,7 +306,7 @@ class CycleKinematics:
     tuples.  Consistent with the array functions to rounding (tests).
     """
 
-    __slots__ = ("ax", "ay", "la", "lb2", "bias")
+    __slots__ = ("ax", "ay", "la", "lb2", "bias", "_last")
 
     def __init__(self, g: Geometry) -> None:
         self.ax = tuple(float(v) for v in g.base[:, 0])
@@ -314,6 +314,9 @@ class CycleKinematics:
         self.la = tuple(float(v) for v in g.active)
         self.lb2 = tuple(float(v) ** 2 for v in g.passive)
         self.bias = tuple(float(v) for v in g.bias)
+        # the reading of the last forward_jacobian() and its elbow points (one tuple, swapped
+        # whole), which closure() of the same reading reuses: the same floats, no trigonometry
+        self._last = (math.nan,) * 9
 
     def forward_jacobian(self, q0: float, q1: float, q2: float):
         """O and S from encoder readings: returns (x, y, S) with S a 6-tuple row-major.
@@ -360,6 +363,7 @@ class CycleKinematics:
         k2 = 1.0 / (la[2] * sn2 * n2)
         S = (ux0 * k0, uy0 * k0, ux1 * k1, uy1 * k1, ux2 * k2, uy2 * k2)
         margin = min(abs(sn0), abs(sn1), abs(sn2))
+        self._last = (q0, q1, q2, bx0, by0, bx1, by1, bx2, by2)
         return x, y, S, margin
 
     def closure(self, q0: float, q1: float, q2: float, x: float, y: float):
@@ -368,12 +372,15 @@ class CycleKinematics:
         ``(x, y)`` is the forward kinematics of the same reading (it picks the branch).
         A pair of circles that does not meet gives ``inf`` for the chain left out.
         """
-        ax, ay, la, lb2, bias = self.ax, self.ay, self.la, self.lb2, self.bias
-        cos, sin, sqrt = math.cos, math.sin, math.sqrt
-        t0, t1, t2 = q0 + bias[0], q1 + bias[1], q2 + bias[2]
-        bx0, by0 = ax[0] + la[0] * cos(t0), ay[0] + la[0] * sin(t0)
-        bx1, by1 = ax[1] + la[1] * cos(t1), ay[1] + la[1] * sin(t1)
-        bx2, by2 = ax[2] + la[2] * cos(t2), ay[2] + la[2] * sin(t2)
+        lb2 = self.lb2
+        lq0, lq1, lq2, bx0, by0, bx1, by1, bx2, by2 = self._last
+        if not (lq0 == q0 and lq1 == q1 and lq2 == q2):  # not the reading forward_jacobian() just took
+            ax, ay, la, bias = self.ax, self.ay, self.la, self.bias
+            cos, sin = math.cos, math.sin
+            t0, t1, t2 = q0 + bias[0], q1 + bias[1], q2 + bias[2]
+            bx0, by0 = ax[0] + la[0] * cos(t0), ay[0] + la[0] * sin(t0)
+            bx1, by1 = ax[1] + la[1] * cos(t1), ay[1] + la[1] * sin(t1)
+            bx2, by2 = ax[2] + la[2] * cos(t2), ay[2] + la[2] * sin(t2)
         return (_miss(bx1, by1, lb2[1], bx2, by2, lb2[2], bx0, by0, lb2[0], x, y),
                 _miss(bx2, by2, lb2[2], bx0, by0, lb2[0], bx1, by1, lb2[1], x, y),
                 _miss(bx0, by0, lb2[0], bx1, by1, lb2[1], bx2, by2, lb2[2], x, y))

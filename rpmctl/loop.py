@@ -51,6 +51,17 @@ EVENT_RATE_LIMIT_S = 1.0  # repeated warnings of one kind: at most one event per
 FRESH_CYCLES_TO_ENABLE = 2  # consecutive cycles with a TPDO from every drive before enabling
 
 
+_STATES: dict = {}  # statusword -> CiA 402 state, filled as words are seen (at most 2**16 entries)
+
+
+def _state_of(sw: int) -> cia402.State:
+    """``cia402.decode_status`` with a memo: one dict lookup per statusword per cycle."""
+    st = _STATES.get(sw)
+    if st is None:
+        st = _STATES[sw] = cia402.decode_status(sw)
+    return st
+
+
 class Mode(enum.IntEnum):
     # the first five values are recorded in logs (/reference.mode): never renumber them
     IDLE = 0
@@ -66,6 +77,8 @@ class Mode(enum.IntEnum):
 MOVING = (Mode.HOLD, Mode.TRACK, Mode.STOPPING)  # the drives are enabled and the loop commands torque
 TORQUE_MODES = MOVING + (Mode.ENABLING, Mode.DISABLING)  # the drives may produce torque
 _TORQUE_STATES = (cia402.State.OPERATION_ENABLED, cia402.State.QUICK_STOP_ACTIVE, cia402.State.FAULT_REACTION_ACTIVE)
+_MODE_NAME = {m: m.name for m in Mode}  # snapshot() per cycle: no enum property lookups
+_IN_MODE = {m: f"the loop is in {m.name}" for m in Mode}
 
 
 class _Stop:
@@ -295,9 +308,9 @@ class ControlLoop:
         the loop publishes one immutable tuple per cycle; the dict is built here, by the caller)."""
         (mode, now, cycle, missed, est, clo, f, not_ready, plan_seq, plan_done_seq, sub, stop, request, sw,
          hw_state, max_gap) = self._snap
-        dec = cia402.decode_status
+        dec = _state_of
         return {
-            "mode": mode.name,
+            "mode": _MODE_NAME[mode],
             "now": now,
             "cycle": cycle,
             "missed": missed,
@@ -305,7 +318,7 @@ class ControlLoop:
             "closure_mm": None if clo is None else min(clo) * 1e3,
             "fault": None if f is None else {"reason": f.reason, "detail": f.detail},
             "ready": mode is Mode.IDLE and not_ready is None,
-            "not_ready": not_ready if mode is Mode.IDLE else f"the loop is in {mode.name}",
+            "not_ready": not_ready if mode is Mode.IDLE else _IN_MODE[mode],
             "plan_seq": plan_seq,
             "plan_done_seq": plan_done_seq,
             "submission": None if sub is None or sub[1] else sub[2],
@@ -341,7 +354,7 @@ class ControlLoop:
         js = self.last_state
         if js is None:
             return False
-        dec = cia402.decode_status
+        dec = _state_of
         sw = js.statusword
         return dec(sw[0]) in _TORQUE_STATES or dec(sw[1]) in _TORQUE_STATES or dec(sw[2]) in _TORQUE_STATES
 
@@ -650,7 +663,7 @@ class ControlLoop:
         if self.hw.state is not Lifecycle.INACTIVE:
             return f"the hardware is {self.hw.state.value}, not inactive"
         for i in range(3):
-            st = cia402.decode_status(js.statusword[i])
+            st = _state_of(js.statusword[i])
             if st is cia402.State.FAULT or st is cia402.State.FAULT_REACTION_ACTIVE:
                 return f"drive {i + 1} shows {st.value}: reset it first"
         c = self.last_closure
@@ -752,6 +765,8 @@ class ControlLoop:
             bound = self._jump * dt
             for i in range(3):
                 d = js.position[i] - prev[i]
+                if -bound <= d <= bound and bound < math.pi:  # no wrap to take out: the common case
+                    continue
                 d -= 2 * math.pi * round(d / (2 * math.pi))
                 if abs(d) > bound and js.fresh[i]:
                     return "encoder_jump", (f"joint {i + 1} moved {d:.4f} rad in {dt * 1e3:.2f} ms: faster than "
@@ -760,7 +775,7 @@ class ControlLoop:
             return "closure", self._closure_text(est, clo)
         if mode in MOVING:
             for i in range(3):
-                st = cia402.decode_status(js.statusword[i])
+                st = _state_of(js.statusword[i])
                 if st is not cia402.State.OPERATION_ENABLED and js.fresh[i]:
                     return "drive_disabled", f"drive {i + 1} left OPERATION ENABLED: {st.value}"
             if not (self._xlo <= est.x <= self._xhi and self._ylo <= est.y <= self._yhi) or not math.isfinite(est.x):

@@ -85,3 +85,52 @@ def test_task_space_mass_is_a_few_kg(profile, build):
     p = physics(build, profile)
     ev = np.linalg.eigvalsh(p.mass_matrix(np.array([0.29, 0.25])))
     assert 1.0 < ev.min() and ev.max() < 10.0
+
+
+def _reference_accel(p, x, y, vx, vy, tau):
+    """The trigonometric form of the model (atan2/acos per chain, as first written): Xddot."""
+    import math
+
+    m00 = m11 = p.point_mass
+    m01 = fx = fy = 0.0
+    for c, t in zip(p.chains, tau):
+        rx, ry = x - c.ax, y - c.ay
+        L = math.hypot(rx, ry)
+        th = math.atan2(ry, rx) + c.mode * math.acos((c.la**2 + L * L - c.lb**2) / (2 * c.la * L))
+        qb = math.atan2(ry - c.la * math.sin(th), rx - c.la * math.cos(th))
+        sn, cs = math.sin(qb - th), math.cos(qb - th)
+        s0, s1 = math.cos(qb) / (c.la * sn), math.sin(qb) / (c.la * sn)
+        w = s0 * vx + s1 * vy
+        wb = (math.cos(th) * vx + math.sin(th) * vy) / (-c.lb * sn)
+        conv = (c.la * cs * w * w + c.lb * wb * wb) / (c.la * sn)
+        g = t - (c.viscous * w + c.coulomb * math.tanh(w / c.eps)) - c.inertia * conv
+        m00 += c.inertia * s0 * s0
+        m01 += c.inertia * s0 * s1
+        m11 += c.inertia * s1 * s1
+        fx += s0 * g
+        fy += s1 * g
+    det = m00 * m11 - m01 * m01
+    return (m11 * fx - m01 * fy) / det, (m00 * fy - m01 * fx) / det
+
+
+def test_scalar_closed_forms_match_the_trigonometric_model(profile, build):
+    """The per-substep code (no atan2/acos/sin/cos) is the same model to rounding, over the workspace."""
+    p = physics(build, profile)
+    rng = np.random.default_rng(7)
+    for _ in range(500):
+        x, y = 0.29 + rng.uniform(-0.12, 0.12), 0.25 + rng.uniform(-0.12, 0.12)
+        vx, vy = rng.normal(0.0, 0.3, 2)
+        tau = tuple(rng.normal(0.0, 1.0, 3))
+        ax, ay, _, _ = p._eval(x, y, vx, vy, tau)
+        rx, ry = _reference_accel(p, x, y, vx, vy, tau)
+        assert abs(ax - rx) <= 1e-9 * (1 + abs(rx)) and abs(ay - ry) <= 1e-9 * (1 + abs(ry))
+
+
+def test_lockstep_physics_repeats_bit_for_bit(profile, build):
+    runs = []
+    for _ in range(2):
+        p = physics(build, profile)
+        for k in range(500):
+            p.step((0.3 * np.sin(0.01 * k), -0.2, 0.1), profile.period_s)
+        runs.append((p.x, p.y, p.vx, p.vy, p.joint_angles(), p.work_in, p.work_friction))
+    assert runs[0] == runs[1]

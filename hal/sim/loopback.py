@@ -8,15 +8,52 @@ threads still run; they simply find nothing to receive).  Owners hand their list
 :meth:`LoopbackBus.attach` after connecting (both HAL network owners do so when the bus
 has that method).  Bit timing and arbitration are not simulated (nor are they by
 python-can's ``virtual``): bus load is computed, see :func:`rpmctl_hal.canopen.pdo.bus_load`.
+
+Delivery is one call per receiving listener: the hub keeps, per sending bus, the flat list
+of the other buses' receivers (rebuilt when a bus joins, leaves or attaches listeners,
+never per frame).  A canopen ``MessageListener`` is recognised and replaced by the same
+dispatch done directly on its network's subscriber table (what ``Network.notify`` does,
+without the two extra calls per frame); exceptions in a callback are logged and dropped,
+as canopen does.
 """
 
 from __future__ import annotations
 
+import logging
 import threading
 import time
-from typing import Optional
+from typing import Callable, Optional
 
 import can
+
+log = logging.getLogger(__name__)
+
+
+def _receiver(listener) -> Callable[[can.Message], None]:
+    """The function that hands one frame to ``listener``."""
+    from canopen.network import MessageListener
+
+    if type(listener) is not MessageListener:  # a subclass may do more: leave it alone
+        return listener.on_message_received
+    subs = listener.network.subscribers  # mutated in place by subscribe()/unsubscribe(), never replaced
+    scanner = listener.network.scanner
+    seen = scanner.on_message_received
+
+    def deliver(msg: can.Message) -> None:  # canopen.network.MessageListener + Network.notify
+        if msg.is_error_frame or msg.is_remote_frame:
+            return
+        can_id = msg.arbitration_id
+        callbacks = subs.get(can_id)
+        if callbacks:
+            data, ts = msg.data, msg.timestamp
+            try:
+                for callback in callbacks:
+                    callback(can_id, data, ts)
+            except Exception as err:  # noqa: BLE001 - as canopen's listener: CAN processing goes on
+                log.error("%s", err)
+        seen(can_id)
+
+    return deliver
 
 
 class LoopbackHub:
@@ -31,19 +68,20 @@ class LoopbackHub:
         b = LoopbackBus(self, **kwargs)
         with self._lock:
             self._buses = self._buses + [b]
+            self._route()
         return b
 
     def _remove(self, b: "LoopbackBus") -> None:
         with self._lock:
             self._buses = [x for x in self._buses if x is not b]
+            self._route()
+        b._peers = ()
 
-    def _deliver(self, sender: "LoopbackBus", msg: can.Message) -> None:
-        self.frames += 1
-        msg.timestamp = time.time()
-        for b in self._buses:  # a snapshot: the list is replaced, never mutated
-            if b is not sender:
-                for listener in b._listeners:
-                    listener.on_message_received(msg)
+    def _route(self) -> None:
+        """Each bus's receivers: the other buses' listeners (a new tuple, swapped in whole)."""
+        for b in self._buses:
+            b._peers = tuple(r for o in self._buses if o is not b for r in o._receivers)
+
 
 
 class LoopbackBus(can.BusABC):
@@ -52,16 +90,26 @@ class LoopbackBus(can.BusABC):
         self.channel_info = f"lockstep loopback {channel}"
         self._hub = hub
         self._listeners: list = []
+        self._receivers: tuple = ()
+        self._peers: tuple = ()  # the hub's receivers of this bus's frames
         self._closed = threading.Event()
 
     def attach(self, listeners) -> None:
-        """Deliver this node's frames synchronously to these python-can listeners."""
+        """Deliver the other nodes' frames synchronously to these python-can listeners."""
         self._listeners = list(listeners)
+        with self._hub._lock:
+            self._receivers = tuple(_receiver(x) for x in self._listeners)
+            if not self._closed.is_set():
+                self._hub._route()
 
     def send(self, msg: can.Message, timeout: Optional[float] = None) -> None:
         if self._closed.is_set():
             raise can.CanOperationError("lockstep loopback bus is shut down")
-        self._hub._deliver(self, msg)
+        hub = self._hub
+        hub.frames += 1
+        msg.timestamp = time.time()
+        for deliver in self._peers:  # a snapshot: the tuple is replaced, never mutated
+            deliver(msg)
 
     def recv(self, timeout: Optional[float] = None):
         """Nothing is ever queued (frames arrive through attach()); returns None soon, so
