@@ -500,6 +500,9 @@ class CanopenHardware(Hardware):
         self._escalated = False
         try:
             self._send_rpdos((CW_QUICK_STOP,) * 3, (0, 0, 0))
+            # a drive applies a synchronous RPDO at the next SYNC: send it now, whether or not
+            # the loop cycles again
+            self._send((self._sync_msg,), "SYNC after the quick stop")
             return
         except HalOperationError as err:
             log.error("fault reaction: quick-stop RPDOs could not be sent (%s); trying SDO, then NMT", err)
