@@ -146,13 +146,16 @@ def load_run(path: Path | str, label: Optional[str] = None) -> Run:
 
     start_ns = lg.start_ns
     faults, stops = [], []
+    finished = False  # the ramped stop that disables the drives after a finished plan is no interruption
     for e in lg.messages("/events"):
         ts = e.get("timestamp", {})
         te = (ts.get("sec", 0) * 1_000_000_000 + ts.get("nsec", 0) - start_ns) * 1e-9
         msg = e.get("message", "")
+        if msg.startswith("plan ") and msg.endswith(" finished"):
+            finished = True
         if e.get("level", 0) >= 4:
             faults.append((te, msg))
-        elif "stop" in msg and ("ramped" in msg or "requested" in msg or "signal" in msg):
+        elif "stop" in msg and ("ramped" in msg or "requested" in msg or "signal" in msg) and not finished:
             stops.append((te, msg))
     missed = []
     prev = 0
