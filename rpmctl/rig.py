@@ -132,6 +132,17 @@ class Rig:
     def truth(self):
         return None if self.sim is None else self.sim.truth
 
+    def let_time_pass(self, seconds: float) -> None:
+        """Time for the drives' own reactions (e.g. after a fault that stopped the cycle, before
+        ``hw.drives_report()``): in lockstep the simulated clock runs without SYNC (the drives'
+        heartbeat consumers and SYNC watch fire as on a real bus); otherwise it is wall time."""
+        if self.sim is not None and self.lockstep:
+            self.sim.advance(seconds)
+        else:
+            import time
+
+            time.sleep(seconds)
+
     def close(self) -> None:
         try:
             self.hardware.shutdown()

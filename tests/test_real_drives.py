@@ -635,3 +635,18 @@ def test_a_build_with_inverted_polarity_needs_a_profile_that_says_so(tmp_path, r
         cycle(hw, 10 + k, (0.0, 3.2, 0.0))
     hw.read(0.1)
     assert rig.sim.drives[1].target_permille == 100  # the torque keeps the mechanical sign
+
+
+def test_rig_lets_time_pass_for_the_drives_own_reaction(profile, rigs):
+    rig = make_rig(rigs, profile, C.load_sim_build("table1-b"), events=[FaultEvent("send_error", at_cycle=30)])
+    hw = rig.hardware
+    hw.configure()
+    hw.activate()
+    with pytest.raises(HalOperationError):
+        for k in range(100, 200):
+            cycle(hw, k)
+    hw.mark_fault("send failed")
+    rig.let_time_pass(0.5)
+    report = hw.drives_report()  # the master cannot send: what it heard (EMCY) and the last TPDO
+    assert all(d["emcy"] == ["0x8130"] for d in report)
+    assert rig.sim.states() == (S.FAULT,) * 3
