@@ -65,6 +65,10 @@ class ServiceConfig(BaseModel):
     outbox_messages: int = Field(64, ge=4, le=100_000)  # progress beyond this is dropped (counted)
     max_dropped_messages: int = Field(40, ge=1, le=1_000_000)  # then the client is disconnected
     status_interval_s: float = Field(1.0, gt=0, le=60)
+    # the daemon's other threads (socket, jobs, the CANopen receiver) at a low SCHED_FIFO priority when
+    # the profile asks for real time: outside load then cannot preempt a thread that holds the GIL
+    # the loop needs (measured with two busy processes: 180 ms stalls without); 0: leave them alone
+    helper_rt_priority: int = Field(10, ge=0, le=98)
     progress_interval_s: float = Field(0.25, ge=0.001, le=60)  # a job's progress messages
     client_send_buffer_bytes: Optional[int] = Field(None, ge=1024, le=16 * 1024 * 1024)  # SO_SNDBUF; None: the system's
 
@@ -385,14 +389,15 @@ class Daemon:
         return "reloaded"
 
     # ------------------------------------------------------------ lifecycle
-    @staticmethod
-    def _warm_imports() -> None:
+    def _warm_imports(self) -> None:
         """Import what jobs need before the loop thread starts: a C extension's module
         initialisation holds the GIL for tens of milliseconds (measured: a 49 ms SYNC gap at
         the first calibrate when scipy was imported by the job thread)."""
         import scipy.optimize  # noqa: F401
 
         from .calibration import collect, params, run  # noqa: F401
+
+        jobs.run_metadata("warm-up", self.profile, self.build)  # imports every library it names (ruckig, mcap, ...)
 
     def _bring_up(self) -> None:
         self._warm_imports()
@@ -422,7 +427,19 @@ class Daemon:
         eng.runner.close()
         eng.rig.close()
 
+    def _helper_priority(self) -> None:
+        """Before any thread starts (threads inherit it); children reset to normal scheduling."""
+        prio = self.cfg.helper_rt_priority
+        if not prio or not self.profile.control.realtime:
+            return
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO | getattr(os, "SCHED_RESET_ON_FORK", 0), os.sched_param(prio))
+            log.info("helper threads at SCHED_FIFO %d", prio)
+        except (PermissionError, OSError, AttributeError) as err:
+            log.info("helper threads at normal priority (SCHED_FIFO refused: %s)", getattr(err, "strerror", err))
+
     def serve(self) -> int:
+        self._helper_priority()
         self._open_socket()
         for sig in (signal.SIGTERM, signal.SIGINT):
             signal.signal(sig, lambda *_: self.shutdown.set())

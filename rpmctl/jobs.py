@@ -176,8 +176,23 @@ class Engine:
             loop.recorder = recorder
         self.call(swap)
 
+    ready_wait_s = 1.0  # how long enable() waits for a moment of readiness (fresh TPDOs may miss a cycle)
+
     def enable(self) -> None:
-        """Enable through the loop and wait until it holds the measured pose."""
+        """Enable through the loop and wait until it holds the measured pose.  A refusal
+        because a reading was not fresh is retried for ``ready_wait_s``; the loop decides."""
+        loop = self.loop
+        t_end = time.monotonic() + self.ready_wait_s
+        while True:
+            try:
+                self._enable_once()
+                return
+            except SafetyFault as err:
+                if err.reason != "not_ready" or time.monotonic() >= t_end or loop.mode is not Mode.IDLE:
+                    raise
+            self.wait(lambda: False, 2 * self.profile.period_s)
+
+    def _enable_once(self) -> None:
         loop = self.loop
         if loop.mode is Mode.FAULT:
             raise SafetyFault("fault_active", f"{loop.fault.reason if loop.fault else 'fault'}: reset the fault first")

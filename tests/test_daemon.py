@@ -205,12 +205,15 @@ def test_fuzzed_requests_get_a_reply(fuzz_daemon, payload):
     assert p.poll() is None
 
 
-@pytest.fixture(scope="module")
-def fuzz_daemon(tmp_path_factory):
-    tmp = tmp_path_factory.mktemp("fuzz")
-    sock = str(tmp / "c.sock")
+@pytest.fixture
+def fuzz_daemon(tmp_path):
+    """One daemon for the fuzz test only (a daemon left running would load the later tests)."""
+    sock = str(tmp_path / "c.sock")
+    cfg = tmp_path / "fuzz.yaml"
+    cfg.write_text(yaml.safe_dump({"profile": str(ROOT / "tests/data/profile-service.yaml"), "socket": sock,
+                                   "log_dir": str(tmp_path)}))
     env = dict(os.environ, PYTHONPATH=str(ROOT))
-    p = subprocess.Popen(RPMCTL + ["serve", "--socket", sock], cwd=ROOT, env=env,
+    p = subprocess.Popen(RPMCTL + ["serve", "--config", str(cfg)], cwd=ROOT, env=env,
                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     t = time.monotonic()
     while not os.path.exists(sock) and time.monotonic() - t < 20:
