@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Annotated, Any, Literal, Optional, Union
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from .errors import ConfigError
 from .kinematics import Geometry
@@ -84,7 +84,7 @@ class BusModel(BaseModel):
     model_config = _frozen()
     interface: Optional[str] = "virtual"
     channel: Optional[Union[str, int]] = "rpmctl"
-    bitrate: int = Field(1_000_000, ge=10_000, le=1_000_000)
+    bitrate: int = Field(1_000_000, ge=10_000, le=1_000_000, description="CAN bit rate, bit/s")
     options: dict[str, Any] = Field(default_factory=dict)
     simulate: bool = Field(True, description="start the built-in simulated drives on this bus")
     master_node_id: int = Field(127, ge=1, le=127)
@@ -121,7 +121,8 @@ class BusModel(BaseModel):
 
 class ControlModel(BaseModel):
     model_config = _frozen()
-    rate_hz: float = Field(1000, ge=100, le=1000)
+    rate_hz: float = Field(1000, ge=100, le=1000, description="the control loop's rate; the CAN budget tops out "
+                           "near 1 kHz")
     kp_n_per_m: tuple[Annotated[float, Field(ge=0, le=1e7)], Annotated[float, Field(ge=0, le=1e7)]] = (35000, 35000)
     kv_n_s_per_m: tuple[Annotated[float, Field(ge=0, le=1e5)], Annotated[float, Field(ge=0, le=1e5)]] = (300, 300)
     velocity_filter_hz: float = Field(150, ge=0, le=5000, description="first-order low-pass on joint rates, 0 = off")
@@ -140,8 +141,8 @@ class LimitsModel(BaseModel):
     max_jerk_m_s3: float = Field(2000, gt=0, le=1e6)
     max_joint_velocity_rad_s: float = Field(6.0, gt=0, le=100)
     min_singularity_margin: float = Field(0.15, ge=0, le=1)
-    workspace_x_mm: tuple[float, float] = (40, 500)
-    workspace_y_mm: tuple[float, float] = (20, 480)
+    workspace_x_mm: tuple[Mm, Mm] = Field((40, 500), description="[low, high] of the box the end-effector stays in")
+    workspace_y_mm: tuple[Mm, Mm] = Field((20, 480), description="[low, high] of the box the end-effector stays in")
     following_error_mm: float = Field(5.0, gt=0, le=100, description="allowed task-space error at rest")
     following_error_per_m_s_mm: float = Field(20.0, ge=0, le=1000, description="added per m/s of reference speed")
     saturation_time_s: float = Field(0.2, gt=0, le=10, description="torque saturated longer than this faults")
@@ -149,9 +150,16 @@ class LimitsModel(BaseModel):
     encoder_jump_factor: float = Field(3.0, ge=1, le=100, description="x max joint velocity x period")
     stop_time_s: float = Field(0.15, gt=0, le=5, description="ramped stop duration")
     task_mass_estimate_kg: float = Field(3.0, gt=0, le=100, description="for the torque check before motion")
-    closure_tolerance_mm: float = Field(5.0, gt=0, le=100,
+    closure_tolerance_mm: float = Field(4.0, gt=0, le=100,
                                         description="the three chains must agree on the end-effector point within this")
     max_stall_s: float = Field(0.05, gt=0, le=5, description="longest time between two completed cycles")
+
+    @field_validator("workspace_x_mm", "workspace_y_mm")
+    @classmethod
+    def _ordered(cls, v):
+        if not v[0] < v[1]:
+            raise ValueError(f"must be [low, high] with low < high, got {list(v)}")
+        return v
 
 
 class RobotProfile(BaseModel):
@@ -175,6 +183,30 @@ class RobotProfile(BaseModel):
             raise ValueError(f"drives: node ids must be distinct, got {ids}")
         if self.bus.master_node_id in ids:
             raise ValueError(f"bus.master_node_id {self.bus.master_node_id} collides with a drive node id {ids}")
+        return self
+
+    @model_validator(mode="after")
+    def _workspace_reachable(self):
+        """The workspace box must lie where the geometry reaches: inside the box around the
+        three chains' outer reach, and holding points that every chain reaches."""
+        import numpy as np
+
+        from .kinematics import inverse
+
+        g = self.geometry.to_geometry()
+        reach = (g.active + g.passive) * 1e3
+        base = g.base * 1e3
+        (x0, x1), (y0, y1) = self.limits.workspace_x_mm, self.limits.workspace_y_mm
+        for key, (lo, hi), axis in (("workspace_x_mm", (x0, x1), 0), ("workspace_y_mm", (y0, y1), 1)):
+            rlo, rhi = float(np.min(base[:, axis] - reach)), float(np.max(base[:, axis] + reach))
+            if lo < rlo or hi > rhi:
+                raise ValueError(f"limits.{key} = {[lo, hi]}: outside what the geometry can reach on that axis "
+                                 f"({rlo:.0f}..{rhi:.0f} mm: base points +- active + passive link)")
+        xs, ys = np.meshgrid(np.linspace(x0, x1, 25), np.linspace(y0, y1, 25))
+        q = inverse(g, np.stack((xs.ravel(), ys.ravel()), axis=-1) * 1e-3, check=False)
+        if not np.any(np.all(np.isfinite(q), axis=-1)):
+            raise ValueError(f"limits.workspace_x_mm {[x0, x1]} x workspace_y_mm {[y0, y1]}: no point of this box is "
+                             "reached by all three chains")
         return self
 
     @property
@@ -250,7 +282,15 @@ class SimBuildModel(BaseModel):
 
 
 # ------------------------------------------------------------------- trajectories
-Point = tuple[float, float]
+def _metres(v: float) -> float:
+    if not -2.0 <= v <= 2.0:
+        hint = f"; {v:g} looks like millimetres: write {v / 1000:g}" if 10 <= abs(v) <= 2000 else ""
+        raise ValueError(f"{v:g} m is outside -2..2 m: this key is in metres (its name ends in _m){hint}")
+    return v
+
+
+Metre = Annotated[float, AfterValidator(_metres)]
+Point = tuple[Metre, Metre]
 
 
 class LinePath(BaseModel):
@@ -299,6 +339,8 @@ class MotionModel(BaseModel):
     max_acceleration_m_s2: float = Field(gt=0, le=200)
     max_jerk_m_s3: Optional[float] = Field(None, gt=0, le=1e6)
     stop_at_corners: bool = True
+    blend_tolerance_mm: float = Field(1.0, gt=0, le=50, description="with stop_at_corners: false, each corner is "
+                                      "replaced by a smooth blend that stays within this distance of the path")
 
     @model_validator(mode="after")
     def _jerk(self):
@@ -349,8 +391,97 @@ def _fmt_loc(loc) -> str:
     return out or "(top level)"
 
 
-def _format_errors(source: str, err: ValidationError) -> str:
-    lines = []
+UNITS = (  # key suffix -> unit, longest first
+    ("_n_s_per_m", "N s/m"), ("_n_per_m", "N/m"), ("_nm_s_per_rad", "N*m s/rad"), ("_kg_m2", "kg m^2"),
+    ("_rad_s", "rad/s"), ("_m_s3", "m/s^3"), ("_m_s2", "m/s^2"), ("_m_s", "m/s"), ("_mnm", "mN*m"),
+    ("_permille", "per mille"), ("_per_m_s_mm", "mm per m/s"), ("_mm", "mm"), ("_hz", "Hz"), ("_us", "us"),
+    ("_ms", "ms"), ("_deg", "deg"), ("_rad", "rad"), ("_nm", "N*m"), ("_kg", "kg"), ("_m", "m"), ("_s", "s"),
+)
+_BOUND_TYPES = {"greater_than", "greater_than_equal", "less_than", "less_than_equal"}
+
+
+def _unit_of(key: str) -> str:
+    for suffix, unit in UNITS:
+        if key.endswith(suffix):
+            return unit
+    return ""
+
+
+def _unwrap(ann):
+    """Optional[X] -> X; Annotated[X, ...] -> (X, metadata)."""
+    import typing
+
+    meta = []
+    while True:
+        origin = typing.get_origin(ann)
+        if origin is Annotated:
+            args = typing.get_args(ann)
+            ann = args[0]
+            for m in args[1:]:
+                meta += list(getattr(m, "metadata", [m]))
+            continue
+        if origin is Union:
+            args = [a for a in typing.get_args(ann) if a is not type(None)]
+            if len(args) == 1:
+                ann = args[0]
+                continue
+        return ann, meta
+
+
+def _field_at(model, loc):
+    """The (field name, metadata, description) that ``loc`` points at in ``model``, or None."""
+    import typing
+
+    cls, ann, meta, name, desc = model, None, [], None, None
+    for part in loc:
+        if isinstance(part, int):
+            args = typing.get_args(ann) if ann is not None else ()
+            if not args:
+                return None
+            item = args[0] if (len(args) == 2 and args[1] is Ellipsis) else (args[part] if part < len(args) else None)
+            if item is None:
+                return None
+            ann, m2 = _unwrap(item)
+            meta = m2 or meta
+            cls = ann if isinstance(ann, type) and issubclass(ann, BaseModel) else None
+            continue
+        if cls is None:
+            return None
+        f = cls.model_fields.get(part)
+        if f is None:
+            return None
+        name, desc = part, f.description
+        ann, m2 = _unwrap(f.annotation)
+        meta = list(f.metadata) + m2
+        cls = ann if isinstance(ann, type) and issubclass(ann, BaseModel) else None
+    return name, meta, desc
+
+
+def _range_text(meta, unit: str) -> str:
+    lo = hi = None
+    lo_open = hi_open = False
+    for m in meta:
+        for attr, is_lo, is_open in (("ge", True, False), ("gt", True, True), ("le", False, False), ("lt", False, True)):
+            v = getattr(m, attr, None)
+            if v is not None:
+                if is_lo:
+                    lo, lo_open = v, is_open
+                else:
+                    hi, hi_open = v, is_open
+    u = f" {unit}" if unit else ""
+    if lo is not None and hi is not None:
+        return f"allowed {'(' if lo_open else ''}{lo:g}..{hi:g}{')' if hi_open else ''}{u}"
+    if lo is not None:
+        return f"allowed {'>' if lo_open else '>='} {lo:g}{u}"
+    if hi is not None:
+        return f"allowed {'<' if hi_open else '<='} {hi:g}{u}"
+    return ""
+
+
+def _format_errors(source: str, err: ValidationError, model=None) -> tuple[str, Optional[str]]:
+    """pydantic's errors in the project's words: file, key, value, the allowed range with its
+    unit, what the key means. Returns the text and the first key's dotted path."""
+    lines, first = [], None
     for e in err.errors():
         # drop the union tag pydantic inserts after "path" (path.line.start_m -> path.start_m)
         raw = list(e["loc"])
@@ -360,13 +491,27 @@ def _format_errors(source: str, err: ValidationError) -> str:
         if len(shown) > 60:
             shown = shown[:57] + "..."
         msg = e["msg"]
+        key = _fmt_loc(loc)
+        first = first or key
         if e["type"] == "extra_forbidden":
             msg = "unknown key"
         elif e["type"] == "missing":
             msg = "required key is missing"
             shown = None
-        lines.append(f"{source}: {_fmt_loc(loc)}" + (f" = {shown}" if shown is not None else "") + f": {msg}")
-    return "\n".join(lines)
+        elif e["type"] == "value_error":
+            msg = msg.removeprefix("Value error, ")
+            if not loc:  # a check across keys: the message names them
+                shown = None
+        elif e["type"] in _BOUND_TYPES and model is not None:
+            found = _field_at(model, [p for p in loc if not (isinstance(p, str) and p in PATH_KINDS)])
+            if found is not None:
+                name, meta, desc = found
+                rng = _range_text(meta, _unit_of(name))
+                if rng:
+                    msg = rng + (f" ({desc})" if desc else "")
+        head = f"{source}: {key}" + (f" = {shown}" if shown is not None else "") if loc else f"{source}"
+        lines.append(f"{head}: {msg}")
+    return "\n".join(lines), first
 
 
 def _read_yaml(path: Path) -> tuple[dict, bytes]:
@@ -389,7 +534,8 @@ def _validate(model, data: dict, source: str):
     try:
         return model.model_validate(data)
     except ValidationError as err:
-        raise ConfigError(_format_errors(source, err)) from None
+        text, field = _format_errors(source, err, model)
+        raise ConfigError(text, field=field) from None
 
 
 def default_profile_path() -> Path:

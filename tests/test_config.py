@@ -33,11 +33,16 @@ def test_profiles_load_and_are_frozen(profile, build):
 
 
 @pytest.mark.parametrize("path,value,needle", [
-    (("control", "rate_hz"), 5000, "control.rate_hz = 5000: Input should be less than or equal to 1000"),
-    (("control", "rate_hz"), 10, "greater than or equal to 100"),
+    (("control", "rate_hz"), 5000, "control.rate_hz = 5000: allowed 100..1000 Hz (the control loop's rate"),
+    (("control", "rate_hz"), 10, "control.rate_hz = 10: allowed 100..1000 Hz"),
     (("geometry", "working_mode"), [1, 0, 1], "geometry.working_mode[1] = 0"),
-    (("geometry", "active_link_mm"), [244, -1, 244], "geometry.active_link_mm[1] = -1"),
-    (("bus", "bitrate"), 5, "bus.bitrate = 5"),
+    (("geometry", "active_link_mm"), [244, -1, 244], "geometry.active_link_mm[1] = -1: allowed (10..2000 mm"),
+    (("bus", "bitrate"), 5, "bus.bitrate = 5: allowed 10000..1e+06"),
+    (("limits", "workspace_x_mm"), [1e12, 500], "limits.workspace_x_mm[0] = 1000000000000.0: allowed -2000..2000 mm"),
+    (("limits", "workspace_x_mm"), [40, -1e9], "limits.workspace_x_mm[1] = -1000000000.0: allowed -2000..2000 mm"),
+    (("limits", "workspace_x_mm"), [500, 40], "limits.workspace_x_mm = [500, 40]: must be [low, high] with low < high"),
+    (("limits", "workspace_y_mm"), [-1500, 480], "limits.workspace_y_mm = [-1500.0, 480.0]: outside what the geometry"),
+    (("limits", "workspace_y_mm"), [900, 950], "no point of this box is reached by all three chains"),
     (("drives",), None, "drives"),
 ])
 def test_profile_errors_name_key_value_and_range(tmp_path, path, value, needle):
@@ -51,6 +56,18 @@ def test_profile_errors_name_key_value_and_range(tmp_path, path, value, needle):
         C.load_profile(p)
     assert str(p) in str(exc.value)
     assert needle in str(exc.value)
+
+
+def test_metres_that_look_like_millimetres_say_so(tmp_path):
+    t = yaml.safe_load(open("profiles/trajectories/line.yaml"))
+    t["path"]["start_m"] = [220, 190]
+    with pytest.raises(ConfigError, match=r"path.start_m\[0\] = 220: .*in metres.*looks like millimetres: write 0.22"):
+        C.load_trajectory(write(tmp_path, "t.yaml", t))
+
+
+def test_a_wrong_builtin_name_lists_the_names_and_the_close_one():
+    with pytest.raises(ConfigError, match=r"did you mean 'line'\?.*line-ruckig"):
+        C.load_trajectory("lien")
 
 
 def test_unknown_key_is_named(tmp_path):
