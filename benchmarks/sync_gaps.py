@@ -152,7 +152,7 @@ def measure(tmp: Path, *, slow_client: bool = False, max_stall_s: float | None =
                                                  following_error_per_m_s_mm=50)
         prof["bus"].update(interface="socketcand", channel="can0", simulate=False,
                            options={"host": "127.0.0.1", "port": port, "tcp_tune": True},
-                           tpdo_wait_fraction=0.8, stale_cycles_fault=10)
+                           tpdo_wait_fraction=0.8, stale_cycles_fault=10 if max_stall_s is None else 50)
         pf = tmp / "robot-socketcand.yaml"
         pf.write_text(yaml.safe_dump(prof))
         sock = str(tmp / "gaps.sock")

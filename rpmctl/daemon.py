@@ -439,6 +439,9 @@ class Daemon:
             log.info("helper threads at normal priority (SCHED_FIFO refused: %s)", getattr(err, "strerror", err))
 
     def serve(self) -> int:
+        # with mlockall(MCL_FUTURE) every new thread's stack is locked in at creation (8 MiB by
+        # default): small stacks keep a job's threads (recorder writer, ...) cheap to start
+        threading.stack_size(1 << 20)
         self._helper_priority()
         self._open_socket()
         for sig in (signal.SIGTERM, signal.SIGINT):

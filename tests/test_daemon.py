@@ -151,8 +151,8 @@ def test_jobs_over_the_control_socket(daemon, tmp_path):
     ok(c.request({"cmd": "enable"}), state="holding")
     got = job_replies(c, track_req(ROOT / "profiles/trajectories/line.yaml", output=str(tmp_path / "j.mcap")))
     started(got)
-    assert any(r.get("event") == "progress" for r in got)
     done = ok(got[-1], event="done", outcome="completed", fault=None)
+    assert any(r.get("event") == "progress" for r in got), got
     assert max(done["max_error_mm"]) < 3.0 and done["path_cycles"] > 100
     assert [d["state"] for d in done["drives_after"]] == ["OPERATION ENABLED"] * 3
     with open(tmp_path / "j.mcap", "rb") as f:
