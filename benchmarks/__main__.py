@@ -1,7 +1,12 @@
 """rpmctl's figures, measured and printed: ``python -m benchmarks [--seconds 30] [--quick]``.
 
-Each figure with its spread, the target and whether it was met.  Timing on a shared
-2-core machine varies from run to run: rerun before relying on one figure.
+Each figure with its spread, the target and whether it was met, and at the end the table of
+issue 15 (every row measured in this one run, with its target, met / not met and a ratio to
+a reference measured in the same run where one exists: ``cyclictest`` from rt-tests for the
+loop's lateness, the controller's own compute for the simulator's cycle).  Timing on a
+shared 2-core machine varies from run to run: rerun before relying on one figure.  The run
+ends by itself in every mode (children are stopped, queues are not joined to dead
+processes, and threads left behind by a library are reported, then not waited for).
 """
 
 from __future__ import annotations
@@ -10,10 +15,12 @@ import argparse
 import json
 import math
 import os
+import shutil
 import statistics
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -28,6 +35,8 @@ from rpmctl import jobs  # noqa: E402
 from rpmctl import kinematics as K  # noqa: E402
 
 RESULTS: list[dict] = []
+TABLE: list[dict] = []  # issue 15's rows, printed together at the end
+LOAD0 = os.getloadavg()[0]
 
 
 def report(name, value, unit, target=None, ok=None, spread=None, note=""):
@@ -37,6 +46,25 @@ def report(name, value, unit, target=None, ok=None, spread=None, note=""):
     t = f"  target {target}" if target else ""
     sp = f"  ({spread})" if spread else ""
     print(f"{name:46s} {value}{unit and ' ' + unit}{sp}{t}{mark}{('  ' + note) if note else ''}", flush=True)
+
+
+def table_row(figure, value, target, met, reference="", note=""):
+    """A row of issue 15's table (printed at the end, in the issue's order)."""
+    TABLE.append({"figure": figure, "value": value, "target": target, "met": met, "reference": reference,
+                  "note": note})
+
+
+def rpmctl_json(args, timeout=600):
+    """``rpmctl ARGS --json`` in a child process (the command as a user runs it): its JSON, or an error dict."""
+    cmd = [sys.executable, "-m", "rpmctl.cli"] + list(args) + ["--json"]
+    try:
+        p = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=timeout)
+    except subprocess.TimeoutExpired:
+        return {"error": f"timed out after {timeout} s: {' '.join(args)}"}
+    try:
+        return json.loads(p.stdout)
+    except json.JSONDecodeError:
+        return {"error": f"exit {p.returncode}: {(p.stderr or p.stdout)[-400:]}"}
 
 
 def timeit(fn, n=20000, repeat=5):
@@ -148,23 +176,12 @@ def bench_cyclic_frames():
 
 
 # ------------------------------------------------------------------ recorder: thread or process
-def _writer_process(q, path):
-    """The alternative: the MCAP writer in a process of its own, fed by a multiprocessing queue."""
-    from rpmctl.recorder import Recorder
-
-    rec = Recorder(path)
-    while True:
-        item = q.get()
-        if item is None:
-            break
-        rec._write(item)
-    rec.close()
-
-
 def bench_recorder():
     print("\n== recorder: writer thread (kept) vs writer process, one cycle = 6 records ==")
     import multiprocessing as mp
+    import queue as queue_mod
 
+    from benchmarks.recorder_proc import writer_process
     from rpmctl.recorder import Recorder
 
     js = (0.9, 3.0, -1.1, 0.0, 0.0, 0.0, 972217, 3168096, -1204501, float("nan"), float("nan"), float("nan"),
@@ -183,114 +200,87 @@ def bench_recorder():
         put_thread = (time.perf_counter() - t) / n * 1e6
         rec.close()
         total_thread = time.perf_counter() - t
+        # the writer's own cost per cycle (what it takes from the loop's GIL in lockstep)
+        rec = Recorder(Path(tmp) / "w.mcap")
+        t = time.thread_time()
+        for k in range(n // 4):
+            for topic, v in cycle:
+                rec._write((topic, k * 1e-3, v))
+        writer_us = (time.thread_time() - t) / (n // 4) * 1e6
+        rec.close()
         ctx = mp.get_context("spawn")
         q = ctx.Queue(maxsize=200_000)
-        proc = ctx.Process(target=_writer_process, args=(q, str(Path(tmp) / "p.mcap")))
+        proc = ctx.Process(target=writer_process, args=(q, str(Path(tmp) / "p.mcap")), daemon=True)
         proc.start()
-        time.sleep(1.0)  # let it import
-        t = time.perf_counter()
-        for k in range(n):
-            for topic, v in cycle:
-                q.put((topic, k * 1e-3, v))
-        put_proc = (time.perf_counter() - t) / n * 1e6
-        q.put(None)
-        proc.join()
-        total_proc = time.perf_counter() - t
+        put_proc = total_proc = None
+        try:
+            time.sleep(1.0)  # let it import
+            t = time.perf_counter()
+            for k in range(n):
+                if k % 1000 == 0 and not proc.is_alive():
+                    raise RuntimeError(f"the writer process exited with {proc.exitcode}")
+                for topic, v in cycle:
+                    q.put((topic, k * 1e-3, v), timeout=10)
+            put_proc = (time.perf_counter() - t) / n * 1e6
+            q.put(None, timeout=10)
+            proc.join(60)
+            total_proc = time.perf_counter() - t
+        except (RuntimeError, queue_mod.Full) as err:
+            print(f"   writer process: {err}")
+        finally:
+            if proc.is_alive():
+                proc.terminate()
+                proc.join(5)
+            q.cancel_join_thread()  # never block the exit on a feeder writing to a dead child's pipe
+            q.close()
     report("loop side, thread: 6 x record() (deque append)", round(put_thread, 2), "us per cycle", ok=None)
-    report("loop side, process: 6 x multiprocessing put", round(put_proc, 2), "us per cycle",
-           note=f"{put_proc / put_thread:.1f}x the thread's cost, paid inside the cycle")
-    report("writer throughput, thread / process", f"{6 * n / total_thread:.0f} / {6 * n / total_proc:.0f}", "records/s",
-           note="the thread is kept: the loop pays least; its GIL share shows in the real-time figures")
+    report("writer thread's own CPU per cycle (encode + mcap add_message)", round(writer_us, 1), "us per cycle",
+           note="shares the loop's GIL: in lockstep it adds to the wall time")
+    if put_proc is not None:
+        report("loop side, process: 6 x multiprocessing put", round(put_proc, 2), "us per cycle",
+               note=f"{put_proc / put_thread:.1f}x the thread's cost, paid inside the cycle")
+        report("writer throughput, thread / process", f"{6 * n / total_thread:.0f} / {6 * n / total_proc:.0f}",
+               "records/s", note="the thread is kept: the loop pays least; its GIL share shows in the real-time figures")
+    else:
+        report("writer process", "failed", "", ok=False)
 
 
 # ------------------------------------------------------------------ 3. lockstep
-def bench_lockstep():
-    print("\n== lockstep simulator ==")
-    prof = C.load_profile()
-    build = C.load_sim_build()
-    traj = C.load_trajectory("line")
-    speeds = []
-    with tempfile.TemporaryDirectory() as tmp:
-        for k in range(3):
-            res = jobs.track(prof, build, traj, output=Path(tmp) / f"l{k}.mcap")
-            speeds.append(res.summary["loop"]["speed_x_realtime"])
-    med = statistics.median(speeds)
-    report("lockstep speed, paper's line, recording on", med, "x real time", ">= 5", med >= 5,
-           spread=f"{min(speeds)}-{max(speeds)}")
+def bench_lockstep(tmp: Path) -> Path:
+    """``rpmctl track line --json`` three times (as a user runs it), and where a cycle's time goes."""
+    print("\n== lockstep simulator: rpmctl track line --json (paper's line, 1 kHz, recording on) ==")
+    from benchmarks import breakdown
 
-
-# ------------------------------------------------------------------ 1. real time
-def bench_realtime(seconds: float):
-    print(f"\n== real-time loop at 1 kHz for {seconds:g} s, recording on ==")
-    import yaml
-
-    d = yaml.safe_load(open("profiles/trajectories/line.yaml"))
-    d["repeats"] = max(1, int(seconds / 0.85) + 1)  # one pass of the line with its settle: ~0.9 s
-    prof = C.load_profile()
-    build = C.load_sim_build()
-    with tempfile.TemporaryDirectory() as tmp:
-        tp = Path(tmp) / "long.yaml"
-        tp.write_text(yaml.safe_dump(d))
-        traj = C.load_trajectory(tp)
-        res = jobs.track(prof, build, traj, output=Path(tmp) / "rt.mcap", lockstep=False)
-    s = res.summary
-    lp = s["loop"]
-    lat, cmp_ = lp["lateness_us"], lp["compute_us"]
-    rt = lp["realtime"] or {}
-    fifo = str(rt.get("sched_fifo", "")).startswith("on")
-    print(f"   real-time settings: {', '.join(f'{k} {v}' for k, v in rt.items())}")
-    report("run length", lp["sim_s"], "s", ">= 30", lp["sim_s"] >= 30 or None)
-    report("lateness p50 / p99 / p99.9 / max", f"{lat['p50']} / {lat['p99']} / {lat['p99.9']} / {lat['max']}", "us",
-           "p99 <= 200" + ("" if fifo else " (SCHED_FIFO refused)"), lat["p99"] <= 200 if fifo else None)
-    report("missed cycles", f"{s['missed_cycles']} ({lp['missed_pct']} %)", "", "<= 0.5 %", lp["missed_pct"] <= 0.5)
-    stp = lp["step_us"]
-    report("compute p50 / p99 (estimate, reference, control, checks, record)", f"{cmp_['p50']} / {cmp_['p99']}", "us",
-           "p99 <= 100", cmp_["p99"] <= 100)
-    report("whole step p50 / p99 incl. the HAL and the inline simulator", f"{stp['p50']} / {stp['p99']}", "us",
-           note="the loopback simulator runs inside read(): its physics and frames count here")
-    report("recorder drops", s["recorder_dropped"], "", "0", s["recorder_dropped"] == 0)
-    if s["fault"]:
-        report("fault during the run", s["fault"]["reason"], "", ok=False)
-    return s
-
-
-def bench_realtime_process(seconds: float):
-    """The simulator in its own process, over the loopback socketcand server."""
-    print(f"\n== real-time loop at 1 kHz for {seconds:g} s, simulator in its own process (socketcand) ==")
-    import yaml
-
-    port = 29700 + os.getpid() % 200
-    sim = subprocess.Popen([sys.executable, "-m", "rpmctl.cli", "sim", "--listen", f"127.0.0.1:{port}"], cwd=ROOT,
-                           stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    try:
-        assert "ready" in sim.stdout.readline()
-        with tempfile.TemporaryDirectory() as tmp:
-            pd = yaml.safe_load(open("profiles/robot.yaml"))
-            pd["drives"] = str(ROOT / "profiles" / "drives.yaml")
-            pd["bus"].update(interface="socketcand", channel="can0", simulate=False,
-                             options={"host": "127.0.0.1", "port": port, "tcp_tune": True}, tpdo_wait_fraction=0.7)
-            pp = Path(tmp) / "p.yaml"
-            pp.write_text(yaml.safe_dump(pd))
-            d = yaml.safe_load(open("profiles/trajectories/line.yaml"))
-            d["repeats"] = max(1, int(seconds / 1.0))
-            tp = Path(tmp) / "long.yaml"
-            tp.write_text(yaml.safe_dump(d))
-            res = jobs.track(C.load_profile(pp), None, C.load_trajectory(tp), output=Path(tmp) / "p.mcap")
-        s = res.summary
+    speeds, per_cycle, compute = [], [], []
+    log = tmp / "line0.mcap"
+    for k in range(3):
+        s = rpmctl_json(["track", "line", "--standalone", "--no-progress", "--output", str(tmp / f"line{k}.mcap")])
+        if "loop" not in s:
+            report("rpmctl track line", "failed", "", ok=False, note=str(s.get("error", s))[:300])
+            continue
         lp = s["loop"]
-        lat, cmp_ = lp["lateness_us"], lp["compute_us"]
-        report("lateness p50 / p99 / p99.9 / max", f"{lat['p50']} / {lat['p99']} / {lat['p99.9']} / {lat['max']}",
-               "us", "p99 <= 200", lat["p99"] <= 200)
-        report("missed cycles", f"{s['missed_cycles']} ({lp['missed_pct']} %)", "", "<= 0.5 %", lp["missed_pct"] <= 0.5)
-        report("compute p50 / p99", f"{cmp_['p50']} / {cmp_['p99']}", "us", "p99 <= 100", cmp_["p99"] <= 100)
-        stp = lp["step_us"]
-        report("whole step p50 / p99 incl. waiting for TPDOs over TCP", f"{stp['p50']} / {stp['p99']}", "us")
-        if s["fault"]:
-            report("fault during the run", f"{s['fault']['reason']}: {s['fault']['detail']}", "", ok=False,
-                   note="three Python processes relaying frames over TCP on 2 cores")
-    finally:
-        sim.terminate()
-        sim.wait(10)
+        speeds.append(lp["speed_x_realtime"])
+        per_cycle.append(lp["wall_s"] / max(1, s["cycles"]) * 1e6)
+        compute.append(lp["compute_us"]["p50"])
+    if not speeds:
+        table_row("lockstep simulator, paper's line at 1 kHz, recording on", "failed", ">= 20x", False)
+        return log
+    med = statistics.median(speeds)
+    cyc, cmp_ = statistics.median(per_cycle), statistics.median(compute)
+    report("lockstep speed (speed_x_realtime)", med, "x real time", ">= 20", med >= 20,
+           spread=f"{min(speeds)}-{max(speeds)}")
+    report("lockstep cycle, all in (wall / cycles)", round(cyc, 1), "us",
+           note=f"{cyc / cmp_:.1f}x the controller's own compute p50 ({cmp_} us) in the same runs")
+    print("   where one cycle goes (instrumented run, python -m benchmarks.breakdown):")
+    try:
+        b = breakdown.measure(1)
+        breakdown.print_rows(b)
+    except Exception as err:  # noqa: BLE001 - a figure, not a reason to stop
+        print(f"   breakdown failed: {type(err).__name__}: {err}")
+    table_row("lockstep simulator, paper's line at 1 kHz, recording on (speed_x_realtime of rpmctl track --json)",
+              f"{med}x ({min(speeds)}-{max(speeds)})", ">= 20x", med >= 20,
+              f"one cycle {cyc:.0f} us = {cyc / cmp_:.1f}x the controller's compute p50 ({cmp_} us)")
+    return log
 
 
 # ------------------------------------------------------------------ 4. identification
@@ -324,24 +314,40 @@ def bench_identification(quick: bool):
 
 
 # ------------------------------------------------------------------ 5. replay
-def bench_replay():
-    print("\n== replay ==")
-    import yaml
+def bench_replay(log: Path):
+    print("\n== replay: rpmctl replay --json of the log the lockstep track wrote (through ControlLoop) ==")
+    runs = [rpmctl_json(["replay", str(log)]) for _ in range(3)] if log.exists() else []
+    runs = [r for r in runs if "speed_x_realtime" in r]
+    if not runs:
+        report("rpmctl replay", "failed", "", ok=False, note="no log from the lockstep runs" if not log.exists() else "")
+        table_row("rpmctl replay of a 1 kHz log (reading included), through ControlLoop", "failed", ">= 100x", False)
+        return
+    x = [r["speed_x_realtime"] for r in runs]
+    med = statistics.median(x)
+    s = runs[0]
+    per_cycle = s["wall_s"] / max(1, s["cycles"]) * 1e6
+    report(f"replay of a {s['duration_s']:.1f} s 1 kHz log (read + recompute)", med, "x real time", ">= 100",
+           med >= 100, spread=f"{min(x)}-{max(x)}",
+           note=("identical" if s["identical"] else "NOT identical") + f", {per_cycle:.1f} us per cycle")
+    table_row("rpmctl replay of a 1 kHz log (reading included), through ControlLoop",
+              f"{med}x ({min(x)}-{max(x)})", ">= 100x", med >= 100,
+              f"{per_cycle:.1f} us per recorded cycle; " + ("identical" if s["identical"] else "NOT identical"))
 
-    from rpmctl.replay import replay
 
-    with tempfile.TemporaryDirectory() as tmp:
-        d = yaml.safe_load(open("profiles/trajectories/line.yaml"))
-        d["repeats"] = 10
-        tp = Path(tmp) / "long.yaml"
-        tp.write_text(yaml.safe_dump(d))
-        log = Path(tmp) / "r.mcap"
-        jobs.track(C.load_profile(), C.load_sim_build(), C.load_trajectory(tp), output=log)
-        speeds = [replay(log).summary for _ in range(3)]
-    x = [s["speed_x_realtime"] for s in speeds]
-    report(f"replay of a {speeds[0]['duration_s']:.0f} s 1 kHz log (read + recompute)", statistics.median(x),
-           "x real time", ">= 50", statistics.median(x) >= 50, spread=f"{min(x)}-{max(x)}",
-           note="identical" if speeds[0]["identical"] else "NOT identical")
+# ------------------------------------------------------------------ calibrate
+def bench_calibrate(tmp: Path):
+    print("\n== calibration on the simulator: rpmctl calibrate --json (default grid path) ==")
+    s = rpmctl_json(["calibrate", "--standalone", "--no-progress", "--output", str(tmp / "cal.yaml"),
+                     "--log", str(tmp / "cal.mcap")], timeout=900)
+    if "time_s" not in s:
+        report("rpmctl calibrate", "failed", "", ok=False, note=str(s.get("error", s))[:300])
+        table_row("rpmctl calibrate on the simulator, wall time (time_s), default grid path", "failed", "<= 8 s", False)
+        return
+    ident = (s.get("de") or {}).get("time_s", 0.0) + (s.get("refinement") or {}).get("time_s", 0.0)
+    report("calibrate time_s", s["time_s"], "s", "<= 8", s["time_s"] <= 8,
+           note=f"identification {ident:.2f} s, outcome {s.get('outcome')}")
+    table_row("rpmctl calibrate on the simulator, wall time (time_s), default grid path", f"{s['time_s']} s",
+              "<= 8 s", s["time_s"] <= 8, f"of which identification {ident:.2f} s")
 
 
 # ------------------------------------------------------------------ 6. bus load
@@ -357,6 +363,173 @@ def bench_bus():
                round(load * 100, 1), "%", "< 70", load < 0.7)
 
 
+# ------------------------------------------------------------------ 1. real time
+def _long_line(tmp: Path, seconds: float, name: str) -> Path:
+    import yaml
+
+    d = yaml.safe_load(open("profiles/trajectories/line.yaml"))
+    d["repeats"] = max(1, int(seconds / 0.85) + 1)  # one pass of the line with its settle: ~0.9 s
+    tp = tmp / f"{name}.yaml"
+    tp.write_text(yaml.safe_dump(d))
+    return tp
+
+
+def _lat(lp) -> str:
+    lat = lp["lateness_us"]
+    return f"{lat['p50']} / {lat['p99']} / {lat['p99.9']} / {lat['max']}"
+
+
+def bench_realtime(seconds: float, tmp: Path):
+    print(f"\n== real-time loop at 1 kHz for about {seconds:g} s, recording on, simulator inside the loop's process ==")
+    prof = C.load_profile()
+    build = C.load_sim_build()
+    res = jobs.track(prof, build, C.load_trajectory(_long_line(tmp, seconds, "rt")), output=tmp / "rt.mcap",
+                     lockstep=False)
+    s = res.summary
+    lp = s["loop"]
+    lat, cmp_ = lp["lateness_us"], lp["compute_us"]
+    rt = lp["realtime"] or {}
+    fifo = str(rt.get("sched_fifo", "")).startswith("on")
+    print(f"   real-time settings: {', '.join(f'{k} {v}' for k, v in rt.items())}")
+    report("run length", lp["sim_s"], "s", f">= {seconds:g}", lp["sim_s"] >= seconds or None)
+    report("lateness p50 / p99 / p99.9 / max", _lat(lp), "us",
+           "p99 <= 200" + ("" if fifo else " (SCHED_FIFO refused)"), lat["p99"] <= 200 if fifo else None)
+    report("missed cycles", f"{s['missed_cycles']} ({lp['missed_pct']} %)", "", "<= 0.5 %", lp["missed_pct"] <= 0.5)
+    stp = lp["step_us"]
+    report("compute p50 / p99 (estimate, reference, control, checks, record)", f"{cmp_['p50']} / {cmp_['p99']}", "us",
+           "p99 <= 100", cmp_["p99"] <= 100)
+    report("whole step p50 / p99 incl. the HAL and the inline simulator", f"{stp['p50']} / {stp['p99']}", "us",
+           note="the loopback simulator runs inside read(): its physics and frames count here")
+    report("recorder drops", s["recorder_dropped"], "", "0", s["recorder_dropped"] == 0)
+    if s["fault"]:
+        report("fault during the run", s["fault"]["reason"], "", ok=False)
+    table_row(f"missed cycles at 1 kHz in real time, default settings, {lp['sim_s']:.0f} s",
+              f"{lp['missed_pct']} % ({s['missed_cycles']})", "<= 0.5 %", lp["missed_pct"] <= 0.5,
+              f"lateness p99 {lat['p99']} us, compute p99 {cmp_['p99']} us (targets 200, 100)"
+              + (f"; FAULT {s['fault']['reason']}" if s["fault"] else ""))
+    table_row("real-time loop's own compute p99 at 1 kHz (kept)", f"{cmp_['p99']} us", "<= 100 us", cmp_["p99"] <= 100)
+    return s
+
+
+def bench_realtime_process(seconds: float, tmp: Path):
+    """The simulator in its own process (``rpmctl sim --listen``), the loop reaching it over socketcand."""
+    print(f"\n== real-time loop at 1 kHz for {seconds:g} s, simulator in its own process (socketcand) ==")
+    import yaml
+
+    port = 29700 + os.getpid() % 200
+    sim = subprocess.Popen([sys.executable, "-m", "rpmctl.cli", "sim", "--listen", f"127.0.0.1:{port}"], cwd=ROOT,
+                           stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        first = _readline(sim, 30.0)
+        if "ready" not in first:
+            raise RuntimeError(f"rpmctl sim did not start: {first!r}")
+        threading.Thread(target=lambda: [None for _ in sim.stdout], daemon=True).start()  # keep its pipe drained
+        pd = yaml.safe_load(open("profiles/robot.yaml"))
+        pd["drives"] = str(ROOT / "profiles" / "drives.yaml")
+        pd["bus"]["eds"] = str(ROOT / "profiles" / "drive.eds")
+        pd["bus"].update(interface="socketcand", channel="can0", simulate=False,
+                         options={"host": "127.0.0.1", "port": port, "tcp_tune": True}, tpdo_wait_fraction=0.7)
+        pp = tmp / "p.yaml"
+        pp.write_text(yaml.safe_dump(pd))
+        d = yaml.safe_load(open("profiles/trajectories/line.yaml"))
+        d["repeats"] = max(1, int(seconds / 0.85) + 1)
+        tp = tmp / "plong.yaml"
+        tp.write_text(yaml.safe_dump(d))
+        res = jobs.track(C.load_profile(pp), None, C.load_trajectory(tp), output=tmp / "p.mcap")
+        s = res.summary
+        lp = s["loop"]
+        lat, cmp_ = lp["lateness_us"], lp["compute_us"]
+        report("run length", lp["sim_s"], "s", f">= {seconds:g}", lp["sim_s"] >= seconds or None)
+        report("lateness p50 / p99 / p99.9 / max", _lat(lp), "us", "p99 <= 200", lat["p99"] <= 200)
+        report("missed cycles", f"{s['missed_cycles']} ({lp['missed_pct']} %)", "", "<= 0.5 %", lp["missed_pct"] <= 0.5)
+        report("compute p50 / p99", f"{cmp_['p50']} / {cmp_['p99']}", "us", "p99 <= 100", cmp_["p99"] <= 100)
+        stp = lp["step_us"]
+        report("whole step p50 / p99 incl. waiting for TPDOs over TCP", f"{stp['p50']} / {stp['p99']}", "us")
+        fault = f"{s['fault']['reason']}: {s['fault']['detail']}" if s["fault"] else None
+        if fault:
+            report("fault during the run", fault, "", ok=False, note="three Python processes relaying frames over TCP on 2 cores")
+        ok = lp["missed_pct"] <= 0.5 and fault is None and lp["sim_s"] >= seconds * 0.95
+        table_row(f"1 kHz with the simulator in its own process (rpmctl sim --listen + socketcand), {lp['sim_s']:.0f} s",
+                  f"{lp['missed_pct']} % missed ({s['missed_cycles']}), " + (f"FAULT {fault}" if fault else "no fault"),
+                  "<= 0.5 % missed, no fault", ok, f"lateness p99 {lat['p99']} us")
+        return s
+    except Exception as err:  # noqa: BLE001 - report and go on: the table shows it
+        report("simulator in its own process", "failed", "", ok=False, note=f"{type(err).__name__}: {err}"[:300])
+        table_row("1 kHz with the simulator in its own process", "failed", "<= 0.5 % missed, no fault", False,
+                  note=f"{type(err).__name__}: {err}"[:200])
+        return None
+    finally:
+        sim.terminate()
+        try:
+            sim.wait(10)
+        except subprocess.TimeoutExpired:
+            sim.kill()
+            sim.wait(5)
+
+
+def _readline(proc, timeout: float) -> str:
+    box = []
+    t = threading.Thread(target=lambda: box.append(proc.stdout.readline()), daemon=True)
+    t.start()
+    t.join(timeout)
+    return box[0] if box else ""
+
+
+def bench_cyclictest(seconds: float):
+    """The machine's own timer latency: ``cyclictest -p 80 -m -i 1000`` (rt-tests), p50 / p99 / p99.9 / max."""
+    print(f"\n== reference: cyclictest -p 80 -m -i 1000 for {seconds:g} s ==")
+    exe = shutil.which("cyclictest")
+    if exe is None:
+        report("cyclictest", "not installed", "", note="apt-get install rt-tests")
+        return None
+    cmd = [exe, "-p", "80", "-m", "-i", "1000", "-D", f"{int(seconds)}", "-q", "-h", "20000"]
+    try:
+        p = subprocess.run(cmd, capture_output=True, text=True, timeout=seconds + 30)
+    except subprocess.TimeoutExpired:
+        report("cyclictest", "timed out", "", ok=False)
+        return None
+    counts, overflow = {}, 0
+    for line in p.stdout.splitlines():
+        if line.startswith("#"):
+            if "Histogram Overflows" in line:
+                overflow = int(line.split(":")[1].split()[0])
+            continue
+        parts = line.split()
+        if len(parts) >= 2 and parts[0].isdigit():
+            c = int(parts[1])
+            if c:
+                counts[int(parts[0])] = c
+    total = sum(counts.values()) + overflow
+    if total == 0:
+        report("cyclictest", "no samples", "", ok=False, note=(p.stderr or p.stdout)[-200:])
+        return None
+
+    def pct(q):
+        k, acc = int(math.ceil(q * total)), 0
+        for us in sorted(counts):
+            acc += counts[us]
+            if acc >= k:
+                return us
+        return float("inf")
+
+    mx = max(counts) if not overflow else float("inf")
+    out = {"p50": pct(0.5), "p99": pct(0.99), "p99.9": pct(0.999), "max": mx, "samples": total}
+    report("cyclictest latency p50 / p99 / p99.9 / max", f"{out['p50']} / {out['p99']} / {out['p99.9']} / {mx}", "us",
+           note=f"{total} samples")
+    return out
+
+
+def print_table(args):
+    print("\n== issue 15: the figures, measured in this run ==")
+    w = max(len(r["figure"]) for r in TABLE) if TABLE else 40
+    w = min(w, 96)
+    for r in TABLE:
+        mark = "met" if r["met"] else ("NOT MET" if r["met"] is False else "-")
+        print(f"{r['figure'][:w]:{w}s} | {r['value']} | target {r['target']} | {mark}")
+        if r["reference"] or r["note"]:
+            print(f"{'':{w}s}   {'; '.join(x for x in (r['reference'], r['note']) if x)}")
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(prog="python -m benchmarks")
     ap.add_argument("--seconds", type=float, default=30.0, help="real-time run length (default 30)")
@@ -365,23 +538,58 @@ def main() -> int:
     ap.add_argument("--skip-process", action="store_true", help="skip the separate-process simulator run")
     args = ap.parse_args()
     secs = 5.0 if args.quick else args.seconds
-    print(f"rpmctl benchmarks on {os.cpu_count()} cores, Python {sys.version.split()[0]}")
-    bench_compute()
-    bench_cyclic_frames()
-    bench_recorder()
-    bench_bus()
-    bench_lockstep()
-    bench_identification(args.quick)
-    bench_replay()
-    bench_realtime(secs)
-    if not args.skip_process:
-        bench_realtime_process(min(secs, 10.0))
+    print(f"rpmctl benchmarks on {os.cpu_count()} cores, Python {sys.version.split()[0]}, "
+          f"load average {LOAD0:.2f} at the start" + (" (--quick: short runs, not the published figures)"
+                                                        if args.quick else ""))
+    with tempfile.TemporaryDirectory() as td:
+        tmp = Path(td)
+        bench_compute()
+        bench_cyclic_frames()
+        bench_recorder()
+        bench_bus()
+        log = bench_lockstep(tmp)
+        bench_replay(log)
+        bench_identification(args.quick)
+        bench_calibrate(tmp)
+        bench_realtime(secs * 1.1, tmp)  # the issue's 33 s at the default 30
+        proc = None
+        if not args.skip_process:
+            proc = bench_realtime_process(secs, tmp)
+        else:
+            table_row("1 kHz with the simulator in its own process", "skipped (--skip-process)",
+                      "<= 0.5 % missed, no fault", None)
+        ct = bench_cyclictest(min(secs, 15.0))
+        if proc is not None and ct is not None and ct["p99"]:
+            lat = proc["loop"]["lateness_us"]
+            ratio = lat["p99"] / ct["p99"]
+            table_row("loop lateness p99 at 1 kHz vs cyclictest -p 80 -m -i 1000 in the same run, simulator outside "
+                      "the loop's process", f"{lat['p99']} vs {ct['p99']} us = {ratio:.1f}x", "<= 1.5x", ratio <= 1.5,
+                      f"p50 {lat['p50']} vs {ct['p50']}; p99.9 {lat['p99.9']} vs {ct['p99.9']}; lateness p99 target "
+                      f"<= 200 us: {'met' if lat['p99'] <= 200 else 'NOT MET'}")
+        else:
+            why = "cyclictest not installed (apt-get install rt-tests)" if ct is None else "no separate-process run"
+            table_row("loop lateness p99 at 1 kHz vs cyclictest, simulator outside the loop's process",
+                      f"not measured: {why}", "<= 1.5x", None)
+    print_table(args)
     if args.json:
-        Path(args.json).write_text(json.dumps(RESULTS, indent=2))
+        Path(args.json).write_text(json.dumps({"figures": RESULTS, "issue15": TABLE}, indent=2, default=str))
     missed = [r["name"] for r in RESULTS if r["met"] is False]
     print(f"\n{len(RESULTS)} figures, {len(missed)} targets not met" + (f": {'; '.join(missed)}" if missed else ""))
     return 0
 
 
+def _exit(code: int) -> None:
+    """End now even if a library left a non-daemon thread behind (reported, not waited for)."""
+    sys.stdout.flush()
+    left = [t for t in threading.enumerate() if t is not threading.main_thread() and not t.daemon and t.is_alive()]
+    for t in left:
+        t.join(2.0)
+    left = [t.name for t in left if t.is_alive()]
+    if left:
+        print(f"(threads still running at exit, not waited for: {', '.join(left)})", file=sys.stderr, flush=True)
+        os._exit(code)
+    sys.exit(code)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    _exit(main())

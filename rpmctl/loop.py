@@ -224,6 +224,7 @@ class ControlLoop:
         self._snap: tuple = ()
         # safety state
         self._stale = [0, 0, 0]
+        self._sw_enabled: tuple = ()  # statuswords that decoded to OPERATION ENABLED x3 (skip decoding them again)
         self._fresh_streak = 0
         self._sat_since: Optional[float] = None
         self._late_streak = 0
@@ -438,10 +439,11 @@ class ControlLoop:
                 if gap > self._max_stall and self.mode is not Mode.FAULT:
                     self._group_fault(now, "stall", f"{gap:.3f} s since the last completed cycle "
                                       f"({missed} cycles missed; limits.max_stall_s = {self._max_stall:g} s)")
-        try:
-            self._take_requests(now)
-        except Exception as err:  # begin_enable() and friends
-            self._fault_from_exception(now, "a lifecycle request", err)
+        if self._req_stop is not None or self._req_reset or self._req_disable or self._req_enable or self._mailbox:
+            try:
+                self._take_requests(now)
+            except Exception as err:  # begin_enable() and friends
+                self._fault_from_exception(now, "a lifecycle request", err)
         hw = self.hw
         try:
             js = hw.read(now)
@@ -743,9 +745,11 @@ class ControlLoop:
         lim = self.limits
         mode = self.mode
         torque_on = mode in TORQUE_MODES
+        fresh = js.fresh
+        stale = self._stale
         for i in range(3):
-            if js.fresh[i]:
-                self._stale[i] = 0
+            if fresh[i]:
+                stale[i] = 0
             else:
                 self._stale[i] += 1
                 if self._stale[i] >= self.profile.bus.stale_cycles_fault:
@@ -774,10 +778,14 @@ class ControlLoop:
         if torque_on and not min(clo) <= self._closure_tol:
             return "closure", self._closure_text(est, clo)
         if mode in MOVING:
-            for i in range(3):
-                st = _state_of(js.statusword[i])
-                if st is not cia402.State.OPERATION_ENABLED and js.fresh[i]:
-                    return "drive_disabled", f"drive {i + 1} left OPERATION ENABLED: {st.value}"
+            sw = js.statusword
+            if sw != self._sw_enabled:  # else: the same words as a cycle that passed this test
+                for i in range(3):
+                    st = _state_of(sw[i])
+                    if st is not cia402.State.OPERATION_ENABLED and fresh[i]:
+                        return "drive_disabled", f"drive {i + 1} left OPERATION ENABLED: {st.value}"
+                if _state_of(sw[0]) is _state_of(sw[1]) is _state_of(sw[2]) is cia402.State.OPERATION_ENABLED:
+                    self._sw_enabled = sw
             if not (self._xlo <= est.x <= self._xhi and self._ylo <= est.y <= self._yhi) or not math.isfinite(est.x):
                 return "workspace", f"O = ({est.x * 1e3:.1f}, {est.y * 1e3:.1f}) mm left the workspace"
             if est.margin < 0.5 * lim.min_singularity_margin:

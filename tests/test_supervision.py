@@ -309,7 +309,7 @@ def test_closure_refuses_a_wrong_gear_before_any_torque(profile):
     assert msg.startswith(f"not_ready: closure check failed: the three encoders disagree on the end-effector "
                           f"point by {r.min():.2f} mm")
     assert f"chain 2 misses the point of chains 1 and 3 by {r[1]:.2f} mm" in msg
-    assert "limits.closure_tolerance_mm = 5" in msg and "gear_ratio" in msg
+    assert f"limits.closure_tolerance_mm = {profile.limits.closure_tolerance_mm:g}" in msg and "gear_ratio" in msg
     assert r.min() > 10  # measured: 12.9 mm at the start pose
     assert loop.hw.state is Lifecycle.INACTIVE and loop.hw.commands == []
 

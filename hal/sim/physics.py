@@ -89,6 +89,7 @@ class RobotPhysics:
         self._chains = chains
         self._k = tuple((c.ax, c.ay, c.la, c.lb, c.mode, c.la * c.la - c.lb * c.lb, 0.5 / c.la, 1.0 / c.lb,
                          c.inertia, c.viscous, c.coulomb, 1.0 / c.eps) for c in chains)
+        self._geo = tuple(k[:8] for k in self._k)
 
     # ----------------------------------------------------------- kinematics
     def _chain(self, i: int, x: float, y: float):
@@ -185,11 +186,29 @@ class RobotPhysics:
         w = self._w
         x, y, vx, vy = self.x, self.y, self.vx, self.vy
         two_pi = 2.0 * math.pi
-        for i in range(3):
-            ct, st, cq, sq, sn, _ = self._chain(i, x, y)
-            d = math.atan2(st, ct) - prev[i]
-            prev[i] += d - two_pi * round(d / two_pi)
-            w[i] = (cq * vx + sq * vy) / (self._k[i][2] * sn)
+        sqrt, atan2 = math.sqrt, math.atan2
+        i = 0
+        for ax, ay, la, lb, m, d2, h2la, ilb in self._geo:
+            rx = x - ax
+            ry = y - ay
+            L2 = rx * rx + ry * ry
+            L = sqrt(L2)
+            iL = 1.0 / L
+            cosg = (d2 + L2) * h2la * iL
+            if not -1.0 < cosg < 1.0:
+                raise PhysicsError(f"chain cannot close at ({x * 1e3:.2f}, {y * 1e3:.2f}) mm")
+            sing = m * sqrt(1.0 - cosg * cosg)
+            cp = rx * iL
+            sp = ry * iL
+            ct = cp * cosg - sp * sing
+            st = sp * cosg + cp * sing
+            d = atan2(st, ct) - prev[i]
+            if not -math.pi < d < math.pi:  # the angle came round through atan2's cut
+                d -= two_pi * round(d / two_pi)
+            prev[i] += d
+            # thdot = u(qb) . Xdot / (la sin(qb - th)), u(qb) = (r - la u(th)) / lb
+            w[i] = ((rx - la * ct) * vx + (ry - la * st) * vy) / (la * (ry * ct - rx * st))
+            i += 1
 
     # ----------------------------------------------------------- views
     @property
