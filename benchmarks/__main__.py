@@ -201,13 +201,19 @@ def bench_recorder():
         rec.close()
         total_thread = time.perf_counter() - t
         # the writer's own cost per cycle (what it takes from the loop's GIL in lockstep)
+        import rpmctl.recorder as R
+
         rec = Recorder(Path(tmp) / "w.mcap")
+        rec._q.append(R._STOP)  # its writer thread ends: the MCAP writer is this thread's alone now
+        rec._thread.join()
         t = time.thread_time()
         for k in range(n // 4):
             for topic, v in cycle:
                 rec._write((topic, k * 1e-3, v))
         writer_us = (time.thread_time() - t) / (n // 4) * 1e6
-        rec.close()
+        rec._closed = True
+        rec._writer.finish()
+        rec._stream.close()
         ctx = mp.get_context("spawn")
         q = ctx.Queue(maxsize=200_000)
         proc = ctx.Process(target=writer_process, args=(q, str(Path(tmp) / "p.mcap")), daemon=True)
@@ -435,7 +441,17 @@ def bench_realtime_process(seconds: float, tmp: Path):
         d["repeats"] = max(1, int(seconds / 0.85) + 1)
         tp = tmp / "plong.yaml"
         tp.write_text(yaml.safe_dump(d))
-        res = jobs.track(C.load_profile(pp), None, C.load_trajectory(tp), output=tmp / "p.mcap")
+        from rpmctl.errors import SafetyFault
+
+        for attempt in range(3):  # a TPDO across processes may miss a cycle: the enable test wants two in a row
+            try:
+                res = jobs.track(C.load_profile(pp), None, C.load_trajectory(tp), output=tmp / f"p{attempt}.mcap")
+                break
+            except SafetyFault as err:
+                if err.reason != "not_ready" or attempt == 2:
+                    raise
+                print(f"   enable refused ({err}); again")
+                time.sleep(1.0)
         s = res.summary
         lp = s["loop"]
         lat, cmp_ = lp["lateness_us"], lp["compute_us"]
