@@ -696,8 +696,20 @@ _progress_q = None
 
 
 def _worker_init(q) -> None:
+    """In the worker: keep the progress queue; exit when the parent process is gone (a daemon
+    killed with SIGKILL must not leave its worker behind)."""
     global _progress_q
     _progress_q = q
+    import os
+
+    parent = os.getppid()
+
+    def watch():
+        while os.getppid() == parent:
+            time.sleep(0.5)
+        os._exit(0)
+
+    threading.Thread(target=watch, name="parent-watch", daemon=True).start()
 
 
 def _worker_progress(k, fun) -> None:
