@@ -422,6 +422,7 @@ def test_two_hundred_connection_attempts(daemon, tmp_path):
     s2 = ok(ask(sock, {"cmd": "status"}), state="holding")
     assert s2["clients"]["refused"] >= 184
     flood = s2["missed_cycles"] - s1["missed_cycles"]
+    print(f"served {served}, refused {refused}; missed cycles: {baseline} in 2 s before, {flood} during and after")
     assert flood <= baseline + 3, (flood, baseline)
     for s in socks:
         s.close()
