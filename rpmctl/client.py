@@ -235,10 +235,24 @@ def run_job(path: str, request: dict, *, json_out: bool, ready_timeout_s: float 
 
     The final event is ``done`` or ``rejected`` (or ``error`` for a refusal without one)."""
     wait_ready(path, ready_timeout_s)
+    interrupted = False
     with DaemonClient(path, timeout=3600) as c:
         c.send(request)
         final = None
-        for r in c.replies():
+        replies = c.replies()
+        while True:
+            try:
+                r = next(replies, None)
+            except KeyboardInterrupt:
+                if interrupted:  # a second Ctrl-C: leave; the job goes on on the daemon
+                    raise
+                interrupted = True  # the first: a ramped stop of this job, then its result
+                print(f"\n{request['cmd']}: interrupted: asking the daemon to stop the job", file=sys.stderr)
+                ask(path, {"cmd": "stop"})
+                replies = c.replies()  # the interrupted generator is closed; the buffer is kept
+                continue
+            if r is None:
+                break
             ev = r.get("event")
             if ev == "progress":
                 if show_progress and not json_out and "t" in r:
@@ -255,4 +269,6 @@ def run_job(path: str, request: dict, *, json_out: bool, ready_timeout_s: float 
             print(file=sys.stderr)
     if final is None:
         raise RpmctlError("the daemon closed the connection before the job finished")
+    if interrupted:
+        final["interrupted"] = True
     return final.get("event") or ("error" if not final.get("ok") else "done"), final

@@ -244,12 +244,15 @@ def _hand_to_daemon(args, req: dict) -> int | None:
         return 2 if event == "rejected" else 1
     final.pop("event", None)
     final.pop("ok", None)
+    interrupted = final.pop("interrupted", False)
     if args.json:
         _print_json(final)
     elif req["cmd"] == "track":
         print_track_summary(final)
     else:
         _print_calibration(final)
+    if interrupted and str(final.get("outcome", "")).startswith("stopped"):
+        return 130  # Ctrl-C on the client stopped the job on the daemon
     return exit_code(final) if req["cmd"] == "track" else _calibration_exit(final)
 
 
@@ -538,6 +541,10 @@ def cmd_replay(args) -> int:
         print(f"speed           {s['duration_s']:.3f} s of log in {s['wall_s']:.3f} s: {s['speed_x_realtime']}x real time")
         for f in s["faults"]:
             print(f"recorded fault  {f}")
+        for f in s.get("replayed_faults") or []:
+            print(f"replayed fault  {f}  (the loop's own check, from the recorded readings)")
+        for d in s.get("diverged") or []:
+            print(f"WARNING: the replay diverged: {d}")
         if s["truncated"]:
             print(f"WARNING: {s['truncated']}")
     return 0

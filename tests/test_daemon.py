@@ -470,3 +470,24 @@ def test_options_the_daemon_cannot_honour_are_refused(daemon, tmp_path, capsys):
                str(ROOT / "tests/data/profile-service.yaml"), "--output", str(tmp_path / "own.mcap")])
     out = json.loads(capsys.readouterr().out)
     assert rc == 0 and out["outcome"] == "completed" and out["log"] == str(tmp_path / "own.mcap"), out
+
+
+def test_ctrl_c_on_the_client_stops_the_job_on_the_daemon(daemon, tmp_path):
+    p, notify, sock = daemon()
+    cli = subprocess.Popen(RPMCTL + ["track", long_line(tmp_path, 20), "--socket", sock, "--json", "--no-progress",
+                                     "--output", str(tmp_path / "c.mcap")], cwd=ROOT,
+                           env=dict(os.environ, PYTHONPATH=str(ROOT)), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                           text=True)
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < 30:
+        st = ask(sock, {"cmd": "status"})
+        if st["state"] == "moving":
+            break
+        time.sleep(0.1)
+    assert st["state"] == "moving", st
+    cli.send_signal(signal.SIGINT)
+    out, err = cli.communicate(timeout=60)
+    assert cli.returncode == 130, (cli.returncode, err)
+    s = json.loads(out)
+    assert s["outcome"] == "stopped (client)" and s["fault"] is None, s
+    ok(ask(sock, {"cmd": "status"}), state="holding")  # a ramped stop, still cycling and holding
