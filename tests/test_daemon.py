@@ -491,3 +491,32 @@ def test_ctrl_c_on_the_client_stops_the_job_on_the_daemon(daemon, tmp_path):
     s = json.loads(out)
     assert s["outcome"] == "stopped (client)" and s["fault"] is None, s
     ok(ask(sock, {"cmd": "status"}), state="holding")  # a ramped stop, still cycling and holding
+
+
+def test_a_recorder_that_fails_never_leaves_the_daemon_busy(daemon, tmp_path):
+    p, notify, sock = daemon()
+    c = DaemonClient(sock, timeout=60)
+    got = job_replies(c, track_req(ROOT / "profiles/trajectories/line.yaml", output="/dev/full"))
+    assert got[-1]["event"] == "rejected" and "No space left on device" in got[-1]["error"], got[-1]
+    st = ask(sock, {"cmd": "status"})
+    assert st["job"] is None and st["last_result"]["event"] == "rejected", st
+    got = job_replies(c, track_req(ROOT / "profiles/trajectories/line.yaml", output=str(tmp_path / "next.mcap")))
+    c.close()
+    ok(got[-1], outcome="completed")  # the next job runs
+
+
+def test_a_recorder_failing_at_close_is_in_the_result():
+    from types import SimpleNamespace
+
+    from rpmctl.daemon import Daemon
+
+    class Broken:
+        path, dropped = Path("/x.mcap"), 3
+
+        def close(self):
+            raise RuntimeError("MCAP recorder failed: [Errno 28] No space left on device")
+
+    result = {"ok": True}
+    Daemon._close_log(SimpleNamespace(engine=SimpleNamespace(attach=lambda r: None)), Broken(), result)
+    assert result["ok"] is False and "No space left" in result["recorder_error"] and result["recorder_dropped"] == 3
+    assert any("may be incomplete" in w for w in result["warnings"])
