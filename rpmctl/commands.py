@@ -354,7 +354,9 @@ def cmd_drives(args) -> int:
     if "enable_test" in report:
         for s in report["enable_test"]["steps"]:
             print(f"enable test: {s['step']}: " + ", ".join(f"{k} {v}" for k, v in s.items() if k != "step"))
-        print("enable test: " + ("OK" if report["enable_test"]["ok"] else "FAILED"))
+        for w in report["enable_test"].get("warnings") or []:
+            print(f"WARNING: {w}")
+        print(f"enable test: {report['enable_test']['outcome']}: " + ("OK" if report["enable_test"]["ok"] else "FAILED"))
         return 0 if report["enable_test"]["ok"] else 1
     return 0
 

@@ -704,6 +704,8 @@ class Daemon:
             result["recorder_error"] = str(err)
             result.setdefault("warnings", []).append(f"the log {rec.path} may be incomplete: {err}")
         result["recorder_dropped"] = rec.dropped
+        if rec.dropped:
+            result.setdefault("warnings", []).append(f"the recorder dropped {rec.dropped} records: the log has gaps")
 
     def _track_job(self, job: JobState, req: TrackRequest) -> dict:
         eng = self.engine

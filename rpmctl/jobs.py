@@ -50,6 +50,8 @@ log = logging.getLogger(__name__)
 
 EXIT_OK, EXIT_FAULT, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
 ENABLE_TIMEOUT_S = 10.0
+MISSED_TARGET_PCT = 0.5  # the loop's missed-cycle target (README, benchmarks)
+STALE_TARGET_PCT = 1.0  # stale TPDOs the enable test accepts
 
 
 def default_log_path(kind: str, folder: str | Path = "runs", suffix: str = "") -> Path:
@@ -629,6 +631,13 @@ def figures(engine: Engine, plan: Plan, outcome: Outcome, cycles: int, missed: i
         "fault": None if loop.fault is None else {"reason": loop.fault.reason, "detail": loop.fault.detail,
                                                   "cycle": loop.fault_cycle},
     }
+    warnings = []
+    if cycles + missed and 100.0 * missed / (cycles + missed) > MISSED_TARGET_PCT:
+        warnings.append(f"{missed} missed cycles ({100.0 * missed / (cycles + missed):.2f} %) is above the "
+                        f"{MISSED_TARGET_PCT} % target")
+    if loop.saturated_cycles:
+        warnings.append(f"torque saturated in {loop.saturated_cycles} cycles")
+    out["warnings"] = warnings
     if engine.rig.sim is not None:
         thave = tr.true_n > 0
         trms = tr.true_rms() if thave else (None, None)
@@ -653,6 +662,8 @@ def track(profile: RobotProfile, build: Optional[SimBuildModel], traj: Trajector
     stats = s.engine.runner.finish()
     summary.update(cycles=stats.cycles, missed_cycles=stats.missed, loop=stats.as_dict(),
                    recorder_dropped=s.recorder.dropped, log=str(s.recorder.path), drives_after=s.drives_after)
+    if s.recorder.dropped:
+        summary["warnings"].append(f"the recorder dropped {s.recorder.dropped} records: the log has gaps")
     rig = s.engine.rig
     history = [list(d.history) for d in rig.sim.drives] if rig.sim is not None else None
     return TrackResult(summary, s.engine.loop.fault, outcome, s.engine.loop.trace, s.recorder.path, history)
@@ -686,8 +697,13 @@ def enable_test_job(engine: Engine, hold_s: float = 1.0) -> dict:
     report = drives_report(engine.rig.hardware)
     steps.append({"step": "disable", "states": [d.get("state") for d in report]})
     outcome = _outcome(loop, None, since)
-    ok = outcome.kind == "completed" and all(d.get("state") == "SWITCH ON DISABLED" for d in report)
-    return {"steps": steps, "outcome": str(outcome), "ok": ok,
+    warnings = []
+    hold = next((st for st in steps if "stale_pct" in st), None)
+    if hold is not None and hold["stale_pct"] > STALE_TARGET_PCT:
+        warnings.append(f"{hold['stale_pct']} % of the TPDOs were stale (more than {STALE_TARGET_PCT} %): "
+                        "check the bus load, the wiring and bus.tpdo_wait_fraction")
+    ok = outcome.kind == "completed" and not warnings and all(d.get("state") == "SWITCH ON DISABLED" for d in report)
+    return {"steps": steps, "outcome": str(outcome), "ok": ok, "warnings": warnings,
             "fault": None if loop.fault is None else {"reason": loop.fault.reason, "detail": loop.fault.detail}}
 
 
