@@ -149,7 +149,7 @@ def measure(tmp: Path, *, slow_client: bool = False, max_stall_s: float | None =
         if max_stall_s is not None:  # a test on a loaded machine: the session, not the stall fault
             prof.setdefault("limits", {}).update(max_stall_s=max_stall_s, missed_cycle_streak=50,
                                                  encoder_jump_factor=10.0, following_error_mm=40,
-                                                 following_error_per_m_s_mm=50)
+                                                 following_error_per_m_s_mm=50, closure_tolerance_mm=20)
         prof["bus"].update(interface="socketcand", channel="can0", simulate=False,
                            options={"host": "127.0.0.1", "port": port, "tcp_tune": True},
                            tpdo_wait_fraction=0.8, stale_cycles_fault=10 if max_stall_s is None else 50)
