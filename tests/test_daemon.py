@@ -362,6 +362,8 @@ def test_enable_at_the_first_instant_holds_the_measured_pose_or_is_refused(tmp_p
         finally:
             p.kill()
             p.wait(10)
+    print(f"enable at the first instant: {outcomes.count('held')} held the measured pose, "
+          f"{outcomes.count('refused')} refused (not ready)")
     assert len(outcomes) == 10, outcomes
 
 
