@@ -346,24 +346,25 @@ def test_enable_at_the_first_instant_holds_the_measured_pose_or_is_refused(tmp_p
                     assert p.poll() is None and time.monotonic() - t0 < 30, p.stderr.read() if p.poll() else "no socket"
                     time.sleep(0.001)
             r = c.request({"cmd": "enable"})
-            c.close()
-            if r["ok"]:
-                assert r["state"] == "holding" and r["hold_mm"] == r["position_mm"], r
-                time.sleep(0.5)
-                st = ask(sock, {"cmd": "status"})
-                assert st["state"] == "holding" and st["fault"] is None, st
-                assert max(abs(a - b) for a, b in zip(st["position_mm"], r["hold_mm"])) < 1.0, (st, r)
-                outcomes.append("held")
-            else:
+            first = r
+            while not r["ok"]:  # refused: not ready; then again, as fast as possible, until accepted
                 assert "not ready" in r["error"] and r["ready"] is False and r["not_ready"], r
                 st = ask(sock, {"cmd": "status"})
                 assert st["state"] in ("starting", "inactive") and st.get("fault") is None, st
-                outcomes.append("refused")
+                assert time.monotonic() - t0 < 30, r
+                r = c.request({"cmd": "enable"})
+            c.close()
+            assert r["state"] == "holding" and r["hold_mm"] == r["position_mm"], r
+            time.sleep(0.5)
+            st = ask(sock, {"cmd": "status"})
+            assert st["state"] == "holding" and st["fault"] is None, st
+            assert max(abs(a - b) for a, b in zip(st["position_mm"], r["hold_mm"])) < 1.0, (st, r)
+            outcomes.append("held" if first["ok"] else "refused, then held")
         finally:
             p.kill()
             p.wait(10)
-    print(f"enable at the first instant: {outcomes.count('held')} held the measured pose, "
-          f"{outcomes.count('refused')} refused (not ready)")
+    print(f"enable at the first instant: {outcomes.count('held')} held the measured pose at once, "
+          f"{outcomes.count('refused, then held')} refused (not ready), then held it at the first accepted enable")
     assert len(outcomes) == 10, outcomes
 
 
