@@ -24,6 +24,7 @@ import concurrent.futures as cf
 import datetime as _dt
 import logging
 import multiprocessing
+import os
 import platform
 import queue
 import threading
@@ -711,16 +712,13 @@ def enable_test_job(engine: Engine, hold_s: float = 1.0) -> dict:
 _progress_q = None
 
 
-def _worker_init(q) -> None:
+def _worker_init(q, parent: int) -> None:
     """In the worker: keep the progress queue; exit when the parent process is gone (a daemon
     killed with SIGKILL must not leave its worker behind)."""
     global _progress_q
     _progress_q = q
-    import os
 
-    parent = os.getppid()
-
-    def watch():
+    def watch():  # the parent's pid is passed in: it may be gone before this runs
         while os.getppid() == parent:
             time.sleep(0.5)
         os._exit(0)
@@ -757,7 +755,7 @@ class IdentifyWorker:
         self._ctx = multiprocessing.get_context("spawn")
         self._q = self._ctx.Queue(maxsize=64)
         self._ex = cf.ProcessPoolExecutor(max_workers=1, mp_context=self._ctx, initializer=_worker_init,
-                                          initargs=(self._q,))
+                                          initargs=(self._q, os.getpid()))
 
     def start(self) -> "IdentifyWorker":
         self._ex.submit(_warm).result(120)  # the process exists and has imported everything
