@@ -48,6 +48,26 @@ log = logging.getLogger(__name__)
 
 MCL_CURRENT, MCL_FUTURE = 1, 2
 
+# The real-time loop's GIL courtesy window.  A helper thread of the loop's process (the
+# recorder's writer) that runs pure Python takes the GIL from the loop: with the switch
+# interval at 0.1 ms every forced switch costs the loop a slice (measured at 1 kHz with the
+# inline simulator: lateness p99 440-710 us and compute p99 315-470 us with recording on,
+# 110-160 and 110-140 us with the writer idle).  While a real-time run cycles, the runner
+# publishes here when its next deadline is (0 while it steps); :func:`loop_is_quiet` tells a
+# helper whether it may take the GIL now.
+_QUIET_UNTIL_NS: list = [None]  # None: no real-time loop cycling in this process
+
+
+def loop_is_quiet(margin_us: float = 150.0) -> bool:
+    """True unless a real-time loop of this process steps now or wakes within ``margin_us``.
+
+    For helper threads that share the loop's GIL: do a small piece of work (a few records)
+    while this is True, else sleep briefly (``time.sleep`` releases the GIL).  Always True
+    in lockstep and when no run is active.
+    """
+    until = _QUIET_UNTIL_NS[0]
+    return until is None or time.monotonic_ns() < until - margin_us * 1000.0
+
 
 @dataclass
 class RealtimeReport:
@@ -268,7 +288,14 @@ class Runner:
                 skipped = (now_ns - self._next_ns) // period_ns
                 self.stats.idle_pause_s += skipped * period
                 self._next_ns += skipped * period_ns
-        self._run(until, end, period, period_ns, loop, stop, on_stop, progress)
+        publish = not self.lockstep and self._clock_ns is time.monotonic_ns
+        if publish:
+            _QUIET_UNTIL_NS[0] = 0
+        try:
+            self._run(until, end, period, period_ns, loop, stop, on_stop, progress, publish)
+        finally:
+            if publish:
+                _QUIET_UNTIL_NS[0] = None
         self.stats.wall_s += time.perf_counter() - wall0
         self.stats.sim_s += self.now - sim0
         return self.stats
@@ -312,7 +339,7 @@ class Runner:
                 return max(float(e.value), 0.0)
         return None
 
-    def _run(self, until, end, period, period_ns, loop, stop, on_stop, progress) -> None:
+    def _run(self, until, end, period, period_ns, loop, stop, on_stop, progress, publish=False) -> None:
         st = {"stopped": False, "progress": 0.0}
         self.stats.realtime = self._rt.report.as_dict() if self.realtime_setup else {"mode": "lockstep" if self.lockstep else "not requested"}
         if self.lockstep:
@@ -338,8 +365,12 @@ class Runner:
             while self.now < end:
                 stall = self._stall_due()
                 if stall:
+                    if publish:
+                        _QUIET_UNTIL_NS[0] = mono() + int(stall * 1e9)
                     sleep(stall)  # the loop thread blocks; the heartbeat it sends stops with it
                 self._next_ns += period_ns
+                if publish:
+                    _QUIET_UNTIL_NS[0] = self._next_ns  # helpers may take the GIL until shortly before
                 delay = self._next_ns - mono() - spin_ns
                 if delay > 0:
                     sleep(delay * 1e-9)
@@ -354,6 +385,8 @@ class Runner:
                     self._next_ns += missed * period_ns
                     late -= missed * period_ns
                     self.stats.missed += missed
+                if publish:
+                    _QUIET_UNTIL_NS[0] = 0  # stepping: helpers keep off the GIL
                 self.now = (self._next_ns - self._t0_ns) * 1e-9
                 c0 = time.perf_counter()
                 loop.step(self.now, late * 1e-9, missed)
