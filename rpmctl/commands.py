@@ -507,7 +507,8 @@ def cmd_identify(args) -> int:
     finally:
         close()
     if args.output:
-        R.write_profile(Path(args.output), R.calibrated_profile(profile, ident, report), profile.source)
+        R.write_profile(Path(args.output), R.calibrated_profile(profile, ident, report, (sets[0], sets.get(1))),
+                        profile.source)
         report["output"] = args.output
     if args.json:
         _print_json(report)

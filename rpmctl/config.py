@@ -150,7 +150,11 @@ class LimitsModel(BaseModel):
     encoder_jump_factor: float = Field(3.0, ge=1, le=100, description="x max joint velocity x period")
     stop_time_s: float = Field(0.15, gt=0, le=5, description="ramped stop duration")
     task_mass_estimate_kg: float = Field(3.0, gt=0, le=100, description="for the torque check before motion")
-    closure_tolerance_mm: float = Field(4.0, gt=0, le=100,
+    # measured: an uncalibrated plausible build (lengths and bases +-3 mm, biases +-5 mrad, 40 random
+    # builds) disagrees with the nominal model by up to 8 mm at the centre and 10 mm over the calibration
+    # grid; gear 51 instead of 50 on joint 2: 12.9 mm, a lost motor turn 29 mm, joint 2 or 3 reversed
+    # 47 / 17 mm.  A calibrated profile carries a tighter value (rpmctl calibrate writes it).
+    closure_tolerance_mm: float = Field(10.0, gt=0, le=100,
                                         description="the three chains must agree on the end-effector point within this")
     max_stall_s: float = Field(0.05, gt=0, le=5, description="longest time between two completed cycles")
 

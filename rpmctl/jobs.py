@@ -856,7 +856,8 @@ def identify_and_write(collected: CalibrationCollected, profile: RobotProfile, b
     if recorder is not None:
         recorder.add_metadata("calibration_result", {**report["parameters"], "datum": datum, "seed": seed,
                                                      "maxiter": settings.maxiter})
-    R.write_profile(output, R.calibrated_profile(profile, ident, report), profile.source)
+    R.write_profile(output, R.calibrated_profile(profile, ident, report, (collected.cal[0], collected.val[0])),
+                    profile.source)
     report["readings_csv"] = str(csv_path)
     report["output"] = str(output)
     report["_identified_geometry"] = ident.geometry

@@ -9,6 +9,7 @@ import pytest
 import yaml
 from mcap.reader import make_reader
 
+from rpmctl import config as C
 from rpmctl import kinematics as K
 from rpmctl.calibration.identify import DESettings, identify, objective, residuals
 from rpmctl.calibration.params import (NAMES, SearchSpace, from_vector, invisible_transform, parse_datum,
@@ -227,3 +228,6 @@ def test_calibrate_a_random_plausible_build_end_to_end(tmp_path, capsys):
     assert max(abs(v) for k, v in errs.items() if k.endswith("_mm")) <= 0.3
     assert max(abs(v) for k, v in errs.items() if k.endswith("_rad")) <= 6e-4
     assert r["aj_rmse_rad"]["identified"] <= 1.1 * r["aj_rmse_rad"]["true_build"]
+    # the calibrated profile supervises its own model more tightly than the nominal one
+    cal = C.load_profile(tmp_path / "c.yaml")
+    assert 1.5 <= cal.limits.closure_tolerance_mm < C.load_profile("profiles/robot.yaml").limits.closure_tolerance_mm

@@ -127,10 +127,32 @@ def build_report(ident: Identification, profile: C.RobotProfile, q_val: Optional
     return report
 
 
-def calibrated_profile(profile: C.RobotProfile, ident: Identification, report: dict) -> dict:
+CLOSURE_MARGIN = 4.0  # the calibrated closure tolerance: this many times the worst residual seen
+CLOSURE_FLOOR_MM = 1.5
+
+
+def calibrated_closure_tolerance_mm(geometry: K.Geometry, readings, nominal_mm: float) -> float:
+    """The closure tolerance a calibrated profile can afford: the readings agree with the
+    identified model to within the noise, so ``CLOSURE_MARGIN`` x their worst closure
+    residual (at least ``CLOSURE_FLOOR_MM``, at most the profile's own value) still passes
+    every pose the calibration saw and catches a slipped zero or gear much earlier."""
+    q = np.concatenate([np.asarray(r, float).reshape(-1, 3) for r in readings if r is not None and len(r)])
+    with np.errstate(invalid="ignore"):
+        r = np.nanmin(K.closure_residuals(geometry, q), axis=-1) * 1e3
+    worst = float(np.nanmax(r)) if np.isfinite(r).any() else nominal_mm
+    return round(min(nominal_mm, max(CLOSURE_FLOOR_MM, CLOSURE_MARGIN * worst)), 2)
+
+
+def calibrated_profile(profile: C.RobotProfile, ident: Identification, report: dict, readings=()) -> dict:
+    """The nominal profile with the identified geometry and, from ``readings`` (encoder
+    triples, rad), a closure tolerance fitted to the calibrated model."""
     d = C.profile_to_dict(profile)
     d["name"] = f"{profile.name}-calibrated"
     d["geometry"] = ident.geometry.to_mm_dict()
+    if len(readings):
+        tol = calibrated_closure_tolerance_mm(ident.geometry, readings, profile.limits.closure_tolerance_mm)
+        d.setdefault("limits", {})["closure_tolerance_mm"] = tol
+        report["closure_tolerance_mm"] = tol
     d["provenance"] = {
         "calibrated_from": str(profile.source),
         "date": _dt.datetime.now().astimezone().isoformat(timespec="seconds"),
