@@ -129,7 +129,7 @@ def bench_cyclic_frames():
 
     hub = LoopbackHub()
     bus = hub.bus(channel="master")
-    hub.bus(channel="peer")  # someone to receive
+    peer = hub.bus(channel="peer")  # someone to receive
     net = canopen.Network(bus)
     net.NOTIFIER_CYCLE = 0.1
     net.connect()
@@ -173,6 +173,8 @@ def bench_cyclic_frames():
     report("raw python-can frames + struct (kept)", round(b[0], 1), "us", spread=f"{b[1]:.1f}-{b[2]:.1f}",
            note=f"{a[0] / b[0]:.0f}x faster")
     net.disconnect()
+    bus.shutdown()
+    peer.shutdown()
 
 
 # ------------------------------------------------------------------ recorder: thread or process
