@@ -41,6 +41,20 @@ def _int_in(lo: int, hi: int):
     return parse
 
 
+def _seconds(lo: float, hi: float):
+    def parse(text: str) -> float:
+        try:
+            v = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not a number of seconds (allowed {lo:g}..{hi:g})") from None
+        if not lo <= v <= hi:
+            raise argparse.ArgumentTypeError(f"{v:g} s is outside the allowed range {lo:g}..{hi:g} s")
+        return v
+
+    parse.__name__ = "seconds"
+    return parse
+
+
 def _fault_spec(text: str) -> str:
     """``--fault``: checked when parsed (kind, time or cycle, keys and their ranges)."""
     from rpmctl_hal.sim.faults import FaultEvent
@@ -92,6 +106,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fault", action="append", default=[], metavar="SPEC", type=_fault_spec, help=FAULT_HELP)
     p.add_argument("--standalone", action="store_true", help="never hand the job to a running daemon")
     p.add_argument("--socket", metavar="PATH", help="the daemon's control socket")
+    p.add_argument("--wait-ready", type=_seconds(0, 3600), default=30.0, metavar="SECONDS",
+                   help="with a daemon: wait this long for it to be ready (bus up, first estimate), 0..3600 (default 30)")
     p.add_argument("--no-progress", action="store_true")
 
     p = sub.add_parser("calibrate", help="drive the calibration path, identify the 12 parameters, validate")
@@ -115,6 +131,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--paper-settings", action="store_true", help="DE exactly as the paper: N = 120, F 0.5, CR 0.8")
     p.add_argument("--standalone", action="store_true")
     p.add_argument("--socket", metavar="PATH")
+    p.add_argument("--wait-ready", type=_seconds(0, 3600), default=30.0, metavar="SECONDS",
+                   help="with a daemon: wait this long for it to be ready, 0..3600 (default 30)")
     p.add_argument("--no-progress", action="store_true")
 
     p = sub.add_parser("identify", help="identify the kinematic parameters from a calibration log or CSV, offline")
@@ -157,6 +175,9 @@ def build_parser() -> argparse.ArgumentParser:
                        ("estop", "quick stop now"), ("reset", "clear a fault")):
         p = sub.add_parser(name, help=text)
         p.add_argument("--socket", metavar="PATH")
+        if name == "enable":
+            p.add_argument("--wait-ready", type=_seconds(0, 3600), default=30.0, metavar="SECONDS",
+                           help="wait this long for the daemon to be ready, 0..3600 (default 30)")
         p.add_argument("--json", action="store_true")
     return ap
 

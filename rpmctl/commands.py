@@ -20,6 +20,12 @@ log = logging.getLogger(__name__)
 BUS_LOAD_WARNING = 0.70
 
 
+def _wait_ready_s(args) -> float:
+    """--wait-ready (0 means: do not wait); 30 s for callers without the option."""
+    v = getattr(args, "wait_ready", None)
+    return 30.0 if v is None else float(v)
+
+
 def _print_json(obj) -> None:
     print(json.dumps(obj, indent=2, default=_json_default))
 
@@ -234,7 +240,7 @@ def _hand_to_daemon(args, req: dict) -> int | None:
     path = socket_path(args)
     if getattr(args, "standalone", False) or not daemon_running(path):
         return None
-    event, final = run_job(path, req, json_out=args.json, ready_timeout_s=float(getattr(args, "wait_ready", None) or 30.0),
+    event, final = run_job(path, req, json_out=args.json, ready_timeout_s=_wait_ready_s(args),
                            show_progress=not getattr(args, "no_progress", False))
     if event in ("rejected", "error") or not final.get("ok", False) and "outcome" not in final:
         if args.json:
@@ -615,7 +621,7 @@ def _simple(args, cmd: str) -> int:
 
     path = socket_path(args)
     if cmd == "enable":  # a motion command waits until the daemon can serve it
-        wait_ready(path, float(getattr(args, "wait_ready", None) or 30.0))
+        wait_ready(path, _wait_ready_s(args))
     with DaemonClient(path, timeout=60.0) as c:
         r = c.request({"cmd": cmd})
     if args.json:
