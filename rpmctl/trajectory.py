@@ -305,8 +305,15 @@ def plan_trajectory(traj: Trajectory, start, geometry=None, limits: Optional[Lim
         if m.stop_at_corners or len(run) == 1:
             for k, seg in enumerate(run):
                 plan.move(f"path{r}.{k}", seg, make_profile(seg.length, m.kind, m.max_velocity_m_s, m.max_acceleration_m_s2, m.max_jerk_m_s3))
-        else:
-            raise PlanningError("stop_at_corners: false is not supported: blended corners are not planned yet")
+        else:  # blended corners (rpmctl.blend): one jerk-limited profile along the whole run
+            from .blend import blend_polyline
+
+            jerk = m.max_jerk_m_s3 or (limits.max_jerk_m_s3 if limits is not None else 100.0 * m.max_acceleration_m_s2)
+            pts = [run[0].at(0.0)[0]] + [seg.at(seg.length)[0] for seg in run]
+            bp = blend_polyline(pts, tolerance_m=m.blend_tolerance_mm * 1e-3, vmax=m.max_velocity_m_s,
+                                amax=m.max_acceleration_m_s2, jmax=jerk, source=str(traj.source or traj.name))
+            plan.move(f"path{r}.blended", bp.path, bp.profile)
+            plan.blends = getattr(plan, "blends", []) + [bp]
     plan.dwell("final", plan.end, traj.settle_s)
     return plan
 

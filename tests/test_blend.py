@@ -71,3 +71,36 @@ def test_a_larger_tolerance_allows_a_faster_corner():
 def test_a_path_that_turns_back_is_refused_with_its_point():
     with pytest.raises(PlanningError, match="reverses at point 1"):
         blend_polyline([(0.2, 0.2), (0.3, 0.2), (0.25, 0.2)], tolerance_m=1e-3, vmax=0.2, amax=5, jmax=2000)
+
+
+def _path_time(plan):
+    return sum(p.duration for p in plan.phases if p.is_path)
+
+
+def test_the_shipped_blended_square_plans_within_tolerance_and_beats_stopping():
+    from rpmctl import config as C
+    from rpmctl.trajectory import plan_trajectory
+
+    prof = C.load_profile("profiles/robot.yaml")
+    g = prof.geometry.to_geometry()
+    blended = C.load_trajectory("square-blended")
+    stopping = C.load_trajectory("square")
+    pts = [tuple(p) for p in blended.path.points_m]
+    pb = plan_trajectory(blended, pts[0], g, prof.limits)
+    ps = plan_trajectory(stopping, pts[0], g, prof.limits)
+    assert _path_time(pb) < _path_time(ps)
+    t, P, V, A = pb.sample_array(1e-3)
+    assert _dist_to_polyline(P, pts).max() <= blended.motion.blend_tolerance_mm * 1e-3 * (1 + 1e-3)
+    assert np.hypot(*V.T).max() <= blended.motion.max_velocity_m_s * (1 + 1e-6)
+    assert np.hypot(*A.T).max() <= blended.motion.max_acceleration_m_s2 * (1 + 1e-3)
+
+
+def test_rpmctl_track_follows_the_blended_square_on_the_simulator(tmp_path, capsys):
+    import json
+
+    from rpmctl.cli import main
+
+    rc = main(["track", "square-blended", "--standalone", "--json", "--output", str(tmp_path / "sq.mcap")])
+    r = json.loads(capsys.readouterr().out)
+    assert rc == 0 and r["outcome"] == "completed", r
+    assert r["path_cycles"] > 2000 and 0 < max(r["max_error_mm"]) < 2.0
