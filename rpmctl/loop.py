@@ -679,9 +679,12 @@ class ControlLoop:
 
     def _closure_text(self, est: Estimate, c) -> str:
         worst = min(c)
+        worst_text = f"{worst * 1e3:.2f} mm" if math.isfinite(worst) else "more than any chain can reach"
         others = ("2 and 3", "1 and 3", "1 and 2")
-        chains = "; ".join(f"chain {i + 1} misses the point of chains {others[i]} by {c[i] * 1e3:.2f} mm" for i in range(3))
-        return (f"the three encoders disagree on the end-effector point by {worst * 1e3:.2f} mm at "
+        chains = "; ".join(f"chain {i + 1} misses the point of chains {others[i]} by {c[i] * 1e3:.2f} mm"
+                           if math.isfinite(c[i]) else
+                           f"chain {i + 1}: the circles of chains {others[i]} do not meet" for i in range(3))
+        return (f"the three encoders disagree on the end-effector point by {worst_text} at "
                 f"O = ({est.x * 1e3:.1f}, {est.y * 1e3:.1f}) mm (limits.closure_tolerance_mm = "
                 f"{self._closure_tol * 1e3:g}): {chains}; check each joint's zero_offset_counts, gear_ratio "
                 f"and direction in drives.yaml")
@@ -766,7 +769,9 @@ class ControlLoop:
         prev = self._prev_q
         self._prev_q = js.position
         if prev is not None:
-            bound = self._jump * dt
+            # over at least one period: two SYNCs that went out close together (a late cycle, then one
+            # on the grid) may be sampled a whole period apart by drives that sample on receipt
+            bound = self._jump * (dt if dt > self.period else self.period)
             for i in range(3):
                 d = js.position[i] - prev[i]
                 if -bound <= d <= bound and bound < math.pi:  # no wrap to take out: the common case
@@ -775,7 +780,9 @@ class ControlLoop:
                 if abs(d) > bound and js.fresh[i]:
                     return "encoder_jump", (f"joint {i + 1} moved {d:.4f} rad in {dt * 1e3:.2f} ms: faster than "
                                             f"{lim.encoder_jump_factor} x limits.max_joint_velocity_rad_s")
-        if torque_on and not min(clo) <= self._closure_tol:
+        # only on readings of all three drives from this cycle: a missed TPDO leaves one joint a cycle
+        # behind the others while moving (the stale count above watches the missing drive)
+        if torque_on and fresh[0] and fresh[1] and fresh[2] and not min(clo) <= self._closure_tol:
             return "closure", self._closure_text(est, clo)
         if mode in MOVING:
             sw = js.statusword

@@ -131,7 +131,9 @@ def test_track_log_is_complete_and_indexed(line_run):
         cycles = res.summary["cycles"]
         for topic in ("/joint_state", "/task_state", "/loop", "/sim/truth"):
             assert counts[topic] == cycles
-        assert counts["/command"] > 0.99 * cycles - 10
+        # a command in every cycle that computed one (HOLD, TRACK, STOPPING): all but the enable/disable walks
+        assert counts["/command"] == counts["/reference"] >= res.summary["path_cycles"]
+        assert cycles - counts["/command"] < 200
         assert {s.encoding for s in summary.schemas.values()} == {"jsonschema"}
         names = [a.name for a in r.iter_attachments()]
         assert names == ["profile.yaml", "sim_build.yaml", "trajectory.yaml"]

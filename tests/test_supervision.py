@@ -533,7 +533,7 @@ def test_a_flipped_joint1_hides_at_the_start_pose_and_is_caught_once_moving(prof
         assert loop.fault is not None and loop.fault.reason == "closure", loop.fault
         assert "chain 1 misses the point of chains 2 and 3 by" in loop.fault.detail
         x, y = rig.sim.truth[1:3]
-        assert math.hypot(x - 0.29, y - 0.25) < 0.03  # stopped early in the approach
+        assert math.hypot(x - 0.29, y - 0.25) < 0.06  # stopped early in the approach (49 mm at the 10 mm tolerance)
     finally:
         rig.close()
 
@@ -561,3 +561,43 @@ def test_reset_stats_starts_a_job_afresh(profile):
     loop.reset_stats()
     assert (loop.peak_torque, loop.saturated_cycles, loop.max_gap_s, loop.tracking.n) == (0.0, 0, 0.0, 0)
     assert loop.enable_pending is False
+
+
+# ------------------------------------------------------------------ requests from jobs / the lead (issue 15 session)
+def test_the_encoder_jump_bound_covers_at_least_one_period(profile):
+    """Two SYNCs 0.39 ms apart, positions sampled a period apart: no encoder_jump; a real jump still is one."""
+    q = K.inverse(K.NOMINAL, np.asarray(P0))
+    w = 0.5 * profile.limits.encoder_jump_factor * profile.limits.max_joint_velocity_rad_s  # rad/s, allowed
+    st = [reading(q, k * 1e-3) for k in range(6)]
+    st.append(reading(q + np.array([0.0, w * 1e-3, 0.0]), 6e-3, sample_time=5.39e-3))  # a period's motion in 0.39 ms
+    st.append(reading(q + np.array([0.0, w * 1e-3 + 0.2, 0.0]), 7e-3))  # a real jump
+    loop, rec, k = enabled(st, profile)
+    loop._closure_tol = 1e9  # the jump alone is under test
+    for j in range(k, 7):
+        loop.step(j * 1e-3)
+    assert loop.fault is None, loop.fault
+    loop.step(7e-3)
+    assert loop.fault.reason == "encoder_jump"
+
+
+def test_the_closure_is_judged_only_on_fresh_readings_of_all_three(profile):
+    q = K.inverse(K.NOMINAL, np.asarray(P0))
+    off = q + np.array([0.0, 0.0, 0.01])  # the chains disagree (judged against a tight tolerance)
+    st = [reading(q, k * 1e-3) for k in range(6)] + [reading(off, 6e-3, fresh=(True, True, False)),
+                                                     reading(off, 7e-3)]
+    loop, rec, k = enabled(st, profile)
+    loop._jump = 1e9
+    loop._closure_tol = 1e-4
+    for j in range(k, 7):
+        loop.step(j * 1e-3)
+    assert loop.fault is None, loop.fault
+    loop.step(7e-3)
+    assert loop.fault.reason == "closure"
+
+
+def test_the_closure_message_says_when_two_circles_do_not_meet(profile):
+    loop, _ = make(at_pose(3), profile)
+    loop.step(0.0)
+    text = loop._closure_text(loop.last, (math.inf, 0.02, 0.03))
+    assert "inf" not in text and "chain 1: the circles of chains 2 and 3 do not meet" in text
+    assert "chain 2 misses the point of chains 1 and 3 by 20.00 mm" in text
