@@ -103,6 +103,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--plot", metavar="errors.png", help="draw the X and Y tracking errors (the paper's Fig. 4)")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     p.add_argument("--realtime", action="store_true", help="on the simulator: pace by the wall clock, not lockstep")
+    p.add_argument("--live", nargs="?", const="8765", metavar="[HOST:]PORT",
+                   help="publish the log's topics live over the Foxglove WebSocket protocol (default 127.0.0.1:8765)")
     p.add_argument("--fault", action="append", default=[], metavar="SPEC", type=_fault_spec, help=FAULT_HELP)
     p.add_argument("--standalone", action="store_true", help="never hand the job to a running daemon")
     p.add_argument("--socket", metavar="PATH", help="the daemon's control socket")

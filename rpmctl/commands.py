@@ -275,14 +275,17 @@ def cmd_track(args) -> int:
     handled = _hand_to_daemon(args, req)
     if handled is not None:
         return handled
+    live = _open_live(args.live) if args.live else None
     update, close = _progress_bar(1.0, not args.no_progress and not args.json, "track")
     stop = _signal_stop()
     try:
         res = jobs.track(profile, build, traj, output=args.output, lockstep=None if not args.realtime else False,
-                         faults=tuple(args.fault), progress=update, stop=stop)
+                         faults=tuple(args.fault), progress=update, stop=stop, live=live)
     finally:
         close()
         _restore_signals()
+        if live is not None:
+            live.close()
     if args.plot:
         from .plots import track_figure
 
@@ -293,6 +296,25 @@ def cmd_track(args) -> int:
     else:
         print_track_summary(res.summary)
     return jobs.exit_code(res.summary)
+
+
+def _open_live(spec: str):
+    """``--live [HOST:]PORT``: the Foxglove WebSocket view (127.0.0.1 unless a host is given)."""
+    from .live import DEFAULT_HOST, Live, LiveError
+
+    host, _, port = spec.rpartition(":")
+    try:
+        port_n = int(port)
+    except ValueError:
+        raise ConfigError(f"--live {spec}: expected [HOST:]PORT, e.g. 8765 or 127.0.0.1:8765", field="--live") from None
+    if not 0 <= port_n <= 65535:
+        raise ConfigError(f"--live {spec}: port {port_n} outside 0..65535", field="--live")
+    try:
+        live = Live(host or DEFAULT_HOST, port_n)
+    except LiveError as err:
+        raise ConfigError(f"--live {spec}: {err}", field="--live") from None
+    print(f"live view: {live.url} (Foxglove: Open connection > Foxglove WebSocket)", file=sys.stderr)
+    return live
 
 
 _old_handlers: dict = {}

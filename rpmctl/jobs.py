@@ -357,12 +357,19 @@ def build_machine(profile: RobotProfile, build: Optional[SimBuildModel], *, lock
     return rig, loop, runner
 
 
-def open_recorder(kind: str, engine: Engine, path: Path, *, attach=(), extra_metadata=None) -> Recorder:
+def open_recorder(kind: str, engine: Engine, path: Path, *, attach=(), extra_metadata=None, live=None) -> Recorder:
+    """The job's MCAP log, with the 3D scene (the profile's linkage, and on the simulator the
+    build's true one) and, with ``live``, the Foxglove WebSocket view fed from its writer."""
+    from .scene import SceneTap
+
     build = engine.build if engine.rig.sim is not None else None
+    start_ns = time.time_ns() - int(engine.now * 1e9)
+    scene = SceneTap(engine.profile.geometry.to_geometry(),
+                     true_geometry=build.geometry.to_geometry() if build is not None else None, start_ns=start_ns)
     return Recorder(path, metadata=run_metadata(kind, engine.profile, build, extra_metadata),
-                    attachments=attachments_for(engine.profile, build, *attach),
-                    start_ns=time.time_ns() - int(engine.now * 1e9),
-                    queue_size=50_000 if engine.rig.lockstep else 200_000, backpressure=engine.rig.lockstep)
+                    attachments=attachments_for(engine.profile, build, *attach), start_ns=start_ns,
+                    queue_size=50_000 if engine.rig.lockstep else 200_000, backpressure=engine.rig.lockstep,
+                    scene=scene, live=live)
 
 
 @dataclass
@@ -402,14 +409,14 @@ class Standalone:
 
 def open_standalone(kind: str, profile: RobotProfile, build: Optional[SimBuildModel], *, output: Optional[Path],
                     lockstep: Optional[bool] = None, faults: tuple[str, ...] = (), trace_capacity: int = 0,
-                    extra_metadata: dict | None = None, attach=()) -> Standalone:
+                    extra_metadata: dict | None = None, attach=(), live=None) -> Standalone:
     rig, loop, runner = build_machine(profile, build, lockstep=lockstep, faults=faults, trace_capacity=trace_capacity)
     # lockstep: the job's thread steps the loop (the simulated clock stands still between
     # steps); real time: the loop thread cycles from configure to release (drives watch SYNC)
     eng = (InlineEngine if rig.lockstep else ThreadedEngine)(rig, loop, runner, profile, build)
     try:
         rec = open_recorder(kind, eng, Path(output) if output else default_log_path(kind), attach=attach,
-                            extra_metadata=extra_metadata)
+                            extra_metadata=extra_metadata, live=live)
     except BaseException:
         rig.close()
         raise
@@ -606,6 +613,16 @@ def record_plan(recorder: Recorder, plan: Plan, name: str = "plan") -> None:
         "phases": ",".join(p.name for p in plan.phases),
         "phase_starts_s": ",".join(f"{p.t0:.6f}" for p in plan.phases),
         "path_phases": ",".join(str(i) for i, p in enumerate(plan.phases) if p.is_path)})
+    if plan.duration > 0:  # the path the 3D scene draws: the plan's path phases, every 5 ms
+        pts = []
+        for ph in plan.phases:
+            if ph.is_path and ph.segment is not None:
+                n = max(2, int(ph.duration / 0.005))
+                pts += [(r.x, r.y) for r in (plan.sample(ph.t0 + ph.duration * k / n) for k in range(n + 1))]
+        if len(pts) > 4000:
+            pts = pts[:: len(pts) // 4000 + 1]
+        if pts:
+            recorder.set_scene_path(pts)
 
 
 def _mm(v) -> Optional[float]:
@@ -649,9 +666,10 @@ def figures(engine: Engine, plan: Plan, outcome: Outcome, cycles: int, missed: i
 
 def track(profile: RobotProfile, build: Optional[SimBuildModel], traj: Trajectory, *, output=None,
           lockstep: Optional[bool] = None, faults=(), progress: Optional[Callable] = None,
-          stop: Optional[StopFlag] = None) -> TrackResult:
-    """``rpmctl track`` standalone: a machine of its own for one job."""
-    s = open_standalone("track", profile, build, output=output, lockstep=lockstep, faults=faults,
+          stop: Optional[StopFlag] = None, live=None) -> TrackResult:
+    """``rpmctl track`` standalone: a machine of its own for one job (``live``: a
+    :class:`rpmctl.live.Live` server that gets the log's messages as they are written)."""
+    s = open_standalone("track", profile, build, output=output, lockstep=lockstep, faults=faults, live=live,
                         attach=[("trajectory.yaml", traj.source)],
                         extra_metadata={"trajectory": {"name": traj.name, "source": str(traj.source)}})
     try:

@@ -75,3 +75,23 @@ def test_shipped_layout_is_current_and_names_recorded_fields():
             assert field in TOPICS[topic].fields, (topic, field)
             assert f"{topic}.{field}" in text
     assert '"/scene"' in text and '"/events"' in text
+
+
+def test_a_track_log_carries_the_scene_and_every_foxglove_message_validates(tmp_path, validators):
+    from mcap.reader import make_reader
+
+    from rpmctl.cli import main
+
+    out = tmp_path / "line.mcap"
+    assert main(["track", "line", "--standalone", "--output", str(out)]) == 0
+    counts = {}
+    with open(out, "rb") as f:
+        reader = make_reader(f)
+        for sch, ch, msg in reader.iter_messages():
+            counts[ch.topic] = counts.get(ch.topic, 0) + 1
+            if sch.name.startswith("foxglove."):
+                assert sch.encoding == "jsonschema" and json.loads(sch.data)["title"] == sch.name
+                validators[sch.name.split(".")[1]].validate(json.loads(msg.data))
+    loop_s = counts["/loop"] / 1000.0  # 1 kHz profile
+    assert 25 * loop_s <= counts["/scene"] <= 31 * loop_s + 1, counts  # 30 Hz of log time
+    assert counts["/tf"] >= 1 and counts["/events"] >= 3
