@@ -71,6 +71,11 @@ class ServiceConfig(BaseModel):
     helper_rt_priority: int = Field(10, ge=0, le=98)
     progress_interval_s: float = Field(0.25, ge=0.001, le=60)  # a job's progress messages
     client_send_buffer_bytes: Optional[int] = Field(None, ge=1024, le=16 * 1024 * 1024)  # SO_SNDBUF; None: the system's
+    # the Foxglove WebSocket live view (off by default): every job's log topics and 3D scene as they
+    # are written, fed from the recorder's writer thread (the loop never waits on a client)
+    live: bool = False
+    live_host: str = "127.0.0.1"
+    live_port: int = Field(8765, ge=0, le=65535)
 
 
 def load_service_config(path: Optional[str]) -> ServiceConfig:
@@ -357,6 +362,7 @@ class Daemon:
         self._job_thread: Optional[threading.Thread] = None
         self._commands: queue.Queue = queue.Queue(maxsize=8)
         self.worker: Optional[jobs.IdentifyWorker] = None
+        self.live = None  # rpmctl.live.Live when the configuration asks for the live view
         self.exit_code = 0
         self.loaded_at = time.time()
         self._load_profiles()
@@ -415,6 +421,14 @@ class Daemon:
         eng.start()
         self.engine = eng
 
+    def _open_live(self) -> None:
+        if not self.cfg.live:
+            return
+        from .live import Live
+
+        self.live = Live(self.cfg.live_host, self.cfg.live_port, name="rpmctl serve")
+        log.info("live view on %s", self.live.url)
+
     def _tear_down(self) -> None:
         eng, self.engine = self.engine, None
         if eng is None:
@@ -451,6 +465,7 @@ class Daemon:
         sock_thread = threading.Thread(target=self.server.run, name="control-socket", daemon=True)
         sock_thread.start()
         try:
+            self._open_live()
             self._bring_up()
         except Exception as err:
             log.error("start-up failed: %s", err)
@@ -478,6 +493,8 @@ class Daemon:
             self._close_socket()
             if self.worker is not None:
                 self.worker.close()
+            if self.live is not None:
+                self.live.close()
         return self.exit_code
 
     def _graceful_stop(self) -> None:
@@ -685,7 +702,7 @@ class Daemon:
     def _open_log(self, job: JobState, kind: str, path: Optional[str], **kw):
         out = Path(path) if path else jobs.default_log_path(kind, self.cfg.log_dir, f"-{job.id}")
         try:
-            rec = jobs.open_recorder(kind, self.engine, out, **kw)
+            rec = jobs.open_recorder(kind, self.engine, out, live=self.live, **kw)
         except OSError as err:
             raise ConfigError(f"log {out}: cannot write: {err.strerror or err}") from None
         job.log = str(out)

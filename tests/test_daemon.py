@@ -523,3 +523,53 @@ def test_a_recorder_failing_at_close_is_in_the_result():
     Daemon._close_log(SimpleNamespace(engine=SimpleNamespace(attach=lambda r: None)), Broken(), result)
     assert result["ok"] is False and "No space left" in result["recorder_error"] and result["recorder_dropped"] == 3
     assert any("may be incomplete" in w for w in result["warnings"])
+
+
+def test_live_view_a_websocket_client_receives_the_scene_and_the_errors_during_a_job(daemon, tmp_path):
+    import json as _json
+    import struct
+
+    from websockets.sync.client import connect
+
+    probe = socket.socket()
+    probe.bind(("127.0.0.1", 0))
+    port = probe.getsockname()[1]
+    probe.close()
+    p, notify, sock = daemon(service={"live": True, "live_port": port})
+    ok(ask(sock, {"cmd": "enable"}))
+    c = DaemonClient(sock, timeout=60)
+    try:
+        c.send(track_req(long_line(tmp_path, 6)))
+        got = {}
+        with connect(f"ws://127.0.0.1:{port}", subprotocols=["foxglove.sdk.v1", "foxglove.websocket.v1"],
+                     open_timeout=10) as ws:
+            subs, want = {}, {"/scene": "foxglove.SceneUpdate", "/command": "rpmctl.Command"}
+            deadline = time.monotonic() + 30
+            while time.monotonic() < deadline and len(got) < len(want):
+                try:
+                    m = ws.recv(timeout=1.0)
+                except TimeoutError:
+                    continue
+                if isinstance(m, str):
+                    d = _json.loads(m)
+                    if d.get("op") == "advertise":
+                        for ch in d["channels"]:
+                            if ch["topic"] in want and ch["topic"] not in subs.values():
+                                assert ch["schemaName"] == want[ch["topic"]]
+                                sid = len(subs) + 1
+                                subs[sid] = ch["topic"]
+                                ws.send(_json.dumps({"op": "subscribe", "subscriptions": [{"id": sid, "channelId": ch["id"]}]}))
+                elif m[0] == 0x01:
+                    sid = struct.unpack_from("<I", m, 1)[0]
+                    got.setdefault(subs[sid], _json.loads(m[13:]))
+        assert set(got) == {"/scene", "/command"}, f"received {sorted(got)}"
+        assert {e["id"] for e in got["/scene"]["entities"]} >= {"robot"}
+        assert "ex" in got["/command"] and "ey" in got["/command"]
+        final = None
+        for r in c.replies():
+            if r.get("event") in ("done", "rejected"):
+                final = r
+                break
+        assert final is not None and final.get("outcome") == "completed", final
+    finally:
+        c.close()
