@@ -139,7 +139,8 @@ class Hardware(abc.ABC):
         start = self._state
         target = TRANSITION_TARGET[start]
         try:
-            self._cycle_until(lambda: self._state not in TRANSITION_TARGET, 4 * self._state_timeout_s() + 1.0, what)
+            self._cycle_until(lambda: self._state not in TRANSITION_TARGET, 4 * self._transition_timeout_s(start) + 1.0,
+                              what)
         except HalOperationError as err:  # the bus failed mid-transition: the group fault reaction
             self.mark_fault(f"{what}: {err}")
             raise
@@ -246,8 +247,8 @@ class Hardware(abc.ABC):
                     self._on_transition(self._state)
         elif isinstance(verdict, str):
             self.mark_fault(f"{st.value}: {verdict}")
-        elif now - self._transition_t0 > self._state_timeout_s():
-            self.mark_fault(f"{st.value} did not complete within {self._state_timeout_s():g} s: "
+        elif now - self._transition_t0 > self._transition_timeout_s(st):
+            self.mark_fault(f"{st.value} did not complete within {self._transition_timeout_s(st):g} s: "
                             f"{self._transition_detail(st)}")
 
     def write(self, command: JointCommand) -> None:
@@ -334,6 +335,10 @@ class Hardware(abc.ABC):
 
     def _state_timeout_s(self) -> float:
         return 0.5
+
+    def _transition_timeout_s(self, state: Lifecycle) -> float:
+        """How long ``state`` (ENABLING, DISABLING, RESETTING) may take before it faults."""
+        return self._state_timeout_s()
 
     # optional information for commissioning
     def describe(self) -> list[dict]:

@@ -21,7 +21,9 @@ class Lifecycle(enum.Enum):
 
 
 class HalEventKind(enum.Enum):
-    DRIVE_FAULT = "drive_fault"  # EMCY or statusword fault bit
+    DRIVE_FAULT = "drive_fault"  # the statusword shows FAULT / FAULT REACTION ACTIVE (code: the drive's EMCY), or
+    # a drive left OPERATION ENABLED / OPERATIONAL by itself while ACTIVE
+    DRIVE_WARNING = "drive_warning"  # an EMCY while the drive did not fault (temperature, voltage...): logged, no stop
     HEARTBEAT_LOST = "heartbeat_lost"
     BUS_ERROR = "bus_error"  # error passive, bus off, error frames
     STALE = "stale"  # a TPDO missed this cycle
@@ -33,8 +35,9 @@ SEVERITIES = ("info", "warning", "fault")
 @dataclass(frozen=True, slots=True)
 class HalEvent:
     """``severity``: "info" (counted and logged: a single error frame, an ACK error, a
-    controller restart), "warning" (error passive, a stale TPDO) or "fault" (bus off, an
-    EMCY, a lost heartbeat: the group fault reaction)."""
+    controller restart), "warning" (error passive, a stale TPDO, an EMCY of a drive that
+    did not fault: kind DRIVE_WARNING) or "fault" (bus off, a drive whose statusword shows
+    FAULT, a lost heartbeat: the group fault reaction)."""
 
     kind: HalEventKind
     node: Optional[int]

@@ -53,7 +53,9 @@ def canopen_config(profile: RobotProfile, *, lockstep: bool, channel: Optional[s
     units = joint_units(profile)
     eds = profile_eds(profile)  # a missing or malformed EDS: ConfigError naming the file
     return CanopenConfig(
-        drives=tuple(DriveSpec(d.node_id, d.name, u, d.max_torque_permille, _reactions(d), d.polarity)
+        drives=tuple(DriveSpec(d.node_id, d.name, u, d.max_torque_permille, _reactions(d), d.polarity,
+                               # drives.yaml sync_supervision (requested of config.py; default on)
+                               bool(getattr(d, "sync_supervision", True)))
                      for d, u in zip(profile.drives, units)),
         eds=str(eds),
         period_s=profile.period_s,
@@ -68,7 +70,13 @@ def canopen_config(profile: RobotProfile, *, lockstep: bool, channel: Optional[s
         tpdo_fields=tuple(b.tpdo_fields),
         tpdo_wait_fraction=b.tpdo_wait_fraction,
         send_error=faults.host_events("send_error") if faults is not None else (),
+        **_optional(b, stop_timeout_s="stop_timeout_s", fault_reset_pulse_s="fault_reset_pulse_s"),
     )
+
+
+def _optional(model, **keys) -> dict:
+    """Keys a profile may carry once config.py has them (requested); absent: the HAL's defaults."""
+    return {name: getattr(model, key) for name, key in keys.items() if getattr(model, key, None) is not None}
 
 
 def _reactions(d) -> Reactions:
@@ -103,7 +111,8 @@ def build_simulator(profile: RobotProfile, build: SimBuildModel, *, clock: str, 
     units = sim_units(build)
     specs = tuple(SimDriveSpec(d.node_id, u, eds=d.eds_file or "", max_torque_permille=d.max_torque_permille,
                                quick_stop_time_s=d.quick_stop_time_s, quick_stop_damping_nm_s=d.quick_stop_damping_nm_s,
-                               sync_loss_periods=d.sync_loss_periods, polarity=d.polarity)
+                               sync_loss_periods=d.sync_loss_periods, polarity=d.polarity,
+                               **_optional(d, feed_constant=("feed_constant")))
                   for d, u in zip(build.drives, units))
     missing = [d.node_id for d in build.drives if not d.eds_file]
     if missing:

@@ -170,8 +170,9 @@ def test_drive_b_accepts_rtr(profile, rigs):
     hw = rig.hardware
     hw.configure()
     sdo = hw.nodes[0].sdo
-    sdo.download(0x1800, 1, struct.pack("<I", 0x80000181))
-    sdo.download(0x1800, 1, struct.pack("<I", 0x00000181))  # bit 30 = 0: RTR allowed here
+    sdo.download(0x1800, 1, struct.pack("<I", 0xC0000181))  # invalid first (bit 31 alone)...
+    sdo.download(0x1800, 1, struct.pack("<I", 0x80000181))  # ...then bit 30 = 0: RTR allowed here
+    sdo.download(0x1800, 1, struct.pack("<I", 0x00000181))
 
 
 # ------------------------------------------------------------------ units and identity
@@ -220,14 +221,20 @@ def test_controlword_by_rpdo_acts_one_sync_later_and_the_stop_sequence_completes
     hw.write(ZERO_COMMAND)  # SHUTDOWN in the RPDO...
     assert rig.sim.drives[0].state is S.SWITCH_ON_DISABLED  # ...not applied yet: it waits for the SYNC
     assert rig.sim.drives[0].rx_latched
-    hw.read(2e-3)  # the SYNC applies it; its TPDO confirms
+    js2 = hw.read(2e-3)  # the SYNC applies it...
     assert rig.sim.states() == (S.READY_TO_SWITCH_ON,) * 3
-    k = 2
+    # ...after sampling this SYNC's TPDO: the result shows in the TPDO of the next SYNC
+    assert [cia402.decode_status(w) for w in js2.statusword] == [S.SWITCH_ON_DISABLED] * 3
+    hw.write(ZERO_COMMAND)
+    js3 = hw.read(3e-3)
+    assert [cia402.decode_status(w) for w in js3.statusword] == [S.READY_TO_SWITCH_ON] * 3
+    k = 3
     while hw.state is Lifecycle.ENABLING:
+        hw.write(ZERO_COMMAND)
         k += 1
-        cycle(hw, k)
+        hw.read(k * 1e-3)
     assert hw.state is Lifecycle.ACTIVE and rig.sim.states() == (S.OPERATION_ENABLED,) * 3
-    assert k <= 6  # one transition per SYNC: SHUTDOWN, SWITCH ON, ENABLE OPERATION
+    assert k <= 7  # two SYNCs per transition (applied at one, shown at the next): SHUTDOWN, SWITCH ON, ENABLE
     for _ in range(5):
         k += 1
         cycle(hw, k, (1.0, -1.0, 0.5))
@@ -305,6 +312,7 @@ def test_without_the_masters_configuration_drive_b_keeps_its_torque(profile, rig
 
 
 def test_sync_loss_is_watched_only_where_0x1006_exists(profile, build, rigs):
+    build = build.model_copy(update={"drives": tuple(d.model_copy(update={"sync_loss_periods": 20}) for d in build.drives)})
     rig = make_rig(rigs, profile, build)
     hw = rig.hardware
     hw.configure()

@@ -107,19 +107,21 @@ class _Commissioner:
     def up(self, index: int, sub: int, fmt: str, name: str):
         return self.hw._up(self.node, index, sub, fmt, self.step(index, sub, name))
 
-    def read(self, index: int, sub: int, fmt: str, name: str):
+    def read(self, index: int, sub: int, fmt: str, name: str, hex_: bool = False):
         v = self.up(index, sub, fmt, name)
-        self.rep["read"].append({"object": f"0x{index:04X}", "sub": sub, "name": name, "value": _show(v)})
+        self.rep["read"].append({"object": f"0x{index:04X}", "sub": sub, "name": name, "value": _show(v, hex_)})
         return v
 
-    def write(self, index: int, sub: int, fmt: str, value: int, name: str, why: str = "") -> int:
+    def write(self, index: int, sub: int, fmt: str, value: int, name: str, why: str = "", hex_: bool = False) -> int:
+        """``hex_``: identifiers (COB-IDs) are shown in hex whatever their size."""
         step = self.step(index, sub, name)
         self.hw._down(self.node, index, sub, fmt, value, step)
         back = self.hw._up(self.node, index, sub, fmt, step + " read back")
-        self.rep["written"].append({"object": f"0x{index:04X}", "sub": sub, "name": name, "written": _show(value),
-                                    "read_back": _show(back), "ok": back == value, **({"why": why} if why else {})})
+        self.rep["written"].append({"object": f"0x{index:04X}", "sub": sub, "name": name, "written": _show(value, hex_),
+                                    "read_back": _show(back, hex_), "ok": back == value,
+                                    **({"why": why} if why else {})})
         if back != value:
-            raise HalInitError(f"wrote {_show(value)}, read back {_show(back)}", self.node.id, step)
+            raise HalInitError(f"wrote {_show(value, hex_)}, read back {_show(back, hex_)}", self.node.id, step)
         return back
 
     def missing(self, index: int, sub: int, name: str, severity: str, consequence: str) -> None:
@@ -161,21 +163,30 @@ class _Commissioner:
                 f"0x6076 motor rated torque is {rated} mN*m but the profile says {want:g} mN*m: torque units "
                 f"would be wrong; fix drives.motor_rated_torque_mnm of {spec.name}", node.id,
                 "motor rated torque (0x6076)")
+        # what one unit of 0x6064 is (CiA 402 factor group): a drive with a feed constant
+        # (0x6092) scales its internal increments: position units per shaft revolution =
+        # 0x6092 feed / shaft revolutions, and a shaft revolution is 0x6091 motor revolutions
+        # (as far as the drive knows).  Without 0x6092 a unit is an encoder increment (0x608F).
+        # The profile means: counts_per_rev units per motor revolution.
+        inc_per_rev = None
         if self.exists(0x608F, 1):
             inc = self.read(0x608F, 1, "<I", "encoder increments")
             revs = self.read(0x608F, 2, "<I", "motor revolutions") if self.exists(0x608F, 2) else 1
-            per_rev = inc / revs if revs else float("nan")
-            if abs(per_rev - u.counts_per_rev) > 1e-6 * u.counts_per_rev:
+            inc_per_rev = inc / revs if revs else float("nan")
+            if abs(inc_per_rev - u.counts_per_rev) > 1e-6 * u.counts_per_rev:
                 raise ProfileMismatch(
-                    f"joint {joint}: 0x608F says {inc}/{revs} = {per_rev:g} encoder increments per motor revolution, "
+                    f"joint {joint}: 0x608F says {inc}/{revs} = {inc_per_rev:g} encoder increments per motor revolution, "
                     f"drives.yaml counts_per_rev = {u.counts_per_rev}", node.id, "position encoder resolution (0x608F)")
         else:
             self.missing(0x608F, 0, "position encoder resolution", "info",
                          "counts_per_rev cannot be checked against the drive (the closure check still applies)")
+        g = 1.0
+        gear_text = "0x6091 absent: 1:1"
         if self.exists(0x6091, 1):
             m = self.read(0x6091, 1, "<I", "gear ratio: motor revolutions")
             sh = self.read(0x6091, 2, "<I", "gear ratio: shaft revolutions") if self.exists(0x6091, 2) else 1
             g = m / sh if sh else float("nan")
+            gear_text = f"0x6091 = {m}:{sh}"
             if not (abs(g - 1.0) < 1e-9 or abs(g - u.gear_ratio) <= 1e-6 * u.gear_ratio):
                 raise ProfileMismatch(
                     f"joint {joint}: 0x6091 says a gear of {m}:{sh} = {g:g}, drives.yaml gear_ratio = {u.gear_ratio:g}",
@@ -185,6 +196,24 @@ class _Commissioner:
                                             "gear_ratio is checked by the closure check only")
         else:
             self.missing(0x6091, 0, "gear ratio", "info", "gear_ratio cannot be checked against the drive")
+        if self.exists(0x6092, 1):
+            feed = self.read(0x6092, 1, "<I", "feed constant: feed")
+            fsh = self.read(0x6092, 2, "<I", "feed constant: shaft revolutions") if self.exists(0x6092, 2) else 1
+            units_per_motor_rev = (feed / fsh) / g if fsh and g else float("nan")
+            source = f"0x6092 = {feed}:{fsh} position units per shaft revolution, {gear_text}"
+        elif inc_per_rev is not None:
+            units_per_motor_rev = inc_per_rev
+            source = "no 0x6092: 0x6064 in encoder increments (0x608F)"
+        else:
+            units_per_motor_rev = None
+            source = "no 0x608F / 0x6092"
+        self.rep["position_units"] = {"per_motor_rev": units_per_motor_rev, "source": source,
+                                      "profile_counts_per_rev": u.counts_per_rev}
+        if units_per_motor_rev is not None and not abs(units_per_motor_rev - u.counts_per_rev) <= 1e-6 * u.counts_per_rev:
+            obj = "feed constant (0x6092)" if "0x6092" in source else "position encoder resolution (0x608F)"
+            raise ProfileMismatch(
+                f"joint {joint}: one 0x6064 position unit is 1/{units_per_motor_rev:g} motor revolution ({source}) "
+                f"but drives.yaml counts_per_rev = {u.counts_per_rev}: positions would be scaled wrong", node.id, obj)
         if self.exists(0x607E, 0):
             pol = self.read(0x607E, 0, "<B", "polarity")
             want_pol = getattr(spec, "polarity", 0)
@@ -220,7 +249,7 @@ class _Commissioner:
                 was_valid = not cob & pdo.PDO_DISABLED
                 if was_valid:
                     self.write(idx, 1, "<I", cob | pdo.PDO_DISABLED, f"{kind}{k + 1} COB-ID",
-                               why="not used by rpmctl: disabled (bit 31)")
+                               why="not used by rpmctl: disabled (bit 31)", hex_=True)
                 self.rep["pdos_disabled"].append({"pdo": f"{kind}{k + 1}", "object": f"0x{idx:04X}",
                                                   "cob_id": f"0x{(cob | pdo.PDO_DISABLED):08X}",
                                                   "was_valid": was_valid})
@@ -230,7 +259,17 @@ class _Commissioner:
             (pdo.RPDO1_COMM, pdo.RPDO1_MAP, pdo.RPDO1_BASE + node.id, rpdo_layout, "RPDO1"),
             (pdo.TPDO1_COMM, pdo.TPDO1_MAP, (pdo.TPDO1_BASE + node.id) | NO_RTR, hw._tpdo, "TPDO1"),
         ):
-            self.write(comm, 1, "<I", cob | pdo.PDO_DISABLED, f"{kind} COB-ID", why="remap step 1: invalid")
+            # step 1 sets bit 31 on the COB-ID as it is: a strict drive refuses any other change
+            # of a valid PDO's COB-ID (bits 0-30) in the same write; the new identifier and
+            # bit 30 go in while the PDO is invalid
+            current = self.up(comm, 1, "<I", f"{kind} COB-ID")
+            if not current & pdo.PDO_DISABLED:
+                self.write(comm, 1, "<I", current | pdo.PDO_DISABLED, f"{kind} COB-ID", why="remap step 1: invalid",
+                           hex_=True)
+            if (current | pdo.PDO_DISABLED) != (cob | pdo.PDO_DISABLED):
+                self.write(comm, 1, "<I", cob | pdo.PDO_DISABLED, f"{kind} COB-ID",
+                           why="while invalid: the identifier" + (" and bit 30 = 1 (no RTR)" if kind == "TPDO1" else ""),
+                           hex_=True)
             self.write(mapping, 0, "<B", 0, f"{kind} number of mapped objects", why="remap step 2: count 0")
             for k, entry in enumerate(layout.mappings, start=1):
                 self.write(mapping, k, "<I", entry, f"{kind} mapped object {k}", why=f"remap step 3: {layout.fields[k - 1]}")
@@ -241,7 +280,7 @@ class _Commissioner:
                     if self.exists(comm, sub):
                         self.write(comm, sub, "<H", 0, f"TPDO1 {nm}", why="no frames beyond one per SYNC")
             self.write(comm, 1, "<I", cob, f"{kind} COB-ID",
-                       why="remap step 6: valid" + (", bit 30 = 1 (no RTR)" if kind == "TPDO1" else ""))
+                       why="remap step 6: valid" + (", bit 30 = 1 (no RTR)" if kind == "TPDO1" else ""), hex_=True)
         self.rep["tpdos_per_sync"] = [{"pdo": "TPDO1", "cob_id": f"0x{pdo.TPDO1_BASE + node.id:03X}",
                                        "bytes": hw._tpdo.size, "fields": list(hw._tpdo.fields), "transmission_type": 1}]
         self.rep["rpdos_per_sync"] = [{"pdo": "RPDO1", "cob_id": f"0x{pdo.RPDO1_BASE + node.id:03X}",
@@ -265,16 +304,35 @@ class _Commissioner:
     def sync_timing(self) -> None:
         cfg = self.hw.config
         period_us = int(round(cfg.period_s * 1e6))
+        if self.exists(0x1005, 0):  # the drive must consume SYNC on 0x080 (bit 30 = 0: it does not produce it)
+            cob = self.read(0x1005, 0, "<I", "COB-ID SYNC", hex_=True)
+            if (cob & 0x7FF) != pdo.SYNC_COB_ID or cob & (1 << 30):
+                self.write(0x1005, 0, "<I", pdo.SYNC_COB_ID, "COB-ID SYNC", why="SYNC consumer on 0x080", hex_=True)
+        if self.exists(0x1007, 0):  # a non-zero window drops RPDOs that arrive late after the SYNC
+            if self.up(0x1007, 0, "<I", "synchronous window length") != 0:
+                self.write(0x1007, 0, "<I", 0, "synchronous window length",
+                           why="0: no window (late RPDOs are applied at the next SYNC, not dropped)")
+        watch = getattr(self.spec, "sync_supervision", True)
+        self.rep["sync_period_us_raw"] = 0
         if self.exists(0x1006, 0):
-            self.write(0x1006, 0, "<I", period_us, "communication cycle period",
-                       why="the drive supervises SYNC: a missing SYNC is a communication error (0x6007)")
+            if watch:
+                self.write(0x1006, 0, "<I", period_us, "communication cycle period",
+                           why="the drive supervises SYNC (drives.yaml sync_supervision: true): SYNC missing for the "
+                               "drive's window is a communication error (0x6007); cleared at shutdown")
+                self.rep["sync_period_us_raw"] = period_us
+            else:
+                self.write(0x1006, 0, "<I", 0, "communication cycle period",
+                           why="drives.yaml sync_supervision: false: the drive does not supervise SYNC (the "
+                               "heartbeat consumer 0x1016 is the watch on the master)")
         else:
             self.missing(0x1006, 0, "communication cycle period", "info",
                          "the drive does not supervise SYNC; the heartbeat consumer is the only watch on the master")
         if self.exists(0x60C2, 1):
             v, e = interpolation_period(cfg.period_s)
-            self.write(0x60C2, 1, "<B", v, "interpolation time period value", why=f"{v} x 10^{e} s = the loop period")
+            # index first: value and index only mean the period together, and a drive may
+            # check the pair at each write (1 x 10^-4 would be an out-of-range 100 us on the way)
             self.write(0x60C2, 2, "<b", e, "interpolation time index")
+            self.write(0x60C2, 1, "<B", v, "interpolation time period value", why=f"{v} x 10^{e} s = the loop period")
         else:
             self.missing(0x60C2, 0, "interpolation time period", "info", "the drive assumes its own cycle time")
 
@@ -308,8 +366,8 @@ class _Commissioner:
         self.rep["statusword"] = self.up(0x6041, 0, "<H", "statusword")
 
 
-def _show(v):
-    return f"0x{v:08X}" if isinstance(v, int) and v > 0xFFFF else v
+def _show(v, hex_: bool = False):
+    return f"0x{v:08X}" if isinstance(v, int) and (hex_ or v > 0xFFFF) else v
 
 
 def commission_drive(hw, i: int, spec, node) -> dict:

@@ -44,9 +44,12 @@ NAN = float("nan")
 CST_MODE = 10
 CST_SUPPORTED_BIT = 1 << 9
 S = cia402.State
+FAULT_STATES = (S.FAULT, S.FAULT_REACTION_ACTIVE)
 CW_DISABLE_VOLTAGE = cia402.controlword(cia402.Command.DISABLE_VOLTAGE)
 CW_QUICK_STOP = cia402.controlword(cia402.Command.QUICK_STOP)
 CW_ENABLE = cia402.controlword(cia402.Command.ENABLE_OPERATION)
+CW_DISABLE_OPERATION = cia402.controlword(cia402.Command.SWITCH_ON)  # 0x07 from OPERATION ENABLED: transition 5 (0x605C)
+CW_SHUTDOWN = cia402.controlword(cia402.Command.SHUTDOWN)  # 0x06
 CW_FAULT_RESET = cia402.CW_FAULT_RESET_BIT
 NMT_OPERATIONAL = 0x05
 
@@ -74,6 +77,7 @@ class DriveSpec:
     max_torque_permille: int = 3000
     reactions: Reactions = Reactions()
     polarity: int = 0  # 0x607E the drive must show
+    sync_supervision: bool = True  # 0x1006 = the period (the drive watches SYNC); False: 0x1006 = 0
 
 
 @dataclass(frozen=True)
@@ -93,7 +97,9 @@ class CanopenConfig:
     tpdo_wait_fraction: float = 0.5
     lockstep_timeout_s: float = 0.25
     state_timeout_s: float = 0.5
-    stop_settle_s: float = 0.3  # shutdown from a quick stop: wait this long before disable voltage
+    stop_settle_s: float = 0.3  # shutdown from a quick stop: at most this long before disable voltage
+    stop_timeout_s: float = 2.0  # DISABLING / RESETTING may take state_timeout_s + this: the drive's own stop ramp
+    fault_reset_pulse_s: float = 0.01  # fault reset: bit 7 low this long, then high this long, repeated
     send_error: tuple = ()  # FaultEvents of kind send_error (host-side injection, loop clock)
 
 
@@ -159,6 +165,8 @@ class CanopenHardware(Hardware):
         self._hb_lost_reported = [False] * n
         self._boot = [threading.Event() for _ in range(n)]
         self._events: collections.deque[HalEvent] = collections.deque(maxlen=256)
+        self._emcy_pending: collections.deque = collections.deque(maxlen=256)  # (drive index, code, register)
+        self._emcy_last = [0] * n  # the last EMCY code of each drive (named in its fault event)
         self.error_frame_counts: dict[str, int] = {}
         self.emcy_log: list[list[int]] = [[] for _ in range(n)]
         self.identity: list[dict] = [{} for _ in range(n)]
@@ -231,7 +239,8 @@ class CanopenHardware(Hardware):
                 vals[self._idx["position_actual"]] = rep["position_counts"]
                 vals[self._isw] = rep["statusword"]
                 self._values[i] = tuple(vals)  # always tuples: read() copies nothing
-        for lst in self.emcy_log:
+        for rep, lst in zip(self.commissioning, self.emcy_log):
+            rep["emcy_during_commissioning"] = [f"0x{c:04X}" for c in lst]  # in the report, not faults of the cycle
             lst.clear()
 
         # no master heartbeat yet: the drives' consumers start with the first one, which the
@@ -247,6 +256,11 @@ class CanopenHardware(Hardware):
                         spec.node_id, "NMT start")
                 time.sleep(0.002)
         self._cw = [CW_DISABLE_VOLTAGE] * len(self.nodes)
+        # whatever the drives said during boot and commissioning is in the report and the EMCY
+        # log, not a fault of the first cycle
+        self._events.clear()
+        self._emcy_pending.clear()
+        self._emcy_last = [0] * len(self.nodes)
         log.info("CANopen: %d drives operational", len(self.nodes))
 
     # SDO helpers for the commissioning module (translate canopen's errors at the boundary)
@@ -297,13 +311,17 @@ class CanopenHardware(Hardware):
         return cb
 
     def _make_emcy_cb(self, i: int, node_id: int):
+        """An EMCY is not a fault by itself (drives send them for warnings: temperature,
+        voltage, at boot...): it is logged, and read() decides with the statusword of the
+        same cycle (FAULT / FAULT REACTION ACTIVE: a fault named by this code; else a warning)."""
+
         def cb(err):
             if err.code & 0xFF00 == 0:
                 return  # error reset
             if err.code not in self.emcy_log[i]:
                 self.emcy_log[i].append(err.code)
-            fault = DriveFault(node_id, err.code)  # node, CiA 402 error code and its meaning
-            self._events.append(HalEvent(HalEventKind.DRIVE_FAULT, node_id, fault.code, fault.meaning))
+            self._emcy_last[i] = err.code
+            self._emcy_pending.append((i, err.code, err.register))
 
         return cb
 
@@ -378,6 +396,15 @@ class CanopenHardware(Hardware):
         ev = []
         while self._events:
             ev.append(self._events.popleft())
+        drives = self.config.drives
+        states = [cia402.decode_status(w) for w in sw]
+        while self._emcy_pending:
+            i, code, register = self._emcy_pending.popleft()
+            if states[i] not in FAULT_STATES:
+                w = DriveFault(drives[i].node_id, code)
+                ev.append(HalEvent(HalEventKind.DRIVE_WARNING, w.node, code,
+                                   f"{w.meaning} (EMCY, error register 0x{register:02X}; the drive did not fault)",
+                                   "warning"))
         mono = self._now if self.config.lockstep else time.monotonic()
         limit = self.config.drive_heartbeat_ms * self.config.heartbeat_timeout_factor / 1000.0
         for i, spec in enumerate(self.config.drives):
@@ -389,8 +416,20 @@ class CanopenHardware(Hardware):
                                        f"no heartbeat for {(mono - last) * 1e3:.0f} ms (limit {limit * 1e3:.0f} ms)"))
             else:
                 self._hb_lost_reported[i] = False
-            if cia402.decode_status(sw[i]) is S.FAULT:
-                ev.append(HalEvent(HalEventKind.DRIVE_FAULT, spec.node_id, 0, "statusword shows FAULT"))
+            s = states[i]
+            if s in FAULT_STATES:
+                code = self._emcy_last[i]
+                why = DriveFault(spec.node_id, code).meaning if code else "no EMCY received"
+                ev.append(HalEvent(HalEventKind.DRIVE_FAULT, spec.node_id, code, f"{why} (statusword shows {s.value})"))
+            elif self._state is Lifecycle.ACTIVE and self._fresh[i] and s is not S.OPERATION_ENABLED:
+                code = self._emcy_last[i]
+                ev.append(HalEvent(HalEventKind.DRIVE_FAULT, spec.node_id, code,
+                                   f"left OPERATION ENABLED by itself: shows {s.value}"
+                                   + (f" after EMCY 0x{code:04X} ({DriveFault(spec.node_id, code).meaning})" if code else "")))
+            elif self._state is Lifecycle.ACTIVE and self._hb_state[i] not in (None, NMT_OPERATIONAL):
+                ev.append(HalEvent(HalEventKind.DRIVE_FAULT, spec.node_id, self._emcy_last[i],
+                                   f"left NMT OPERATIONAL by itself (heartbeat state {self._hb_state[i]}): no PDO taken"))
+
         if self._cycles % 100 == 0 and self.network is not None:
             try:
                 state = self.network.bus.state
@@ -421,19 +460,30 @@ class CanopenHardware(Hardware):
     def _drive_states(self) -> list:
         return [cia402.decode_status(v[self._isw]) for v in self._values]
 
+    def _halted(self, i: int) -> bool:
+        """QUICK STOP ACTIVE and at standstill: statusword bit 10 (target reached)."""
+        return bool(self._values[i][self._isw] & cia402.SW_TARGET_REACHED)
+
+    def _quick_stop_then_off(self, i: int, s) -> int:
+        """The controlword that stops drive i on its quick-stop ramp and powers it off only
+        at standstill (bit 10 in QUICK STOP ACTIVE, or after ``stop_settle_s`` at the latest)."""
+        if s is S.OPERATION_ENABLED:
+            return CW_QUICK_STOP
+        if s is S.QUICK_STOP_ACTIVE:
+            if self._qs_since[i] is None:
+                self._qs_since[i] = self._now
+            settled = self._halted(i) or self._now - self._qs_since[i] >= self.config.stop_settle_s
+            return CW_DISABLE_VOLTAGE if settled else CW_QUICK_STOP
+        self._qs_since[i] = None
+        return CW_DISABLE_VOLTAGE
+
     def _write_idle(self, state: Lifecycle) -> None:
         states = self._drive_states()
         cws = [CW_DISABLE_VOLTAGE] * len(states)
         if self._final_disable:
             # shutdown: stop with the drive's quick stop, then power off once it has settled
             for i, s in enumerate(states):
-                if s is S.OPERATION_ENABLED:
-                    cws[i] = CW_QUICK_STOP
-                elif s is S.QUICK_STOP_ACTIVE:
-                    if self._qs_since[i] is None:
-                        self._qs_since[i] = self._now
-                    settled = self._now - self._qs_since[i] >= self.config.stop_settle_s
-                    cws[i] = CW_DISABLE_VOLTAGE if settled else CW_QUICK_STOP
+                cws[i] = self._quick_stop_then_off(i, s)
         elif state is Lifecycle.FAULT:
             cws = [CW_QUICK_STOP] * len(states)
         elif state is Lifecycle.ENABLING:
@@ -442,11 +492,28 @@ class CanopenHardware(Hardware):
                     continue  # never reset a fault while enabling
                 steps = cia402.path(s, S.OPERATION_ENABLED)
                 cws[i] = cia402.controlword(steps[0]) if steps else CW_ENABLE
-        elif state is Lifecycle.RESETTING:
+        elif state is Lifecycle.DISABLING:
+            # never DISABLE VOLTAGE from OPERATION ENABLED (transition 9: power off at once, the
+            # motor runs free): DISABLE OPERATION (transition 5, the drive slows down as 0x605C
+            # says, then SWITCHED ON), SHUTDOWN (6), DISABLE VOLTAGE (7)
             for i, s in enumerate(states):
-                if s is S.FAULT:  # a rising edge of bit 7: low for one cycle, then high
-                    cws[i] = CW_DISABLE_VOLTAGE if self._cw[i] & CW_FAULT_RESET else CW_FAULT_RESET
-        # INACTIVE and DISABLING: DISABLE VOLTAGE (0x0000) to every drive
+                if s is S.OPERATION_ENABLED:
+                    cws[i] = CW_DISABLE_OPERATION
+                elif s is S.SWITCHED_ON:
+                    cws[i] = CW_SHUTDOWN
+                elif s is S.QUICK_STOP_ACTIVE:
+                    cws[i] = self._quick_stop_then_off(i, s)
+        elif state is Lifecycle.RESETTING:
+            t0 = self._transition_t0 if self._transition_t0 is not None else self._now
+            pulse = max(self.config.fault_reset_pulse_s, 2.0 * self.config.period_s)
+            high = int((self._now - t0) / pulse + 1e-9) % 2 == 1  # low first, then high: a rising edge held
+            for i, s in enumerate(states):
+                if s is S.FAULT:
+                    cws[i] = CW_FAULT_RESET if high else CW_DISABLE_VOLTAGE
+                elif s in (S.OPERATION_ENABLED, S.QUICK_STOP_ACTIVE):
+                    cws[i] = self._quick_stop_then_off(i, s)
+                # FAULT REACTION ACTIVE: the drive is braking on its own; wait (bit 7 low)
+        # INACTIVE: DISABLE VOLTAGE (0x0000) to every drive
         self._send_rpdos(cws, (0, 0, 0))
 
     def _transition_check(self, state: Lifecycle):
@@ -485,6 +552,7 @@ class CanopenHardware(Hardware):
                     except (can.CanError, OSError) as err:
                         log.warning("node %d: NMT start failed: %s", node.id, err)
         elif state is Lifecycle.INACTIVE:
+            self._emcy_last = [0] * len(self.nodes)  # a fault after this one names its own EMCY
             self._hb_lost_reported = [False] * len(self.nodes)
             self._fault_t0 = None
             self._escalated = False
@@ -499,14 +567,37 @@ class CanopenHardware(Hardware):
         self._fault_t0 = None
         self._escalated = False
         try:
+            # a drive applies a synchronous RPDO at the next SYNC, which the loop's next read()
+            # sends on its schedule (an extra SYNC here would break the drives' SYNC timing
+            # checks); if the loop does not cycle again, the watchdog below escalates by SDO
             self._send_rpdos((CW_QUICK_STOP,) * 3, (0, 0, 0))
-            # a drive applies a synchronous RPDO at the next SYNC: send it now, whether or not
-            # the loop cycles again
-            self._send((self._sync_msg,), "SYNC after the quick stop")
+            self._watch_for_dead_loop()
             return
         except HalOperationError as err:
             log.error("fault reaction: quick-stop RPDOs could not be sent (%s); trying SDO, then NMT", err)
         self._escalate()
+
+    def _watch_for_dead_loop(self) -> None:
+        """Real time: when no read() follows the fault reaction within a few periods, the
+        quick-stop RPDOs were never applied (no SYNC): escalate by SDO, then NMT, from a
+        thread.  In lockstep no time passes without cycles (the drives' own supervision acts
+        when the test lets time pass)."""
+        if self.config.lockstep:
+            return
+        cycles = self._cycles
+        wait = max(5 * self.config.period_s, 0.05)
+
+        def check():
+            if self._cycles == cycles and self._state is Lifecycle.FAULT and not self._escalated \
+                    and self.network is not None:
+                self._escalated = True
+                log.error("fault reaction: no cycle within %.0f ms of the quick stop (the loop is not cycling); "
+                          "escalating by SDO, then NMT", wait * 1e3)
+                self._escalate()
+
+        t = threading.Timer(wait, check)
+        t.daemon = True
+        t.start()
 
     def _escalate(self) -> None:
         """Quick stop by SDO; where that fails, NMT PRE-OPERATIONAL (the drive's 0x6007 reaction)."""
@@ -547,6 +638,12 @@ class CanopenHardware(Hardware):
     def _state_timeout_s(self) -> float:
         return self.config.state_timeout_s
 
+    def _transition_timeout_s(self, state: Lifecycle) -> float:
+        """DISABLING and RESETTING include the drives' own stop ramps (0x605C, 0x605E)."""
+        if state in (Lifecycle.DISABLING, Lifecycle.RESETTING):
+            return self.config.state_timeout_s + self.config.stop_timeout_s
+        return self.config.state_timeout_s
+
     def _off_confirmed(self) -> bool:
         return all(self._fresh) and all(s in (S.SWITCH_ON_DISABLED, S.FAULT) for s in self._drive_states())
 
@@ -566,6 +663,7 @@ class CanopenHardware(Hardware):
         finally:
             self._final_disable = False
         if self._off_confirmed():
+            self._end_sync_supervision()
             return True
         # no TPDOs (a drive in PRE-OPERATIONAL, say): ask each drive by SDO
         for spec, node in zip(self.config.drives, self.nodes):
@@ -577,7 +675,33 @@ class CanopenHardware(Hardware):
             if s not in (S.SWITCH_ON_DISABLED, S.FAULT):
                 log.error("shutdown: node %d (%s) still shows %s", spec.node_id, spec.name, s.value)
                 return False
+        self._end_sync_supervision()
         return True
+
+    def _end_sync_supervision(self) -> None:
+        """The drives are confirmed off: before SYNC stops for good, 0x1006 = 0 on every drive
+        that watches SYNC (else it reports a SYNC loss, 0x8700, and faults once the master is
+        gone).  One SDO write per cycle, so that SYNC keeps its schedule meanwhile."""
+        todo = [i for i, rep in enumerate(self.commissioning) if rep.get("sync_period_us_raw")]
+        if not todo or self._send_broken:
+            return
+
+        def done() -> bool:
+            if not todo:
+                return True
+            i = todo.pop(0)
+            node = self.nodes[i]
+            try:
+                node.sdo.download(0x1006, 0, struct.pack("<I", 0))
+                self.commissioning[i]["sync_period_us_raw"] = 0
+            except (SdoAbortedError, SdoCommunicationError, can.CanError, OSError) as err:
+                log.warning("node %d: clearing 0x1006 (SYNC supervision): %s", node.id, err)
+            return not todo
+
+        try:
+            self._cycle_until(done, self.config.state_timeout_s, "ending SYNC supervision")
+        except HalOperationError as err:
+            log.warning("shutdown: %s", err)
 
     def _shutdown(self, confirmed_off: bool) -> None:
         self.keepalive_between_runs(False)

@@ -62,6 +62,9 @@ ABORT_NOT_MAPPABLE = 0x06040041
 ABORT_PDO_LENGTH = 0x06040042  # the number and length of the objects would exceed the PDO length
 ABORT_PARAM_INCOMPATIBLE = 0x06040043  # general parameter incompatibility
 ABORT_VALUE_RANGE = 0x06090030  # value range of parameter exceeded
+ABORT_VALUE_TOO_HIGH = 0x06090031
+ABORT_VALUE_TOO_LOW = 0x06090032
+ABORT_NO_SUBINDEX = 0x06090011
 ABORT_DEVICE_STATE = 0x08000022
 EMCY_HEARTBEAT = 0x8130
 EMCY_SYNC = 0x8700  # vendor-specific "sync controller" communication error
@@ -72,7 +75,7 @@ COMM_ERROR_REGISTER = 0x11  # generic + communication
 NMT_OPERATIONAL, NMT_PRE_OPERATIONAL, NMT_STOPPED = "OPERATIONAL", "PRE-OPERATIONAL", "STOPPED"
 POWER_ENABLED = (State.OPERATION_ENABLED, State.QUICK_STOP_ACTIVE)
 # properties of the device, or parameters its installer stored (0x1010): they survive a reset
-DEVICE_OBJECTS = (0x1018, 0x6076, 0x608F, 0x6091, 0x607E)
+DEVICE_OBJECTS = (0x1018, 0x6076, 0x608F, 0x6091, 0x6092, 0x607E)
 
 
 @dataclass(frozen=True)
@@ -85,7 +88,9 @@ class SimDriveSpec:
     max_torque_permille: int = 3000
     quick_stop_time_s: float = 0.1
     quick_stop_damping_nm_s: float = 30.0
-    sync_loss_periods: int = 20
+    sync_loss_periods: float = 2.0  # the SYNC window: 0x1006 x this (real drives: ~1.5-2 periods)
+    sync_base_us: int = 125  # 0x1006 must be a multiple of this (the drive's base cycle), up to 100 ms
+    feed_constant: Optional[tuple[int, int]] = None  # 0x6092 (feed, shaft revs) at power-on; None: units = increments
     rtr_supported: Optional[bool] = None  # None: from the EDS (defaults without bit 30 mean RTR allowed)
     knows_gear: bool = True  # 0x6091 shows the mechanical gear (else 1:1)
     polarity: int = 0  # 0x607E as stored at power-on
@@ -159,6 +164,8 @@ class _Drive:
     hb_silenced: bool = False
     emcy_sent: list = field(default_factory=list)  # codes, for tests
     sync_period_us: int = 0  # 0x1006 as written (0: SYNC not supervised)
+    warning: bool = False  # statusword bit 7 (a warning EMCY was sent)
+    pos_factor: float = 1.0  # 0x6064 units per internal increment (0x608F, 0x6091, 0x6092)
     rtr_supported: bool = False
 
     @property
@@ -306,6 +313,15 @@ class SimulatedDrives:
                 num, den = (int(round(g)), 1) if abs(g - round(g)) < 1e-9 else (int(round(g * 1000)), 1000)
                 node.data_store.setdefault(0x6091, {})[1] = struct.pack("<I", num)
                 node.data_store[0x6091][2] = struct.pack("<I", den)
+            if 0x6092 in od and 0x6092 not in keep:
+                if spec.feed_constant is not None:
+                    feed, fsh = spec.feed_constant
+                else:  # as installed: one position unit = one encoder increment (factor 1)
+                    g = struct.unpack("<I", node.get_data(0x6091, 1))[0] / struct.unpack("<I", node.get_data(0x6091, 2))[0] \
+                        if 0x6091 in od else 1.0
+                    feed, fsh = int(round(spec.units.counts_per_rev * g)), 1
+                node.data_store.setdefault(0x6092, {})[1] = struct.pack("<I", feed)
+                node.data_store[0x6092][2] = struct.pack("<I", fsh)
             if 0x607E in od and 0x607E not in keep:
                 node.data_store.setdefault(0x607E, {})[0] = bytes([spec.polarity & 0xFF])
             put(0x6072, 0, struct.pack("<H", spec.max_torque_permille))
@@ -319,6 +335,8 @@ class SimulatedDrives:
             d.fault_causes = set()
             d.brake_until = None
             d.after_brake = None
+            d.warning = False
+            self._update_factor(d)
         d.rpdos, d.tpdos, d.rx_latched = {}, [], []
         d.consumer_node = 0
         d.consumer_time_s = 0.0
@@ -329,14 +347,61 @@ class SimulatedDrives:
         d.hb_period_s = 0.0
         d.sync_period_us = 0
 
+    def _update_factor(self, d: _Drive) -> None:
+        """CiA 402 factor group: 0x6064 = internal increments x feed (0x6092 per shaft rev) /
+        (increments per motor rev (0x608F) x motor revs per shaft rev (0x6091)).  Without 0x6092
+        the drive does not scale (a unit is an increment)."""
+        od, get = d.node.object_dictionary, d.node.get_data
+        if 0x6092 not in od:
+            d.pos_factor = 1.0
+            return
+
+        def ratio(index, default):
+            if index not in od:
+                return default
+            a, b = struct.unpack("<I", get(index, 1))[0], struct.unpack("<I", get(index, 2))[0]
+            return a / b if b else float("nan")
+
+        per_motor_rev = ratio(0x608F, float(d.spec.units.counts_per_rev))
+        d.pos_factor = ratio(0x6092, per_motor_rev) / (per_motor_rev * ratio(0x6091, 1.0))
+
     def _boot(self, d: _Drive) -> None:
         d.node.nmt.send_command(129)  # INITIALISING: sends the boot-up message
         d.node.nmt.send_command(128)  # automatically to PRE-OPERATIONAL
         d.nmt_prev = d.nmt_state
 
     # ------------------------------------------------------------- object dictionary
+    def _check_sub(self, d: _Drive, index: int, subindex: int) -> None:
+        """A real drive has only the sub-indices its EDS lists (canopen's arrays answer any)."""
+        obj = d.node.object_dictionary.get(index) if hasattr(d.node.object_dictionary, "get") else None
+        if obj is None:
+            return  # canopen answers 0x06020000 itself
+        if isinstance(obj, canopen.objectdictionary.ODVariable):
+            if subindex != 0:
+                raise SdoAbortedError(ABORT_NO_SUBINDEX)
+        elif subindex not in obj.subindices:
+            raise SdoAbortedError(ABORT_NO_SUBINDEX)
+
+    def _check_range(self, d: _Drive, index: int, subindex: int, var, data: bytes) -> None:
+        """The value ranges of a real drive: the EDS's LowLimit/HighLimit, and the rules the
+        standard gives (0x1016 reserved bits, 0x1006 in steps of the drive's base cycle)."""
+        if var.data_type in canopen.objectdictionary.NUMBER_TYPES and len(data) * 8 == len(var):
+            value = var.decode_raw(data)
+            if var.max is not None and value > var.max:
+                raise SdoAbortedError(ABORT_VALUE_TOO_HIGH)
+            if var.min is not None and value < var.min:
+                raise SdoAbortedError(ABORT_VALUE_TOO_LOW)
+        if index == 0x1016 and subindex >= 1 and struct.unpack("<I", data)[0] >> 24:
+            raise SdoAbortedError(ABORT_VALUE_RANGE)  # bits 24-31 reserved
+        if index == 0x1006:
+            us = struct.unpack("<I", data)[0]
+            base = d.spec.sync_base_us
+            if us and (us % base or not base <= us <= 100_000):
+                raise SdoAbortedError(ABORT_VALUE_RANGE)  # the drive's cycle times: multiples of its base cycle
+
     def _make_read_cb(self, d: _Drive):
         def cb(index, subindex, od):
+            self._check_sub(d, index, subindex)
             if index == 0x6041:
                 return self._statusword(d)
             if index in (0x6061, 0x6060):
@@ -367,6 +432,8 @@ class SimulatedDrives:
     def _make_write_cb(self, d: _Drive):
         def cb(index, subindex, od, data):
             with self._lock:
+                self._check_sub(d, index, subindex)
+                self._check_range(d, index, subindex, od, data)
                 if 0x1400 <= index < 0x1C00:
                     self._pdo_write(d, index, subindex, data)
                     return
@@ -383,6 +450,11 @@ class SimulatedDrives:
                     d.max_permille = struct.unpack("<H", data)[0]
                 elif index == 0x607E:
                     d.polarity = data[0]
+                elif index in (0x608F, 0x6091, 0x6092):
+                    if struct.unpack("<I", data)[0] == 0 and subindex in (1, 2):
+                        raise SdoAbortedError(ABORT_VALUE_TOO_LOW)
+                    d.node.data_store.setdefault(index, {})[subindex] = bytes(data)  # (canopen stores after us)
+                    self._update_factor(d)
                 elif index in (0x6007,):
                     if struct.unpack("<h", data)[0] not in (0, 1, 2, 3):
                         raise SdoAbortedError(ABORT_VALUE_RANGE)
@@ -473,12 +545,15 @@ class SimulatedDrives:
             old = self._u32(d, comm, 1)
             if new & (1 << 29):
                 raise SdoAbortedError(ABORT_VALUE_RANGE)  # 29-bit identifiers not supported
-            if valid and not new & pdo.PDO_DISABLED and (new & 0x7FF) != (old & 0x7FF):
-                raise SdoAbortedError(ABORT_VALUE_RANGE)  # the COB-ID of a valid PDO cannot change
+            if valid and (new & ~pdo.PDO_DISABLED) != (old & ~pdo.PDO_DISABLED):
+                # a valid PDO's COB-ID: bits 0-30 cannot change, not even in the write that sets bit 31
+                raise SdoAbortedError(ABORT_VALUE_RANGE)
             if is_tpdo and not new & (1 << 30) and not d.rtr_supported:
                 raise SdoAbortedError(ABORT_VALUE_RANGE)  # no RTR: bit 30 must be 1
             self._store_and_rebuild(d, index, sub, data)
             return
+        if sub in (3, 5) and valid and is_tpdo and sub == 3:
+            raise SdoAbortedError(ABORT_UNSUPPORTED)  # inhibit time only while the PDO is invalid (CiA 301)
         if sub == 2:
             t = data[0]
             ok = t <= 240 or t in ((254, 255) if not is_tpdo else (252, 253, 254, 255))
@@ -564,6 +639,8 @@ class SimulatedDrives:
     # ------------------------------------------------------------- CiA 402 (drive side)
     def _statusword(self, d: _Drive) -> int:
         extra = cia402.SW_TARGET_REACHED if d.state is State.QUICK_STOP_ACTIVE and d.brake_until is None else 0
+        if d.warning:
+            extra |= cia402.SW_WARNING
         return cia402.encode_status(d.state, extra)
 
     def _set_state(self, d: _Drive, new: State) -> None:
@@ -766,12 +843,6 @@ class SimulatedDrives:
                 self._inject(ev)
             # the interval since the last SYNC, with what the drives applied then
             self._step_physics(dt)
-            # synchronous RPDOs received since the last SYNC take effect now
-            for d in self.drives:
-                if d.rx_latched:
-                    latched, d.rx_latched = d.rx_latched, []
-                    for fields, values in latched:
-                        self._apply_rpdo(d, fields, values)
             self._update_timers()
             self._sample_encoders()
             clock = self._clock()
@@ -782,7 +853,15 @@ class SimulatedDrives:
             if self.lockstep:
                 self._supervise(self.sim_time)
                 frames += self._heartbeats()
+            # the TPDO data are sampled at the SYNC, before anything the SYNC triggers...
             frames += self._tpdo_frames(sync=True)
+            # ...then the synchronous RPDOs received since the last SYNC take effect: their result
+            # shows in the TPDO of the next SYNC
+            for d in self.drives:
+                if d.rx_latched:
+                    latched, d.rx_latched = d.rx_latched, []
+                    for fields, values in latched:
+                        self._apply_rpdo(d, fields, values)
             net = self.network
         with net.send_lock:
             for msg in frames:
@@ -886,8 +965,11 @@ class SimulatedDrives:
             c = u.rad_to_counts(q)
             if d.polarity & 0x80:
                 c = 2 * u.zero_offset_counts - c  # 0x6064 inverted about its value at joint angle 0
+            f = d.pos_factor
+            if f != 1.0:  # the factor group scales internal increments into position units
+                c = int(round(c * f))
             d.counts = max(-(2**31), min(2**31 - 1, c))
-            v = int(round(u.direction * w[i] * u.counts_per_rad))
+            v = int(round(u.direction * w[i] * u.counts_per_rad * f))
             d.velocity_counts = -v if d.polarity & 0x40 else v
         p = self.physics
         self.truth = (self.sim_time, p.x, p.y, p.vx, p.vy)
@@ -921,6 +1003,9 @@ class SimulatedDrives:
         for d in targets:
             if ev.kind == "drive_fault":
                 self.fault(d, ev.code or 0x2310)
+            elif ev.kind == "emcy_warning":
+                d.warning = True  # statusword bit 7; the drive stays in its state
+                self._emcy(d, ev.code or 0x4210, 0x09)  # error register: generic + temperature
             elif ev.kind == "heartbeat_loss":
                 d.node.nmt.stop_heartbeat()
                 d.hb_silenced = True
@@ -954,15 +1039,17 @@ class SimulatedDrives:
                 self._supervise(now)
 
     def _supervise(self, now: float) -> None:
-        """Heartbeat consumer (0x1016) and SYNC supervision (0x1006 > 0, while OPERATIONAL)."""
+        """Heartbeat consumer (0x1016) and SYNC supervision (0x1006 > 0, a SYNC seen)."""
         for d in self.drives:
             if d.consumer_time_s > 0 and d.last_master_hb is not None and not d.hb_lost:
                 if now - d.last_master_hb > d.consumer_time_s + 1e-9:
                     d.hb_lost = True
                     self._communication_error(d, EMCY_HEARTBEAT, "heartbeat")
+            # SYNC: watched in every CiA 402 state once 0x1006 is set and a SYNC has been seen, while
+            # the drive consumes SYNC (PRE-OPERATIONAL and OPERATIONAL); the window is the drive's
             period_us = d.sync_period_us  # 0x1006 (only a model that has it can be written)
-            if period_us and d.last_sync is not None and not d.sync_lost and d.state in POWER_ENABLED \
-                    and d.nmt_state == NMT_OPERATIONAL:  # SYNC is watched while enabled
+            if period_us and d.last_sync is not None and not d.sync_lost \
+                    and d.nmt_state in (NMT_OPERATIONAL, NMT_PRE_OPERATIONAL):
                 if now - d.last_sync > d.spec.sync_loss_periods * period_us * 1e-6 + 1e-9:
                     d.sync_lost = True
                     self._communication_error(d, EMCY_SYNC, "sync")

@@ -30,6 +30,14 @@ DRIVE_OBJECTS = {
     0x6077: ("Torque actual value", I16, "ro", True),
     0x6502: ("Supported drive modes", U32, "ro", False),
 }
+# value ranges a drive enforces (LowLimit / HighLimit in the EDS): (index, sub) -> (low, high)
+LIMITS = {
+    (0x6072, 0): (0, 5000),  # max torque, per mille of 0x6076: the power stage's peak
+    (0x6076, 0): (10, 100_000),  # motor rated torque, mN*m
+    (0x60C2, 1): (1, 255),  # interpolation time period value
+    (0x60C2, 2): (-6, -1),  # interpolation time index (10^-6 .. 10^-1 s)
+    (0x1006, 0): (0, 100_000),  # communication cycle period, us
+}
 OPTION_CODES = {  # index -> name (INTEGER16, rw)
     0x6007: "Abort connection option code",
     0x605A: "Quick stop option code",
@@ -61,6 +69,7 @@ class DriveModelEds:
     has_60c2: bool = True
     has_608f: bool = True
     has_6091: bool = True
+    has_6092: bool = True  # feed constant: with it the drive scales 0x6064 (CiA 402 factor group)
     has_607e: bool = True
     description: str = ""
 
@@ -94,7 +103,7 @@ MODEL_B = DriveModelEds(
            Pdo(0x3A0, (SW,), 255, valid=False, rtr_bit=False), Pdo(0x4A0, (SW,), 255, valid=False, rtr_bit=False)],
     options={0x6007: 0, 0x605A: 6, 0x605C: 1, 0x605E: 0},
     error_behaviour=0,
-    has_1006=False, has_60c2=False, has_608f=False, has_6091=False, has_607e=True,
+    has_1006=False, has_60c2=False, has_608f=False, has_6091=False, has_6092=False, has_607e=True,
     description="RPDO1-2 and TPDO1-3 + TPDO5 valid at boot; 0x6007 = 0 (keeps the last torque!), 0x605A = 6 "
                 "(stays in QUICK STOP ACTIVE), 0x605E = 0; no 0x1006, 0x60C2, 0x608F, 0x6091, 0x605B; accepts RTR",
 )
@@ -115,8 +124,11 @@ class _Writer:
 
     def var(self, key: str, name: str, dtype: int, access: str, default, mappable: bool = False):
         d = f"0x{default:X}" if isinstance(default, int) and not isinstance(default, bool) and default >= 0 else str(default)
+        index, _, sub = key.partition("sub")
+        lim = LIMITS.get((int(index, 16), int(sub or 0)))
+        extra = [f"LowLimit={lim[0]}", f"HighLimit={lim[1]}"] if lim else []
         self.sections.append((key, [f"ParameterName={name}", "ObjectType=0x7", f"DataType=0x{dtype:04X}",
-                                    f"AccessType={access}", f"DefaultValue={d}", f"PDOMapping={int(mappable)}"]))
+                                    f"AccessType={access}", f"DefaultValue={d}", *extra, f"PDOMapping={int(mappable)}"]))
 
     def obj(self, index: int, name: str, dtype: int, access: str, default, mappable=False):
         self.objects.append(index)
@@ -182,6 +194,10 @@ def render(model: DriveModelEds, file_name: str) -> str:
         w.record(0x6091, "Gear ratio", [(0, ("Highest sub-index supported", U8, "ro", 2)),
                                          (1, ("Motor revolutions", U32, "rw", 1)),
                                          (2, ("Shaft revolutions", U32, "rw", 1))], kind=0x8)
+    if model.has_6092:
+        w.record(0x6092, "Feed constant", [(0, ("Highest sub-index supported", U8, "ro", 2)),
+                                            (1, ("Feed", U32, "rw", 1)),
+                                            (2, ("Shaft revolutions", U32, "rw", 1))], kind=0x8)
     if model.has_60c2:
         w.record(0x60C2, "Interpolation time period", [(0, ("Highest sub-index supported", U8, "ro", 2)),
                                                         (1, ("Interpolation time period value", U8, "rw", 1)),

@@ -2,6 +2,8 @@
 simulator's faults, the loop's clock for the host-side ones).
 
 Simulator kinds: ``drive_fault`` (EMCY ``code``, default 0x2310 over-current),
+``emcy_warning`` (an EMCY ``code``, default 0x4210 temperature, with statusword bit 7
+"warning": the drive keeps running, as real drives do for temperature or voltage warnings),
 ``heartbeat_loss`` (the drive stops producing heartbeats), ``drop_tpdo`` (``count`` TPDOs
 not sent), ``encoder_glitch`` (``value`` rad added to the reading from then on),
 ``torque_limit`` (the drive caps its torque at ``value`` per mille), ``bus_error`` (an
@@ -19,13 +21,14 @@ import math
 from dataclasses import dataclass
 from typing import Iterable, Optional, Sequence
 
-KINDS = ("drive_fault", "heartbeat_loss", "drop_tpdo", "encoder_glitch", "torque_limit", "bus_error",
+KINDS = ("drive_fault", "emcy_warning", "heartbeat_loss", "drop_tpdo", "encoder_glitch", "torque_limit", "bus_error",
          "loop_stall", "send_error")
 HOST_KINDS = ("loop_stall", "send_error")
 
 # the keys each kind takes (anything else is refused)
 KEYS: dict[str, tuple[str, ...]] = {
     "drive_fault": ("node", "code"),
+    "emcy_warning": ("node", "code"),
     "heartbeat_loss": ("node",),
     "drop_tpdo": ("node", "count"),
     "encoder_glitch": ("node", "value"),

@@ -29,8 +29,13 @@ initial_position_mm: [290, 250]
 # The drives as built: each drive model's EDS (which objects it has, its default PDO set and
 # option codes) and the drive's own units.  Nothing here comes from the master's drives.yaml:
 # a profile that disagrees with these is wrong, and the checks before torque must say so.
+# sync_loss_periods: the drive's SYNC window (with 0x1006 set, in every state).  Real drives
+# fault after ~1.5-2 periods (the simulator's default, 2); this build allows 50 (50 ms at
+# 1 kHz, below the 250 ms heartbeat consumer) because the in-process real-time simulator on
+# this shared VM sees 8-20 ms gaps between cycles.  Tests of the realistic window use 2.
 drives:
   - &drive {node_id: 1, eds: drive-a.eds, counts_per_rev: 131072, gear_ratio: 50, motor_rated_torque_mnm: 640,
-            max_torque_permille: 3000, direction: 1, zero_offset_counts: 0, quick_stop_time_s: 0.1}
+            max_torque_permille: 3000, direction: 1, zero_offset_counts: 0, quick_stop_time_s: 0.1,
+            sync_loss_periods: 50}
   - {<<: *drive, node_id: 2}
   - {<<: *drive, node_id: 3}
