@@ -382,3 +382,27 @@ def test_report_shows_cob_ids_in_hex_and_writes_the_interpolation_index_first(pr
     assert rpdo1 == ["0x80000201", "0x00000201"]
     c2 = [w["sub"] for w in rep["written"] if w["object"] == "0x60C2"]
     assert c2 == [2, 1]
+
+
+def test_real_time_a_fault_reaction_without_a_next_cycle_escalates_by_sdo(tmp_path, rigs):
+    """Review 3, the other half: with no extra SYNC, a quick-stop RPDO waits for the loop's
+    next SYNC; when none comes (the loop is dead), the master stops the drives by SDO.  The
+    heartbeat consumer is set long (3 s) so that only the escalation can stop them here."""
+    import time
+
+    from test_real_drives import profile_with
+
+    prof = profile_with(tmp_path, lambda d: d["bus"].update(master_heartbeat_ms=1000, heartbeat_timeout_factor=3.0))
+    build = with_sim_drives(C.load_sim_build("table1"), sync_loss_periods=1000)
+    rig = build_rig(prof, build, lockstep=False)
+    rigs.append(rig)
+    hw = rig.hardware
+    hw.configure()
+    hw.activate()
+    hw.mark_fault("test: the loop died")
+    deadline = time.monotonic() + 2.0
+    while time.monotonic() < deadline and any(s is S.OPERATION_ENABLED for s in rig.sim.states()):
+        time.sleep(0.01)
+    assert hw._escalated
+    for d in rig.sim.drives:
+        assert d.state is not S.OPERATION_ENABLED and 0x8130 not in d.emcy_sent, d.history[-3:]
