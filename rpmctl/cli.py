@@ -68,7 +68,7 @@ def _fault_spec(text: str) -> str:
 
 _fault_spec.__name__ = "fault spec"
 FAULT_HELP = ("fault injection, e.g. drive_fault@500:node=2,code=0x2310 or loop_stall@1.0s:value=1.0 "
-              "(repeatable; kinds: drive_fault, heartbeat_loss, drop_tpdo, encoder_glitch, torque_limit, "
+              "(repeatable; kinds: drive_fault, emcy_warning, heartbeat_loss, drop_tpdo, encoder_glitch, torque_limit, "
               "bus_error on the simulator; loop_stall, send_error on any bus)")
 
 
@@ -177,6 +177,9 @@ def build_parser() -> argparse.ArgumentParser:
                        ("estop", "quick stop now"), ("reset", "clear a fault")):
         p = sub.add_parser(name, help=text)
         p.add_argument("--socket", metavar="PATH")
+        if name == "status":
+            p.add_argument("--watch", nargs="?", const=1.0, type=_seconds(0.1, 3600), metavar="SECONDS",
+                           help="refresh every SECONDS (default 1) until Ctrl-C")
         if name == "enable":
             p.add_argument("--wait-ready", type=_seconds(0, 3600), default=30.0, metavar="SECONDS",
                            help="wait this long for the daemon to be ready, 0..3600 (default 30)")

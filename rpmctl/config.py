@@ -75,6 +75,10 @@ class DriveModel(BaseModel):
     polarity: int = Field(0, ge=0, le=255, description="0x607E the drive must show (bit 7 inverts 0x6064, bit 6 "
                           "0x606C); direction stays the mechanical sign (the torque's)")
     reactions: ReactionsModel = ReactionsModel()
+    sync_supervision: bool = Field(True, description="write 0x1006 = the loop period so that the drive faults on a "
+                                   "missing SYNC (its own window, typically 1.5-2 periods, in every state); false: "
+                                   "0x1006 = 0, only the heartbeat consumer watches the master (use on hosts whose "
+                                   "cycle gaps exceed the drive's window)")
 
 
 class BusModel(BaseModel):
@@ -93,6 +97,10 @@ class BusModel(BaseModel):
     heartbeat_timeout_factor: float = Field(2.5, ge=1.5, le=10)
     boot_timeout_s: float = Field(3.0, gt=0, le=60)
     sdo_timeout_s: float = Field(0.5, gt=0, le=10)
+    stop_timeout_s: float = Field(2.0, gt=0, le=30, description="DISABLING and RESETTING may take state_timeout_s plus "
+                                  "this: the drives' own stop ramps (0x605C disable operation, 0x605E fault reaction)")
+    fault_reset_pulse_s: float = Field(0.01, ge=0.002, le=0.1, description="fault reset: controlword bit 7 low this "
+                                       "long, then high this long, repeated until the drive leaves FAULT")
     tpdo_fields: tuple[Literal["statusword", "position_actual", "torque_actual", "velocity_actual"], ...] = (
         "statusword",
         "position_actual",
@@ -256,8 +264,10 @@ class SimDriveModel(BaseModel):
     polarity: int = Field(0, ge=0, le=255, description="0x607E as the installer stored it (bit 7 inverts 0x6064)")
     quick_stop_time_s: float = Field(0.1, gt=0, le=10, description="the drive's stop ramp: time to standstill")
     quick_stop_damping_nm_s: float = Field(30.0, gt=0, le=1e4, description="joint side, while it brakes")
-    sync_loss_periods: int = Field(20, ge=2, le=1000, description="with 0x1006 set: SYNC missing this many periods "
-                                   "while enabled is a communication error (EMCY 0x8700)")
+    sync_loss_periods: float = Field(2.0, ge=1.0, le=1000, description="with 0x1006 set: SYNC missing this many "
+                                     "periods, in any state, is a communication error (EMCY 0x8700)")
+    feed_constant: Optional[tuple[int, int]] = Field(None, description="0x6092 (feed, shaft revolutions) as the "
+                                                     "installer set it; null: one 0x6064 unit = one encoder increment")
     eds_file: Optional[str] = Field(None, exclude=True)
 
 
