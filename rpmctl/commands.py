@@ -651,12 +651,94 @@ def _simple(args, cmd: str) -> int:
     elif not r.get("ok", False):
         print(f"rpmctl {cmd}: {r.get('error')}", file=sys.stderr)
     else:
-        print(" ".join(f"{k}={v}" for k, v in r.items() if k != "ok" and v is not None) or "ok")
+        print(_simple_line(cmd, r))
     return 0 if r.get("ok") else 1
 
 
+def _simple_line(cmd: str, r: dict) -> str:
+    """One sentence for a command's reply: ``enable: holding at (289.145, 249.871) mm``."""
+    state = r.get("state")
+    text = f"{cmd}: {state}" if state else f"{cmd}: done"
+    hold = r.get("hold_mm") or (r.get("position_mm") if cmd == "enable" else None)
+    if hold:
+        text += f" at ({hold[0]:.3f}, {hold[1]:.3f}) mm"
+    extra = {k: v for k, v in r.items() if k not in ("ok", "state", "hold_mm", "position_mm") and v is not None}
+    if extra.get("message"):
+        text += f": {extra['message']}"
+    return text
+
+
+def status_lines(r: dict) -> list[str]:
+    """The daemon's status as a short human summary."""
+    if not r.get("ok", False):
+        return [f"rpmctl status: {r.get('error')}"]
+    where = "simulator" if r.get("simulator") else "hardware"
+    ready = "ready" if r.get("ready") else f"not ready: {r.get('not_ready')}"
+    out = [f"rpmctl  {r.get('state')} ({where}, profile {r.get('profile')}); {ready}"]
+    pos = r.get("position_mm")
+    lp = r.get("loop") or {}
+    if pos is not None:
+        clo = lp.get("closure_mm")
+        out.append(f"  pose      ({pos[0]:.3f}, {pos[1]:.3f}) mm" + (f"; closure {clo} mm" if clo is not None else ""))
+    drives = r.get("drives")
+    if drives:
+        hb = r.get("heartbeat_age_ms") or [None] * len(drives)
+        out.append("  drives    " + " | ".join(f"{i + 1}: {d}" + (f" (heartbeat {a:.0f} ms ago)" if a is not None else "")
+                                              for i, (d, a) in enumerate(zip(drives, hb))))
+    if "cycles" in r:
+        lat = lp.get("lateness_p99_us")
+        out.append(f"  loop      {lp.get('rate_hz', '?'):g} Hz, {r['cycles']} cycles, {r['missed_cycles']} missed"
+                   + (f" ({lp['missed_pct']} %)" if lp.get("missed_pct") is not None else "")
+                   + (f", lateness p99 {lat:.0f} us (last 1000 cycles)" if lat is not None else ""))
+    job = r.get("job")
+    if job:
+        out.append(f"  job       #{job['id']} {job['kind']}" + (f", log {job['log']}" if job.get("log") else ""))
+    last = r.get("last_result")
+    if last:
+        what = last.get("outcome") or last.get("error") or last.get("event")
+        out.append(f"  last job  #{last.get('job')}: {what}" + (f", log {last['log']}" if last.get("log") else ""))
+    f = r.get("fault")
+    if f:
+        out.append(f"  FAULT     {f['reason']}: {f['detail']}  (rpmctl reset clears it once the cause is gone)")
+    cl = r.get("clients")
+    if cl:
+        out.append(f"  clients   {cl['connected']} of {cl['limit']}"
+                   + (f", {cl['refused']} refused" if cl.get("refused") else "")
+                   + (f", {cl['dropped_messages']} progress messages dropped" if cl.get("dropped_messages") else ""))
+    return out
+
+
 def cmd_status(args) -> int:
-    return _simple(args, "status")
+    """``rpmctl status [--watch [SECONDS]] [--json]``."""
+    from .client import DaemonClient, socket_path
+
+    path = socket_path(args)
+    interval = getattr(args, "watch", None)
+    rc = 0
+    try:
+        while True:
+            try:
+                with DaemonClient(path, timeout=10.0) as c:
+                    r = c.request({"cmd": "status"})
+            except Exception as err:
+                if interval is None:
+                    raise
+                r = {"ok": False, "error": str(err)}
+            rc = 0 if r.get("ok") else 1
+            if args.json:
+                print(json.dumps(r, default=_json_default, indent=None if interval else 2), flush=True)
+            else:
+                lines = status_lines(r)
+                if interval is not None and sys.stdout.isatty():
+                    print("\033[H\033[J", end="")  # refresh in place
+                print("\n".join(lines), flush=True)
+                if interval is not None and not sys.stdout.isatty():
+                    print(flush=True)
+            if interval is None:
+                return rc
+            time.sleep(interval)
+    except KeyboardInterrupt:
+        return rc
 
 
 def cmd_enable(args) -> int:

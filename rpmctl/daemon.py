@@ -85,6 +85,10 @@ def load_service_config(path: Optional[str]) -> ServiceConfig:
     return C._validate(ServiceConfig, data, str(path))
 
 
+def _round(v, nd: int = 1):
+    return None if v is None else round(float(v), nd)
+
+
 # ------------------------------------------------------------------ sd_notify
 class Notifier:
     """systemd's notify protocol over $NOTIFY_SOCKET (a no-op without it)."""
@@ -813,9 +817,18 @@ class Daemon:
                                                    "disconnected_slow": srv.disconnected_slow}}
         if loop is not None:
             est = loop.last
+            snap = loop.snapshot()
+            hb = getattr(eng.rig.hardware, "heartbeat_ages_ms", None)
+            total = loop.cycle + loop.missed
             st.update(position_mm=None if est is None else [round(est.x * 1e3, 4), round(est.y * 1e3, 4)],
                       cycles=loop.cycle, missed_cycles=loop.missed,
-                      fault=None if loop.fault is None else {"reason": loop.fault.reason, "detail": loop.fault.detail})
+                      fault=None if loop.fault is None else {"reason": loop.fault.reason, "detail": loop.fault.detail},
+                      drives=list(snap.get("drives") or ()) or None,
+                      heartbeat_age_ms=hb() if callable(hb) else None,
+                      loop={"rate_hz": self.profile.control.rate_hz, "mode": snap.get("mode"),
+                            "missed_pct": round(100.0 * loop.missed / total, 3) if total else None,
+                            "lateness_p99_us": _round(eng.runner.recent_lateness_us()),
+                            "closure_mm": _round(snap.get("closure_mm"))})
         return st
 
     # ------------------------------------------------------------ watchdog

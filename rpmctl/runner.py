@@ -411,6 +411,16 @@ class Runner:
         if self._own_rt:
             self._rt.close()
 
+    def recent_lateness_us(self, n: int = 1000) -> Optional[float]:
+        """p99 lateness over the last ``n`` cycles (real time; None in lockstep or before a run),
+        for status displays from other threads (a copy of a ring slice; no lock needed)."""
+        if self.lockstep or self._n == 0:
+            return None
+        k = min(self._n, self._cap, n)
+        i = self._n % self._cap
+        idx = (np.arange(i - k, i) % self._cap)
+        return float(np.percentile(self._lat[idx], 99))
+
     def finish(self) -> RunStats:
         self.close()
         n = min(self._n, self._cap)

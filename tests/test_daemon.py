@@ -373,10 +373,15 @@ def test_status_reports_readiness_and_the_cli_waits_for_it(daemon, capsys):
     from rpmctl.cli import main
 
     assert main(["enable", "--socket", sock]) == 0  # waits until ready, then enables
-    assert "state=holding" in capsys.readouterr().out
+    assert "enable: holding at (" in capsys.readouterr().out
     st = ok(ask(sock, {"cmd": "status"}), ready=True, state="holding")
     assert st["not_ready"] is None
+    assert main(["status", "--socket", sock]) == 0
+    text = capsys.readouterr().out
+    assert text.startswith("rpmctl  holding (simulator, profile ") and "; ready" in text
+    assert "  pose      (" in text and "  loop      250 Hz" in text and "OPERATION ENABLED" in text
     assert main(["disable", "--socket", sock]) == 0
+    assert "disable: inactive" in capsys.readouterr().out
 
 
 def test_unknown_keys_and_wrong_types_are_refused_naming_the_key(daemon):
