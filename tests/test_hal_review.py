@@ -406,3 +406,13 @@ def test_real_time_a_fault_reaction_without_a_next_cycle_escalates_by_sdo(tmp_pa
     assert hw._escalated
     for d in rig.sim.drives:
         assert d.state is not S.OPERATION_ENABLED and 0x8130 not in d.emcy_sent, d.history[-3:]
+
+
+def test_a_synchronous_window_is_switched_off(profile, rigs):
+    """drive-b boots with 0x1007 = 400 us: late RPDOs would be dropped; the master writes 0."""
+    rig = make_rig(rigs, profile, C.load_sim_build("table1-b"))
+    assert rig.sim.drives[0].sync_window_us == 400
+    rig.hardware.configure()
+    assert all(d.sync_window_us == 0 for d in rig.sim.drives)
+    rep = rig.hardware.commissioning_report()[0]
+    assert [w["written"] for w in rep["written"] if w["object"] == "0x1007"] == [0]

@@ -9,7 +9,10 @@ configure(); read() and write() never do SDO.
 The drives change CiA 402 state through the cycle: write() puts into each RPDO the
 controlword of the next step toward the current transition's target, chosen from that
 drive's last statusword, so SYNC, RPDOs and the heartbeat never pause (a drive applies a
-synchronous RPDO at the next SYNC; the TPDO after it confirms).
+synchronous RPDO at the next SYNC, after sampling that SYNC's TPDO: the TPDO of the SYNC
+after confirms).  A running drive is disabled with DISABLE OPERATION (its own 0x605C ramp),
+then SHUTDOWN and DISABLE VOLTAGE: never DISABLE VOLTAGE while it is enabled (the motor
+would run free).  An EMCY alone is a warning; a fault is what the statusword says.
 
 The master heartbeat is sent only by read(), on the loop's clock: a loop that stops
 cycling stops the heartbeat, and the drives' own consumer (0x1016) and abort-connection

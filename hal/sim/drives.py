@@ -165,6 +165,8 @@ class _Drive:
     emcy_sent: list = field(default_factory=list)  # codes, for tests
     sync_period_us: int = 0  # 0x1006 as written (0: SYNC not supervised)
     warning: bool = False  # statusword bit 7 (a warning EMCY was sent)
+    sync_window_us: int = 0  # 0x1007 (real time only: lockstep has no time between SYNC and RPDO)
+    rpdos_dropped: int = 0
     pos_factor: float = 1.0  # 0x6064 units per internal increment (0x608F, 0x6091, 0x6092)
     rtr_supported: bool = False
 
@@ -346,6 +348,7 @@ class SimulatedDrives:
         d.sync_lost = False
         d.hb_period_s = 0.0
         d.sync_period_us = 0
+        d.sync_window_us = struct.unpack("<I", node.get_data(0x1007, 0))[0] if 0x1007 in node.object_dictionary else 0
 
     def _update_factor(self, d: _Drive) -> None:
         """CiA 402 factor group: 0x6064 = internal increments x feed (0x6092 per shaft rev) /
@@ -486,6 +489,8 @@ class SimulatedDrives:
                     d.hb_lost = False
                     if d.consumer_node:
                         self.network.subscribe(pdo.HEARTBEAT_BASE + d.consumer_node, self._on_master_heartbeat)
+                elif index == 0x1007:
+                    d.sync_window_us = struct.unpack("<I", data)[0]
                 elif index == 0x1006:
                     d.sync_period_us = struct.unpack("<I", data)[0]
                     d.last_sync = None
@@ -622,6 +627,10 @@ class SimulatedDrives:
             return
         with self._lock:
             if p.transmission <= 240:
+                win = d.sync_window_us
+                if win and self._last_sync_wall is not None and (time.monotonic() - self._last_sync_wall) * 1e6 > win:
+                    d.rpdos_dropped += 1  # outside the synchronous window (0x1007): discarded, as real drives do
+                    return
                 d.rx_latched.append((p.layout.fields, values))  # applied at the next SYNC
             else:
                 self._apply_rpdo(d, p.layout.fields, values)

@@ -70,6 +70,7 @@ class DriveModelEds:
     has_608f: bool = True
     has_6091: bool = True
     has_6092: bool = True  # feed constant: with it the drive scales 0x6064 (CiA 402 factor group)
+    sync_window_us: Optional[int] = None  # 0x1007 synchronous window length (default); None: no 0x1007
     has_607e: bool = True
     description: str = ""
 
@@ -104,8 +105,10 @@ MODEL_B = DriveModelEds(
     options={0x6007: 0, 0x605A: 6, 0x605C: 1, 0x605E: 0},
     error_behaviour=0,
     has_1006=False, has_60c2=False, has_608f=False, has_6091=False, has_6092=False, has_607e=True,
+    sync_window_us=400,
     description="RPDO1-2 and TPDO1-3 + TPDO5 valid at boot; 0x6007 = 0 (keeps the last torque!), 0x605A = 6 "
-                "(stays in QUICK STOP ACTIVE), 0x605E = 0; no 0x1006, 0x60C2, 0x608F, 0x6091, 0x605B; accepts RTR",
+                "(stays in QUICK STOP ACTIVE), 0x605E = 0; no 0x1006, 0x60C2, 0x608F, 0x6091, 0x605B; accepts RTR; "
+                "0x1007 = 400 us (drops synchronous RPDOs that arrive later after the SYNC)",
 )
 # the generic EDS the master ships: every object rpmctl knows, 4 + 4 PDOs
 MASTER_GENERIC = DriveModelEds(
@@ -151,6 +154,8 @@ def render(model: DriveModelEds, file_name: str) -> str:
     w.obj(0x1005, "COB-ID SYNC", U32, "rw", 0x80)
     if model.has_1006:
         w.obj(0x1006, "Communication cycle period", U32, "rw", 0)
+    if model.sync_window_us is not None:
+        w.obj(0x1007, "Synchronous window length", U32, "rw", model.sync_window_us)
     w.obj(0x1014, "COB-ID EMCY", U32, "ro", "$NODEID+0x80")
     w.record(0x1016, "Consumer heartbeat time", [(0, ("Number of entries", U8, "ro", 1)),
                                                   (1, ("Consumer heartbeat time 1", U32, "rw", 0))], kind=0x8)
