@@ -94,34 +94,26 @@ def cmd_check(args) -> int:
             f"CAN bus load {report['bus']['load'] * 100:.1f}% at {profile.control.rate_hz:g} Hz and "
             f"{profile.bus.bitrate} bit/s (worst-case stuffing) is above {BUS_LOAD_WARNING * 100:.0f}%: "
             "lower control.rate_hz or remove TPDO fields")
-    for f in args.files:
+    prov = profile.provenance or {}
+    if prov.get("trusted") is False:
+        report["warnings"].append(f"{profile.source}: a calibrated profile marked NOT TRUSTED (provenance.trusted: "
+                                  "false): its identification was badly conditioned or at a search bound")
+    from .errors import PlanningError
+
+    failed = 0
+    for f in args.files:  # every file is checked and reported, the bad ones with their error
         path = Path(f)
-        data, _ = C._read_yaml(C.resolve_named(f, "trajectories"))
-        if "path" in data:
-            traj = C.load_trajectory(path)
-            start = traj_start(traj)
-            plan = plan_trajectory(traj, start, g, profile.limits)
-            chk = check_plan(plan, g, profile.limits, profile.control.torque_limit_nm,
-                             profile.limits.task_mass_estimate_kg, source=str(path))
-            report["files"].append({"file": str(path), "kind": "trajectory", "name": traj.name,
-                                    "duration_s": round(chk.duration_s, 3), "max_speed_m_s": round(chk.max_speed_m_s, 4),
-                                    "max_accel_m_s2": round(chk.max_accel_m_s2, 3),
-                                    "max_joint_speed_rad_s": round(chk.max_joint_speed_rad_s, 3),
-                                    "min_singularity_margin": round(chk.min_margin, 3),
-                                    "estimated_max_torque_nm": round(chk.max_torque_nm, 2),
-                                    "samples": len(plan.windows)})
-        elif "drives" in data:
-            p2 = C.load_profile(path)
-            report["files"].append({"file": str(path), "kind": "profile", "name": p2.name})
-        elif "geometry" in data:
-            b = C.load_sim_build(path)
-            report["files"].append({"file": str(path), "kind": "sim-build", "name": b.name})
-        else:
-            raise ConfigError(f"{path}: (top level): not a trajectory (no 'path'), profile (no 'drives') "
-                              "or simulated build (no 'geometry')")
+        try:
+            report["files"].append(_check_file(f, path, profile, g))
+        except (ConfigError, PlanningError) as err:
+            failed += 1
+            report["files"].append({"file": str(path), "ok": False, "error": str(err),
+                                    "kind": "planning" if isinstance(err, PlanningError) else "configuration",
+                                    "field": getattr(err, "field", None)})
+    report["ok"] = failed == 0
     if args.json:
         _print_json(report)
-        return 0
+        return 0 if report["ok"] else 2
     b = report["bus"]
     print(f"profile   {profile.source}  ({profile.name})  OK")
     print(f"geometry  A = {[list(a) for a in profile.geometry.base_mm]} mm, la = {list(profile.geometry.active_link_mm)} mm, "
@@ -136,15 +128,48 @@ def cmd_check(args) -> int:
         mark = "  <- configured" if rate == int(profile.control.rate_hz) else ""
         print(f"          load at {rate:5d} Hz: {load * 100:5.1f} %{mark}")
     for f in report["files"]:
-        if f["kind"] == "trajectory":
-            print(f"trajectory {f['file']} ({f['name']}) OK: {f['duration_s']} s, max {f['max_speed_m_s']} m/s, "
-                  f"{f['max_accel_m_s2']} m/s^2, joints {f['max_joint_speed_rad_s']} rad/s, margin {f['min_singularity_margin']}, "
+        if f.get("ok") is False:
+            print(f"FAILED     {f['file']}: {f['error']}")
+        elif f["kind"] == "trajectory":
+            print(f"trajectory {f['file']} ({f['name']}) OK: planned {f['duration_s']} s (path {f['path_s']} s, from "
+                  f"the path's start), max {f['max_speed_m_s']} m/s, {f['max_accel_m_s2']} m/s^2, joints "
+                  f"{f['max_joint_speed_rad_s']} rad/s, margin {f['min_singularity_margin']}, "
                   f"~{f['estimated_max_torque_nm']} N*m" + (f", {f['samples']} samples" if f["samples"] else ""))
         else:
             print(f"{f['kind']:10s} {f['file']} ({f['name']}) OK")
     for w in report["warnings"]:
         print(f"WARNING: {w}")
-    return 0
+    if failed:
+        print(f"{failed} of {len(args.files)} files failed")
+    return 0 if failed == 0 else 2
+
+
+def _check_file(f: str, path: Path, profile, g) -> dict:
+    """One file of ``rpmctl check``: what it is and, for a trajectory, its plan's figures."""
+    from .trajectory import check_plan, plan_trajectory
+
+    resolved = C.resolve_named(f, "trajectories")
+    if not resolved.exists():
+        C.load_trajectory(f)  # a wrong name: the message lists the built-ins and the close one
+    data, _ = C._read_yaml(resolved)
+    if "path" in data:
+        traj = C.load_trajectory(path)
+        plan = plan_trajectory(traj, traj_start(traj), g, profile.limits)
+        chk = check_plan(plan, g, profile.limits, profile.control.torque_limit_nm,
+                         profile.limits.task_mass_estimate_kg, source=str(path))
+        return {"file": str(path), "ok": True, "kind": "trajectory", "name": traj.name,
+                "duration_s": round(chk.duration_s, 3),
+                "path_s": round(sum(p.duration for p in plan.phases if p.is_path), 3),
+                "max_speed_m_s": round(chk.max_speed_m_s, 4), "max_accel_m_s2": round(chk.max_accel_m_s2, 3),
+                "max_joint_speed_rad_s": round(chk.max_joint_speed_rad_s, 3),
+                "min_singularity_margin": round(chk.min_margin, 3),
+                "estimated_max_torque_nm": round(chk.max_torque_nm, 2), "samples": len(plan.windows)}
+    if "drives" in data:
+        return {"file": str(path), "ok": True, "kind": "profile", "name": C.load_profile(path).name}
+    if "geometry" in data:
+        return {"file": str(path), "ok": True, "kind": "sim-build", "name": C.load_sim_build(path).name}
+    raise ConfigError(f"{path}: (top level): not a trajectory (no 'path'), profile (no 'drives') "
+                      "or simulated build (no 'geometry')")
 
 
 def traj_start(traj) -> tuple[float, float]:

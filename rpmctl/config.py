@@ -484,7 +484,9 @@ def _range_text(meta, unit: str) -> str:
                     hi, hi_open = v, is_open
     u = f" {unit}" if unit else ""
     if lo is not None and hi is not None:
-        return f"allowed {'(' if lo_open else ''}{lo:g}..{hi:g}{')' if hi_open else ''}{u}"
+        if not lo_open and not hi_open:
+            return f"allowed {lo:g}..{hi:g}{u}"
+        return f"allowed {'>' if lo_open else '>='} {lo:g} and {'<' if hi_open else '<='} {hi:g}{u}"
     if lo is not None:
         return f"allowed {'>' if lo_open else '>='} {lo:g}{u}"
     if hi is not None:

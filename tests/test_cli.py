@@ -30,7 +30,11 @@ def test_json_configuration_error(capsys, tmp_path):
                    "motion: {max_velocity_m_s: 99, max_acceleration_m_s2: 5}\n")
     assert main(["check", str(bad), "--json"]) == 2
     r = _json_out(capsys)
-    assert r["kind"] == "configuration" and "max_velocity_m_s" in r["error"]
+    f = r["files"][0]
+    assert r["ok"] is False and f["kind"] == "configuration" and "max_velocity_m_s" in f["error"]
+    assert main(["check", "--profile", str(bad), "--json"]) == 2  # an error before any file: the error object
+    r = _json_out(capsys)
+    assert r["ok"] is False and r["kind"] == "configuration" and r["command"] == "check"
 
 
 @pytest.mark.parametrize("argv, needle", [
@@ -61,3 +65,18 @@ def test_library_chatter_stays_at_warning_unless_asked():
     _setup_logging(2)
     assert logging.getLogger("canopen").getEffectiveLevel() == logging.DEBUG
     _setup_logging(0)
+
+
+def test_check_reports_every_file_and_fails_if_any_does(tmp_path, capsys):
+    bad = tmp_path / "mm.yaml"
+    bad.write_text("path: {kind: line, start_m: [220, 190], end_m: [0.35, 0.29]}\n"
+                   "motion: {max_velocity_m_s: 0.2, max_acceleration_m_s2: 5}\n")
+    assert main(["check", "line", str(bad), "square-blended", "lien"]) == 2
+    out = capsys.readouterr().out
+    assert "trajectory line (paper-line) OK: planned" in out and "(path 0.86 s" in out
+    assert "trajectory square-blended" in out
+    assert f"FAILED     {bad}" in out and "looks like millimetres" in out
+    assert "did you mean 'line'" in out and "2 of 4 files failed" in out
+    assert main(["check", "line", "lien", "--json"]) == 2
+    r = json.loads(capsys.readouterr().out)
+    assert r["ok"] is False and [f["ok"] for f in r["files"]] == [True, False]

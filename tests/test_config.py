@@ -36,7 +36,7 @@ def test_profiles_load_and_are_frozen(profile, build):
     (("control", "rate_hz"), 5000, "control.rate_hz = 5000: allowed 100..1000 Hz (the control loop's rate"),
     (("control", "rate_hz"), 10, "control.rate_hz = 10: allowed 100..1000 Hz"),
     (("geometry", "working_mode"), [1, 0, 1], "geometry.working_mode[1] = 0"),
-    (("geometry", "active_link_mm"), [244, -1, 244], "geometry.active_link_mm[1] = -1: allowed (10..2000 mm"),
+    (("geometry", "active_link_mm"), [244, -1, 244], "geometry.active_link_mm[1] = -1: allowed > 10 and <= 2000 mm"),
     (("bus", "bitrate"), 5, "bus.bitrate = 5: allowed 10000..1e+06"),
     (("limits", "workspace_x_mm"), [1e12, 500], "limits.workspace_x_mm[0] = 1000000000000.0: allowed -2000..2000 mm"),
     (("limits", "workspace_x_mm"), [40, -1e9], "limits.workspace_x_mm[1] = -1000000000.0: allowed -2000..2000 mm"),
@@ -128,5 +128,5 @@ def test_check_exit_2_on_bad_file_no_traceback(tmp_path, capsys):
     p = write(tmp_path, "t.yaml", {"path": {"kind": "line", "start_m": [0.2, 0.2], "end_m": [0.3, 0.3]},
                                    "motion": {"max_velocity_m_s": -1, "max_acceleration_m_s2": 1}})
     assert main(["check", str(p)]) == 2
-    err = capsys.readouterr().err
-    assert "motion.max_velocity_m_s = -1" in err and "Traceback" not in err
+    cap = capsys.readouterr()
+    assert "motion.max_velocity_m_s = -1: allowed > 0 and <= 5 m/s" in cap.out and "Traceback" not in cap.out + cap.err
