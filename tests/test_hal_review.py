@@ -308,15 +308,21 @@ def test_a_valid_pdo_cob_id_changes_only_bit_31_in_one_write(profile, rigs):
 
 # ------------------------------------------------------------------ 10: fault reset held, and a long fault reaction
 def test_fault_reset_holds_bit_7_and_waits_out_a_long_fault_reaction(profile, rigs):
+    """Review 10: a drive that samples its controlword in a slower task sees the reset edge only
+    when bit 7 stays high (here 5 ms); and a long fault reaction (1 s on the ramp) outlasts
+    state_timeout_s (0.5 s): RESETTING must wait for it."""
     build = with_sim_drives(C.load_sim_build("table1"), quick_stop_time_s=1.0)  # 1 s in FAULT REACTION ACTIVE
     rig = make_rig(rigs, profile, build, events=[FaultEvent("drive_fault", at_cycle=20, node=1)])
     hw, sim = rig.hardware, rig.sim
+    for d in sim.drives:
+        d.spec = dataclasses.replace(d.spec, fault_reset_min_s=0.005)
     clock = Clock(hw)
     enabled(rig, clock)
     while hw.state is Lifecycle.ACTIVE:
         js = clock.cycle()
         if any(e.kind is HalEventKind.DRIVE_FAULT for e in js.events):
             hw.mark_fault("drive fault")
+    assert sim.drives[0].state is S.FAULT_REACTION_ACTIVE
     hw.begin_reset()  # at once: node 1 is still braking
     sent = []
     while hw.state is Lifecycle.RESETTING:
@@ -324,12 +330,10 @@ def test_fault_reset_holds_bit_7_and_waits_out_a_long_fault_reaction(profile, ri
         sent.append(hw._cw[0])
     assert hw.state is Lifecycle.INACTIVE, hw.fault_reason
     assert sim.states() == (S.SWITCH_ON_DISABLED,) * 3
-    high = [k for k, cw in enumerate(sent) if cw & 0x80]
-    run = 1
-    while run < len(high) and high[run] == high[0] + run:
-        run += 1
-    assert run * T >= 0.01 - 1e-9 or hw.state is Lifecycle.INACTIVE and high  # bit 7 held >= 10 ms
-    assert len(sent) * T > 0.5  # longer than state_timeout_s: the timeout covers the ramp
+    assert len(sent) * T > 0.9  # longer than state_timeout_s: the timeout covers the drive's ramp
+    first_high = next(k for k, cw in enumerate(sent) if cw & 0x80)
+    run = next((k for k in range(first_high, len(sent)) if not sent[k] & 0x80), len(sent)) - first_high
+    assert run * T >= 0.005  # held high long enough for the drive to see it
 
 
 # ------------------------------------------------------------------ 7, 8: a real drive's SDO answers

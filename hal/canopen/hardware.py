@@ -177,6 +177,7 @@ class CanopenHardware(Hardware):
         self.commissioning: list[dict] = [{} for _ in range(n)]
         self._cw = [CW_DISABLE_VOLTAGE] * n  # the controlword last sent to each drive
         self._qs_since: list[Optional[float]] = [None] * n
+        self._reset_t0: list[Optional[float]] = [None] * n  # RESETTING: when each drive was first seen in FAULT
         self._final_disable = False
         self._cycles = 0
         self._now = 0.0  # the loop's clock at the last read()
@@ -507,11 +508,16 @@ class CanopenHardware(Hardware):
                 elif s is S.QUICK_STOP_ACTIVE:
                     cws[i] = self._quick_stop_then_off(i, s)
         elif state is Lifecycle.RESETTING:
-            t0 = self._transition_t0 if self._transition_t0 is not None else self._now
             pulse = max(self.config.fault_reset_pulse_s, 2.0 * self.config.period_s)
-            high = int((self._now - t0) / pulse + 1e-9) % 2 == 1  # low first, then high: a rising edge held
             for i, s in enumerate(states):
+                if s is not S.FAULT:
+                    self._reset_t0[i] = None
                 if s is S.FAULT:
+                    # from the first cycle the drive shows FAULT: bit 7 low for a pulse, then high
+                    # for a pulse (a rising edge held), repeated
+                    if self._reset_t0[i] is None:
+                        self._reset_t0[i] = self._now
+                    high = int((self._now - self._reset_t0[i]) / pulse + 1e-9) % 2 == 1
                     cws[i] = CW_FAULT_RESET if high else CW_DISABLE_VOLTAGE
                 elif s in (S.OPERATION_ENABLED, S.QUICK_STOP_ACTIVE):
                     cws[i] = self._quick_stop_then_off(i, s)
@@ -561,6 +567,8 @@ class CanopenHardware(Hardware):
             self._escalated = False
         if state is Lifecycle.ENABLING:
             self._qs_since = [None] * len(self.nodes)
+        if state is Lifecycle.RESETTING:
+            self._reset_t0 = [None] * len(self.nodes)
 
     def _any_enabled(self) -> bool:
         return any(s is S.OPERATION_ENABLED for s in self._drive_states())

@@ -89,6 +89,7 @@ class SimDriveSpec:
     quick_stop_time_s: float = 0.1
     quick_stop_damping_nm_s: float = 30.0
     sync_loss_periods: float = 2.0  # the SYNC window: 0x1006 x this (real drives: ~1.5-2 periods)
+    fault_reset_min_s: float = 0.0  # bit 7 must stay high this long before the drive takes the reset
     sync_base_us: int = 125  # 0x1006 must be a multiple of this (the drive's base cycle), up to 100 ms
     feed_constant: Optional[tuple[int, int]] = None  # 0x6092 (feed, shaft revs) at power-on; None: units = increments
     rtr_supported: Optional[bool] = None  # None: from the EDS (defaults without bit 30 mean RTR allowed)
@@ -167,6 +168,7 @@ class _Drive:
     warning: bool = False  # statusword bit 7 (a warning EMCY was sent)
     sync_window_us: int = 0  # 0x1007 (real time only: lockstep has no time between SYNC and RPDO)
     rpdos_dropped: int = 0
+    reset_high_since: Optional[float] = None
     pos_factor: float = 1.0  # 0x6064 units per internal increment (0x608F, 0x6091, 0x6092)
     rtr_supported: bool = False
 
@@ -666,7 +668,17 @@ class SimulatedDrives:
         d.controlword = cw
         st = d.state
         if st is State.FAULT:
-            if cw & cia402.CW_FAULT_RESET_BIT and not prev & cia402.CW_FAULT_RESET_BIT:
+            bit7, was = cw & cia402.CW_FAULT_RESET_BIT, prev & cia402.CW_FAULT_RESET_BIT
+            if bit7 and not was:
+                d.reset_high_since = self.sim_time if self.lockstep else time.monotonic()
+            if not bit7:
+                d.reset_high_since = None
+            hold = d.spec.fault_reset_min_s
+            if bit7 and d.reset_high_since is not None and (
+                    (not was and hold <= 0) or (hold > 0 and self._clock() - d.reset_high_since >= hold - 1e-9)):
+                # a rising edge; a drive that samples the controlword in a slower task needs bit 7
+                # held for fault_reset_min_s before it sees the edge
+                d.reset_high_since = None
                 if self._cause_active(d):
                     log.info("node %d: fault reset refused: the cause (%s) is still there", d.spec.node_id,
                              ", ".join(sorted(d.fault_causes)))
