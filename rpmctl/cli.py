@@ -122,7 +122,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="on the simulator, skip tracking the paper's line with both profiles afterwards")
     p.add_argument("--output", metavar="calibrated.yaml", help="calibrated profile (default calibrated.yaml)")
     p.add_argument("--log", metavar="run.mcap", help="MCAP log of the collection (default runs/calibrate-<time>.mcap)")
-    p.add_argument("--plot", metavar="DIR", help="write the validation figures (the paper's Fig. 3) here")
+    p.add_argument("--plot", metavar="FIG.png|DIR", help="the validation figure (the paper's Fig. 3): this file, or validation_joint_errors.png in this directory")
     p.add_argument("--json", action="store_true")
     p.add_argument("--datum", default="mean_length", metavar="SPEC",
                    help="what fixes the invisible scale: mean_length (default: the six link lengths average the "

@@ -460,6 +460,8 @@ def _print_calibration(report: dict) -> None:
     for key, name in (("log", "log"), ("readings_csv", "readings"), ("output", "profile")):
         if report.get(key):
             print(f"{name:16}{report[key]}" + (f"  (rpmctl track --profile {report[key]} ...)" if key == "output" else ""))
+    for path in report.get("plots") or []:
+        print(f"{'figure':16}{path}")
     for d in report.get("drives_after") or []:
         if "node_id" in d:
             print(f"drive {d['node_id']} after   {d.get('state')}; EMCY {', '.join(d.get('emcy') or []) or 'none'}")
@@ -531,8 +533,10 @@ def cmd_calibrate(args) -> int:
     if geometry is not None and profile.bus.simulate and not args.no_line_check:
         report["line_check"] = _line_check(profile, output, build)
     if geometry is not None and args.plot:
-        report["plots"] = R.plot_validation(col.val[0], {"nominal": profile.geometry.to_geometry(), "identified": geometry},
-                                            Path(args.plot))
+        models = {"nominal": profile.geometry.to_geometry(), "identified": geometry}
+        if build is not None and profile.bus.simulate:
+            models["true build"] = build.geometry.to_geometry()
+        report["plots"] = R.plot_validation(col.val[0], models, Path(args.plot))
     report["time_s"] = round(time.perf_counter() - t0, 3)
     if args.json:
         _print_json(report)

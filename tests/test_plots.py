@@ -61,3 +61,20 @@ def test_plot_of_a_log_without_motion_is_exit_2(tmp_path, capsys):
 def test_more_labels_than_logs_is_refused(capsys):
     assert main(["plot", str(DATA / "line.mcap"), "--label", "a", "--label", "b"]) == 2
     assert "--label" in capsys.readouterr().err
+
+
+def test_validation_figure_is_a_file_or_goes_into_a_directory(tmp_path):
+    import numpy as np
+
+    from rpmctl import kinematics as K
+    from rpmctl.calibration.run import plot_validation
+
+    nominal = K.Geometry.from_mm([[0, 250], [433, 0], [433, 500]], [244] * 3, [244] * 3)
+    true = K.Geometry.from_mm([[0, 250], [433, 2.1571], [436.5436, 500.4123]], [243.4827, 243.5634, 242.3579],
+                              [243.8194, 243.9168, 246.7952], [2.2215e-3, 1.2223e-3, 2.7343e-3])
+    q = K.inverse(true, K.circle_points((0.2165, 0.25), 0.07, 60, 2))
+    models = {"nominal": nominal, "true build": true}
+    (f,) = plot_validation(q, models, tmp_path / "fig3.png")
+    assert f == str(tmp_path / "fig3.png") and mpimg.imread(f).shape[1] > 600
+    (d,) = plot_validation(q, models, tmp_path / "figs")
+    assert d == str(tmp_path / "figs" / "validation_joint_errors.png") and Path(d).is_file()

@@ -193,29 +193,54 @@ def sha256_of(path) -> str:
 
 
 # ------------------------------------------------------------------ plots (the paper's Fig. 3)
-def plot_validation(q_val: np.ndarray, geoms: dict[str, K.Geometry], folder: Path) -> list[str]:
+def plot_target(spec: Path, default_name: str) -> Path:
+    """``--plot`` is a file when it names one (``fig.png``), else a directory to write into."""
+    spec = Path(spec)
+    return spec if spec.suffix.lower() in (".png", ".pdf", ".svg") else spec / default_name
+
+
+def plot_validation(q_val: np.ndarray, geoms: dict[str, K.Geometry], target: Path) -> list[str]:
+    """The paper's Fig. 3: the actuated-joint errors on the validation circle, per model.
+
+    ``q_hat`` is what the model predicts for the encoder from the other encoders: the
+    end-effector from forward kinematics of the measured readings, then inverse kinematics,
+    both with the model under test; its error ``q_hat - q`` is zero for a perfect model.  One
+    column per model, each on its own scale (the nominal model's errors are mrad, the
+    identified model's and the true build's urad), the AJ-RMSE of each in its title and
+    each joint's RMS in the legend.  Returns the paths written."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    folder = Path(folder)
-    folder.mkdir(parents=True, exist_ok=True)
-    fig, axes = plt.subplots(3, 1, figsize=(7, 6.5), sharex=True)
+    out = plot_target(target, "validation_joint_errors.png")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    names = list(geoms)
+    fig, axes = plt.subplots(3, len(names), figsize=(4.2 * len(names), 7.0), sharex=True, squeeze=False)
     j = np.arange(len(q_val))
-    for name, g in geoms.items():
+    colours = {"nominal": "#1f77b4", "identified": "#ff7f0e", "true build": "#2ca02c"}
+    for c, name in enumerate(names):
+        g = geoms[name]
         qhat = K.inverse(g, K.forward(g, q_val), check=False)
         err = K.wrap_angle(qhat - q_val)
+        aj = float(np.sqrt(np.nanmean(np.sum(err**2, axis=1))))
+        big = np.nanmax(np.abs(err)) >= 1e-3
+        scale, unit = (1e3, "mrad") if big else (1e6, "urad")
         for i in range(3):
-            axes[i].plot(j, err[:, i] * 1e3, label=name, lw=1.2)
-    for i in range(3):
-        axes[i].set_ylabel(f"joint {i + 1} error (mrad)")
-        axes[i].grid(True, alpha=0.3)
-    axes[0].legend(fontsize=8)
-    axes[-1].set_xlabel("validation sample")
-    fig.suptitle("actuated-joint errors on the validation circle (q_hat - q)")
+            ax = axes[i, c]
+            rms = float(np.sqrt(np.nanmean(err[:, i] ** 2)))
+            ax.plot(j, err[:, i] * scale, color=colours.get(name, None), lw=1.2,
+                    label=f"joint {i + 1}: RMS {rms * scale:.3g} {unit}")
+            ax.axhline(0.0, color="black", lw=0.5)
+            ax.grid(True, alpha=0.3)
+            ax.legend(fontsize=7, loc="best")
+            if c == 0:
+                ax.set_ylabel(f"joint {i + 1}: q_hat - q")
+            ax.set_title(f"{name}: AJ-RMSE {aj:.3g} rad ({unit})" if i == 0 else "", fontsize=9)
+        axes[-1, c].set_xlabel("validation sample")
+    fig.suptitle("Actuated-joint errors on the validation circle (the paper's Fig. 3)\n"
+                 "q_hat = IK(FK(q)) with the model under test, q the measured encoder angles", fontsize=10)
     fig.tight_layout()
-    out = folder / "validation_joint_errors.png"
     fig.savefig(out, dpi=120)
     plt.close(fig)
     return [str(out)]
