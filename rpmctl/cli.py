@@ -25,34 +25,32 @@ class _Parser(argparse.ArgumentParser):
         raise SystemExit(f"{self.prog}: error: {message}") from None
 
 
-def _int_in(lo: int, hi: int):
-    """An argparse type: an integer in [lo, hi], the message naming the range."""
+def _number_in(lo, hi, convert, what: str, unit: str = ""):
+    """An argparse type: a number in [lo, hi], the message naming the range and its unit."""
+    u = f" {unit}" if unit else ""
 
-    def parse(text: str) -> int:
+    def fmt(x) -> str:
+        return str(x) if isinstance(x, int) else f"{x:g}"
+
+    def parse(text: str):
         try:
-            v = int(text, 0)
+            v = convert(text)
         except ValueError:
-            raise argparse.ArgumentTypeError(f"{text!r} is not an integer (allowed {lo}..{hi})") from None
+            raise argparse.ArgumentTypeError(f"{text!r} is not {what} (allowed {fmt(lo)}..{fmt(hi)}{u})") from None
         if not lo <= v <= hi:
-            raise argparse.ArgumentTypeError(f"{v} is outside the allowed range {lo}..{hi}")
+            raise argparse.ArgumentTypeError(f"{fmt(v)}{u} is outside the allowed range {fmt(lo)}..{fmt(hi)}{u}")
         return v
 
-    parse.__name__ = "integer"
+    parse.__name__ = what
     return parse
+
+
+def _int_in(lo: int, hi: int):
+    return _number_in(lo, hi, lambda t: int(t, 0), "an integer")
 
 
 def _seconds(lo: float, hi: float):
-    def parse(text: str) -> float:
-        try:
-            v = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{text!r} is not a number of seconds (allowed {lo:g}..{hi:g})") from None
-        if not lo <= v <= hi:
-            raise argparse.ArgumentTypeError(f"{v:g} s is outside the allowed range {lo:g}..{hi:g} s")
-        return v
-
-    parse.__name__ = "seconds"
-    return parse
+    return _number_in(lo, hi, float, "a number of seconds", "s")
 
 
 def _fault_spec(text: str) -> str:
