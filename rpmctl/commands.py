@@ -53,14 +53,21 @@ def load_build_arg(args, profile) -> C.SimBuildModel | None:
 
 
 # ------------------------------------------------------------------ check
-def bus_summary(profile: C.RobotProfile) -> dict:
+def bus_summary(profile: C.RobotProfile, commissioning: list | None = None) -> dict:
+    """The CAN budget: exactly the frames per SYNC that commissioning leaves on (the drives'
+    report with ``commissioning``, else the plan for the profile's PDO layout), plus heartbeats."""
     layout = pdo.PdoLayout(tuple(profile.bus.tpdo_fields))
+    report = commissioning or pdo.planned_report([d.node_id for d in profile.drives], tuple(profile.bus.tpdo_fields))
     hb_hz = 1000.0 / profile.bus.drive_heartbeat_ms
+    mhb_hz = 1000.0 / profile.bus.master_heartbeat_ms
     loads = {
-        int(rate): pdo.bus_load(rate, profile.bus.bitrate, layout, heartbeat_hz=hb_hz)
+        int(rate): pdo.bus_load_from_report(report, rate, profile.bus.bitrate, heartbeat_hz=hb_hz,
+                                            master_heartbeat_hz=mhb_hz)
         for rate in sorted({250.0, 500.0, 1000.0, float(profile.control.rate_hz)})
     }
     return {
+        "counted_from": "the drives' commissioning report" if commissioning else "the profile's PDO layout (planned)",
+        "frames_per_sync": pdo.frames_per_sync(report),
         "interface": profile.bus.interface or "(python-can configuration)",
         "channel": profile.bus.channel,
         "bitrate": profile.bus.bitrate,
@@ -68,8 +75,8 @@ def bus_summary(profile: C.RobotProfile) -> dict:
         "rpdo": list(pdo.RPDO_FIELDS),
         "tpdo": list(layout.fields),
         "tpdo_bytes": layout.size,
-        "bits_per_cycle_worst_case": pdo.cycle_bits(layout),
-        "bits_per_cycle_nominal": pdo.cycle_bits(layout, worst_case_stuffing=False),
+        "bits_per_cycle_worst_case": pdo.cycle_bits_from_report(report),
+        "bits_per_cycle_nominal": pdo.cycle_bits_from_report(report, worst_case_stuffing=False),
         "load_at_rate": loads,
         "load": loads[int(profile.control.rate_hz)],
     }
@@ -386,6 +393,9 @@ def cmd_drives(args) -> int:
         hw = rig.hardware
         hw.configure()
         report["drives"] = hw.describe()
+        commissioning = hw.commissioning_report()
+        report["commissioning"] = commissioning
+        report["bus"] = bus_summary(profile, commissioning)
         if args.enable_test:
             eng = jobs.InlineEngine(rig, loop, runner, profile, build)
             eng.cycles(5)
@@ -395,7 +405,20 @@ def cmd_drives(args) -> int:
     if args.json:
         _print_json(report)
         return 0 if report.get("enable_test", {}).get("ok", True) else 1
-    print(f"{report['mode']} on {report['bus']['interface']} {report['bus']['channel']}")
+    b = report["bus"]
+    fps = b["frames_per_sync"]
+    print(f"{report['mode']} on {b['interface']} {b['channel']}: per SYNC {fps['tpdo']} TPDOs and {fps['rpdo']} RPDOs "
+          f"(" + ", ".join(f"node {n}: {v['tpdo']} TPDO" for n, v in fps["per_drive"].items()) + f"); bus load "
+          f"{b['load'] * 100:.1f} % at {profile.control.rate_hz:g} Hz")
+    for d in report.get("commissioning") or []:
+        wrote = d.get("written") or []
+        bad = [w for w in wrote if not w.get("ok", True)]
+        miss = d.get("missing") or []
+        print(f"node {d.get('node_id')}: {len(wrote)} objects written and read back"
+              + (f" ({len(bad)} differ)" if bad else ", all equal") + f"; {len(d.get('pdos_disabled') or [])} PDOs "
+              "disabled" + (f"; missing: " + ", ".join(str(m.get('object')) for m in miss) if miss else ""))
+        for w in d.get("warnings") or []:
+            print(f"  WARNING: {w}")
     print(f"{'node':>4}  {'name':8} {'vendor':>10} {'product':>10} {'serial':>10}  {'state':20} {'modes':14} "
           f"{'position':>12} {'heartbeat':>9}")
     for d in report["drives"]:

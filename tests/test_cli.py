@@ -80,3 +80,17 @@ def test_check_reports_every_file_and_fails_if_any_does(tmp_path, capsys):
     assert main(["check", "line", "lien", "--json"]) == 2
     r = json.loads(capsys.readouterr().out)
     assert r["ok"] is False and [f["ok"] for f in r["files"]] == [True, False]
+
+
+@pytest.mark.parametrize("build", ["table1", "table1-b"])
+def test_drives_json_reports_the_commissioning_and_check_counts_the_same_frames(capsys, build):
+    assert main(["drives", "--sim-build", build, "--json"]) == 0
+    r = json.loads(capsys.readouterr().out)
+    assert r["bus"]["counted_from"] == "the drives' commissioning report"
+    for d in r["commissioning"]:
+        assert d["written"] and all(w["ok"] and w["written"] == w["read_back"] for w in d["written"]), d["node_id"]
+        assert len(d["tpdos_per_sync"]) == 1 and d["pdos_disabled"]
+    assert r["bus"]["frames_per_sync"]["tpdo"] == 3
+    assert main(["check", "--json"]) == 0
+    chk = json.loads(capsys.readouterr().out)
+    assert chk["bus"]["load"] == pytest.approx(r["bus"]["load"])
