@@ -266,6 +266,8 @@ class SimDriveModel(BaseModel):
     quick_stop_damping_nm_s: float = Field(30.0, gt=0, le=1e4, description="joint side, while it brakes")
     sync_loss_periods: float = Field(2.0, ge=1.0, le=1000, description="with 0x1006 set: SYNC missing this many "
                                      "periods, in any state, is a communication error (EMCY 0x8700)")
+    fault_reset_min_s: float = Field(0.0, ge=0, le=0.1, description="the drive takes a fault reset only when "
+                                     "controlword bit 7 stays high this long (its controlword task is slower than SYNC)")
     feed_constant: Optional[tuple[int, int]] = Field(None, description="0x6092 (feed, shaft revolutions) as the "
                                                      "installer set it; null: one 0x6064 unit = one encoder increment")
     eds_file: Optional[str] = Field(None, exclude=True)
