@@ -392,10 +392,14 @@ class Standalone:
         except Exception as err:  # still release the bus and finish the log
             log.error("disabling the drives failed: %s", err)
         finally:
-            if isinstance(eng, ThreadedEngine):
-                eng.stop()
-            self.drives_after = drives_report(eng.rig.hardware)
-            eng.rig.close()
+            # the report while the loop still cycles (drives with SYNC supervision watch every gap),
+            # then the loop thread stops and the rig's orderly shutdown follows at once
+            try:
+                self.drives_after = drives_report(eng.rig.hardware)
+            finally:
+                if isinstance(eng, ThreadedEngine):
+                    eng.stop()
+                eng.rig.close()
 
     def close(self) -> None:
         try:
