@@ -420,3 +420,21 @@ def test_a_synchronous_window_is_switched_off(profile, rigs):
     assert all(d.sync_window_us == 0 for d in rig.sim.drives)
     rep = rig.hardware.commissioning_report()[0]
     assert [w["written"] for w in rep["written"] if w["object"] == "0x1007"] == [0]
+
+
+def test_an_emcy_followed_by_silence_is_a_fault(profile, rigs):
+    """A drive that sends an EMCY and then no TPDO (0x1029 = 0 put it in PRE-OPERATIONAL) has
+    faulted, although no statusword could say so."""
+    rig = make_rig(rigs, profile, C.load_sim_build("table1"))
+    hw = rig.hardware
+    clock = Clock(hw)
+    enabled(rig, clock)
+    d = rig.sim.drives[2]
+    rig.sim._emcy(d, 0x8700, 0x11)
+    rig.sim._nmt_self(d, 128)  # silent from now on, and the master has not heard its heartbeat yet
+    hw._hb_state[2] = 0x05
+    events = []
+    for _ in range(2):
+        events += [e for e in clock.cycle().events if e.kind in (HalEventKind.DRIVE_FAULT, HalEventKind.DRIVE_WARNING)]
+    assert [(e.kind, e.node, e.code) for e in events] == [(HalEventKind.DRIVE_FAULT, 3, 0x8700)], events
+    assert "no TPDO from the drive since" in events[0].message

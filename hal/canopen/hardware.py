@@ -169,6 +169,7 @@ class CanopenHardware(Hardware):
         self._boot = [threading.Event() for _ in range(n)]
         self._events: collections.deque[HalEvent] = collections.deque(maxlen=256)
         self._emcy_pending: collections.deque = collections.deque(maxlen=256)  # (drive index, code, register)
+        self._emcy_deferred: list = []  # EMCYs of a cycle without that drive's TPDO: decided at the next
         self._emcy_last = [0] * n  # the last EMCY code of each drive (named in its fault event)
         self.error_frame_counts: dict[str, int] = {}
         self.emcy_log: list[list[int]] = [[] for _ in range(n)]
@@ -264,6 +265,7 @@ class CanopenHardware(Hardware):
         # log, not a fault of the first cycle
         self._events.clear()
         self._emcy_pending.clear()
+        self._emcy_deferred = []
         self._emcy_last = [0] * len(self.nodes)
         log.info("CANopen: %d drives operational", len(self.nodes))
 
@@ -402,13 +404,24 @@ class CanopenHardware(Hardware):
             ev.append(self._events.popleft())
         drives = self.config.drives
         states = [cia402.decode_status(w) for w in sw]
+        pending, self._emcy_deferred = self._emcy_deferred, []
         while self._emcy_pending:
-            i, code, register = self._emcy_pending.popleft()
-            if states[i] not in FAULT_STATES:
-                w = DriveFault(drives[i].node_id, code)
-                ev.append(HalEvent(HalEventKind.DRIVE_WARNING, w.node, code,
-                                   f"{w.meaning} (EMCY, error register 0x{register:02X}; the drive did not fault)",
-                                   "warning"))
+            pending.append(self._emcy_pending.popleft() + (0,))
+        fresh = self._fresh
+        for i, code, register, age in pending:
+            if states[i] in FAULT_STATES:
+                continue  # the fault event below names it
+            w = DriveFault(drives[i].node_id, code)
+            if not fresh[i]:
+                if age == 0:  # no TPDO to tell: decide with the next one
+                    self._emcy_deferred.append((i, code, register, 1))
+                else:  # an EMCY and then silence (e.g. 0x1029: the drive went PRE-OPERATIONAL): a fault
+                    ev.append(HalEvent(HalEventKind.DRIVE_FAULT, w.node, code,
+                                       f"{w.meaning} (EMCY, error register 0x{register:02X}; no TPDO from the drive since)"))
+                continue
+            ev.append(HalEvent(HalEventKind.DRIVE_WARNING, w.node, code,
+                               f"{w.meaning} (EMCY, error register 0x{register:02X}; the drive did not fault)",
+                               "warning"))
         mono = self._now if self.config.lockstep else time.monotonic()
         limit = self.config.drive_heartbeat_ms * self.config.heartbeat_timeout_factor / 1000.0
         for i, spec in enumerate(self.config.drives):
