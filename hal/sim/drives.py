@@ -308,7 +308,7 @@ class SimulatedDrives:
                 put(0x1018, 3, struct.pack("<I", s.revision))
                 put(0x1018, 4, struct.pack("<I", 0x1000 + spec.node_id))
             if 0x6076 not in keep:
-                put(0x6076, 0, struct.pack("<I", int(round(spec.units.motor_rated_torque_mnm))))
+                node.data_store.setdefault(0x6076, {})[0] = struct.pack("<I", int(round(spec.units.motor_rated_torque_mnm)))
             if 0x608F in od and 0x608F not in keep:
                 node.data_store.setdefault(0x608F, {})[1] = struct.pack("<I", spec.units.counts_per_rev)
                 node.data_store[0x608F][2] = struct.pack("<I", 1)
@@ -328,7 +328,7 @@ class SimulatedDrives:
                 node.data_store[0x6092][2] = struct.pack("<I", fsh)
             if 0x607E in od and 0x607E not in keep:
                 node.data_store.setdefault(0x607E, {})[0] = bytes([spec.polarity & 0xFF])
-            put(0x6072, 0, struct.pack("<H", spec.max_torque_permille))
+            node.data_store.setdefault(0x6072, {})[0] = struct.pack("<H", spec.max_torque_permille)  # as built
             d.state = State.SWITCH_ON_DISABLED
             d.controlword = 0
             d.mode = 0
