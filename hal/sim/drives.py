@@ -559,7 +559,7 @@ class SimulatedDrives:
                 raise SdoAbortedError(ABORT_VALUE_RANGE)  # no RTR: bit 30 must be 1
             self._store_and_rebuild(d, index, sub, data)
             return
-        if sub in (3, 5) and valid and is_tpdo and sub == 3:
+        if sub == 3 and valid:
             raise SdoAbortedError(ABORT_UNSUPPORTED)  # inhibit time only while the PDO is invalid (CiA 301)
         if sub == 2:
             t = data[0]
