@@ -2,7 +2,6 @@
 behaving as a real drive does: a test that would have caught it, then the master's fix.
 Lockstep loopback: deterministic and fast."""
 
-import dataclasses
 import struct
 
 import pytest
@@ -261,12 +260,13 @@ def test_a_stall_while_disabled_faults_a_drive_that_watches_sync(profile, rigs):
     assert all(d.nmt_state == "PRE-OPERATIONAL" for d in rig.sim.drives)  # 0x1029 = 0
 
 
-def test_sync_supervision_off_in_drives_yaml_writes_0x1006_zero(profile, rigs):
+def test_sync_supervision_off_in_drives_yaml_writes_0x1006_zero(tmp_path, rigs):
+    from test_real_drives import profile_with
+
+    prof = profile_with(tmp_path, lambda d: [x.update(sync_supervision=False) for x in d["drives"]])
     build = with_sim_drives(C.load_sim_build("table1"), sync_loss_periods=2)
-    rig = make_rig(rigs, profile, build)
+    rig = make_rig(rigs, prof, build)
     hw = rig.hardware
-    hw.config = dataclasses.replace(hw.config, drives=tuple(dataclasses.replace(d, sync_supervision=False)
-                                                             for d in hw.config.drives))
     hw.configure()
     assert all(struct.unpack("<I", d.node.get_data(0x1006, 0))[0] == 0 for d in rig.sim.drives)
     clock = Clock(hw)
@@ -311,11 +311,11 @@ def test_fault_reset_holds_bit_7_and_waits_out_a_long_fault_reaction(profile, ri
     """Review 10: a drive that samples its controlword in a slower task sees the reset edge only
     when bit 7 stays high (here 5 ms); and a long fault reaction (1 s on the ramp) outlasts
     state_timeout_s (0.5 s): RESETTING must wait for it."""
-    build = with_sim_drives(C.load_sim_build("table1"), quick_stop_time_s=1.0)  # 1 s in FAULT REACTION ACTIVE
+    build = with_sim_drives(C.load_sim_build("table1"), quick_stop_time_s=1.0,  # 1 s in FAULT REACTION ACTIVE
+                            fault_reset_min_s=0.005)
     rig = make_rig(rigs, profile, build, events=[FaultEvent("drive_fault", at_cycle=20, node=1)])
     hw, sim = rig.hardware, rig.sim
-    for d in sim.drives:
-        d.spec = dataclasses.replace(d.spec, fault_reset_min_s=0.005)
+    assert sim.drives[0].spec.fault_reset_min_s == 0.005
     clock = Clock(hw)
     enabled(rig, clock)
     while hw.state is Lifecycle.ACTIVE:
@@ -438,3 +438,13 @@ def test_an_emcy_followed_by_silence_is_a_fault(profile, rigs):
         events += [e for e in clock.cycle().events if e.kind in (HalEventKind.DRIVE_FAULT, HalEventKind.DRIVE_WARNING)]
     assert [(e.kind, e.node, e.code) for e in events] == [(HalEventKind.DRIVE_FAULT, 3, 0x8700)], events
     assert "no TPDO from the drive since" in events[0].message
+
+
+def test_a_builds_feed_constant_reaches_the_simulated_drive(profile, rigs):
+    build = C.load_sim_build("table1")
+    build = build.model_copy(update={"drives": (build.drives[0].model_copy(update={"feed_constant": (360000, 1)}),)
+                                     + tuple(build.drives[1:])})
+    rig = make_rig(rigs, profile, build)
+    assert rig.sim.drives[0].pos_factor == pytest.approx(360000 / 6553600)  # 0x6064 in 1/1000 degree of the shaft
+    with pytest.raises(ProfileMismatch, match=r"node 1: feed constant \(0x6092\)"):
+        rig.hardware.configure()
