@@ -668,6 +668,8 @@ class Daemon:
             self._job_ids += 1
             job = JobState(self._job_ids, req.cmd, conn)
             self.job = job
+        log.info("job %d (%s) started: %s", job.id, job.kind, getattr(req, "name", None) or getattr(req, "path", None)
+                 or req.cmd)
         conn.pending += 1
         target = self._track_job if isinstance(req, TrackRequest) else self._calibrate_job
         self._job_thread = threading.Thread(target=self._job_main, args=(job, target, req),
