@@ -287,29 +287,40 @@ def replay(path, profile: Optional[C.RobotProfile] = None) -> ReplayResult:
     return ReplayResult(summary, T, rec, rep, err)
 
 
-def plot_replay(res: ReplayResult, path: str) -> None:
+def plot_replay(res: ReplayResult, path: str, title: str = "") -> None:
+    """Recorded against replayed torques (one colour per joint in every panel: solid recorded,
+    dashed replayed), their difference, and the tracking errors the replay computed; the
+    figures in the legends.  Time: seconds since the first replayed cycle."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    ok = np.ones(len(res.t), dtype=bool)
     t = res.t - res.t[0] if len(res.t) else res.t
-    fig, axes = plt.subplots(3, 1, figsize=(7, 6.5), sharex=True)
+    colours = ("#1f77b4", "#ff7f0e", "#2ca02c")
+    fig, axes = plt.subplots(3, 1, figsize=(8, 7.5), sharex=True)
+    diff = res.tau_replayed - res.tau_recorded
     for i in range(3):
-        axes[0].plot(t, res.tau_recorded[ok, i], lw=1, label=f"tau{i + 1} recorded")
-        axes[0].plot(t, res.tau_replayed[ok, i], "--", lw=1, label=f"tau{i + 1} replayed")
+        axes[0].plot(t, res.tau_recorded[:, i], lw=1.2, color=colours[i], label=f"joint {i + 1} recorded")
+        axes[0].plot(t, res.tau_replayed[:, i], "--", lw=1, color=colours[i], label=f"joint {i + 1} replayed")
+        m = float(np.nanmax(np.abs(diff[:, i]))) if len(diff) else float("nan")
+        axes[1].plot(t, diff[:, i], lw=1, color=colours[i], label=f"joint {i + 1}: max |difference| {m:.3g} N*m")
     axes[0].set_ylabel("torque (N*m)")
-    axes[0].legend(fontsize=7, ncol=3)
-    axes[1].plot(t, (res.tau_replayed[ok] - res.tau_recorded[ok]))
+    axes[0].legend(fontsize=7, ncol=3, loc="upper center", bbox_to_anchor=(0.5, -0.02), frameon=False)
     axes[1].set_ylabel("replayed - recorded (N*m)")
-    axes[2].plot(t, res.errors[ok, 0] * 1e3, label="X")
-    axes[2].plot(t, res.errors[ok, 1] * 1e3, label="Y")
-    axes[2].set_ylabel("tracking error (mm)")
-    axes[2].legend(fontsize=8)
-    axes[2].set_xlabel("time (s)")
+    axes[1].legend(fontsize=7, loc="best")
+    for k, name in ((0, "X"), (1, "Y")):
+        e = res.errors[:, k] * 1e3
+        fin = e[np.isfinite(e)]
+        fig_txt = f"max {np.max(np.abs(fin)):.3f} mm, RMS {np.sqrt(np.mean(fin ** 2)):.3f} mm" if fin.size else "n/a"
+        axes[2].plot(t, e, lw=1, color=("#9467bd", "#8c564b")[k], label=f"{name}, whole run: {fig_txt}")
+    axes[2].set_ylabel("tracking error (mm)\nreference - measured")
+    axes[2].set_title("(the summary counts the path phases only)", fontsize=8)
+    axes[2].legend(fontsize=8, loc="best")
+    axes[2].set_xlabel("time since the first replayed cycle (s)")
     for a in axes:
         a.grid(True, alpha=0.3)
+    fig.suptitle(title or "replay: the recorded joint states through the live ControlLoop")
     fig.tight_layout()
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=120)
