@@ -734,6 +734,11 @@ class ControlLoop:
                 return "drive_fault", f"node {ev.node}: 0x{ev.code:04X} {ev.message}"
             if ev.kind is HalEventKind.HEARTBEAT_LOST:
                 return "heartbeat_lost", f"node {ev.node}: {ev.message}"
+            if ev.kind is HalEventKind.DRIVE_WARNING:  # an EMCY without a fault: logged, the robot keeps going
+                if not self._rate_limited(("drive_warning", ev.node, ev.code), js.t):
+                    self._event(js.t, "warning", f"drive node {ev.node}: EMCY 0x{ev.code:04X} {ev.message} "
+                                                 "(a warning: the drive did not fault)")
+                continue
             if ev.kind is HalEventKind.BUS_ERROR:
                 sev = ev.severity
                 if sev == "fault":

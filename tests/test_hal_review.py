@@ -138,6 +138,10 @@ def test_a_warning_emcy_does_not_fault_the_loop(profile, build, tmp_path):
                      faults=("emcy_warning@300:node=2,code=0x4210",))
     assert res.fault is None, res.fault
     assert any("0x4210" in d["emcy"] for d in res.summary["drives_after"])
+    from rpmctl.logs import LogFile
+
+    msgs = [e["message"] for e in LogFile(tmp_path / "w.mcap").messages("/events")]
+    assert any("EMCY 0x4210" in m and "did not fault" in m for m in msgs), msgs  # seen, not silent
 
 
 def test_a_drive_fault_is_named_by_its_emcy_code(profile, build, rigs):
