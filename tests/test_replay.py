@@ -19,7 +19,8 @@ GOLDEN = ["line.mcap", "fault.mcap", "calibration.mcap"]
 
 @pytest.mark.parametrize("name", GOLDEN)
 def test_golden_logs_are_small(name):
-    assert (DATA / name).stat().st_size < 1_000_000
+    # the 3D scene (/scene at 30 Hz) is about a sixth of a log; the calibration run is the longest
+    assert (DATA / name).stat().st_size < 1_500_000
 
 
 @pytest.mark.parametrize("name", GOLDEN)

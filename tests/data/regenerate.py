@@ -3,7 +3,7 @@
     .venv/bin/python tests/data/regenerate.py
 
 Each log is recorded on the lockstep simulator (deterministic), at the 250 Hz test
-profile so that it stays under 1 MB.  Commit the new files with the change that needs them.
+profile so that it stays under 1.5 MB.  Commit the new files with the change that needs them.
 """
 
 import sys
