@@ -734,11 +734,18 @@ def enable_test_job(engine: Engine, hold_s: float = 1.0) -> dict:
 _progress_q = None
 
 
+IDENTIFY_NICE = 10  # the identification worker's niceness
+
+
 def _worker_init(q, parent: int) -> None:
     """In the worker: keep the progress queue; exit when the parent process is gone (a daemon
     killed with SIGKILL must not leave its worker behind)."""
     global _progress_q
     _progress_q = q
+    try:  # background work: the optimiser yields the CPU to everything that serves the robot
+        os.nice(IDENTIFY_NICE)
+    except OSError:
+        pass
 
     def watch():  # the parent's pid is passed in: it may be gone before this runs
         while os.getppid() == parent:
