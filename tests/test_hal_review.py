@@ -19,23 +19,8 @@ BUILDS = ["table1", "table1-b"]
 T = 1e-3
 
 
-@pytest.fixture(params=BUILDS)
-def build(request):
-    return C.load_sim_build(request.param)
-
-
-@pytest.fixture
-def rigs():
-    made = []
-    yield made
-    for r in made:
-        r.close()
-
-
-def make_rig(rigs, profile, build, events=(), **kw):
-    rig = build_rig(profile, build, lockstep=True, faults=FaultScript(events), **kw)
-    rigs.append(rig)
-    return rig
+# both drive models, a rig per test, closed after it: the same fixtures as the real-drive tests
+from test_real_drives import build, make_rig, rigs  # noqa: E402,F401
 
 
 def with_sim_drives(build, **update):
