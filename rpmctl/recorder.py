@@ -255,7 +255,7 @@ class Recorder:
                     n += 1
                 now = time.monotonic()
                 if now - last_flush >= self._flush_interval and (loop_is_quiet(1000.0) or
-                                                                 now - last_flush >= 2 * self._flush_interval):
+                                                                 now - last_flush >= 1.5 * self._flush_interval):
                     self._writer.flush()
                     last_flush = now
                 if not q:

@@ -1,6 +1,7 @@
 # The daemon tests' profile: 250 Hz and a generous following-error bound, so that a loaded
 # CI machine (late cycles: the real-time simulator then advances with the torque held)
-# does not fault the protocol tests, nor a heartbeat thread delayed by the load.
+# does not fault the protocol tests, nor a heartbeat thread delayed by the load, nor one
+# long scheduling stall (the drives' own 500 ms consumer still watches the master).
 name: service-test-250hz
 geometry:
   base_mm: [[0, 250], [433, 0], [433, 500]]
@@ -26,3 +27,4 @@ limits:
   following_error_mm: 40
   following_error_per_m_s_mm: 50
   missed_cycle_streak: 50
+  max_stall_s: 0.2                # the default 50 ms faulted 1 run in ~20 on a loaded 2-core VM (60 ms stall)
