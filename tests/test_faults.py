@@ -130,16 +130,9 @@ def loop_on(states, profile):
     hw = ReplayHardware(states)
     hw.configure()
     loop = ControlLoop(hw, profile)
-    k = 0
-    while k < 2:  # two fresh readings of all three drives
-        loop.step(k * 1e-3)
-        k += 1
-    loop.request_enable(k * 1e-3)
-    while loop.mode is not Mode.HOLD:
-        loop.step(k * 1e-3)
-        k += 1
-        assert k < 10, loop.mode
-    return loop, k
+    from test_supervision import cycle_until_holding
+
+    return loop, cycle_until_holding(loop)
 
 
 def test_leaving_the_workspace_faults(profile):

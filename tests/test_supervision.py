@@ -60,19 +60,25 @@ def make(states, profile, hw_cls=ReplayHardware):
     return ControlLoop(hw, profile, recorder=rec), rec
 
 
-def enabled(states, profile, hw_cls=ReplayHardware):
-    """A loop holding; returns (loop, recorder, next cycle index)."""
-    loop, rec = make(states, profile, hw_cls)
+def cycle_until_holding(loop, detail=lambda: None) -> int:
+    """Enable the way every caller does: two fresh readings, a request, then cycles (1 ms
+    apart) until the HAL confirms.  Returns the next cycle's index."""
     k = 0
-    while k < 2:
+    while k < 2:  # two fresh readings of all three drives
         loop.step(k * 1e-3)
         k += 1
     loop.request_enable(k * 1e-3)
     while loop.mode is not Mode.HOLD:
         loop.step(k * 1e-3)
         k += 1
-        assert k < 10, (loop.mode, rec.events)
-    return loop, rec, k
+        assert k < 10, (loop.mode, detail())
+    return k
+
+
+def enabled(states, profile, hw_cls=ReplayHardware):
+    """A loop holding; returns (loop, recorder, next cycle index)."""
+    loop, rec = make(states, profile, hw_cls)
+    return loop, rec, cycle_until_holding(loop, lambda: rec.events)
 
 
 def hold_plan(point, duration=0.05, name="hold-here"):
