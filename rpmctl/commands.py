@@ -136,10 +136,14 @@ def cmd_check(args) -> int:
         print(f"          load at {rate:5d} Hz: {load * 100:5.1f} %{mark}")
     for f in report["files"]:
         if f.get("ok") is False:
-            print(f"FAILED     {f['file']}: {f['error']}")
+            err = str(f["error"])
+            if not err.startswith(str(f["file"])):
+                err = f"{f['file']}: {err}"
+            print("FAILED     " + err.replace("\n", "\n           "))
         elif f["kind"] == "trajectory":
-            print(f"trajectory {f['file']} ({f['name']}) OK: planned {f['duration_s']} s (path {f['path_s']} s, from "
-                  f"the path's start), max {f['max_speed_m_s']} m/s, {f['max_accel_m_s2']} m/s^2, joints "
+            after = round(f["duration_s"] - f["path_start_s"] - f["path_s"], 3)
+            print(f"trajectory {f['file']} ({f['name']}) OK: planned {f['duration_s']} s from the path's start "
+                  f"(no approach: {f['path_start_s']} s settle + {f['path_s']} s path + {after} s settle), max {f['max_speed_m_s']} m/s, {f['max_accel_m_s2']} m/s^2, joints "
                   f"{f['max_joint_speed_rad_s']} rad/s, margin {f['min_singularity_margin']}, "
                   f"~{f['estimated_max_torque_nm']} N*m" + (f", {f['samples']} samples" if f["samples"] else ""))
         else:
@@ -166,7 +170,7 @@ def _check_file(f: str, path: Path, profile, g) -> dict:
                          profile.limits.task_mass_estimate_kg, source=str(path))
         return {"file": str(path), "ok": True, "kind": "trajectory", "name": traj.name,
                 "duration_s": round(chk.duration_s, 3),
-                "path_s": round(sum(p.duration for p in plan.phases if p.is_path), 3),
+                "path_start_s": round(plan.path_start, 3), "path_s": round(plan.path_duration, 3),
                 "max_speed_m_s": round(chk.max_speed_m_s, 4), "max_accel_m_s2": round(chk.max_accel_m_s2, 3),
                 "max_joint_speed_rad_s": round(chk.max_joint_speed_rad_s, 3),
                 "min_singularity_margin": round(chk.min_margin, 3),
@@ -214,10 +218,15 @@ def _pair(v, unit="mm") -> str:
 def print_track_summary(s: dict) -> None:
     print(f"trajectory      {s['trajectory']}  ({s['mode']})")
     print(f"outcome         {s['outcome']}")
-    print(f"duration        {s['duration_s']:.3f} s planned, {s['cycles']} cycles, {s['path_cycles']} on the path")
+    if "path_s" in s:
+        after = s["duration_s"] - s["path_start_s"] - s["path_s"]
+        print(f"duration        {s['duration_s']:.3f} s planned = {s['path_start_s']:.3f} s approach and settle + "
+              f"{s['path_s']:.3f} s path + {after:.3f} s settle; {s['cycles']} cycles, {s['path_cycles']} on the path")
+    else:
+        print(f"duration        {s['duration_s']:.3f} s planned, {s['cycles']} cycles, {s['path_cycles']} on the path")
     print("                      X            Y")
-    print(f"max error       {_pair(s['max_error_mm'])}   (encoders, path phases)")
-    print(f"rms error       {_pair(s['rms_error_mm'])}")
+    print(f"max error       {_pair(s['max_error_mm'])}   (encoders, over the path cycles)")
+    print(f"rms error       {_pair(s['rms_error_mm'])}   (encoders, over the path cycles)")
     if "true_max_error_mm" in s:
         print(f"true max error  {_pair(s['true_max_error_mm'])}   (simulator physics)")
         print(f"true rms error  {_pair(s['true_rms_error_mm'])}")
@@ -620,7 +629,8 @@ def cmd_replay(args) -> int:
               + ("  (identical)" if s["identical"] else ""))
         if s["tracking_cycles"]:
             print(f"tracking error  max {s['max_error_mm'][0]:.4f} / {s['max_error_mm'][1]:.4f} mm, "
-                  f"rms {s['rms_error_mm'][0]:.4f} / {s['rms_error_mm'][1]:.4f} mm (X / Y, {s['tracking_cycles']} cycles)")
+                  f"rms {s['rms_error_mm'][0]:.4f} / {s['rms_error_mm'][1]:.4f} mm (X / Y, from the encoders over the "
+                  f"{s['tracking_cycles']} path cycles: the definition rpmctl track uses)")
         print(f"speed           {s['duration_s']:.3f} s of log in {s['wall_s']:.3f} s: {s['speed_x_realtime']}x real time")
         for f in s["faults"]:
             print(f"recorded fault  {f}")

@@ -516,6 +516,17 @@ def _format_errors(source: str, err: ValidationError, model=None) -> tuple[str, 
         elif e["type"] == "missing":
             msg = "required key is missing"
             shown = None
+        elif e["type"] in ("union_tag_not_found", "union_tag_invalid"):
+            # a tagged union (path, motion): say which key picks the kind and what it may be
+            tag = (e.get("ctx") or {}).get("discriminator", "'kind'").strip("'")
+            allowed = (e.get("ctx") or {}).get("expected_tags") or ", ".join(repr(k) for k in PATH_KINDS)
+            key = _fmt_loc(loc + [tag])
+            if e["type"] == "union_tag_not_found":
+                msg, shown = f"required key is missing: one of {allowed}", None
+            else:
+                msg = f"unknown kind: allowed {allowed}"
+                shown = repr((e.get("ctx") or {}).get("tag"))
+            first = first if first != _fmt_loc(loc) else key
         elif e["type"] == "value_error":
             msg = msg.removeprefix("Value error, ")
             if not loc:  # a check across keys: the message names them

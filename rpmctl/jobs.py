@@ -641,7 +641,9 @@ def figures(engine: Engine, plan: Plan, outcome: Outcome, cycles: int, missed: i
     out = {
         "trajectory": plan.name,
         "outcome": str(outcome),
-        "duration_s": round(plan.duration, 4),
+        "duration_s": round(plan.duration, 4),  # planned: approach + settle + path + settle
+        "path_start_s": round(plan.path_start, 4),  # plan time at which the path starts (path time 0)
+        "path_s": round(plan.path_duration, 4),  # planned time in the path phases
         "path_cycles": tr.n,
         "max_error_mm": [_mm(tr.max_ex), _mm(tr.max_ey)] if have else None,
         "rms_error_mm": [_mm(rms[0]), _mm(rms[1])] if have else None,

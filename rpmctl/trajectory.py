@@ -218,6 +218,17 @@ class Plan:
         return p.t0 + p.duration
 
     @property
+    def path_start(self) -> float:
+        """Plan time at which the first path phase starts: path time = plan time - this (the
+        approach and the first settle come before it, at negative path time)."""
+        return next((p.t0 for p in self.phases if p.is_path), 0.0)
+
+    @property
+    def path_duration(self) -> float:
+        """The time spent in path phases (where tracking errors count)."""
+        return sum(p.duration for p in self.phases if p.is_path)
+
+    @property
     def end(self) -> tuple[float, float]:
         r = self.sample(self.duration + 1.0)
         return r.x, r.y
@@ -250,10 +261,14 @@ class Plan:
         (px, py), (tx, ty), (kx, ky) = ph.segment.at(s)
         return Reference(px, py, tx * sd, ty * sd, tx * sdd + kx * sd * sd, ty * sdd + ky * sd * sd, i)
 
-    def sample_array(self, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """t, position, velocity, acceleration sampled every dt (for checks and plots)."""
-        n = int(math.ceil(self.duration / dt)) + 1
-        t = np.arange(n) * dt
+    def sample_array(self, dt: float, origin: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """t, position, velocity, acceleration sampled every dt from 0 to the end (for checks and
+        plots), on a grid through ``origin`` (e.g. the path's start: then a point of the path is
+        sampled at the same path time whatever the approach before it)."""
+        k0 = int(math.floor(origin / dt + 1e-9))
+        t0 = origin - k0 * dt  # the first grid time >= 0
+        n = int(math.ceil((self.duration - t0) / dt + 1e-9)) + 1
+        t = t0 + np.arange(n) * dt
         P = np.empty((n, 2))
         V = np.empty((n, 2))
         A = np.empty((n, 2))
@@ -396,10 +411,14 @@ def check_plan(plan: Plan, geometry, limits: LimitsModel, torque_limit_nm, task_
     if not plan.duration <= MAX_PLAN_S:
         raise PlanningError(f"{source}: the motion would take {plan.duration:.4g} s, longer than {MAX_PLAN_S:g} s: "
                             "check the motion limits (max_velocity_m_s, max_acceleration_m_s2) and repeats")
-    t, P, V, A = plan.sample_array(dt)
+    t0 = plan.path_start
+    t, P, V, A = plan.sample_array(dt, origin=t0)
 
     def where(k):
-        return f"{source}: t = {t[k]:.3f} s, O = ({P[k, 0] * 1e3:.2f}, {P[k, 1] * 1e3:.2f}) mm"
+        # one time base in every command: path time (0 = the start of the path), as the plots
+        # use; the plan time (approach included) beside it
+        return (f"{source}: path time {t[k] - t0:.3f} s (plan time {t[k]:.3f} s), "
+                f"O = ({P[k, 0] * 1e3:.2f}, {P[k, 1] * 1e3:.2f}) mm")
 
     xlo, xhi = (v * 1e-3 for v in limits.workspace_x_mm)
     ylo, yhi = (v * 1e-3 for v in limits.workspace_y_mm)

@@ -73,7 +73,8 @@ def test_check_reports_every_file_and_fails_if_any_does(tmp_path, capsys):
                    "motion: {max_velocity_m_s: 0.2, max_acceleration_m_s2: 5}\n")
     assert main(["check", "line", str(bad), "square-blended", "lien"]) == 2
     out = capsys.readouterr().out
-    assert "trajectory line (paper-line) OK: planned" in out and "(path 0.86 s" in out
+    assert "trajectory line (paper-line) OK: planned 1.36 s from the path's start" in out
+    assert "0.2 s settle + 0.86 s path + 0.3 s settle" in out
     assert "trajectory square-blended" in out
     assert f"FAILED     {bad}" in out and "looks like millimetres" in out
     assert "did you mean 'line'" in out and "2 of 4 files failed" in out
@@ -94,3 +95,40 @@ def test_drives_json_reports_the_commissioning_and_check_counts_the_same_frames(
     assert main(["check", "--json"]) == 0
     chk = json.loads(capsys.readouterr().out)
     assert chk["bus"]["load"] == pytest.approx(r["bus"]["load"])
+
+
+def test_a_path_without_a_known_kind_names_the_key_and_the_kinds(tmp_path, capsys):
+    bad = tmp_path / "nokind.yaml"
+    bad.write_text("path: {type: line, start_m: [0.22, 0.19], end_m: [0.35, 0.29]}\n"
+                   "motion: {max_velocity_m_s: 0.2, max_acceleration_m_s2: 5}\n")
+    assert main(["check", str(bad), "--json"]) == 2
+    f = json.loads(capsys.readouterr().out)["files"][0]
+    assert f["field"] == "path.kind"
+    assert "path.kind: required key is missing: one of 'line', 'polyline', 'circle', 'arc', 'grid'" in f["error"]
+    assert "discriminator" not in f["error"]
+    bad.write_text(bad.read_text().replace("type: line", "kind: lyne"))
+    assert main(["check", str(bad)]) == 2
+    out = capsys.readouterr().out
+    assert f"FAILED     {bad}: path.kind = 'lyne': unknown kind: allowed 'line'" in out
+    assert f"{bad}: {bad}" not in out  # the file is named once
+
+
+def test_check_and_track_place_a_violation_on_one_time_base(tmp_path):
+    """check (no approach) and track (approach first) name the same point by its path time."""
+    from rpmctl import config as C
+    from rpmctl.errors import PlanningError
+    from rpmctl.trajectory import check_plan, plan_trajectory
+
+    prof = C.load_profile(C.default_profile_path())
+    g = prof.geometry.to_geometry()
+    traj = C.load_trajectory("line")
+    lim = prof.limits.model_copy(update={"workspace_x_mm": (100.0, 300.0)})  # the line ends at x = 350 mm
+    texts = []
+    for start in ((0.22, 0.19), (0.29, 0.25)):  # the path's start (as check) and the centre (as track)
+        plan = plan_trajectory(traj, start, g, lim)
+        with pytest.raises(PlanningError) as err:
+            check_plan(plan, g, lim, prof.control.torque_limit_nm, prof.limits.task_mass_estimate_kg)
+        texts.append(str(err.value))
+    path_t = [t.split("path time ")[1].split(" s")[0] for t in texts]
+    assert path_t[0] == path_t[1], texts
+    assert "plan time" in texts[1] and "outside the workspace" in texts[1]
