@@ -670,6 +670,29 @@ def figures(engine: Engine, plan: Plan, outcome: Outcome, cycles: int, missed: i
     return out
 
 
+# the time a run may take beyond its plan: the enable walk before it, a stop ramp and the
+# disable after it (a fault scheduled later than this would never fire)
+RUN_SLACK_S = 3.0
+
+
+def check_fault_horizon(faults, engine: Engine, plan: Plan) -> None:
+    """Refuse, before any motion, a ``--fault`` scheduled after the run's planned end: it would
+    never fire, and the run would report a clean outcome for a test that did not happen."""
+    if not faults:
+        return
+    period = engine.profile.period_s
+    end_s = engine.now + plan.duration + RUN_SLACK_S
+    for spec in faults:
+        ev = FaultEvent.parse(spec)
+        at_s = ev.at_time_s if ev.at_time_s is not None else ev.at_cycle * period
+        if at_s > end_s:
+            when = f"{ev.at_time_s:g} s" if ev.at_time_s is not None else f"cycle {ev.at_cycle}"
+            raise ConfigError(f"--fault {spec!r}: {when} is after the run's planned end (about cycle "
+                              f"{int(end_s / period)}, {end_s:.2f} s of loop time, with {RUN_SLACK_S:g} s for the "
+                              f"enable and the stop): it would never fire; allowed up to {end_s:.2f}s or cycle "
+                              f"{int(end_s / period)}", field="--fault")
+
+
 def track(profile: RobotProfile, build: Optional[SimBuildModel], traj: Trajectory, *, output=None,
           lockstep: Optional[bool] = None, faults=(), progress: Optional[Callable] = None,
           stop: Optional[StopFlag] = None, live=None) -> TrackResult:
@@ -681,6 +704,7 @@ def track(profile: RobotProfile, build: Optional[SimBuildModel], traj: Trajector
     try:
         since = s.engine.loop.cycle
         plan, chk = plan_for(s.engine, traj)
+        check_fault_horizon(faults, s.engine, plan)
         outcome, summary = track_job(s.engine, plan, chk, s.recorder, progress=progress, stop=stop, since_cycle=since)
     finally:
         s.close()

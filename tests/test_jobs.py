@@ -78,3 +78,18 @@ def test_the_log_records_the_plan(p250, tmp_path):
     assert phases[0] == "approach" and phases[-1] == "final"
     assert [phases[int(i)] for i in md["path_phases"].split(",")] == [p for p in phases if p.startswith("path")]
     assert float(md["duration_s"]) == pytest.approx(res.summary["duration_s"], abs=1e-3)
+
+
+def test_a_fault_scheduled_after_the_run_is_refused_before_motion(capsys, tmp_path):
+    """``--fault drive_fault@99999`` would never fire on a 3 s line: exit 2 naming --fault,
+    and no drive was enabled (nothing moved)."""
+    rc = main(["track", "line", "--profile", str(DATA / "profile-250hz.yaml"), "--standalone", "--json",
+               "--no-progress", "--output", str(tmp_path / "late.mcap"), "--fault", "drive_fault@99999:node=2"])
+    err = json.loads(capsys.readouterr().out)
+    assert rc == 2 and err["field"] == "--fault", err
+    assert "cycle 99999 is after the run's planned end" in err["error"] and "would never fire" in err["error"]
+    from rpmctl.logs import open_log
+
+    with open_log(tmp_path / "late.mcap") as lf:
+        events = [m["message"] for m in lf.messages("/events")]
+    assert events and not any("enabl" in e.lower() for e in events), events
