@@ -443,7 +443,12 @@ class Daemon:
             log.error("disabling the drives: %s", err)
         eng.stop()
         eng.runner.close()
+        try:
+            states = ", ".join(f"{d['node_id']}: {d['state']}" for d in jobs.drives_report(eng.rig.hardware))
+        except Exception as err:  # a report is not worth a failed shutdown
+            states = f"not read back ({err})"
         eng.rig.close()
+        log.info("stopped: drives %s", states)
 
     def _helper_priority(self) -> None:
         """Before any thread starts (threads inherit it); children reset to normal scheduling."""
@@ -462,8 +467,14 @@ class Daemon:
         threading.stack_size(1 << 20)
         self._helper_priority()
         self._open_socket()
+        self._signal_name = None
+
+        def on_signal(signum, _frame):  # no logging here (a handler may interrupt a log call)
+            self._signal_name = signal.Signals(signum).name
+            self.shutdown.set()
+
         for sig in (signal.SIGTERM, signal.SIGINT):
-            signal.signal(sig, lambda *_: self.shutdown.set())
+            signal.signal(sig, on_signal)
         signal.signal(signal.SIGHUP, lambda *_: threading.Thread(target=self.reload, daemon=True).start())
         self.server = ControlServer(self._srv_sock, self.cfg, self._handle, self._client_gone)
         sock_thread = threading.Thread(target=self.server.run, name="control-socket", daemon=True)
@@ -488,6 +499,9 @@ class Daemon:
                     log.error("the control loop failed: %s", self.engine.error)
                     self.exit_code = 1
                     break
+            if self._signal_name:
+                log.info("%s: stopping (a running job is stopped on its ramp, then the drives are disabled)",
+                         self._signal_name)
             self._graceful_stop()
         finally:
             self.notify.send("STOPPING=1\nSTATUS=stopping")

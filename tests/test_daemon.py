@@ -273,6 +273,9 @@ def test_sighup_reloads_when_idle_and_refuses_in_motion(daemon, tmp_path):
     p.send_signal(signal.SIGTERM)
     _, err = p.communicate(timeout=20)
     assert "configuration reloaded" in err and "reload refused" in err
+    # the journal says why it stopped and how it left the drives
+    assert "SIGTERM: stopping" in err, err[-2000:]
+    assert "stopped: drives 1: SWITCH ON DISABLED, 2: SWITCH ON DISABLED, 3: SWITCH ON DISABLED" in err, err[-2000:]
 
 
 def test_daemon_and_simulator_in_separate_processes(daemon, tmp_path):
