@@ -244,6 +244,10 @@ def print_track_summary(s: dict) -> None:
         print(f"                missed {s['missed_cycles']} ({lp['missed_pct']} %); {lp['speed_x_realtime']}x real time")
         if lp.get("realtime") and "sched_fifo" in lp["realtime"]:
             print(f"real time       {', '.join(f'{k} {v}' for k, v in lp['realtime'].items())}")
+    for f in s.get("injected_faults") or []:
+        when = "host side" if f["side"] == "host" else (
+            "never fired" if f["fired_cycle"] is None else f"fired at cycle {f['fired_cycle']}")
+        print(f"injected        {f['spec']}: {when}")
     if "recorder_dropped" in s:
         print(f"recorder        {s['recorder_dropped']} records dropped")
     print(f"log             {s['log']}")

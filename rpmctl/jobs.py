@@ -346,6 +346,7 @@ def build_machine(profile: RobotProfile, build: Optional[SimBuildModel], *, lock
     if events and not profile.bus.simulate and not all(e.kind in ("loop_stall", "send_error") for e in events):
         raise ConfigError("--fault: drive-side fault injection needs the simulator (bus.simulate: true)", field="--fault")
     rig = build_rig(profile, build, lockstep=lockstep, faults=script)
+    rig.fault_script = script  # what was injected and when it fired (the summary reports it)
     try:
         loop = ControlLoop(rig.hardware, profile, truth=(lambda: rig.sim.truth) if rig.sim else None,
                            trace_capacity=trace_capacity)
@@ -693,6 +694,27 @@ def check_fault_horizon(faults, engine: Engine, plan: Plan) -> None:
                               f"{int(end_s / period)}", field="--fault")
 
 
+def injected_faults(specs, script: Optional[FaultScript], summary: dict) -> list[dict]:
+    """Each ``--fault`` with the simulator's cycle at which it fired; a warning (in the summary)
+    for one that fired and tripped nothing (a completed run: the loop rode it out, which the
+    user should know) and for one that never fired."""
+    fired = {id(e): c for c, e in (script.fired if script is not None else ())}
+    events = script.events if script is not None else ()
+    out = []
+    for spec, ev in zip(specs, events):
+        if ev.host_side:  # the runner and the HAL act on these; the outcome shows their effect
+            out.append({"spec": spec, "side": "host", "fired_cycle": None})
+            continue
+        cycle = fired.get(id(ev))
+        out.append({"spec": spec, "side": "simulator", "fired_cycle": cycle})
+        if cycle is None:
+            summary["warnings"].append(f"injected fault {spec} never fired (the run ended first)")
+        elif summary.get("outcome") == "completed":
+            summary["warnings"].append(f"injected fault {spec} fired at cycle {cycle} and tripped nothing: "
+                                       "the run completed")
+    return out
+
+
 def track(profile: RobotProfile, build: Optional[SimBuildModel], traj: Trajectory, *, output=None,
           lockstep: Optional[bool] = None, faults=(), progress: Optional[Callable] = None,
           stop: Optional[StopFlag] = None, live=None) -> TrackResult:
@@ -714,6 +736,8 @@ def track(profile: RobotProfile, build: Optional[SimBuildModel], traj: Trajector
     if s.recorder.dropped:
         summary["warnings"].append(f"the recorder dropped {s.recorder.dropped} records: the log has gaps")
     rig = s.engine.rig
+    if faults:
+        summary["injected_faults"] = injected_faults(faults, getattr(rig, "fault_script", None), summary)
     history = [list(d.history) for d in rig.sim.drives] if rig.sim is not None else None
     return TrackResult(summary, s.engine.loop.fault, outcome, s.engine.loop.trace, s.recorder.path, history)
 

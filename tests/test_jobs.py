@@ -93,3 +93,14 @@ def test_a_fault_scheduled_after_the_run_is_refused_before_motion(capsys, tmp_pa
     with open_log(tmp_path / "late.mcap") as lf:
         events = [m["message"] for m in lf.messages("/events")]
     assert events and not any("enabl" in e.lower() for e in events), events
+
+
+def test_an_injected_fault_that_trips_nothing_is_reported(p250, tmp_path):
+    res = jobs.track(p250, None, C.load_trajectory("line"), output=tmp_path / "cap.mcap",
+                     faults=("torque_limit@1.0s:value=2500",))
+    s = res.summary
+    assert s["outcome"] == "completed" and jobs.exit_code(s) == 0
+    (inj,) = s["injected_faults"]
+    assert inj["spec"] == "torque_limit@1.0s:value=2500" and inj["side"] == "simulator"
+    assert inj["fired_cycle"] == pytest.approx(250, abs=2)  # 1.0 s at 250 Hz
+    assert any("fired at cycle" in w and "tripped nothing" in w for w in s["warnings"]), s["warnings"]
