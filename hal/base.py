@@ -222,13 +222,17 @@ class Hardware(abc.ABC):
     def read(self, now: float) -> JointState:
         """This cycle's joint state; ``now`` is the loop's clock (s).  Moves the lifecycle
         on when the drives confirm the target of the current transition."""
+        # identity tests first: the states are Enums, whose hash (for the frozenset and the
+        # dict) is Python code; the outcome is the same as the membership tests
         st = self._state
-        if st not in CONFIGURED:
+        if st is not L.ACTIVE and st is not L.INACTIVE and st not in CONFIGURED:
             raise LifecycleError(f"read() in state {st.value}; configure() first")
         self._last_now = now
         self._last_mono = time.monotonic()
         js = self._read(now)
         st = self._state
+        if st is L.ACTIVE or st is L.INACTIVE:
+            return js
         if st in TRANSITION_TARGET:
             self._progress(st, now)
         elif st is L.FAULT:

@@ -104,6 +104,18 @@ def decode_status(statusword: int) -> State:
     return State.NOT_READY_TO_SWITCH_ON
 
 
+_STATE_OF: dict = {}  # statusword -> state, filled as words are seen (at most 2**16 entries)
+
+
+def state_of(statusword: int) -> State:
+    """:func:`decode_status` with a memo (one dict lookup): for the cycle, which decodes the
+    same few words every period."""
+    st = _STATE_OF.get(statusword)
+    if st is None:
+        st = _STATE_OF[statusword] = decode_status(statusword)
+    return st
+
+
 def encode_status(state: State, extra: int = 0) -> int:
     """The statusword a drive in ``state`` shows (with voltage enabled when powered)."""
     _, value = STATUS[state]

@@ -44,6 +44,7 @@ from . import pdo
 log = logging.getLogger(__name__)
 
 NAN = float("nan")
+NAN3 = (NAN, NAN, NAN)
 CST_MODE = 10
 CST_SUPPORTED_BIT = 1 << 9
 S = cia402.State
@@ -51,6 +52,7 @@ FAULT_STATES = (S.FAULT, S.FAULT_REACTION_ACTIVE)
 CW_DISABLE_VOLTAGE = cia402.controlword(cia402.Command.DISABLE_VOLTAGE)
 CW_QUICK_STOP = cia402.controlword(cia402.Command.QUICK_STOP)
 CW_ENABLE = cia402.controlword(cia402.Command.ENABLE_OPERATION)
+CW_ENABLE3 = (CW_ENABLE, CW_ENABLE, CW_ENABLE)
 CW_DISABLE_OPERATION = cia402.controlword(cia402.Command.SWITCH_ON)  # 0x07 from OPERATION ENABLED: transition 5 (0x605C)
 CW_SHUTDOWN = cia402.controlword(cia402.Command.SHUTDOWN)  # 0x06
 CW_FAULT_RESET = cia402.CW_FAULT_RESET_BIT
@@ -197,6 +199,19 @@ class CanopenHardware(Hardware):
         self._sync_msg = can.Message(arbitration_id=pdo.SYNC_COB_ID, data=b"", is_extended_id=False)
         self._rpdo_msgs = [can.Message(arbitration_id=pdo.RPDO1_BASE + d.node_id, data=bytes(4), is_extended_id=False)
                            for d in config.drives]
+        self._sync_only = (self._sync_msg,)
+        self._hb_and_sync = (self._hb_msg, self._sync_msg)
+        self._hb_period_s = config.master_heartbeat_ms * 1e-3
+        self._hb_limit_s = config.drive_heartbeat_ms * config.heartbeat_timeout_factor / 1000.0
+        # the cycle's unit conversions, each drive's JointUnits factors taken once: the same
+        # floats and the same operations, in the same order, as JointUnits.counts_to_rad,
+        # velocity_to_rad_s, permille_to_nm and nm_to_permille (so the results are identical)
+        self._ip = self._idx["position_actual"]
+        self._iv = self._idx.get("velocity_actual")
+        self._it = self._idx.get("torque_actual")
+        us = [d.units for d in config.drives]
+        self._conv = tuple((u.position_sign, u.zero_offset_counts, u.counts_per_rad, u.velocity_sign, u.direction,
+                            u.nm_per_permille) for u in us)
 
     # ================================================================ configure
     def _configure(self) -> None:
@@ -338,8 +353,9 @@ class CanopenHardware(Hardware):
             raise HalOperationError(f"sending {what} failed: the bus is closed")
         try:
             with net.send_lock:
+                send = net.bus.send  # looked up per call: send_error injection replaces it
                 for m in msgs:
-                    net.bus.send(m)
+                    send(m)
         except (can.CanError, OSError) as err:
             raise HalOperationError(f"sending {what} failed: {err}") from err
 
@@ -360,50 +376,75 @@ class CanopenHardware(Hardware):
     def _read(self, now: float) -> JointState:
         cfg = self.config
         self._now = now
-        self._check_send_error(now)
-        with self._cond:
-            self._seq += 1
-            seq = self._seq
+        if self._send_error:
+            self._check_send_error(now)
+        # the TPDO callback stamps each frame with this number (a plain store: under the GIL the
+        # callback reads either value whole; a lock here would order nothing more)
+        seq = self._seq = self._seq + 1
         hb = self._hb_sent
-        if not self._hb_silent and (hb is None or now - hb >= cfg.master_heartbeat_ms * 1e-3 or now < hb):
+        if not self._hb_silent and (hb is None or now - hb >= self._hb_period_s or now < hb):
             self._hb_sent = now
-            self._send((self._hb_msg, self._sync_msg), "heartbeat and SYNC")
+            self._send(self._hb_and_sync, "heartbeat and SYNC")
         else:
-            self._send((self._sync_msg,), "SYNC")
+            self._send(self._sync_only, "SYNC")
         sample_time = now if cfg.lockstep else time.monotonic()
-        timeout = cfg.lockstep_timeout_s if cfg.lockstep else cfg.tpdo_wait_fraction * cfg.period_s
         arrived = self._arrived_seq
-        nmt = self._hb_state
-        with self._cond:
-            if not (arrived[0] == seq and arrived[1] == seq and arrived[2] == seq) and not self._synchronous_bus:
-                # wait for the TPDOs of the drives that can send one (OPERATIONAL by their heartbeat)
-                self._cond.wait_for(lambda: all(arrived[i] == seq or nmt[i] != NMT_OPERATIONAL for i in range(3)),
-                                    timeout)
-            vals = list(self._values)  # the callback replaces whole tuples
-            fresh = (arrived[0] == seq, arrived[1] == seq, arrived[2] == seq)
+        if self._synchronous_bus:
+            # the lockstep loopback delivered every TPDO inside send(): nothing to wait for, and
+            # no other thread writes _values now (the callback replaces whole tuples anyway)
+            v0, v1, v2 = self._values
+        else:
+            nmt = self._hb_state
+            timeout = cfg.lockstep_timeout_s if cfg.lockstep else cfg.tpdo_wait_fraction * cfg.period_s
+            with self._cond:
+                if not (arrived[0] == seq and arrived[1] == seq and arrived[2] == seq):
+                    # wait for the TPDOs of the drives that can send one (OPERATIONAL by their heartbeat)
+                    self._cond.wait_for(lambda: all(arrived[i] == seq or nmt[i] != NMT_OPERATIONAL for i in range(3)),
+                                        timeout)
+                v0, v1, v2 = self._values  # the callback replaces whole tuples
+        fresh = (arrived[0] == seq, arrived[1] == seq, arrived[2] == seq)
         self._fresh = fresh
         self._cycles += 1
-        idx = self._idx
-        ip, isw = idx["position_actual"], self._isw
-        iv, it = idx.get("velocity_actual"), idx.get("torque_actual")
-        pos, vel, tq, cnt, sw = [], [], [], [], []
-        for spec, v in zip(cfg.drives, vals):
-            u = spec.units
-            c = v[ip]
-            cnt.append(c)
-            pos.append(u.counts_to_rad(c))
-            sw.append(v[isw])
-            vel.append(u.velocity_to_rad_s(v[iv]) if iv is not None else NAN)
-            tq.append(u.permille_to_nm(v[it]) if it is not None else NAN)
-        events = self._collect_events(sw)
-        return JointState(now, tuple(pos), tuple(vel), tuple(tq), tuple(cnt), tuple(sw), fresh, events, sample_time)
+        ip, isw, iv, it = self._ip, self._isw, self._iv, self._it
+        (ps0, z0, k0, vs0, d0, n0), (ps1, z1, k1, vs1, d1, n1), (ps2, z2, k2, vs2, d2, n2) = self._conv
+        c0, c1, c2 = v0[ip], v1[ip], v2[ip]
+        sw = (v0[isw], v1[isw], v2[isw])
+        return JointState(
+            now,
+            (ps0 * (c0 - z0) / k0, ps1 * (c1 - z1) / k1, ps2 * (c2 - z2) / k2),  # JointUnits.counts_to_rad
+            (vs0 * v0[iv] / k0, vs1 * v1[iv] / k1, vs2 * v2[iv] / k2) if iv is not None else NAN3,  # velocity_to_rad_s
+            (d0 * v0[it] * n0, d1 * v1[it] * n1, d2 * v2[it] * n2) if it is not None else NAN3,  # permille_to_nm
+            (c0, c1, c2), sw, fresh, self._collect_events(sw), sample_time)
 
     def _collect_events(self, sw) -> tuple:
+        dec = cia402.state_of
+        s0, s1, s2 = states = (dec(sw[0]), dec(sw[1]), dec(sw[2]))
+        mono = self._now if self.config.lockstep else time.monotonic()
+        limit = self._hb_limit_s
+        if not (self._events or self._emcy_pending or self._emcy_deferred) and self._cycles % 100:
+            # the quiet cycle, decided exactly as the full pass below would decide it: nothing
+            # queued, every heartbeat within its limit with no loss reported, no drive in FAULT
+            # and, while ACTIVE, every drive with a TPDO enabled and every drive OPERATIONAL
+            h0, h1, h2 = self._hb_last
+            if ((h0 is None or not mono - h0 > limit) and (h1 is None or not mono - h1 > limit)
+                    and (h2 is None or not mono - h2 > limit)
+                    and not (self._hb_lost_reported[0] or self._hb_lost_reported[1] or self._hb_lost_reported[2])
+                    and s0 is not S.FAULT and s1 is not S.FAULT and s2 is not S.FAULT
+                    and s0 is not S.FAULT_REACTION_ACTIVE and s1 is not S.FAULT_REACTION_ACTIVE
+                    and s2 is not S.FAULT_REACTION_ACTIVE):
+                if self._state is not Lifecycle.ACTIVE:
+                    return ()
+                f = self._fresh
+                n0, n1, n2 = self._hb_state
+                if ((s0 is S.OPERATION_ENABLED or not f[0]) and (s1 is S.OPERATION_ENABLED or not f[1])
+                        and (s2 is S.OPERATION_ENABLED or not f[2])
+                        and (n0 is None or n0 == NMT_OPERATIONAL) and (n1 is None or n1 == NMT_OPERATIONAL)
+                        and (n2 is None or n2 == NMT_OPERATIONAL)):
+                    return ()
         ev = []
         while self._events:
             ev.append(self._events.popleft())
         drives = self.config.drives
-        states = [cia402.decode_status(w) for w in sw]
         pending, self._emcy_deferred = self._emcy_deferred, []
         while self._emcy_pending:
             pending.append(self._emcy_pending.popleft() + (0,))
@@ -422,8 +463,6 @@ class CanopenHardware(Hardware):
             ev.append(HalEvent(HalEventKind.DRIVE_WARNING, w.node, code,
                                f"{w.meaning} (EMCY, error register 0x{register:02X}; the drive did not fault)",
                                "warning"))
-        mono = self._now if self.config.lockstep else time.monotonic()
-        limit = self.config.drive_heartbeat_ms * self.config.heartbeat_timeout_factor / 1000.0
         for i, spec in enumerate(self.config.drives):
             last = self._hb_last[i]
             if last is not None and mono - last > limit:
@@ -460,22 +499,29 @@ class CanopenHardware(Hardware):
 
     def _send_rpdos(self, cws, torques_permille) -> None:
         pack = self._rpdo_struct.pack
-        msgs = self._rpdo_msgs
-        for msg, cw, p in zip(msgs, cws, torques_permille):
-            msg.data = pack(cw, p)
-        self._cw[0], self._cw[1], self._cw[2] = cws[0], cws[1], cws[2]
-        self._send(msgs, "RPDOs")
+        m0, m1, m2 = self._rpdo_msgs
+        c0, c1, c2 = cws
+        p0, p1, p2 = torques_permille
+        m0.data = pack(c0, p0)
+        m1.data = pack(c1, p1)
+        m2.data = pack(c2, p2)
+        cw = self._cw
+        cw[0], cw[1], cw[2] = c0, c1, c2
+        self._send(self._rpdo_msgs, "RPDOs")
 
     def _write(self, command: JointCommand) -> None:
-        d = self.config.drives
-        t = command.torque
-        self._send_rpdos((CW_ENABLE, CW_ENABLE, CW_ENABLE),
-                         (d[0].units.nm_to_permille(t[0]), d[1].units.nm_to_permille(t[1]),
-                          d[2].units.nm_to_permille(t[2])))
+        # JointUnits.nm_to_permille with each drive's factors taken once (the same operations)
+        t0, t1, t2 = command.torque
+        (_, _, _, _, d0, n0), (_, _, _, _, d1, n1), (_, _, _, _, d2, n2) = self._conv
+        p0, p1, p2 = int(round(d0 * t0 / n0)), int(round(d1 * t1 / n1)), int(round(d2 * t2 / n2))
+        self._send_rpdos(CW_ENABLE3, (-32768 if p0 < -32768 else 32767 if p0 > 32767 else p0,
+                                      -32768 if p1 < -32768 else 32767 if p1 > 32767 else p1,
+                                      -32768 if p2 < -32768 else 32767 if p2 > 32767 else p2))
 
     # ================================================================ CiA 402 by the cycle
     def _drive_states(self) -> list:
-        return [cia402.decode_status(v[self._isw]) for v in self._values]
+        dec, isw = cia402.state_of, self._isw
+        return [dec(v[isw]) for v in self._values]
 
     def _halted(self, i: int) -> bool:
         """QUICK STOP ACTIVE and at standstill: statusword bit 10 (target reached)."""
