@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import logging
 import math
+import operator
 import struct
 import threading
 import time
@@ -73,6 +74,11 @@ EMCY_COMMUNICATION = 0x8100  # NMT left OPERATIONAL while enabled
 COMM_ERROR_REGISTER = 0x11  # generic + communication
 
 NMT_OPERATIONAL, NMT_PRE_OPERATIONAL, NMT_STOPPED = "OPERATIONAL", "PRE-OPERATIONAL", "STOPPED"
+NMT_OPERATIONAL_CODE = 5  # canopen's NmtBase._state in OPERATIONAL (what .state spells "OPERATIONAL")
+# where a TPDO field's value lives on _Drive (statusword: "sw", set just before packing); others send 0
+TPDO_ATTRIBUTES = {"statusword": "sw", "position_actual": "counts", "velocity_actual": "velocity_counts",
+                   "torque_actual": "torque_permille", "mode_display": "mode"}
+NOISE_BLOCK = 1024  # encoder noise drawn this many SYNCs at a time (the same stream: see _next_noise)
 POWER_ENABLED = (State.OPERATION_ENABLED, State.QUICK_STOP_ACTIVE)
 # properties of the device, or parameters its installer stored (0x1010): they survive a reset
 DEVICE_OBJECTS = (0x1018, 0x6076, 0x608F, 0x6091, 0x6092, 0x607E)
@@ -124,6 +130,21 @@ class _Pdo:
     msg: Optional[can.Message] = None
     last: Optional[bytes] = None
     counter: int = 0
+    get: Optional[Callable] = None  # TPDO: the drive's values in field order (see TPDO_ATTRIBUTES)
+    cw_torque: bool = False  # RPDO: exactly (controlword, target torque), the master's layout
+
+    def __post_init__(self):
+        self.pack = self.struct.pack
+        self.unpack = self.struct.unpack
+        names = tuple(TPDO_ATTRIBUTES.get(n, "zero") for n in self.layout.fields)
+        if len(names) > 1:
+            self.get = operator.attrgetter(*names)
+        elif names:
+            one = operator.attrgetter(names[0])
+            self.get = lambda d: (one(d),)
+        else:
+            self.get = lambda d: ()
+        self.cw_torque = self.layout.fields == ("controlword", "target_torque")
 
 
 @dataclass
@@ -171,6 +192,18 @@ class _Drive:
     reset_high_since: Optional[float] = None
     pos_factor: float = 1.0  # 0x6064 units per internal increment (0x608F, 0x6091, 0x6092)
     rtr_supported: bool = False
+    # the cyclic code's copies of fixed things (set once in start(); the spec's units are frozen)
+    nmt: Optional[object] = None  # node.nmt (canopen keeps the one object for the node's life)
+    direction: int = 1
+    position_sign: int = 1
+    counts_per_rad: float = 1.0
+    zero_offset_counts: int = 0
+    nm_per_permille: float = 0.0
+    hb_msg: Optional[can.Message] = None  # the heartbeat frame, reused (sent synchronously)
+    sw: int = 0  # statusword as last packed into a TPDO
+    sw_state: Optional[State] = None  # the state sw_base is for
+    sw_base: int = 0  # cia402.encode_status(sw_state)
+    zero: int = 0  # the value of a mapped field the simulator does not model
 
     @property
     def nmt_state(self) -> str:
@@ -212,6 +245,10 @@ class SimulatedDrives:
         self._specs = drives
         self._lock = threading.RLock()
         self._rng = np.random.default_rng(settings.seed)
+        self._noise: list = []  # drawn ahead (NOISE_BLOCK SYNCs); consumed from the end
+        self._lockstep = settings.clock == "lockstep"
+        self._timers = False  # a drive may be braking on its own ramp (set by _brake)
+        self._hb_due = -math.inf  # no heartbeat is due before this (recomputed by _heartbeats)
         self.network: Optional[canopen.Network] = None
         self.drives: list[_Drive] = []
         self.cycle = 0
@@ -239,7 +276,12 @@ class SimulatedDrives:
                 raise ValueError(f"simulated drive node {spec.node_id}: no EDS (drive model) given")
             node = canopen.LocalNode(spec.node_id, canopen.import_od(str(eds), spec.node_id))
             net.add_node(node)
-            d = _Drive(spec=spec, node=node, index=i, max_permille=spec.max_torque_permille)
+            u = spec.units
+            d = _Drive(spec=spec, node=node, index=i, max_permille=spec.max_torque_permille, nmt=node.nmt,
+                       direction=u.direction, position_sign=u.position_sign, counts_per_rad=u.counts_per_rad,
+                       zero_offset_counts=u.zero_offset_counts, nm_per_permille=u.nm_per_permille,
+                       hb_msg=can.Message(arbitration_id=pdo.HEARTBEAT_BASE + spec.node_id, data=b"\x00",
+                                          is_extended_id=False))
             d.n_rpdo = sum(1 for k in range(512) if 0x1400 + k in node.object_dictionary)
             d.n_tpdo = sum(1 for k in range(512) if 0x1800 + k in node.object_dictionary)
             if spec.rtr_supported is None:
@@ -349,6 +391,7 @@ class SimulatedDrives:
         d.last_sync = None
         d.sync_lost = False
         d.hb_period_s = 0.0
+        self._hb_due = -math.inf
         d.sync_period_us = 0
         d.sync_window_us = struct.unpack("<I", node.get_data(0x1007, 0))[0] if 0x1007 in node.object_dictionary else 0
 
@@ -483,6 +526,7 @@ class SimulatedDrives:
                         d.node.nmt.stop_heartbeat()
                         d.hb_period_s = ms / 1000.0
                         d.hb_next = self.sim_time
+                        self._hb_due = -math.inf
                 elif index == 0x1016 and subindex == 1:
                     v = struct.unpack("<I", data)[0]
                     d.consumer_node = (v >> 16) & 0x7F
@@ -597,7 +641,7 @@ class SimulatedDrives:
             if r is None:
                 continue
             cob, layout, ttype = r
-            d.rpdos[cob] = _Pdo(k, cob, layout, layout.struct, ttype)
+            d.rpdos[cob] = _Pdo(k, cob, layout, layout.struct, ttype)  # (a layout's struct is built per call)
             net.subscribe(cob, self._rpdo_cb_for(d))
         for k in range(d.n_tpdo):
             r = self._read_pdo(d, 0x1800 + k)
@@ -619,10 +663,10 @@ class SimulatedDrives:
 
     def _on_rpdo(self, d: _Drive, can_id: int, data) -> None:
         p = d.rpdos.get(can_id)
-        if p is None or d.nmt_state != NMT_OPERATIONAL:
+        if p is None or d.nmt._state != NMT_OPERATIONAL_CODE:
             return
         try:
-            values = p.struct.unpack(bytes(data))
+            values = p.unpack(data)
         except struct.error:
             with self._lock:
                 self._emcy(d, EMCY_PDO_LENGTH, 0x11)
@@ -633,11 +677,19 @@ class SimulatedDrives:
                 if win and self._last_sync_wall is not None and (time.monotonic() - self._last_sync_wall) * 1e6 > win:
                     d.rpdos_dropped += 1  # outside the synchronous window (0x1007): discarded, as real drives do
                     return
-                d.rx_latched.append((p.layout.fields, values))  # applied at the next SYNC
+                d.rx_latched.append((p, values))  # applied at the next SYNC
             else:
-                self._apply_rpdo(d, p.layout.fields, values)
+                self._apply_rpdo(d, p, values)
 
-    def _apply_rpdo(self, d: _Drive, fields, values) -> None:
+    def _apply_rpdo(self, d: _Drive, p: _Pdo, values) -> None:
+        """The data of one RPDO take effect, field by field in the frame's order."""
+        if p.cw_torque:  # the master's layout, without a name comparison per field
+            self._controlword(d, values[0])
+            d.target_permille = values[1]
+            return
+        self._apply_fields(d, p.layout.fields, values)
+
+    def _apply_fields(self, d: _Drive, fields, values) -> None:
         for name, v in zip(fields, values):
             if name == "target_torque":
                 d.target_permille = v
@@ -649,10 +701,16 @@ class SimulatedDrives:
 
     # ------------------------------------------------------------- CiA 402 (drive side)
     def _statusword(self, d: _Drive) -> int:
-        extra = cia402.SW_TARGET_REACHED if d.state is State.QUICK_STOP_ACTIVE and d.brake_until is None else 0
+        st = d.state
+        if st is not d.sw_state:  # encode_status(st, extra) == encode_status(st) | extra: cache the first part
+            d.sw_base = cia402.encode_status(st)
+            d.sw_state = st
+        sw = d.sw_base
+        if st is State.QUICK_STOP_ACTIVE and d.brake_until is None:
+            sw |= cia402.SW_TARGET_REACHED
         if d.warning:
-            extra |= cia402.SW_WARNING
-        return cia402.encode_status(d.state, extra)
+            sw |= cia402.SW_WARNING
+        return sw
 
     def _set_state(self, d: _Drive, new: State) -> None:
         if new is not d.state:
@@ -662,8 +720,14 @@ class SimulatedDrives:
     def _brake(self, d: _Drive, after: Optional[State]) -> None:
         d.brake_until = self.sim_time + d.spec.quick_stop_time_s
         d.after_brake = after
+        self._timers = True  # (the only place brake_until gets a time)
 
     def _controlword(self, d: _Drive, cw: int) -> None:
+        if cw == d.controlword and d.state is State.OPERATION_ENABLED and d.after_brake is None:
+            # the cyclic case, skipped exactly: outside FAULT the next state does not depend on the
+            # previous controlword, and in OPERATION ENABLED (not slowing down) the current one was
+            # taken there, or brought the drive there (ENABLE OPERATION), so it leads to OPERATION ENABLED
+            return
         prev = d.controlword
         d.controlword = cw
         st = d.state
@@ -793,13 +857,20 @@ class SimulatedDrives:
         return 0.0, 0
 
     def _update_timers(self) -> None:
+        if not self._timers:  # no drive has braked since the last check found none braking
+            return
+        busy = False
         for d in self.drives:
-            if d.brake_until is not None and self.sim_time >= d.brake_until - 1e-12:
-                after = d.after_brake
-                d.brake_until = None
-                d.after_brake = None
-                if after is not None:
-                    self._set_state(d, after)
+            if d.brake_until is not None:
+                if self.sim_time >= d.brake_until - 1e-12:
+                    after = d.after_brake
+                    d.brake_until = None
+                    d.after_brake = None
+                    if after is not None:
+                        self._set_state(d, after)
+                else:
+                    busy = True
+        self._timers = busy
 
     # ------------------------------------------------------------- bus callbacks
     def _on_nmt(self, can_id, data, timestamp):
@@ -854,7 +925,8 @@ class SimulatedDrives:
         with self._lock:
             self.cycle += 1
             s = self.settings
-            if s.clock == "lockstep":
+            lockstep = self._lockstep
+            if lockstep:
                 dt = s.period_s
             else:  # the wall time since the physics last advanced (the watchdog advances it in a stall)
                 now = time.monotonic()
@@ -866,23 +938,24 @@ class SimulatedDrives:
             self._step_physics(dt)
             self._update_timers()
             self._sample_encoders()
-            clock = self._clock()
+            clock = self.sim_time if lockstep else time.monotonic()  # self._clock()
             for d in self.drives:
                 d.last_sync = clock
                 d.sync_lost = False
-            frames = []
-            if self.lockstep:
-                self._supervise(self.sim_time)
-                frames += self._heartbeats()
-            # the TPDO data are sampled at the SYNC, before anything the SYNC triggers...
-            frames += self._tpdo_frames(sync=True)
+            if lockstep:
+                self._supervise(clock)
+                frames = self._heartbeats()
+                # the TPDO data are sampled at the SYNC, before anything the SYNC triggers...
+                frames += self._tpdo_frames(sync=True)
+            else:
+                frames = self._tpdo_frames(sync=True)
             # ...then the synchronous RPDOs received since the last SYNC take effect: their result
             # shows in the TPDO of the next SYNC
             for d in self.drives:
                 if d.rx_latched:
                     latched, d.rx_latched = d.rx_latched, []
-                    for fields, values in latched:
-                        self._apply_rpdo(d, fields, values)
+                    for p, values in latched:
+                        self._apply_rpdo(d, p, values)
             net = self.network
         with net.send_lock:
             for msg in frames:
@@ -892,15 +965,27 @@ class SimulatedDrives:
 
     def _step_physics(self, dt: float) -> None:
         s = self.settings
-        moving = any(d.brake_until is not None or d.state is State.QUICK_STOP_ACTIVE for d in self.drives)
-        w = self.physics.joint_velocities() if moving else (0.0, 0.0, 0.0)
-        taus = []
+        oe, qsa = State.OPERATION_ENABLED, State.QUICK_STOP_ACTIVE
+        taus = [0.0, 0.0, 0.0]
+        w = None  # the joint rates, for a drive braking on its own ramp
         for d in self.drives:
+            if d.state is oe and d.brake_until is None and d.mode == CST_MODE and d.torque_cap_permille is None:
+                # _applied_torque's cyclic case (torque mode, not braking, no injected cap; the cap >= 0)
+                cap = d.max_permille
+                p = d.target_permille
+                p = cap if p > cap else -cap if p < -cap else p
+                taus[d.index] = d.direction * p * d.nm_per_permille  # JointUnits.permille_to_nm
+                d.torque_permille = p
+                continue
+            if w is None:
+                braking = any(x.brake_until is not None or x.state is qsa for x in self.drives)
+                w = self.physics.joint_velocities() if braking else (0.0, 0.0, 0.0)
             tau, p = self._applied_torque(d, w[d.index])
             d.torque_permille = p
-            taus.append(tau)
+            taus[d.index] = tau
         if self.mechanical_fault is None:
-            n = max(1, int(math.ceil(dt / s.period_s - 1e-9)))
+            # one step of the period in lockstep; substeps of at most a period for a longer interval
+            n = 1 if dt == s.period_s else max(1, int(math.ceil(dt / s.period_s - 1e-9)))
             try:
                 for _ in range(n):
                     self.physics.step(taus, dt / n)
@@ -911,14 +996,22 @@ class SimulatedDrives:
         self.sim_time += dt
 
     def _heartbeats(self) -> list:
+        now = self.sim_time
+        if now < self._hb_due - 1e-12:  # the earliest hb_next of the producing drives: none is due
+            return []
         frames = []
+        due = math.inf
         for d in self.drives:
-            if d.hb_period_s > 0 and not d.hb_silenced and self.sim_time >= d.hb_next - 1e-12:
-                d.hb_next += d.hb_period_s
-                if d.hb_next < self.sim_time:
-                    d.hb_next = self.sim_time + d.hb_period_s
-                frames.append(can.Message(arbitration_id=pdo.HEARTBEAT_BASE + d.spec.node_id,
-                                          data=bytes([d.node.nmt._state]), is_extended_id=False))
+            if d.hb_period_s > 0 and not d.hb_silenced:
+                if now >= d.hb_next - 1e-12:
+                    d.hb_next += d.hb_period_s
+                    if d.hb_next < now:
+                        d.hb_next = now + d.hb_period_s
+                    msg = d.hb_msg  # reused: delivered (or copied by the bus) before the next one
+                    msg.data = bytes([d.nmt._state])
+                    frames.append(msg)
+                due = min(due, d.hb_next)
+        self._hb_due = due
         return frames
 
     def _tpdo_frames(self, sync: bool) -> list:
@@ -926,10 +1019,11 @@ class SimulatedDrives:
         counts = []
         for d in self.drives:
             n = 0
-            if d.nmt_state == NMT_OPERATIONAL:
+            if d.nmt._state == NMT_OPERATIONAL_CODE and d.tpdos:
+                d.sw = self._statusword(d)  # the one computed value; p.get reads the rest off the drive
                 for p in d.tpdos:
                     t = p.transmission
-                    data = self._pack_tpdo(d, p)
+                    data = p.pack(*p.get(d))
                     if 1 <= t <= 240:
                         if not sync:
                             continue
@@ -956,41 +1050,33 @@ class SimulatedDrives:
             self.frames_after_sync = counts
         return frames
 
-    def _pack_tpdo(self, d: _Drive, p: _Pdo) -> bytes:
-        vals = []
-        for name in p.layout.fields:
-            if name == "statusword":
-                vals.append(self._statusword(d))
-            elif name == "position_actual":
-                vals.append(d.counts)
-            elif name == "velocity_actual":
-                vals.append(d.velocity_counts)
-            elif name == "torque_actual":
-                vals.append(d.torque_permille)
-            elif name == "mode_display":
-                vals.append(d.mode)
-            else:
-                vals.append(0)
-        return p.struct.pack(*vals)
+    def _next_noise(self) -> list:
+        """The next SYNC's three encoder noise draws.  Drawn NOISE_BLOCK SYNCs at a time: the
+        generator fills an array element by element, so the stream is the one of drawing three
+        per SYNC (tests/test_sim_speed.py checks it)."""
+        if not self._noise:
+            block = self._rng.normal(0.0, self.settings.encoder_noise_rad, (NOISE_BLOCK, 3)).tolist()
+            block.reverse()
+            self._noise = block
+        return self._noise.pop()
 
     def _sample_encoders(self) -> None:
-        th = self.physics.joint_angles()
-        w = self.physics.joint_velocities() if self.mechanical_fault is None else (0.0, 0.0, 0.0)
-        noise = self.settings.encoder_noise_rad
+        th = self.physics._th  # (joint_angles() and joint_velocities() without the tuple copies)
+        w = self.physics._w if self.mechanical_fault is None else (0.0, 0.0, 0.0)
         bias = self.settings.encoder_bias_rad
-        eps = self._rng.normal(0.0, noise, 3) if noise > 0 else (0.0, 0.0, 0.0)
+        eps = self._next_noise() if self.settings.encoder_noise_rad > 0 else (0.0, 0.0, 0.0)
         for d in self.drives:
             i = d.index
             q = th[i] - bias[i] + eps[i] + d.glitch_rad
-            u = d.spec.units  # polarity 0: the mechanics; the drive's 0x607E applies on top
-            c = u.rad_to_counts(q)
+            # d's copies of spec.units (polarity 0: the mechanics; the drive's 0x607E applies on top)
+            c = int(round(d.position_sign * q * d.counts_per_rad)) + d.zero_offset_counts  # JointUnits.rad_to_counts
             if d.polarity & 0x80:
-                c = 2 * u.zero_offset_counts - c  # 0x6064 inverted about its value at joint angle 0
+                c = 2 * d.zero_offset_counts - c  # 0x6064 inverted about its value at joint angle 0
             f = d.pos_factor
             if f != 1.0:  # the factor group scales internal increments into position units
                 c = int(round(c * f))
-            d.counts = max(-(2**31), min(2**31 - 1, c))
-            v = int(round(u.direction * w[i] * u.counts_per_rad * f))
+            d.counts = -(2**31) if c < -(2**31) else 2**31 - 1 if c > 2**31 - 1 else c
+            v = int(round(d.direction * w[i] * d.counts_per_rad * f))
             d.velocity_counts = -v if d.polarity & 0x40 else v
         p = self.physics
         self.truth = (self.sim_time, p.x, p.y, p.vx, p.vy)
@@ -1069,9 +1155,9 @@ class SimulatedDrives:
             # SYNC: watched in every CiA 402 state once 0x1006 is set and a SYNC has been seen, while
             # the drive consumes SYNC (PRE-OPERATIONAL and OPERATIONAL); the window is the drive's
             period_us = d.sync_period_us  # 0x1006 (only a model that has it can be written)
-            if period_us and d.last_sync is not None and not d.sync_lost \
-                    and d.nmt_state in (NMT_OPERATIONAL, NMT_PRE_OPERATIONAL):
-                if now - d.last_sync > d.spec.sync_loss_periods * period_us * 1e-6 + 1e-9:
+            if period_us and not d.sync_lost and d.last_sync is not None \
+                    and now - d.last_sync > d.spec.sync_loss_periods * period_us * 1e-6 + 1e-9:
+                if d.nmt_state in (NMT_OPERATIONAL, NMT_PRE_OPERATIONAL):
                     d.sync_lost = True
                     self._communication_error(d, EMCY_SYNC, "sync")
 
