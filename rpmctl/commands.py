@@ -466,20 +466,20 @@ def _de_progress(enabled: bool, total: int):
     return update, bar.close
 
 
-def _line_check(profile, calibrated_path, build) -> dict:
-    """The paper's line with the nominal and with the calibrated profile (simulator only)."""
-    import tempfile
-
+def _line_check(profile, calibrated_path, build, log_path: Path) -> dict:
+    """The paper's line with the nominal and with the calibrated profile (simulator only); the
+    two logs are kept beside the calibration log (``rpmctl plot`` overlays them)."""
     from . import jobs
 
     traj = C.load_trajectory("line")
     out = {}
-    with tempfile.TemporaryDirectory() as tmp:
-        for name, prof in (("nominal", profile), ("calibrated", C.load_profile(calibrated_path))):
-            res = jobs.track(prof, build, traj, output=Path(tmp) / f"{name}.mcap")
-            out[name] = {"true_max_error_mm": res.summary["true_max_error_mm"],
-                         "true_rms_error_mm": res.summary["true_rms_error_mm"],
-                         "max_error_mm": res.summary["max_error_mm"]}
+    for name, prof in (("nominal", profile), ("calibrated", C.load_profile(calibrated_path))):
+        log = log_path.with_name(f"{log_path.stem}.line-{name}.mcap")
+        res = jobs.track(prof, build, traj, output=log)
+        out[name] = {"true_max_error_mm": res.summary["true_max_error_mm"],
+                     "true_rms_error_mm": res.summary["true_rms_error_mm"],
+                     "max_error_mm": res.summary["max_error_mm"], "outcome": res.summary["outcome"],
+                     "log": str(res.log)}
     return out
 
 
@@ -492,7 +492,10 @@ def _print_calibration(report: dict) -> None:
     if "line_check" in report:
         lc = report["line_check"]
         print(f"paper's line    true max error nominal {lc['nominal']['true_max_error_mm']} mm, "
-              f"calibrated {lc['calibrated']['true_max_error_mm']} mm")
+              f"calibrated {lc['calibrated']['true_max_error_mm']} mm (X, Y)")
+        for k in ("nominal", "calibrated"):
+            if lc[k].get("log"):
+                print(f"{'line log':16}{lc[k]['log']}  ({k} profile)")
     for key, name in (("log", "log"), ("readings_csv", "readings"), ("output", "profile")):
         if report.get(key):
             print(f"{name:16}{report[key]}" + (f"  (rpmctl track --profile {report[key]} ...)" if key == "output" else ""))
@@ -566,13 +569,18 @@ def cmd_calibrate(args) -> int:
     report["path"] = traj.name
     report["log"] = str(s.recorder.path)
     geometry = report.pop("_identified_geometry", None)
+    history = report.pop("_de_history", [])
     if geometry is not None and profile.bus.simulate and not args.no_line_check:
-        report["line_check"] = _line_check(profile, output, build)
+        report["line_check"] = _line_check(profile, output, build, Path(report["log"]))
     if geometry is not None and args.plot:
         models = {"nominal": profile.geometry.to_geometry(), "identified": geometry}
         if build is not None and profile.bus.simulate:
             models["true build"] = build.geometry.to_geometry()
         report["plots"] = R.plot_validation(col.val[0], models, Path(args.plot))
+        report["plots"] += R.plot_identification(report, history, Path(args.plot))
+        lc = report.get("line_check")
+        if lc and all(lc[k]["outcome"] == "completed" for k in ("nominal", "calibrated")):
+            report["plots"] += R.plot_line_check({k: lc[k]["log"] for k in lc}, Path(args.plot))
     report["time_s"] = round(time.perf_counter() - t0, 3)
     if args.json:
         _print_json(report)

@@ -940,4 +940,5 @@ def identify_and_write(collected: CalibrationCollected, profile: RobotProfile, b
     report["readings_csv"] = str(csv_path)
     report["output"] = str(output)
     report["_identified_geometry"] = ident.geometry
+    report["_de_history"] = list(ident.de_history)
     return report

@@ -155,6 +155,17 @@ def test_calibrate_on_the_noisy_table_i_build(calibrated):
     lc = r["line_check"]
     assert max(lc["calibrated"]["true_max_error_mm"]) < max(lc["nominal"]["true_max_error_mm"])
     assert Path(r["plots"][0]).stat().st_size > 10_000
+    # every figure --plot promises, into the directory it names: Fig. 3, the identification
+    # (DE convergence, parameters with their std), the line check (Fig. 4, nominal vs calibrated)
+    assert [Path(p).name for p in r["plots"]] == ["validation_joint_errors.png", "identification.png",
+                                                 "line_check_errors.png"]
+    import matplotlib.image as mpimg
+
+    for p in r["plots"]:
+        assert Path(p).parent == d / "plots" and mpimg.imread(p).shape[1] > 900, p
+    for k in ("nominal", "calibrated"):  # the line check's logs are kept beside the calibration log
+        assert lc[k]["outcome"] == "completed" and Path(lc[k]["log"]).parent == log.parent
+        assert Path(lc[k]["log"]).name == f"cal.line-{k}.mcap"
 
 
 def test_calibrated_profile_has_provenance_and_loads(calibrated):
@@ -231,3 +242,18 @@ def test_calibrate_a_random_plausible_build_end_to_end(tmp_path, capsys):
     # the calibrated profile supervises its own model more tightly than the nominal one
     cal = C.load_profile(tmp_path / "c.yaml")
     assert 1.5 <= cal.limits.closure_tolerance_mm < C.load_profile("profiles/robot.yaml").limits.closure_tolerance_mm
+
+
+def test_the_identification_figure_shows_the_de_convergence(tmp_path):
+    """The DE history reaches the figure (one best objective per generation, never rising)."""
+    from rpmctl import kinematics as K
+    from rpmctl.calibration.identify import DESettings, identify
+    from rpmctl.calibration.params import parse_datum
+
+    nom = K.Geometry.from_mm([[0, 250], [433, 0], [433, 500]], [244] * 3, [244] * 3)
+    true = K.Geometry.from_mm([[0, 250], [433, 2.1571], [436.5436, 500.4123]], [243.4827, 243.5634, 242.3579],
+                              [243.8194, 243.9168, 246.7952], [2.2215e-3, 1.2223e-3, 2.7343e-3])
+    q = K.inverse(true, K.circle_points((0.29, 0.25), 0.07, 60, 2))
+    r = identify(q, nom, parse_datum("mean_length", nom), DESettings(maxiter=30))
+    h = np.asarray(r.de_history)
+    assert h.size == r.de.iterations and np.all(np.diff(h) <= 0) and h[-1] == pytest.approx(r.de.objective)

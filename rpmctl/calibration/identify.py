@@ -93,6 +93,7 @@ class Identification:
     samples: int
     settings: DESettings
     warnings: list[str] = field(default_factory=list)
+    de_history: list[float] = field(default_factory=list)  # DE's best objective after each generation (m^4)
 
     @property
     def geometry(self) -> Geometry:
@@ -128,9 +129,11 @@ def identify(q: np.ndarray, nominal: Geometry, datum: Datum, settings: DESetting
         return objective(space.to_physical(Z.T), q, nominal)
 
     gen = {"k": 0}
+    history: list[float] = []
 
     def cb(intermediate_result):
         gen["k"] += 1
+        history.append(float(intermediate_result.fun))
         if progress is not None:
             progress(gen["k"], float(intermediate_result.fun))
 
@@ -200,4 +203,4 @@ def identify(q: np.ndarray, nominal: Geometry, datum: Datum, settings: DESetting
         warnings.append(f"the identification is badly conditioned (condition number {cond:.3g}): the path does not "
                         "excite every parameter; use the recommended grid path")
     return Identification(de, refined, space, datum, sv, cond, cond12, std, math.sqrt(sigma2), at_bounds,
-                          int(q.shape[0]), settings, warnings)
+                          int(q.shape[0]), settings, warnings, history)

@@ -8,7 +8,7 @@ import hashlib
 import logging
 import time
 from pathlib import Path
-from typing import Optional
+from typing import Optional, Sequence
 
 import numpy as np
 import yaml
@@ -243,6 +243,74 @@ def plot_validation(q_val: np.ndarray, geoms: dict[str, K.Geometry], target: Pat
     fig.tight_layout()
     fig.savefig(out, dpi=120)
     plt.close(fig)
+    return [str(out)]
+
+
+def plot_identification(report: dict, de_history: Sequence[float], target: Path) -> list[str]:
+    """How the identification got its result: the DE convergence (best objective per
+    generation, and where the refinement ended), and each parameter's identified offset from
+    the nominal value with +-2 standard deviations, beside the true build's where it is known
+    (the simulator), lengths in mm and encoder biases in mrad.  Returns the paths written."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out = plot_target(target, "identification.png")
+    if out.name == Path(target).name and Path(target).suffix:  # --plot fig.png: the Fig. 3 file; this one beside it
+        out = out.with_name(out.stem + ".identification" + out.suffix)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4.6), gridspec_kw={"width_ratios": [1.1, 1.5, 0.8]})
+    ax = axes[0]
+    hist = np.asarray(list(de_history), float)
+    d, ref = report["de"], report["objective"]
+    if hist.size:
+        ax.semilogy(np.arange(1, hist.size + 1), hist, color="#1f77b4", lw=1.4,
+                    label=f"DE best: {ref['de']:.3g} m^4 after {d['generations']} generations")
+    if ref.get("refined") and ref["refined"] > 0:
+        ax.axhline(ref["refined"], color="#d62728", ls="--", lw=1.2,
+                   label=f"after refinement: {ref['refined']:.3g} m^4")
+    ax.set_xlabel("generation")
+    ax.set_ylabel("objective (sum of squared residuals, m^4)")
+    ax.set_title(f"DE convergence: {d['evaluations']} evaluations in {d['time_s']} s", fontsize=9)
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=7, loc="upper right")
+    truth = report.get("true_build_parameters_datum_equivalent") or {}
+    for ax, unit, scale, shown in ((axes[1], "mm", 1.0, "mm"), (axes[2], "rad", 1e3, "mrad")):
+        keys = [f"{n}_{UNITS[n]}" for n in NAMES if UNITS[n] == unit]
+        x = np.arange(len(keys))
+        off = np.array([report["parameters"][k] - report["nominal_parameters"][k] for k in keys]) * scale
+        sd = np.array([report["std"].get(k) or 0.0 for k in keys]) * scale
+        ax.bar(x, off, color="#ff7f0e", alpha=0.85, label="identified - nominal")
+        ax.errorbar(x, off, yerr=2 * sd, fmt="none", ecolor="black", capsize=3, lw=1,
+                    label=f"+-2 std (largest {2 * sd.max():.2g} {shown})")
+        if truth:
+            tv = np.array([truth[k] - report["nominal_parameters"][k] for k in keys]) * scale
+            ax.plot(x, tv, "x", color="#2ca02c", ms=8, mew=2, label="true build - nominal")
+        ax.axhline(0.0, color="black", lw=0.5)
+        ax.set_xticks(x, [k.rsplit("_", 1)[0] for k in keys], rotation=45, fontsize=8)
+        ax.set_ylabel(f"offset from nominal ({shown})")
+        ax.grid(True, axis="y", alpha=0.3)
+        ax.legend(fontsize=7, loc="best")
+    axes[1].set_title("lengths and base coordinates", fontsize=9)
+    axes[2].set_title("encoder biases", fontsize=9)
+    fig.suptitle(f"Identification of the 12 kinematic parameters ({report['samples']} samples, datum: "
+                 f"{report['datum']['description']})", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(out, dpi=120)
+    plt.close(fig)
+    return [str(out)]
+
+
+def plot_line_check(logs: dict, target: Path) -> list[str]:
+    """The paper's Fig. 4 from the line check: the nominal and the calibrated run overlaid."""
+    from ..plots import track_figure
+
+    out = plot_target(target, "line_check_errors.png")
+    if out.name == Path(target).name and Path(target).suffix:
+        out = out.with_name(out.stem + ".line_check" + out.suffix)
+    track_figure([logs["nominal"], logs["calibrated"]], out, labels=["nominal profile", "calibrated profile"],
+                 title="The paper's line on the simulator: nominal vs calibrated profile (the paper's Fig. 4)")
     return [str(out)]
 
 
