@@ -2,10 +2,13 @@
 
 Built on Foxglove's own SDK (``foxglove-sdk`` on PyPI: the protocol, the server and its
 per-client queues are theirs, none of it written here).  Off by default; bound to
-127.0.0.1 unless configured.  The recorder's writer thread calls :meth:`Live.publish`
-with the JSON it has already encoded for the log, so the loop never waits on a client:
-a slow client fills the SDK's per-client backlog (``message_backlog_size``) and loses
-messages there.
+127.0.0.1 unless configured.  The server (:class:`LiveServer`) runs in the recorder's
+writer process (:mod:`rpmctl.recorder`), whose writer calls :meth:`LiveServer.publish`
+with the JSON it has already encoded for the log, so neither the loop nor its process
+waits on a client: a slow client fills the SDK's per-client backlog
+(``message_backlog_size``) and loses messages there.  :class:`Live` is the loop's
+process's handle on it: it starts the server there and raises :class:`LiveError` at
+once if it cannot bind; pass it to :class:`rpmctl.recorder.Recorder` as ``live=``.
 
 Topics: everything the log has (``/joint_state``, ``/task_state``, ``/reference``,
 ``/command``, ``/loop``, ``/events``, ``/scene``, ``/tf``, ...), each with the same schema
@@ -29,7 +32,43 @@ class LiveError(RuntimeError):
 
 
 class Live:
-    """One Foxglove WebSocket server and its channels."""
+    """A Foxglove WebSocket server in this process's recorder writer process."""
+
+    def __init__(self, host: str = DEFAULT_HOST, port: int = DEFAULT_PORT, *, name: str = "rpmctl",
+                 backlog: int = 1024):
+        from .recorder import writer_service
+
+        self.service = writer_service()
+        self.lid = self.service.new_id()
+        try:
+            status, _, bound, err = self.service.request(("live", self.lid, host, port, name, backlog))
+        except RuntimeError as e:
+            raise LiveError(f"cannot serve Foxglove WebSocket on {host}:{port}: {e}") from e
+        if status != "ok":
+            raise LiveError(err)
+        self.host = host
+        self.port = int(bound)
+        self._closed = False
+        log.info("live view: ws://%s:%d (Foxglove: open connection, Foxglove WebSocket)", host, self.port)
+
+    @property
+    def url(self) -> str:
+        return f"ws://{self.host}:{self.port}"
+
+    def close(self) -> None:
+        """Stop the server.  Idempotent."""
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            if self.service.alive():
+                self.service.request(("live_close", self.lid), timeout_s=10.0)
+        except RuntimeError as err:  # leaving anyway
+            log.debug("live view stop: %s", err)
+
+
+class LiveServer:
+    """One Foxglove WebSocket server and its channels (in the process that publishes)."""
 
     def __init__(self, host: str = DEFAULT_HOST, port: int = DEFAULT_PORT, *, name: str = "rpmctl",
                  backlog: int = 1024):
@@ -49,7 +88,6 @@ class Live:
         self._channels: dict[str, object] = {}
         self._lock = threading.Lock()
         self.published = 0
-        log.info("live view: ws://%s:%d (Foxglove: open connection, Foxglove WebSocket)", host, self.port)
 
     @property
     def url(self) -> str:

@@ -1,20 +1,46 @@
-"""MCAP recording that never blocks the loop.
+"""MCAP recording that never blocks the loop and costs its process almost nothing.
 
-``record()`` is a non-blocking append of a tuple to a bounded deque (a full one counts a
-drop; a deque append takes no lock, so the loop never waits for the writer: a
-``queue.Queue`` made the loop convoy behind the writer thread's mutex); a writer thread owns the ``mcap`` Writer, turns tuples into JSON messages with
-flat numeric fields (jsonschema schemas, so Foxglove plots every field directly),
-writes zstd chunks of at most 64 KiB and flushes the open chunk every 0.5 s, so a hard
-kill loses less than a second (the flush interval plus the writer's lag).  ``close()`` always finishes the file (summary,
-chunk indexes, statistics), also on a fault or a signal.
+The loop's process keeps only the cheap half: ``record()`` appends a tuple to a bounded
+deque (a full one counts a drop; a deque append takes no lock), and every ``batch``
+records (about 20 cycles at 1 kHz) the thread that recorded the last one sends the
+batch to a writer process of its own: one pickle and one non-blocking ``os.write`` to a
+pipe, about 2 us per cycle amortised (measured against ~50 us of CPU per cycle for the
+JSON encoding and ``mcap.Writer`` that a writer thread took from the loop's GIL, plus
+the GIL hand-overs).  Whatever the pipe cannot take now waits for the next batch; the
+deque is the bounded backlog; in lockstep (``backpressure``) the producer waits for the
+pipe instead of dropping.  A helper thread of the recorder sends a batch that has waited
+``max_age_s`` (the loop stopped recording) at a moment the real-time loop is quiet.
+
+The writer process (one per process that records, started at the first recorder and
+kept for the next ones, so a run never waits for its start-up) owns the ``mcap``
+Writer: it turns tuples into JSON messages with flat numeric fields (jsonschema schemas,
+so Foxglove plots every field directly), writes zstd chunks of at most 64 KiB, flushes
+the open chunk every 0.5 s, feeds the 3D scene tap and serves the Foxglove live view
+(:class:`rpmctl.live.Live` is a handle on a server in that process).  It runs at normal
+scheduling (never the loop's SCHED_FIFO) at a niceness of ``WRITER_NICE``, ignores
+SIGINT/SIGTERM (the parent's signal handling closes the recorder), and when its parent
+dies, even by SIGKILL, it reads what is left in the pipe and finishes the file itself
+(summary, chunk indexes, statistics): a hard kill loses only the records not yet sent,
+at most ``max_age_s`` plus one batch.  ``close()`` always finishes the file, also on a
+fault or a signal, and raises if the writer failed; a writer that died makes every later
+record a drop.
 """
 
 from __future__ import annotations
 
 import collections
+import itertools
 import json
 import logging
 import math
+import os
+import pickle
+import select
+import signal
+import socket
+import struct
+import subprocess
+import sys
 import threading
 import time
 from dataclasses import dataclass
@@ -101,39 +127,27 @@ LOG_SCHEMA = foxglove_schema("Log")  # Foxglove's published JSON schema, as ship
 EVENTS_TOPIC = "/events"
 LEVELS = {"debug": 1, "info": 2, "warning": 3, "error": 4, "fatal": 5}
 
-MAX_DEFER_S = 0.005  # the writer yields to a real-time loop, never longer than this per record
-_STOP = object()
-_METADATA = object()
-_SCENE_PATH = object()
+# special "topics" of the pipe (strings: they go through pickle)
+_METADATA = "\x00metadata"
+_SCENE_PATH = "\x00scene_path"
 SCENE_TOPICS = {SCENE_TOPIC: "foxglove.SceneUpdate", TF_TOPIC: "foxglove.FrameTransform"}
+WRITER_NICE = 5  # the writer yields to the simulator and the relay; the identification worker runs at 10
+MAGIC = b"\x89MCAP0\r\n"
+_FRAME = struct.Struct("<I")  # a frame on a session's pipe: length, then a pickle
+_PIPE_BYTES = 1 << 20  # F_SETPIPE_SZ: about 2 s of a 1 kHz run's records (unprivileged maximum by default)
+_F_SETPIPE_SZ = 1031
 
 
-class Recorder:
-    """One run, one MCAP file."""
+# ================================================================== the writer's side
+class _LogWriter:
+    """One MCAP file written with the ``mcap`` library (in the writer process)."""
 
-    def __init__(self, path: str | Path, *, metadata: dict[str, dict[str, str]] | None = None,
-                 attachments: Sequence[tuple[str, bytes, str]] = (), start_ns: Optional[int] = None,
-                 queue_size: int = 200_000, chunk_size: int = 64 * 1024, flush_interval_s: float = 0.5,
-                 backpressure: bool = False, scene=None, live=None):
-        """``scene``: a :class:`rpmctl.scene.SceneTap` fed the records on the writer thread (the
-        3D view in Foxglove); ``live``: a :class:`rpmctl.live.Live` server that gets every
-        message as it is written (both optional, both off the loop's thread)."""
-        self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self.start_ns = time.time_ns() if start_ns is None else start_ns
-        self._q: collections.deque = collections.deque()
-        self._cap = queue_size
-        # lockstep runs are not real time: there the producer waits for the writer instead
-        # of dropping (the writer is slower than a loop running at many times real time)
-        self.backpressure = backpressure
-        self.waited_s = 0.0
-        self.dropped = 0
-        self.written = 0
-        self._flush_interval = flush_interval_s
-        self._stream = open(self.path, "wb")
-        self._writer = Writer(self._stream, chunk_size=chunk_size, compression=CompressionType.ZSTD,
+    def __init__(self, stream, cfg: dict, lives: dict):
+        self._stream = stream
+        self.start_ns = cfg["start_ns"]
+        self._writer = Writer(stream, chunk_size=cfg["chunk_size"], compression=CompressionType.ZSTD,
                               enable_data_crcs=True)
-        self._writer.start(profile=PROFILE, library=f"rpmctl {_version()}")
+        self._writer.start(profile=PROFILE, library=f"rpmctl {cfg['version']}")
         self._channels: dict[str, int] = {}
         for topic in TOPICS.values():
             sid = self._writer.register_schema(topic.schema, "jsonschema", json_schema(topic))
@@ -142,56 +156,22 @@ class Recorder:
         self._channels[EVENTS_TOPIC] = self._writer.register_channel(EVENTS_TOPIC, "json", sid)
         self._schemas = {t.name: (t.schema, json_schema(t)) for t in TOPICS.values()}
         self._schemas[EVENTS_TOPIC] = ("foxglove.Log", LOG_SCHEMA)
-        self.scene = scene
-        self.live = live
-        if scene is not None:
+        self.scene = cfg["scene"]
+        self.live = lives.get(cfg["live"]) if cfg["live"] is not None else None
+        if self.scene is not None:
             for topic, name in SCENE_TOPICS.items():
                 data = foxglove_schema(name.split(".")[1])
                 sid = self._writer.register_schema(name, "jsonschema", data)
                 self._channels[topic] = self._writer.register_channel(topic, "json", sid)
                 self._schemas[topic] = (name, data)
-        metadata = dict(metadata or {})
-        md = {"schema_version": str(SCHEMA_VERSION), "rpmctl_version": _version(), "start_ns": str(self.start_ns)}
-        self._writer.add_metadata("rpmctl", md | metadata.pop("rpmctl", {}))
-        for name, data in metadata.items():
-            self._writer.add_metadata(name, {k: str(v) for k, v in data.items()})
-        for name, data, media in attachments:
+        for name, data in cfg["metadata"]:
+            self._writer.add_metadata(name, data)
+        for name, data, media in cfg["attachments"]:
             self._writer.add_attachment(self.start_ns, self.start_ns, name, media, data)
         self._writer.flush()
-        self._closed = False
-        self._wake = threading.Event()
         self._fields = {name: topic.fields for name, topic in TOPICS.items()}
-        self._error: Optional[BaseException] = None
-        self._thread = threading.Thread(target=self._run, name="mcap-recorder", daemon=True)
-        self._thread.start()
+        self.written = 0
 
-    # ------------------------------------------------------------ producer side
-    def record(self, topic: str, t: float, values: tuple) -> None:
-        """Non-blocking.  ``values`` in the topic's field order, without ``t``."""
-        q = self._q
-        if len(q) >= self._cap and self.backpressure and not self._closed:
-            t0 = time.perf_counter()
-            while len(q) > self._cap // 2 and self._thread.is_alive():
-                time.sleep(0.001)
-            self.waited_s += time.perf_counter() - t0
-        if len(q) < self._cap and not self._closed:
-            q.append((topic, t, values))
-        else:
-            self.dropped += 1
-
-    def add_metadata(self, name: str, data: dict) -> None:
-        """A metadata record written by the writer thread (e.g. a calibration result)."""
-        self.record(_METADATA, 0.0, (name, {k: str(v) for k, v in data.items()}))
-
-    def event(self, t: float, level: str, message: str, name: str = "rpmctl") -> None:
-        self.record(EVENTS_TOPIC, t, (LEVELS.get(level, 2), message, name))
-
-    def set_scene_path(self, points) -> None:
-        """The path the 3D scene draws (m): sent with the next scene."""
-        if self.scene is not None:
-            self.record(_SCENE_PATH, 0.0, (tuple((float(x), float(y)) for x, y in points),))
-
-    # ------------------------------------------------------------ writer thread
     def _encode(self, topic: str, t: float, values) -> bytes:
         if topic == EVENTS_TOPIC:
             level, message, name = values
@@ -201,13 +181,14 @@ class Recorder:
         # orjson: NaN and infinities come out as null (JSON has neither); numpy scalars as numbers
         return orjson.dumps(dict(zip(self._fields[topic], (t,) + tuple(values))), option=orjson.OPT_SERIALIZE_NUMPY)
 
-    def _write(self, item) -> None:
+    def write(self, item) -> None:
         topic, t, values = item
-        if topic is _METADATA:
+        if topic == _METADATA:
             self._writer.add_metadata(values[0], values[1])
             return
-        if topic is _SCENE_PATH:
-            self.scene.set_path(values[0])
+        if topic == _SCENE_PATH:
+            if self.scene is not None:
+                self.scene.set_path(values[0])
             return
         ns = self.start_ns + int(round(t * 1e9))
         data = self._encode(topic, t, values)
@@ -227,64 +208,554 @@ class Recorder:
                     name, schema = self._schemas[stopic]
                     live.publish(stopic, sns, sdata, name, schema)
 
-    def _run(self) -> None:
-        """Write what the loop queued.  In a real-time run the writer keeps off the GIL while
-        the loop steps or is about to wake (``runner.loop_is_quiet``): measured at 1 kHz,
-        lateness p99 188 us instead of 414-494 us with the writer competing; it never defers
-        a record longer than ``MAX_DEFER_S`` (a stuck loop cannot starve the log)."""
-        from .runner import loop_is_quiet
+    def flush(self) -> None:
+        self._writer.flush()
 
-        last_flush = time.monotonic()
-        q = self._q
-        deferred_since = None
-        try:
-            while True:
-                n = 0
-                while q and n < 5000:
-                    if not loop_is_quiet():
-                        now_d = time.monotonic()
-                        deferred_since = deferred_since or now_d
-                        if now_d - deferred_since < MAX_DEFER_S:
-                            time.sleep(50e-6)  # releases the GIL to the loop
-                            continue
-                    deferred_since = None
-                    item = q.popleft()
-                    if item is _STOP:
-                        return
-                    self._write(item)
-                    n += 1
-                now = time.monotonic()
-                if now - last_flush >= self._flush_interval and (loop_is_quiet(1000.0) or
-                                                                 now - last_flush >= 1.5 * self._flush_interval):
-                    self._writer.flush()
-                    last_flush = now
-                if not q:
-                    self._wake.wait(0.005)  # poll: the producer never signals (that would cost it a lock)
-        except BaseException as err:  # the loop must learn of it at close()
-            self._error = err
-            log.exception("recorder thread failed")
-
-    # ------------------------------------------------------------ end
-    def close(self) -> None:
-        """Finish the file: drain the queue, write the summary and indexes.  Idempotent."""
-        if self._closed:
-            return
-        self._closed = True
-        self._q.append(_STOP)
-        self._wake.set()
-        self._thread.join()
+    def finish(self) -> None:
         try:
             self._writer.finish()
         finally:
             self._stream.close()
+
+
+class _Session:
+    """One recorder's pipe in the writer process: frames in, one file out, a status back."""
+
+    def __init__(self, data_fd: int, status_fd: int, file_fd: int, lives: dict, flush_interval_s: float = 0.5):
+        self.fd = data_fd
+        self._status_fd = status_fd
+        self._file_fd = file_fd
+        self._lives = lives
+        self._buf = bytearray()
+        self.log: Optional[_LogWriter] = None
+        self.error: Optional[str] = None
+        self.dropped = 0  # records this side could not write (after an error)
+        self.done = False
+        self._flush_interval = flush_interval_s
+        self._last_flush = time.monotonic()
+        self._dirty = False
+
+    def feed(self, data: bytes) -> None:
+        buf = self._buf
+        buf += data
+        off = 0
+        while len(buf) - off >= 4 and not self.done:
+            (n,) = _FRAME.unpack_from(buf, off)
+            if len(buf) - off - 4 < n:
+                break
+            obj = pickle.loads(buf[off + 4:off + 4 + n])
+            off += 4 + n
+            self._handle(obj)
+        del buf[:off]
+
+    def _handle(self, obj) -> None:
+        if obj is None:  # the recorder's close()
+            self.finish()
+            return
+        if isinstance(obj, dict):  # the first frame: the file's configuration
+            self._flush_interval = obj["flush_interval_s"]
+            stream = os.fdopen(self._file_fd, "wb")
+            self._file_fd = None
+            try:
+                if stream.seekable():  # the parent wrote the magic to find a full disk at once
+                    stream.seek(0)
+                    try:
+                        stream.truncate()
+                    except OSError:  # a device
+                        pass
+                self.log = _LogWriter(stream, obj, self._lives)
+            except BaseException as err:
+                stream.close()
+                self._fail(err)
+            return
+        if self.error is not None or self.log is None:
+            self.dropped += len(obj)
+            return
+        write = self.log.write
+        for k, item in enumerate(obj):
+            try:
+                write(item)
+            except BaseException as err:
+                self._fail(err)
+                self.dropped += len(obj) - k
+                return
+        self._dirty = True
+
+    def _fail(self, err: BaseException) -> None:
+        if self.error is None:
+            self.error = f"{type(err).__name__}: {err}" if not isinstance(err, OSError) else str(err)
+            sys.stderr.write(f"rpmctl recorder: writing the log failed: {self.error}\n")
+
+    def tick(self, now: float) -> None:
+        """Flush the open chunk every ``flush_interval_s``: a SIGKILL of both processes loses less than that."""
+        if self._dirty and self.log is not None and self.error is None and now - self._last_flush >= self._flush_interval:
+            try:
+                self.log.flush()
+            except BaseException as err:
+                self._fail(err)
+            self._last_flush = now
+            self._dirty = False
+
+    def finish(self, why: Optional[str] = None) -> None:
+        """Finish the file and report to the recorder's close() (``why``: the parent went away)."""
+        if self.done:
+            return
+        self.done = True
+        if self._file_fd is not None:  # never configured
+            os.close(self._file_fd)
+        if self.log is not None:
+            try:
+                self.log.finish()
+            except BaseException as err:
+                self._fail(err)
+        elif self.error is None:
+            self.error = why or "the recorder sent no configuration"
+        status = pickle.dumps({"error": self.error, "written": self.log.written if self.log else 0,
+                               "dropped": self.dropped})
+        try:
+            os.set_blocking(self._status_fd, True)
+            os.write(self._status_fd, status)
+        except OSError:  # nobody to tell
+            pass
+        os.close(self._status_fd)
+
+
+def _lower_priority() -> None:
+    """Normal scheduling, whatever the thread that started this process ran at (the daemon's
+    helper threads may run at SCHED_FIFO), and a niceness."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    except (OSError, AttributeError):
+        pass
+    try:
+        if os.getpriority(os.PRIO_PROCESS, 0) < WRITER_NICE:
+            os.setpriority(os.PRIO_PROCESS, 0, WRITER_NICE)
+    except OSError:
+        pass
+
+
+def _service_main(ctl_fd: int, parent_pid: int) -> None:
+    """The writer process: sessions (one per recorder) and live servers, until the parent goes."""
+    import selectors
+
+    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
+        signal.signal(sig, signal.SIG_IGN)  # the parent closes its recorders on a signal; EOF ends us
+    _lower_priority()
+    ctl = socket.socket(fileno=ctl_fd)
+    sel = selectors.DefaultSelector()
+    sel.register(ctl, selectors.EVENT_READ, None)
+    sessions: dict[int, _Session] = {}
+    lives: dict[int, object] = {}
+    parent_gone = False
+
+    def close_session(s: _Session) -> None:
+        sel.unregister(s.fd)
+        os.close(s.fd)
+        sessions.pop(s.fd, None)
+
+    while not parent_gone:
+        for key, _ in sel.select(0.2):
+            s = key.data
+            if s is None:
+                try:
+                    msg, fds, _, _ = socket.recv_fds(ctl, 1 << 16, 4)
+                except OSError:
+                    msg, fds = b"", []
+                if not msg:
+                    parent_gone = True
+                    break
+                _control(pickle.loads(msg), fds, ctl, sessions, lives, sel)
+                continue
+            try:
+                data = os.read(s.fd, 1 << 20)
+            except BlockingIOError:
+                continue
+            if data:
+                s.feed(data)
+            else:
+                s.finish("the recorder's process ended without closing it")
+            if s.done:
+                close_session(s)
+        if os.getppid() != parent_pid:  # reparented: the parent died (another process may hold the socket)
+            parent_gone = True
+        now = time.monotonic()
+        for s in list(sessions.values()):
+            s.tick(now)
+    # the parent is gone: write what it managed to send, finish every file
+    for s in list(sessions.values()):
+        while not s.done:
+            try:
+                data = os.read(s.fd, 1 << 20)
+            except BlockingIOError:
+                break
+            if not data:
+                break
+            s.feed(data)
+        s.finish("the recorder's process died; the log ends where its data did")
+        close_session(s)
+    for live in lives.values():
+        live.close()
+
+
+def _control(msg: tuple, fds: list, ctl, sessions: dict, lives: dict, sel) -> None:
+    import selectors
+
+    if msg[0] == "open":
+        data_fd, status_fd, file_fd = fds
+        os.set_blocking(data_fd, False)
+        s = _Session(data_fd, status_fd, file_fd, lives)
+        sessions[data_fd] = s
+        sel.register(data_fd, selectors.EVENT_READ, s)
+    elif msg[0] == "live":
+        _, lid, host, port, name, backlog = msg
+        from .live import LiveServer
+
+        try:
+            lives[lid] = srv = LiveServer(host, port, name=name, backlog=backlog)
+            reply = ("ok", lid, srv.port, None)
+        except Exception as err:
+            reply = ("error", lid, None, str(err))
+        ctl.send(pickle.dumps(reply))
+    elif msg[0] == "live_close":
+        srv = lives.pop(msg[1], None)
+        if srv is not None:
+            srv.close()
+        ctl.send(pickle.dumps(("ok", msg[1], None, None)))
+
+
+# ================================================================== the loop's side
+class WriterService:
+    """The writer process of this process, with its control socket (sessions' pipes and the
+    file go to it as file descriptors)."""
+
+    def __init__(self):
+        a, b = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+        code = f"from rpmctl.recorder import _service_main; _service_main({b.fileno()}, {os.getpid()})"
+        try:
+            self.proc = subprocess.Popen([sys.executable, "-c", code], pass_fds=(b.fileno(),),
+                                         stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, close_fds=True)
+        finally:
+            b.close()
+        self.pid = os.getpid()
+        self._ctl = a
+        self._lock = threading.Lock()  # one control exchange at a time (never taken by record())
+        self._ids = itertools.count(1)
+
+    def alive(self) -> bool:
+        return self.proc.poll() is None
+
+    def describe_exit(self) -> str:
+        rc = self.proc.poll()
+        if rc is None:
+            return "the writer process is alive"
+        how = f"signal {-rc}" if rc < 0 else f"code {rc}"
+        return f"the writer process (pid {self.proc.pid}) exited with {how}"
+
+    def open_session(self, fds: list[int]) -> None:
+        with self._lock:
+            socket.send_fds(self._ctl, [pickle.dumps(("open",))], fds)
+
+    def request(self, msg: tuple, timeout_s: float = 60.0) -> tuple:
+        """A control exchange that the writer process answers (live servers)."""
+        with self._lock:
+            self._ctl.send(pickle.dumps(msg))
+            deadline = time.monotonic() + timeout_s
+            while True:
+                r, _, _ = select.select([self._ctl], [], [], 0.1)
+                if r:
+                    data = self._ctl.recv(1 << 16)
+                    if not data:
+                        raise RuntimeError(self.describe_exit())
+                    return pickle.loads(data)
+                if not self.alive():
+                    raise RuntimeError(self.describe_exit())
+                if time.monotonic() > deadline:
+                    raise RuntimeError(f"the writer process did not answer in {timeout_s:.0f} s")
+
+    def new_id(self) -> int:
+        return next(self._ids)
+
+
+_SERVICE: Optional[WriterService] = None
+_SERVICE_LOCK = threading.Lock()
+
+
+def writer_service() -> WriterService:
+    """This process's writer process, started on first use (call it early to have it warm)."""
+    global _SERVICE
+    with _SERVICE_LOCK:
+        s = _SERVICE
+        if s is None or s.pid != os.getpid() or not s.alive():
+            if s is not None and s.pid == os.getpid():
+                log.warning("recorder: %s; starting a new one", s.describe_exit())
+            s = _SERVICE = WriterService()
+        return s
+
+
+class Recorder:
+    """One run, one MCAP file, written by the writer process."""
+
+    def __init__(self, path: str | Path, *, metadata: dict[str, dict[str, str]] | None = None,
+                 attachments: Sequence[tuple[str, bytes, str]] = (), start_ns: Optional[int] = None,
+                 queue_size: int = 200_000, chunk_size: int = 64 * 1024, flush_interval_s: float = 0.5,
+                 backpressure: bool = False, scene=None, live=None, batch: int = 120, max_age_s: float = 0.2):
+        """``scene``: a :class:`rpmctl.scene.SceneTap` fed the records in the writer process (the
+        3D view in Foxglove); ``live``: a :class:`rpmctl.live.Live` server (in the same writer
+        process) that gets every message as it is written (both optional, both off the loop's
+        process).  ``batch``: records per send; ``max_age_s``: the longest a record waits here."""
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.start_ns = time.time_ns() if start_ns is None else start_ns
+        self._q: collections.deque = collections.deque()
+        self._cap = queue_size
+        self._batch = max(1, int(batch))
+        self._age = max_age_s
+        # lockstep runs are not real time: there the producer waits for the writer instead
+        # of dropping (the writer may be slower than a loop running at many times real time)
+        self.backpressure = backpressure
+        self.waited_s = 0.0
+        self.dropped = 0
+        self.written = 0  # messages in the file (the scene's included), known at close()
+        self.sent = 0  # records handed to the writer process
+        self.scene = scene
+        self.live = live
+        md = {"schema_version": str(SCHEMA_VERSION), "rpmctl_version": _version(), "start_ns": str(self.start_ns)}
+        metadata = dict(metadata or {})
+        meta = [("rpmctl", md | metadata.pop("rpmctl", {}))]
+        meta += [(name, {k: str(v) for k, v in data.items()}) for name, data in metadata.items()]
+        svc = writer_service()
+        lid = None
+        if live is not None:
+            if getattr(live, "service", None) is svc:
+                lid = live.lid
+            else:
+                log.warning("live view: its server is not in this process's writer process; not published")
+        cfg = {"start_ns": self.start_ns, "chunk_size": chunk_size, "flush_interval_s": flush_interval_s,
+               "version": _version(), "metadata": meta, "attachments": list(attachments), "scene": scene,
+               "live": lid}
+        first = pickle.dumps(cfg, protocol=5)  # before anything is opened: an unpicklable argument fails here
+        stream = open(self.path, "wb")  # a bad path fails here, in the caller
+        data_r = data_w = status_r = status_w = None
+        try:
+            if stream.seekable():
+                stream.write(MAGIC)
+                stream.flush()  # a full disk (or /dev/full) fails here, not at close()
+            data_r, data_w = os.pipe()
+            status_r, status_w = os.pipe()
+            try:
+                import fcntl
+
+                fcntl.fcntl(data_w, _F_SETPIPE_SZ, _PIPE_BYTES)
+            except OSError:  # the default 64 KiB then
+                pass
+            svc.open_session([data_r, status_w, stream.fileno()])
+        except BaseException:
+            for fd in (data_w, status_r):
+                if fd is not None:
+                    os.close(fd)
+            raise
+        finally:
+            stream.close()  # the writer process has its own descriptor
+            for fd in (data_r, status_w):
+                if fd is not None:
+                    os.close(fd)
+        os.set_blocking(data_w, False)
+        self._svc = svc
+        self._fd = data_w
+        self._status_fd = status_r
+        self._lock = threading.Lock()  # the pipe's writer; record() only ever tries it
+        self._pending: Optional[memoryview] = None  # the part of a batch the pipe did not take yet
+        self._pending_n = 0
+        self._error: Optional[str] = None
+        self._dead = False
+        self._closed = False
+        self._accepting = True  # neither closed nor dead: the one flag record() reads
+        self._last_send = time.monotonic()
+        self._write_out(_FRAME.pack(len(first)) + first, True)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="mcap-recorder", daemon=True)
+        self._thread.start()
+
+    # ------------------------------------------------------------ producer side
+    def record(self, topic: str, t: float, values: tuple) -> None:
+        """Non-blocking in real time.  ``values`` in the topic's field order, without ``t``."""
+        q = self._q
+        if len(q) >= self._cap and self.backpressure and self._accepting:
+            t0 = time.perf_counter()
+            while len(q) > self._cap // 2 and self._accepting:
+                self._send(True)  # (another thread may hold the pipe now: then wait for it)
+                time.sleep(0.001)
+            self.waited_s += time.perf_counter() - t0
+        if len(q) < self._cap and self._accepting:
+            q.append((topic, t, values))
+            if len(q) >= self._batch:
+                self._send(self.backpressure)
+        else:
+            self.dropped += 1
+
+    def add_metadata(self, name: str, data: dict) -> None:
+        """A metadata record written by the writer (e.g. a calibration result)."""
+        self.record(_METADATA, 0.0, (name, {k: str(v) for k, v in data.items()}))
+
+    def event(self, t: float, level: str, message: str, name: str = "rpmctl") -> None:
+        self.record(EVENTS_TOPIC, t, (LEVELS.get(level, 2), message, name))
+
+    def set_scene_path(self, points) -> None:
+        """The path the 3D scene draws (m): sent with the next scene."""
+        if self.scene is not None:
+            self.record(_SCENE_PATH, 0.0, (tuple((float(x), float(y)) for x, y in points),))
+
+    # ------------------------------------------------------------ to the writer process
+    def _send(self, block: bool) -> None:
+        """Send what is queued as one frame.  Skips if another thread is sending (never waits
+        for the lock); ``block``: wait until the pipe took it all (lockstep, close)."""
+        if not self._lock.acquire(False):
+            return
+        try:
+            self._send_locked(block)
+        finally:
+            self._lock.release()
+
+    def _send_locked(self, block: bool) -> None:
+        """The pipe is this thread's: what is pending first, then the queue as one pickle."""
+        q = self._q
+        if self._dead:
+            n = len(q)
+            for _ in range(n):  # (an append after len() is counted by the next call)
+                q.popleft()
+            self.dropped += n
+            return
+        if self._pending is not None and not self._write_out(self._pending, block):
+            return
+        n = len(q)
+        if not n:
+            return
+        pop = q.popleft
+        items = [pop() for _ in range(n)]
+        try:
+            data = pickle.dumps(items, protocol=5)
+        except Exception:  # a value pickle cannot take: drop those records, keep the rest
+            items = [it for it in items if _picklable(it)]
+            self.dropped += n - len(items)
+            log.error("recorder %s: %d records with values that cannot be pickled were dropped",
+                      self.path, n - len(items))
+            n = len(items)
+            data = pickle.dumps(items, protocol=5)
+        self.sent += n
+        self._pending_n = n
+        self._last_send = time.monotonic()
+        self._write_out(_FRAME.pack(len(data)) + data, block)
+
+    def _write_out(self, buf, block: bool) -> bool:
+        """Write ``buf`` to the pipe; True when all of it went.  What is left waits in ``_pending``."""
+        mv = buf if isinstance(buf, memoryview) else memoryview(buf)
+        while True:
+            try:
+                k = os.write(self._fd, mv)
+            except BlockingIOError:
+                k = 0
+            except OSError as err:  # EPIPE: the writer process is gone
+                self._die(err)
+                return False
+            mv = mv[k:]
+            if not mv:
+                self._pending = None
+                return True
+            if not block:
+                self._pending = mv
+                return False
+            t0 = time.perf_counter()
+            _, w, _ = select.select([], [self._fd], [], 0.05)
+            if not w and not self._svc.alive():
+                self._die(None)
+                return False
+            self.waited_s += time.perf_counter() - t0
+
+    def _die(self, err) -> None:
+        if self._dead:
+            return
+        self._dead = True
+        self._accepting = False
+        if self._pending is not None:
+            self.dropped += self._pending_n
+            self._pending = None
+        why = self._svc.describe_exit()
+        self._error = why if err is None else f"{why} ({err})"
+        log.error("recorder %s: %s; every later record is dropped", self.path, self._error)
+
+    def _run(self) -> None:
+        """Send records that waited ``max_age_s`` (the loop stopped recording, or records only
+        come from other threads), at a moment the real-time loop is quiet; notice a dead writer."""
+        from .runner import loop_is_quiet
+
+        while not self._stop.wait(self._age / 2):
+            age = time.monotonic() - self._last_send
+            if (self._q or self._pending is not None) and age >= self._age and \
+                    (loop_is_quiet() or age >= 3 * self._age):
+                self._send(False)
+            if not self._dead and not self._svc.alive():
+                self._die(None)
+
+    # ------------------------------------------------------------ end
+    def close(self) -> None:
+        """Send the rest, let the writer process finish the file (summary, chunk indexes,
+        statistics), wait for it.  Raises if the writer failed.  Idempotent."""
+        if self._closed:
+            return
+        self._closed = True
+        self._accepting = False
+        self._stop.set()
+        self._thread.join()
+        status = None
+        try:
+            with self._lock:  # waits for a send in progress in another thread
+                self._send_locked(True)
+                ok = not self._dead and self._write_out(_FRAME.pack(len(_END)) + _END, True)
+            if ok:
+                status = self._read_status()
+        finally:
+            os.close(self._fd)
+            os.close(self._status_fd)
+        if status is not None:
+            self.written = status["written"]
+            self.dropped += status["dropped"]
+            if status["error"]:
+                self._error = status["error"]
+        elif self._error is None:
+            self._error = self._svc.describe_exit()
         if self._error is not None:
-            raise RuntimeError(f"MCAP recorder failed: {self._error}") from self._error
+            raise RuntimeError(f"MCAP recorder failed: {self._error}")
+
+    def _read_status(self) -> Optional[dict]:
+        chunks = []
+        while True:
+            r, _, _ = select.select([self._status_fd], [], [], 0.2)
+            if r:
+                data = os.read(self._status_fd, 1 << 16)
+                if not data:
+                    break
+                chunks.append(data)
+            elif not self._svc.alive():
+                self._die(None)
+                return None
+        return pickle.loads(b"".join(chunks)) if chunks else None
 
     def __enter__(self):
         return self
 
     def __exit__(self, *exc):
         self.close()
+
+
+_END = pickle.dumps(None)
+
+
+def _picklable(item) -> bool:
+    try:
+        pickle.dumps(item, protocol=5)
+        return True
+    except Exception:
+        return False
 
 
 def _version() -> str:

@@ -1,4 +1,5 @@
-"""The live view over Foxglove's WebSocket protocol, checked with a real WebSocket client."""
+"""The live view over Foxglove's WebSocket protocol, checked with a real WebSocket client:
+the server itself, and through a recorder (the server in its writer process)."""
 
 import json
 import struct
@@ -8,7 +9,8 @@ import jsonschema
 import pytest
 from websockets.sync.client import connect
 
-from rpmctl.live import Live
+from rpmctl.live import Live, LiveError, LiveServer
+from rpmctl.recorder import Recorder
 from rpmctl.scene import frame_transform, schema
 
 
@@ -26,7 +28,7 @@ def _advertised(ws, topic, timeout=5.0):
 
 
 def test_a_websocket_client_subscribes_and_receives():
-    live = Live(port=0)
+    live = LiveServer(port=0)
     try:
         live.channel("/tf", "foxglove.FrameTransform", schema("FrameTransform"))
         live.publish("/tf", 1, b"{}")  # no client yet: dropped, costs nothing
@@ -57,11 +59,40 @@ def test_a_websocket_client_subscribes_and_receives():
 
 
 def test_a_port_in_use_is_a_clear_error():
-    a = Live(port=0)
+    a = LiveServer(port=0)
     try:
-        from rpmctl.live import LiveError
-
         with pytest.raises(LiveError, match=str(a.port)):
-            Live(port=a.port)
+            LiveServer(port=a.port)
+        with pytest.raises(LiveError, match=f"cannot serve Foxglove WebSocket on 127.0.0.1:{a.port}"):
+            Live(port=a.port)  # the handle: the writer process's bind error, raised here
     finally:
         a.close()
+
+
+def test_the_recorders_messages_reach_a_client_through_the_writer_process(tmp_path):
+    live = Live(port=0)
+    rec = Recorder(tmp_path / "live.mcap", live=live, batch=1)
+    try:
+        rec.record("/loop", 0.0, (0, 1.0, 2.0, 0, 0))  # the writer process advertises the channel
+        with connect(live.url, subprotocols=["foxglove.sdk.v1", "foxglove.websocket.v1"], open_timeout=5) as ws:
+            ch = _advertised(ws, "/loop")
+            assert ch["schemaName"] == "rpmctl.LoopStats" and ch["encoding"] == "json"
+            ws.send(json.dumps({"op": "subscribe", "subscriptions": [{"id": 3, "channelId": ch["id"]}]}))
+            got, k = None, 1
+            deadline = time.monotonic() + 10
+            while got is None and time.monotonic() < deadline:
+                rec.record("/loop", k * 1e-3, (k, 1.0, 2.0, 0, 0))  # until the subscription is in
+                k += 1
+                try:
+                    m = ws.recv(timeout=0.2)
+                except TimeoutError:
+                    continue
+                if isinstance(m, bytes) and m[0] == 0x01:
+                    got = m
+            assert got is not None, "no message data reached the client"
+            sub, t_ns = struct.unpack_from("<IQ", got, 1)
+            d = json.loads(got[13:])
+            assert sub == 3 and t_ns == rec.start_ns + round(d["t"] * 1e9) and d["compute_us"] == 2.0
+    finally:
+        rec.close()
+        live.close()

@@ -1,0 +1,195 @@
+"""The recorder's writer process: a hard kill, a dead writer, scheduling, start-up, back-pressure."""
+
+import errno
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import threading
+import time
+from pathlib import Path
+
+import pytest
+from mcap.reader import make_reader
+
+import rpmctl.recorder as R
+from rpmctl.logs import LogFile
+from rpmctl.recorder import Recorder
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _loop_values(k):
+    return (k, 10.0, 20.0, 0, 0)
+
+
+def _finished(path: Path, timeout: float = 15.0):
+    """Wait until the file has its summary (another process finishes it)."""
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            with open(path, "rb") as f:
+                summary = make_reader(f).get_summary()
+            if summary is not None:
+                return summary
+        except Exception:
+            pass
+        assert time.monotonic() < deadline, f"{path} was never finished"
+        time.sleep(0.05)
+
+
+def _gone(pid: int, timeout: float = 15.0) -> bool:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        try:
+            with open(f"/proc/{pid}/status") as f:
+                if "\nState:\tZ" in f.read():
+                    return True
+        except FileNotFoundError:
+            return True
+        time.sleep(0.05)
+    return False
+
+
+def test_sigkill_of_the_parent_the_writer_process_finishes_the_file(tmp_path):
+    log = tmp_path / "killed.mcap"
+    script = textwrap.dedent(f"""
+        import sys, time
+        import rpmctl.recorder as R
+        rec = R.Recorder({str(log)!r})
+        for k in range(3000):
+            rec.record("/loop", k * 1e-3, (k, 10.0, 20.0, 0, 0))
+        rec.event(3.0, "info", "the last one")
+        print(R._SERVICE.proc.pid, flush=True)
+        time.sleep(1.0)  # longer than max_age_s: the tail of the queue went by the helper thread
+        print("ready", flush=True)
+        time.sleep(120)
+    """)
+    p = subprocess.Popen([sys.executable, "-c", script], cwd=ROOT, stdout=subprocess.PIPE, text=True)
+    try:
+        writer_pid = int(p.stdout.readline())
+        assert p.stdout.readline().strip() == "ready"
+    finally:
+        p.kill()
+        p.wait(10)
+    summary = _finished(log)
+    assert summary.statistics.message_count == 3001
+    lg = LogFile(log)
+    assert lg.truncated is None
+    assert len(lg.by_topic["/loop"]) == 3000 and len(lg.by_topic["/events"]) == 1
+    with open(log, "rb") as f:  # and mcap's own reader reads every message
+        assert sum(1 for _ in make_reader(f).iter_messages()) == 3001
+    assert _gone(writer_pid), "the writer process outlived its work"
+
+
+def test_a_writer_that_dies_is_noticed_at_close_and_counts_drops(tmp_path):
+    rec = Recorder(tmp_path / "dead.mcap", batch=10)
+    for k in range(100):
+        rec.record("/loop", k * 1e-3, _loop_values(k))
+    rec._svc.proc.kill()
+    rec._svc.proc.wait(10)
+    for k in range(100, 300):
+        rec.record("/loop", k * 1e-3, _loop_values(k))
+    assert rec.dropped > 0
+    with pytest.raises(RuntimeError, match="writer process .* exited with signal 9"):
+        rec.close()
+    # the next recorder gets a new writer process
+    with Recorder(tmp_path / "next.mcap") as nxt:
+        nxt.record("/loop", 0.0, _loop_values(0))
+    assert nxt.written == 1 and nxt.dropped == 0
+
+
+def test_a_write_error_in_the_writer_process_is_raised_at_close(tmp_path):
+    rec = Recorder(tmp_path / "bad.mcap")
+    rec.record("/loop", 0.0, (object(), 1.0, 2.0, 0, 0))  # picklable, but JSON cannot take it
+    rec.record("/loop", 0.001, _loop_values(1))
+    with pytest.raises(RuntimeError, match="MCAP recorder failed: TypeError"):
+        rec.close()
+    assert rec.dropped == 2  # the record that failed and the one after it
+
+
+def test_a_full_disk_fails_when_the_recorder_opens():
+    with pytest.raises(OSError) as err:
+        Recorder("/dev/full")
+    assert err.value.errno == errno.ENOSPC
+
+
+def test_the_writer_process_runs_at_normal_scheduling_with_a_niceness():
+    """Started from a SCHED_FIFO thread (as the daemon's helper threads may run), the writer
+    process still drops to SCHED_OTHER and its niceness."""
+    box = {}
+
+    def start():
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))  # this thread only
+            box["fifo"] = True
+        except (PermissionError, OSError):
+            box["fifo"] = False
+        box["svc"] = R.WriterService()
+
+    t = threading.Thread(target=start)
+    t.start()
+    t.join()
+    svc = box["svc"]
+    pid = svc.proc.pid
+    try:
+        deadline = time.monotonic() + 20
+        while time.monotonic() < deadline:  # until its start-up has run
+            if os.getpriority(os.PRIO_PROCESS, pid) >= R.WRITER_NICE and os.sched_getscheduler(pid) == os.SCHED_OTHER:
+                break
+            time.sleep(0.05)
+        assert os.sched_getscheduler(pid) == os.SCHED_OTHER
+        assert os.getpriority(os.PRIO_PROCESS, pid) >= R.WRITER_NICE
+    finally:
+        svc._ctl.close()  # EOF: it exits
+        svc.proc.wait(20)
+
+
+def test_a_recorder_opens_without_waiting_for_the_writer_process(tmp_path):
+    R._SERVICE = None  # a cold start: a new writer process, still importing while the run begins
+    t0 = time.perf_counter()
+    rec = Recorder(tmp_path / "cold.mcap")
+    cold = time.perf_counter() - t0
+    for k in range(500):
+        rec.record("/loop", k * 1e-3, _loop_values(k))
+    t0 = time.perf_counter()
+    warm_rec = Recorder(tmp_path / "warm.mcap")
+    warm = time.perf_counter() - t0
+    rec.close()
+    warm_rec.close()
+    assert rec.written == 500
+    assert cold < 0.2 and warm < 0.2, (cold, warm)
+
+
+def test_real_time_never_waits_for_a_stalled_writer_and_counts_drops(tmp_path):
+    rec = Recorder(tmp_path / "stall.mcap", queue_size=2000)
+    pid = rec._svc.proc.pid
+    os.kill(pid, signal.SIGSTOP)
+    try:
+        n = 60_000  # ~8 MB of records: more than the pipe holds
+        t0 = time.perf_counter()
+        for k in range(n):
+            rec.record("/loop", k * 1e-3, _loop_values(k))
+        per = (time.perf_counter() - t0) / n
+        waited = rec.waited_s
+    finally:
+        os.kill(pid, signal.SIGCONT)
+    rec.close()
+    assert rec.dropped > 0 and rec.written + rec.dropped == n, (rec.written, rec.dropped)
+    assert waited == 0.0 and per < 50e-6, (waited, per)
+
+
+def test_lockstep_waits_for_the_writer_and_loses_nothing(tmp_path):
+    rec = Recorder(tmp_path / "bp.mcap", queue_size=2000, backpressure=True)
+    pid = rec._svc.proc.pid
+    os.kill(pid, signal.SIGSTOP)
+    threading.Timer(0.5, os.kill, (pid, signal.SIGCONT)).start()
+    n = 60_000
+    for k in range(n):
+        rec.record("/loop", k * 1e-3, _loop_values(k))
+    rec.close()
+    assert rec.dropped == 0 and rec.written == n and rec.waited_s > 0.2
+    lg = LogFile(tmp_path / "bp.mcap")
+    assert [json.loads(m)["cycle"] for _, m in lg.by_topic["/loop"]] == list(range(n))
