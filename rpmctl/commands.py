@@ -466,21 +466,45 @@ def _de_progress(enabled: bool, total: int):
     return update, bar.close
 
 
-def _line_check(profile, calibrated_path, build, log_path: Path) -> dict:
-    """The paper's line with the nominal and with the calibrated profile (simulator only); the
-    two logs are kept beside the calibration log (``rpmctl plot`` overlays them)."""
+def _line_run(name: str, profile, build, log_path: Path) -> dict:
+    """The paper's line on the simulator with one profile; its log beside the calibration log."""
     from . import jobs
 
-    traj = C.load_trajectory("line")
-    out = {}
-    for name, prof in (("nominal", profile), ("calibrated", C.load_profile(calibrated_path))):
-        log = log_path.with_name(f"{log_path.stem}.line-{name}.mcap")
-        res = jobs.track(prof, build, traj, output=log)
-        out[name] = {"true_max_error_mm": res.summary["true_max_error_mm"],
-                     "true_rms_error_mm": res.summary["true_rms_error_mm"],
-                     "max_error_mm": res.summary["max_error_mm"], "outcome": res.summary["outcome"],
-                     "log": str(res.log)}
-    return out
+    log = log_path.with_name(f"{log_path.stem}.line-{name}.mcap")
+    res = jobs.track(profile, build, C.load_trajectory("line"), output=log)
+    return {"true_max_error_mm": res.summary["true_max_error_mm"],
+            "true_rms_error_mm": res.summary["true_rms_error_mm"],
+            "max_error_mm": res.summary["max_error_mm"], "outcome": res.summary["outcome"], "log": str(res.log)}
+
+
+class _Background:
+    """A function on a thread of its own; ``result()`` joins it and re-raises its error.
+
+    The nominal line check needs no identification result: it runs (lockstep, deterministic)
+    while the identification worker process optimises on the other core."""
+
+    def __init__(self, fn, *args):
+        import threading
+
+        self._out: dict = {}
+
+        def run():
+            try:
+                self._out["value"] = fn(*args)
+            except BaseException as err:  # handed to the caller at result()
+                self._out["error"] = err
+
+        self._thread = threading.Thread(target=run, name="line-check", daemon=True)
+        self._thread.start()
+
+    def join(self) -> None:
+        self._thread.join()
+
+    def result(self):
+        self._thread.join()
+        if "error" in self._out:
+            raise self._out["error"]
+        return self._out["value"]
 
 
 def _print_calibration(report: dict) -> None:
@@ -546,6 +570,8 @@ def cmd_calibrate(args) -> int:
                              attach=[("calibration_path.yaml", traj.source), ("validation_path.yaml", validation.source)],
                              extra_metadata={"calibration": {"path": traj.name, "validation": validation.name}})
     report: dict = {}
+    nominal_line = None
+    t_collected = None
     try:
         try:
             col = jobs.calibrate_collect_job(s.engine, traj, validation, s.recorder, progress=update, stop=stop)
@@ -553,8 +579,11 @@ def cmd_calibrate(args) -> int:
             close()
             _restore_signals()
         s.release()  # no torque, no bus while the optimiser runs; the log stays open
+        t_collected = time.perf_counter()
         report["outcome"] = str(col.outcome)
         if col.outcome.kind == "completed":
+            if profile.bus.simulate and not args.no_line_check:
+                nominal_line = _Background(_line_run, "nominal", profile, build, Path(s.recorder.path))
             de_update, de_close = _de_progress(not args.no_progress and not args.json, settings.maxiter)
             try:
                 report.update(jobs.identify_and_write(col, profile, build, args.datum, settings, output, s.recorder,
@@ -563,6 +592,8 @@ def cmd_calibrate(args) -> int:
                 de_close()
     finally:
         s.close()
+        if nominal_line is not None:
+            nominal_line.join()  # its log is finished on every path (an error here included)
     loop = s.engine.loop
     report["fault"] = None if loop.fault is None else {"reason": loop.fault.reason, "detail": loop.fault.detail}
     report["drives_after"] = s.drives_after
@@ -570,8 +601,13 @@ def cmd_calibrate(args) -> int:
     report["log"] = str(s.recorder.path)
     geometry = report.pop("_identified_geometry", None)
     history = report.pop("_de_history", [])
-    if geometry is not None and profile.bus.simulate and not args.no_line_check:
-        report["line_check"] = _line_check(profile, output, build, Path(report["log"]))
+    t_identified = time.perf_counter()
+    if nominal_line is not None:
+        line = nominal_line.result()
+        if geometry is not None:
+            report["line_check"] = {"nominal": line,
+                                    "calibrated": _line_run("calibrated", C.load_profile(output), build,
+                                                            Path(report["log"]))}
     if geometry is not None and args.plot:
         models = {"nominal": profile.geometry.to_geometry(), "identified": geometry}
         if build is not None and profile.bus.simulate:
@@ -581,7 +617,11 @@ def cmd_calibrate(args) -> int:
         lc = report.get("line_check")
         if lc and all(lc[k]["outcome"] == "completed" for k in ("nominal", "calibrated")):
             report["plots"] += R.plot_line_check({k: lc[k]["log"] for k in lc}, Path(args.plot))
-    report["time_s"] = round(time.perf_counter() - t0, 3)
+    t_end = time.perf_counter()
+    report["time_s"] = round(t_end - t0, 3)
+    if t_collected is not None:  # wall time per part (the nominal line check runs beside the identification)
+        report["timing_s"] = {"collect": round(t_collected - t0, 3), "identify": round(t_identified - t_collected, 3),
+                              "line_check_and_plots": round(t_end - t_identified, 3)}
     if args.json:
         _print_json(report)
     else:
