@@ -1,5 +1,7 @@
 """The simulator's physics: energy, inverse dynamics, work-energy with friction."""
 
+import math
+
 import numpy as np
 import pytest
 
@@ -134,3 +136,58 @@ def test_lockstep_physics_repeats_bit_for_bit(profile, build):
             p.step((0.3 * np.sin(0.01 * k), -0.2, 0.1), profile.period_s)
         runs.append((p.x, p.y, p.vx, p.vy, p.joint_angles(), p.work_in, p.work_friction))
     assert runs[0] == runs[1]
+
+
+def _expanded_eval(p, x, y, vx, vy, tau):
+    """The per-substep code as first written in closed form (|r|, cos and sin of gamma, two square
+    roots per chain): the same model as RobotPhysics._eval, with other roundings."""
+    m00 = m11 = p.point_mass
+    m01 = fx = fy = p_in = p_fr = 0.0
+    for c, t in zip(p.chains, tau):
+        la, lb, ilb = c.la, c.lb, 1.0 / c.lb
+        rx, ry = x - c.ax, y - c.ay
+        L2 = rx * rx + ry * ry
+        iL = 1.0 / math.sqrt(L2)
+        cosg = (la * la - lb * lb + L2) * (0.5 / la) * iL
+        sing = c.mode * math.sqrt(1.0 - cosg * cosg)
+        cp, sp = rx * iL, ry * iL
+        ct, st = cp * cosg - sp * sing, sp * cosg + cp * sing
+        lsn = ry * ct - rx * st
+        k = lb / (la * lsn)
+        s0, s1 = (rx - la * ct) * ilb * k, (ry - la * st) * ilb * k
+        w = s0 * vx + s1 * vy
+        wb = (ct * vx + st * vy) * (-1.0 / lsn)
+        conv = ((rx * ct + ry * st - la) * ilb * la * w * w + lb * wb * wb) * k
+        fr = c.viscous * w + c.coulomb * math.tanh(w * (1.0 / c.eps))
+        m00 += c.inertia * s0 * s0
+        m01 += c.inertia * s0 * s1
+        m11 += c.inertia * s1 * s1
+        g = t - fr - c.inertia * conv
+        fx += s0 * g
+        fy += s1 * g
+        p_in += w * t
+        p_fr += w * fr
+    idet = 1.0 / (m00 * m11 - m01 * m01)
+    return (m11 * fx - m01 * fy) * idet, (m00 * fy - m01 * fx) * idet, p_in, p_fr
+
+
+def test_rk4_matches_the_expanded_closed_forms_over_thousands_of_steps(profile, build):
+    """The one-square-root form integrates to the same trajectory as the expanded form, to
+    rounding (1e-12 m over 4 s of varying torques, friction on)."""
+    new, old = physics(build, profile), physics(build, profile)
+    old._eval = lambda x, y, vx, vy, tau: _expanded_eval(old, x, y, vx, vy, tau)
+    worst = [0.0, 0.0, 0.0]
+    reach = 0.0
+    for k in range(4000):
+        t = k * profile.period_s
+        tau = (0.6 * math.sin(7 * t), -0.4 + 0.3 * math.cos(2 * t), 0.3 * math.cos(3 * t))
+        new.step(tau, profile.period_s)
+        old.step(tau, profile.period_s)
+        worst[0] = max(worst[0], abs(new.x - old.x), abs(new.y - old.y))
+        worst[1] = max(worst[1], abs(new.vx - old.vx), abs(new.vy - old.vy))
+        worst[2] = max(worst[2], *(abs(a - b) for a, b in zip(new.joint_angles(), old.joint_angles())))
+        reach = max(reach, math.hypot(new.x - 0.29, new.y - 0.25))
+    assert reach > 0.005  # it moved
+    assert worst[0] < 1e-12 and worst[1] < 1e-10 and worst[2] < 1e-11, worst
+    assert abs(new.work_in - old.work_in) <= 1e-9 * abs(old.work_in)
+    assert abs(new.work_friction - old.work_friction) <= 1e-9 * old.work_friction

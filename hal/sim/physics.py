@@ -21,7 +21,7 @@ equations then reduce, because the Christoffel terms of the S_i cancel, to
 which is the issue's M(X) Xddot + C(X, Xdot) Xdot = S^T (tau - friction), with
 friction_i = b_i thdot_i + fc_i tanh(thdot_i / eps).  Integrated with classical RK4 at the
 loop period, in scalar closed forms (no numpy, no trigonometric call but one tanh per chain
-per evaluation) (energy drift ~1e-13 per second in free motion: see the tests).
+per evaluation; energy drift ~1e-13 per second in free motion: see the tests).
 
 This module deliberately does not import rpmctl's kinematics: the simulated robot is an
 independent implementation that the controller's model is tested against.
@@ -55,11 +55,12 @@ class ChainParams:
 class RobotPhysics:
     """The true robot: task-space state (X, Xdot) and continuous joint angles.
 
-    Per evaluation each chain costs two square roots and one tanh (friction): the elbow
-    direction u(th) = cos(phi + m gamma), sin(...) is expanded from phi = atan2(r) and
-    gamma = acos(cos gamma) without calling either, and u(qb) = (r - la u(th)) / lb.  The
-    angles themselves (one atan2 per chain) are needed only once per step, for the
-    continuous joint angles.
+    Per evaluation each chain costs one square root and one tanh (friction): the elbow
+    direction u(th) = cos(phi + m gamma), sin(...) is r rotated by m gamma, with cos(gamma) / L
+    and sin(gamma) / L from the law of cosines (no atan2, acos, or |r|), and
+    u(qb) = (r - la u(th)) / lb.  The angles themselves (one atan2 per chain) are needed only
+    once per step, for the continuous joint angles.  (The form with |r| and two square roots,
+    as first written, agrees to rounding: tests/test_physics.py runs both.)
     """
 
     def __init__(self, chains: tuple[ChainParams, ChainParams, ChainParams], point_mass: float, x0, v0=(0.0, 0.0)):
@@ -89,7 +90,10 @@ class RobotPhysics:
         self._chains = chains
         self._k = tuple((c.ax, c.ay, c.la, c.lb, c.mode, c.la * c.la - c.lb * c.lb, 0.5 / c.la, 1.0 / c.lb,
                          c.inertia, c.viscous, c.coulomb, 1.0 / c.eps) for c in chains)
-        self._geo = tuple(k[:8] for k in self._k)
+        # the cyclic code's: ax, ay, la, mode, la^2 - lb^2, 1 / (2 la), -la, J la, J lb^2, J, b, fc, 1 / eps
+        self._kc = tuple((c.ax, c.ay, c.la, c.mode, c.la * c.la - c.lb * c.lb, 0.5 / c.la, -c.la, c.inertia * c.la,
+                          c.inertia * c.lb * c.lb, c.inertia, c.viscous, c.coulomb, 1.0 / c.eps) for c in chains)
+        self._kj = tuple(k[:7] for k in self._kc)  # _update_joints' part
 
     # ----------------------------------------------------------- kinematics
     def _chain(self, i: int, x: float, y: float):
@@ -120,37 +124,43 @@ class RobotPhysics:
 
     # ----------------------------------------------------------- dynamics
     def _eval(self, x, y, vx, vy, tau):
-        """Xddot and the powers (thdot . tau, thdot . friction) at one state."""
+        """Xddot and the powers (thdot . tau, thdot . friction) at one state.
+
+        Per chain, with r = O - A, L2 = |r|^2 and A' = L cos(gamma) = (la^2 - lb^2 + L2) / (2 la):
+        a = cos(gamma) / L = A' / L2 and b = mode sin(gamma) / L = mode sqrt(1 / L2 - a^2), so that
+        u(th) = (rx a - ry b, ry a + rx b); then la sin(qb - th) = -la b L2, lb cos(qb - th) = A' - la,
+        and the row of S is (r - la u(th)) / (la lb sin(qb - th)) * lb.
+        """
         sqrt, tanh = math.sqrt, math.tanh
         m00 = m11 = self.point_mass
         m01 = fx = fy = p_in = p_fr = 0.0
-        for (ax, ay, la, lb, m, d2, h2la, ilb, J, visc, coul, ieps), t in zip(self._k, tau):
+        for (ax, ay, la, m, d2, h2la, nla, Jla, Jlb2, J, visc, coul, ieps), t in zip(self._kc, tau):
             rx = x - ax
             ry = y - ay
             L2 = rx * rx + ry * ry
-            L = sqrt(L2)
-            iL = 1.0 / L
-            cosg = (d2 + L2) * h2la * iL
-            if not -1.0 < cosg < 1.0:
+            Ac = (d2 + L2) * h2la  # L cos(gamma)
+            iL2 = 1.0 / L2
+            a = Ac * iL2
+            b2 = iL2 - a * a  # sin(gamma)^2 / L2
+            if not b2 > 0.0:
                 raise PhysicsError(f"chain cannot close at ({x * 1e3:.2f}, {y * 1e3:.2f}) mm")
-            sing = m * sqrt(1.0 - cosg * cosg)
-            cp = rx * iL
-            sp = ry * iL
-            ct = cp * cosg - sp * sing  # u(th)
-            st = sp * cosg + cp * sing
-            lsn = ry * ct - rx * st  # lb sin(qb - th)
-            k = lb / (la * lsn)  # 1 / (la sin(qb - th))
-            s0 = (rx - la * ct) * ilb * k  # row of S: u(qb) / (la sin(qb - th))
-            s1 = (ry - la * st) * ilb * k
-            kb = -1.0 / lsn  # 1 / (lb sin(th - qb))
+            b = m * sqrt(b2)
+            ct = rx * a - ry * b  # u(th)
+            st = ry * a + rx * b
+            bL2 = b * L2  # -lb sin(qb - th)
+            kk = 1.0 / (nla * bL2)  # 1 / (la lb sin(qb - th))
+            s0 = (rx - la * ct) * kk  # row of S
+            s1 = (ry - la * st) * kk
             w = s0 * vx + s1 * vy  # thdot
-            wb = (ct * vx + st * vy) * kb  # qbdot
-            conv = ((rx * ct + ry * st - la) * ilb * la * w * w + lb * wb * wb) * k
+            wb = (ct * vx + st * vy) / bL2  # qbdot
+            Jconv = (Jla * (Ac - la) * w * w + Jlb2 * wb * wb) * kk  # J c
             fr = visc * w + coul * tanh(w * ieps)
-            m00 += J * s0 * s0
-            m01 += J * s0 * s1
-            m11 += J * s1 * s1
-            g = t - fr - J * conv  # generalised joint force
+            Js0 = J * s0
+            Js1 = J * s1
+            m00 += Js0 * s0
+            m01 += Js0 * s1
+            m11 += Js1 * s1
+            g = t - fr - Jconv  # generalised joint force
             fx += s0 * g
             fy += s1 * g
             p_in += w * t
@@ -181,33 +191,31 @@ class RobotPhysics:
         self._update_joints()
 
     def _update_joints(self) -> None:
-        """Continuous joint angles and joint rates at the current state, in one pass."""
+        """Continuous joint angles and joint rates at the current state, in one pass (as _eval)."""
         prev = self._th
         w = self._w
         x, y, vx, vy = self.x, self.y, self.vx, self.vy
         two_pi = 2.0 * math.pi
         sqrt, atan2 = math.sqrt, math.atan2
         i = 0
-        for ax, ay, la, lb, m, d2, h2la, ilb in self._geo:
+        for ax, ay, la, m, d2, h2la, nla in self._kj:
             rx = x - ax
             ry = y - ay
             L2 = rx * rx + ry * ry
-            L = sqrt(L2)
-            iL = 1.0 / L
-            cosg = (d2 + L2) * h2la * iL
-            if not -1.0 < cosg < 1.0:
+            iL2 = 1.0 / L2
+            a = (d2 + L2) * h2la * iL2
+            b2 = iL2 - a * a
+            if not b2 > 0.0:
                 raise PhysicsError(f"chain cannot close at ({x * 1e3:.2f}, {y * 1e3:.2f}) mm")
-            sing = m * sqrt(1.0 - cosg * cosg)
-            cp = rx * iL
-            sp = ry * iL
-            ct = cp * cosg - sp * sing
-            st = sp * cosg + cp * sing
+            b = m * sqrt(b2)
+            ct = rx * a - ry * b
+            st = ry * a + rx * b
             d = atan2(st, ct) - prev[i]
             if not -math.pi < d < math.pi:  # the angle came round through atan2's cut
                 d -= two_pi * round(d / two_pi)
             prev[i] += d
             # thdot = u(qb) . Xdot / (la sin(qb - th)), u(qb) = (r - la u(th)) / lb
-            w[i] = ((rx - la * ct) * vx + (ry - la * st) * vy) / (la * (ry * ct - rx * st))
+            w[i] = ((rx - la * ct) * vx + (ry - la * st) * vy) / (nla * b * L2)
             i += 1
 
     # ----------------------------------------------------------- views
