@@ -38,17 +38,17 @@ class Estimator:
         self.tau = 0.0 if filter_hz <= 0 else 1.0 / (TWO_PI * filter_hz)
         self.alpha = period_s / (period_s + self.tau)  # at the nominal period
         self._prev = None
-        self._w = [0.0, 0.0, 0.0]
+        self._w = (0.0, 0.0, 0.0)  # the filtered joint rates (rad/s), replaced whole each update
 
     def reset(self) -> None:
         self._prev = None
-        self._w = [0.0, 0.0, 0.0]
+        self._w = (0.0, 0.0, 0.0)
 
     def update(self, q, dt: float | None = None) -> Estimate:
         """``dt``: the time since the previous reading was sampled (default: the period)."""
         q0, q1, q2 = q
         x, y, S, margin = self.kin.forward_jacobian(q0, q1, q2)
-        w = self._w
+        w0, w1, w2 = self._w
         p = self._prev
         if p is not None:
             h = dt or self.period
@@ -64,13 +64,22 @@ class Estimator:
                 d1 -= TWO_PI * round(d1 / TWO_PI)
             if not (-math.pi < d2 < math.pi):
                 d2 -= TWO_PI * round(d2 / TWO_PI)
-            w[0] += a * (d0 * inv_h - w[0])
-            w[1] += a * (d1 * inv_h - w[1])
-            w[2] += a * (d2 * inv_h - w[2])
+            w0 += a * (d0 * inv_h - w0)
+            w1 += a * (d1 * inv_h - w1)
+            w2 += a * (d2 * inv_h - w2)
+            self._w = qd = (w0, w1, w2)
+        else:
+            qd = self._w
         self._prev = q
-        w0, w1, w2 = w
-        vx, vy = CycleKinematics.velocity(S, w0, w1, w2)
-        return Estimate(x, y, vx, vy, S, margin, (w0, w1, w2))
+        # CycleKinematics.velocity written out (the same operations): S^+ thdot, 2x2 normal equations
+        s00, s01, s10, s11, s20, s21 = S
+        m00 = s00 * s00 + s10 * s10 + s20 * s20
+        m01 = s00 * s01 + s10 * s11 + s20 * s21
+        m11 = s01 * s01 + s11 * s11 + s21 * s21
+        b0 = s00 * w0 + s10 * w1 + s20 * w2
+        b1 = s01 * w0 + s11 * w1 + s21 * w2
+        idet = 1.0 / (m00 * m11 - m01 * m01)
+        return Estimate(x, y, (m11 * b0 - m01 * b1) * idet, (m00 * b1 - m01 * b0) * idet, S, margin, qd)
 
 
 @dataclass(frozen=True, slots=True)
@@ -94,7 +103,15 @@ class TaskPD:
         ex, ey = rx - est.x, ry - est.y
         fx = self.kpx * ex + self.kvx * (rvx - est.vx)
         fy = self.kpy * ey + self.kvy * (rvy - est.vy)
-        t0, t1, t2 = CycleKinematics.torques(est.S, fx, fy)
+        # CycleKinematics.torques written out (the same operations): tau = S (S^T S)^-1 F
+        s00, s01, s10, s11, s20, s21 = est.S
+        m00 = s00 * s00 + s10 * s10 + s20 * s20
+        m01 = s00 * s01 + s10 * s11 + s20 * s21
+        m11 = s01 * s01 + s11 * s11 + s21 * s21
+        idet = 1.0 / (m00 * m11 - m01 * m01)
+        gx = (m11 * fx - m01 * fy) * idet
+        gy = (m00 * fy - m01 * fx) * idet
+        t0, t1, t2 = s00 * gx + s01 * gy, s10 * gx + s11 * gy, s20 * gx + s21 * gy
         lim = self.limit
         r = max(abs(t0) / lim[0], abs(t1) / lim[1], abs(t2) / lim[2])
         if r > 1.0:

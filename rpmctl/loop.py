@@ -178,6 +178,7 @@ class ControlLoop:
         self.period = profile.period_s
         c, lim = profile.control, profile.limits
         self.est = Estimator(self.geometry, self.period, c.velocity_filter_hz)
+        self._kin = self.est.kin
         self.pd = TaskPD(c.kp_n_per_m, c.kv_n_s_per_m, c.torque_limit_nm)
         self.limits = lim
         self.recorder = recorder  # may be swapped between jobs from another thread: read once per cycle
@@ -424,7 +425,7 @@ class ControlLoop:
         t_start = t_start0 = time.perf_counter()
         self.cycle += 1
         rec = self.recorder
-        torque = self.torque_possible()
+        torque = self.mode in TORQUE_MODES or self.torque_possible()
         if missed:
             self.missed += missed
             self._late_streak += 1
@@ -473,10 +474,14 @@ class ControlLoop:
         q = js.position
         est = self.est.update(q, dt)
         self.last = est
-        clo = self.est.kin.closure(q[0], q[1], q[2], est.x, est.y)
+        clo = self._kin.closure(q[0], q[1], q[2], est.x, est.y)
         self.last_closure = clo
-        self._follow_hw(now, est)
+        s = hw.state
         mode = self.mode
+        # _follow_hw does nothing while moving with the hardware ACTIVE, nor in IDLE unless it faulted
+        if not ((mode in MOVING and s is Lifecycle.ACTIVE) or (mode is Mode.IDLE and s is not Lifecycle.FAULT)):
+            self._follow_hw(now, est)
+            mode = self.mode
         # in FAULT and while the fault reset runs, the drives show FAULT by design: no checks
         reason = self._check_readings(js, est, dt, clo) if mode is not Mode.FAULT and mode is not Mode.RESETTING else None
         if mode is Mode.IDLE:
@@ -729,7 +734,7 @@ class ControlLoop:
         return False
 
     def _check_readings(self, js: JointState, est: Estimate, dt: float, clo):
-        for ev in js.events:
+        for ev in js.events:  # (usually none)
             if ev.kind is HalEventKind.DRIVE_FAULT:
                 return "drive_fault", f"node {ev.node}: 0x{ev.code:04X} {ev.message}"
             if ev.kind is HalEventKind.HEARTBEAT_LOST:
@@ -755,36 +760,43 @@ class ControlLoop:
         torque_on = mode in TORQUE_MODES
         fresh = js.fresh
         stale = self._stale
-        for i in range(3):
-            if fresh[i]:
-                stale[i] = 0
-            else:
-                self._stale[i] += 1
-                if self._stale[i] >= self.profile.bus.stale_cycles_fault:
-                    if torque_on:
-                        return "stale_tpdo", f"drive {i + 1}: no TPDO for {self._stale[i]} cycles"
-                    if not self._rate_limited(("stale", i), js.t):
-                        self._event(js.t, "warning", f"drive {i + 1}: no TPDO for {self._stale[i]} cycles (drives disabled)")
-                    self._stale[i] = 0
+        if fresh[0] and fresh[1] and fresh[2]:  # the common cycle: what the loop below does then
+            stale[0] = stale[1] = stale[2] = 0
+        else:
+            for i in range(3):
+                if fresh[i]:
+                    stale[i] = 0
+                else:
+                    stale[i] += 1
+                    if stale[i] >= self.profile.bus.stale_cycles_fault:
+                        if torque_on:
+                            return "stale_tpdo", f"drive {i + 1}: no TPDO for {stale[i]} cycles"
+                        if not self._rate_limited(("stale", i), js.t):
+                            self._event(js.t, "warning", f"drive {i + 1}: no TPDO for {stale[i]} cycles (drives disabled)")
+                        stale[i] = 0
         if self._late_streak >= lim.missed_cycle_streak:
             if torque_on:
                 return "missed_cycles", f"{self._late_streak} late cycles in a row"
             self._event(js.t, "warning", f"{self._late_streak} late cycles in a row (drives disabled)")
             self._late_streak = 0
         prev = self._prev_q
-        self._prev_q = js.position
+        q = self._prev_q = js.position
         if prev is not None:
             # over at least one period: two SYNCs that went out close together (a late cycle, then one
             # on the grid) may be sampled a whole period apart by drives that sample on receipt
             bound = self._jump * (dt if dt > self.period else self.period)
-            for i in range(3):
-                d = js.position[i] - prev[i]
-                if -bound <= d <= bound and bound < math.pi:  # no wrap to take out: the common case
-                    continue
-                d -= 2 * math.pi * round(d / (2 * math.pi))
-                if abs(d) > bound and js.fresh[i]:
-                    return "encoder_jump", (f"joint {i + 1} moved {d:.4f} rad in {dt * 1e3:.2f} ms: faster than "
-                                            f"{lim.encoder_jump_factor} x limits.max_joint_velocity_rad_s")
+            # the common case first: every joint within the bound, no wrap to take out (what the
+            # loop's first test finds for each joint)
+            if not (bound < math.pi and -bound <= q[0] - prev[0] <= bound and -bound <= q[1] - prev[1] <= bound
+                    and -bound <= q[2] - prev[2] <= bound):
+                for i in range(3):
+                    d = q[i] - prev[i]
+                    if -bound <= d <= bound and bound < math.pi:
+                        continue
+                    d -= 2 * math.pi * round(d / (2 * math.pi))
+                    if abs(d) > bound and fresh[i]:
+                        return "encoder_jump", (f"joint {i + 1} moved {d:.4f} rad in {dt * 1e3:.2f} ms: faster than "
+                                                f"{lim.encoder_jump_factor} x limits.max_joint_velocity_rad_s")
         # only on readings of all three drives from this cycle: a missed TPDO leaves one joint a cycle
         # behind the others while moving (the stale count above watches the missing drive)
         if torque_on and fresh[0] and fresh[1] and fresh[2] and not min(clo) <= self._closure_tol:

@@ -237,6 +237,9 @@ class Runner:
         self._lat = np.zeros(capacity)
         self._cmp = np.zeros(capacity)
         self._stp = np.zeros(capacity)
+        # per-cycle stores go through memoryviews of the same buffers (a float store without
+        # numpy's scalar conversion: 20 against 50 ns)
+        self._lat_mv, self._cmp_mv, self._stp_mv = memoryview(self._lat), memoryview(self._cmp), memoryview(self._stp)
         self._n = 0
         self._cap = capacity
         self.stats = RunStats()
@@ -343,19 +346,21 @@ class Runner:
         st = {"stopped": False, "progress": 0.0}
         self.stats.realtime = self._rt.report.as_dict() if self.realtime_setup else {"mode": "lockstep" if self.lockstep else "not requested"}
         if self.lockstep:
+            perf = time.perf_counter
+            plain = stop is None and progress is None  # then _after_step is until()
             while self.now < end:
                 missed = 0
-                stall = self._stall_due()
+                stall = self._stall_due() if self._stalls else None
                 if stall:  # the loop's clock jumps: the cycles that did not run are missed
                     missed = int(round(stall / period))
                     self._k += missed
                     self.stats.missed += missed
                 self._k += 1
                 self.now = self._k * period
-                c0 = time.perf_counter()
+                c0 = perf()
                 loop.step(self.now, 0.0, missed)
-                self._push(0.0, time.perf_counter() - c0)
-                if self._after_step(st, stop, on_stop, until, progress):
+                self._push(0.0, perf() - c0)
+                if until() if plain else self._after_step(st, stop, on_stop, until, progress):
                     break
         else:
             self._clock_start()
@@ -400,9 +405,9 @@ class Runner:
 
     def _push(self, lateness_us: float, step_s: float) -> None:
         i = self._n % self._cap
-        self._lat[i] = lateness_us
-        self._stp[i] = step_s * 1e6
-        self._cmp[i] = getattr(self.loop, "last_compute_s", step_s) * 1e6
+        self._lat_mv[i] = lateness_us
+        self._stp_mv[i] = step_s * 1e6
+        self._cmp_mv[i] = getattr(self.loop, "last_compute_s", step_s) * 1e6
         self._n += 1
         self.stats.cycles += 1
 
