@@ -580,16 +580,24 @@ class Recorder:
     def record(self, topic: str, t: float, values: tuple) -> None:
         """Non-blocking in real time.  ``values`` in the topic's field order, without ``t``."""
         q = self._q
-        if len(q) >= self._cap and self.backpressure and self._accepting:
+        if self._accepting and len(q) < self._cap:
+            q.append((topic, t, values))
+            if len(q) >= self._batch:
+                self._send(self.backpressure)
+        else:
+            self._full(topic, t, values)
+
+    def _full(self, topic: str, t: float, values: tuple) -> None:
+        """record() with a full queue (or a closed or failed recorder): a drop, or in lockstep a wait."""
+        q = self._q
+        if self.backpressure and self._accepting:
             t0 = time.perf_counter()
             while len(q) > self._cap // 2 and self._accepting:
                 self._send(True)  # (another thread may hold the pipe now: then wait for it)
                 time.sleep(0.001)
             self.waited_s += time.perf_counter() - t0
-        if len(q) < self._cap and self._accepting:
+        if self._accepting and len(q) < self._cap:
             q.append((topic, t, values))
-            if len(q) >= self._batch:
-                self._send(self.backpressure)
         else:
             self.dropped += 1
 
