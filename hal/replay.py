@@ -16,7 +16,9 @@ from .types import JointCommand, JointState, Lifecycle
 class ReplayHardware(Hardware):
     def __init__(self, states: Sequence[JointState]):
         super().__init__()
-        self._states = list(states)
+        # logs older than sample_time: each cycle's time, filled in once here (not per read)
+        self._states = [js if not math.isnan(js.sample_time) else dataclasses.replace(js, sample_time=js.t)
+                        for js in states]
         self._i = 0
         self.commands: list[JointCommand] = []
 
@@ -40,8 +42,6 @@ class ReplayHardware(Hardware):
             raise HalOperationError(f"replay: no recorded state left at t = {now:.6f} s")
         js = self._states[self._i]
         self._i += 1
-        if math.isnan(js.sample_time):  # logs older than sample_time: the cycle's time
-            js = dataclasses.replace(js, sample_time=js.t)
         return js
 
     def _write(self, command: JointCommand) -> None:

@@ -62,6 +62,16 @@ def _state_of(sw: int) -> cia402.State:
     return st
 
 
+_STATE_NAMES: dict = {}  # statusword -> the CiA 402 state's name (snapshot(), from other threads)
+
+
+def _state_name(sw: int) -> str:
+    name = _STATE_NAMES.get(sw)
+    if name is None:
+        name = _STATE_NAMES[sw] = _state_of(sw).value
+    return name
+
+
 class Mode(enum.IntEnum):
     # the first five values are recorded in logs (/reference.mode): never renumber them
     IDLE = 0
@@ -310,7 +320,7 @@ class ControlLoop:
         the loop publishes one immutable tuple per cycle; the dict is built here, by the caller)."""
         (mode, now, cycle, missed, est, clo, f, not_ready, plan_seq, plan_done_seq, sub, stop, request, sw,
          hw_state, max_gap) = self._snap
-        dec = _state_of
+        dec = _state_name
         return {
             "mode": _MODE_NAME[mode],
             "now": now,
@@ -327,8 +337,8 @@ class ControlLoop:
             "submission_seq": None if sub is None else sub[0],
             "stop": stop,
             "request": request,
-            "drives": None if sw is None else (dec(sw[0]).value, dec(sw[1]).value, dec(sw[2]).value),
-            "hardware": hw_state.value,
+            "drives": None if sw is None else (dec(sw[0]), dec(sw[1]), dec(sw[2])),
+            "hardware": hw_state._value_,  # (= .value, without the enum property's Python code)
             "max_gap_s": max_gap,
         }
 

@@ -324,6 +324,10 @@ class CanopenHardware(Hardware):
                 self._events.append(HalEvent(HalEventKind.BUS_ERROR, self.config.drives[i].node_id, can_id,
                                              f"TPDO of {len(data)} bytes, expected {self._tpdo.size}", "warning"))
                 return
+            if self._synchronous_bus:  # delivered inside the loop's own send(SYNC): nobody waits
+                values[i] = v
+                arrived[i] = self._seq
+                return
             with cond:
                 values[i] = v
                 arrived[i] = self._seq
