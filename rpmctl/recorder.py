@@ -364,16 +364,23 @@ def _service_main(ctl_fd: int, parent_pid: int) -> None:
                 if not msg:
                     parent_gone = True
                     break
-                _control(pickle.loads(msg), fds, ctl, sessions, lives, sel)
+                try:
+                    _control(pickle.loads(msg), fds, ctl, sessions, lives, sel)
+                except Exception as err:  # one bad request never ends the other recorders' files
+                    sys.stderr.write(f"rpmctl recorder: control request failed: {err!r}\n")
                 continue
             try:
                 data = os.read(s.fd, 1 << 20)
             except BlockingIOError:
                 continue
-            if data:
-                s.feed(data)
-            else:
-                s.finish("the recorder's process ended without closing it")
+            try:
+                if data:
+                    s.feed(data)
+                else:
+                    s.finish("the recorder's process ended without closing it")
+            except Exception as err:  # a corrupt frame (the sender interrupted mid-write): this file only
+                s._fail(err)
+                s.finish()
             if s.done:
                 close_session(s)
         if os.getppid() != parent_pid:  # reparented: the parent died (another process may hold the socket)
@@ -390,7 +397,11 @@ def _service_main(ctl_fd: int, parent_pid: int) -> None:
                 break
             if not data:
                 break
-            s.feed(data)
+            try:
+                s.feed(data)
+            except Exception as err:
+                s._fail(err)
+                break
         s.finish("the recorder's process died; the log ends where its data did")
         close_session(s)
     for live in lives.values():
@@ -687,7 +698,7 @@ class Recorder:
         if self._pending is not None:
             self.dropped += self._pending_n
             self._pending = None
-        why = self._svc.describe_exit()
+        why = self._svc.describe_exit() if not self._svc.alive() else "the writer process closed this log's pipe"
         self._error = why if err is None else f"{why} ({err})"
         log.error("recorder %s: %s; every later record is dropped", self.path, self._error)
 
@@ -716,11 +727,16 @@ class Recorder:
         self._thread.join()
         status = None
         try:
-            with self._lock:  # waits for a send in progress in another thread
+            # wait for a send in progress in another thread (bounded: a sender interrupted by
+            # an exception between acquire and try would hold it for ever)
+            locked = self._lock.acquire(timeout=5.0)
+            try:
                 self._send_locked(True)
                 ok = not self._dead and self._write_out(_FRAME.pack(len(_END)) + _END, True)
-            if ok:
-                status = self._read_status()
+            finally:
+                if locked:
+                    self._lock.release()
+            status = self._read_status()  # also after an EPIPE: the writer may have said why
         finally:
             os.close(self._fd)
             os.close(self._status_fd)
@@ -729,6 +745,8 @@ class Recorder:
             self.dropped += status["dropped"]
             if status["error"]:
                 self._error = status["error"]
+            elif not ok and self._error is None:
+                self._error = "the writer process ended this log early"
         elif self._error is None:
             self._error = self._svc.describe_exit()
         if self._error is not None:

@@ -3,7 +3,7 @@ messages (JSON, to Foxglove's published JSON schemas, shipped in
 ``rpmctl/foxglove_schemas/``), built from what the loop already records.
 
 :class:`SceneTap` is fed the recorder's records (``/joint_state``, ``/task_state``,
-``/reference``, ``/sim/truth``) on the recorder's writer thread, never on the loop's, and
+``/reference``, ``/sim/truth``) in the recorder's writer process, never in the loop's, and
 returns at most ``rate_hz`` scenes a second, so the 3D panel costs the loop nothing:
 
 * ``robot``: the linkage as the controller sees it: the base points A_i, the active links

@@ -193,3 +193,16 @@ def test_lockstep_waits_for_the_writer_and_loses_nothing(tmp_path):
     assert rec.dropped == 0 and rec.written == n and rec.waited_s > 0.2
     lg = LogFile(tmp_path / "bp.mcap")
     assert [json.loads(m)["cycle"] for _, m in lg.by_topic["/loop"]] == list(range(n))
+
+
+def test_a_corrupt_frame_fails_that_file_only(tmp_path):
+    good = Recorder(tmp_path / "good.mcap")
+    bad = Recorder(tmp_path / "bad.mcap")
+    good.record("/loop", 0.0, _loop_values(0))
+    os.set_blocking(bad._fd, True)
+    os.write(bad._fd, R._FRAME.pack(5) + b"\x00\x01\x02\x03\x04")  # not a pickle
+    with pytest.raises(RuntimeError, match="MCAP recorder failed: UnpicklingError"):
+        bad.close()
+    good.record("/loop", 0.001, _loop_values(1))
+    good.close()
+    assert good.written == 2 and len(LogFile(tmp_path / "good.mcap").by_topic["/loop"]) == 2
