@@ -36,7 +36,7 @@ from canopen.sdo import SdoAbortedError, SdoCommunicationError
 
 from .. import cia402
 from ..base import Hardware
-from ..errors import DriveFault, HalInitError, HalOperationError
+from ..errors import DriveFault, HalInitError, HalOperationError, emcy_meaning
 from ..types import HalEvent, HalEventKind, JointCommand, JointState, Lifecycle
 from ..units import JointUnits
 from . import pdo
@@ -178,6 +178,7 @@ class CanopenHardware(Hardware):
         self.identity: list[dict] = [{} for _ in range(n)]
         self.supported_modes = [0] * n
         self.commissioning: list[dict] = [{} for _ in range(n)]
+        self.found_at_start: list[dict] = [{} for _ in range(n)]  # configure(): each drive's state before any reset
         self._cw = [CW_DISABLE_VOLTAGE] * n  # the controlword last sent to each drive
         self._qs_since: list[Optional[float]] = [None] * n
         self._reset_t0: list[Optional[float]] = [None] * n  # RESETTING: when each drive was first seen in FAULT
@@ -240,6 +241,10 @@ class CanopenHardware(Hardware):
             node.emcy.add_callback(self._make_emcy_cb(i, spec.node_id))
             self.nodes.append(node)
 
+        # before any reset: how the previous master left each drive (a FAULT it left behind,
+        # e.g. 0x8130 after a host death, is reported here; the NMT reset below clears it)
+        self.found_at_start = [self._state_at_start(spec, node) for spec, node in zip(cfg.drives, self.nodes)]
+
         # NMT: reset every node and wait for its boot-up message
         for i, node in enumerate(self.nodes):
             self._boot[i].clear()
@@ -251,6 +256,10 @@ class CanopenHardware(Hardware):
 
         for i, (spec, node) in enumerate(zip(cfg.drives, self.nodes)):
             rep = commission_drive(self, i, spec, node)
+            found = self.found_at_start[i]
+            rep["found_at_start"] = found
+            if found.get("faulted"):
+                rep["warnings"].insert(0, found["message"])
             self.commissioning[i] = rep
             self.identity[i] = rep["identity_raw"]
             self.supported_modes[i] = rep["supported_modes_raw"]
@@ -283,6 +292,46 @@ class CanopenHardware(Hardware):
         self._emcy_deferred = []
         self._emcy_last = [0] * len(self.nodes)
         log.info("CANopen: %d drives operational", len(self.nodes))
+
+    def _state_at_start(self, spec: DriveSpec, node) -> dict:
+        """The drive's CiA 402 state by SDO before any NMT or fault reset and, in FAULT, its error
+        code (0x603F) and the newest entry of its error history (0x1003 sub 1) where the drive has
+        one; a FAULT is logged as a WARNING naming node, joint, code and meaning.  Best effort: a
+        drive that does not answer (not powered, NMT STOPPED) is noted, and configure goes on."""
+        out: dict = {"node_id": spec.node_id, "name": spec.name, "statusword": None, "state": None, "faulted": False}
+        try:
+            sw = self._up(node, 0x6041, 0, "<H", "statusword (0x6041)")
+        except HalInitError as err:
+            out["error"] = f"no answer by SDO before the NMT reset: {err}"
+            return out
+        st = cia402.decode_status(sw)
+        out.update(statusword=f"0x{sw:04X}", state=st.value)
+        if st not in FAULT_STATES:
+            return out
+        out["faulted"] = True
+        code = history = None
+        try:
+            code = self._up(node, 0x603F, 0, "<H", "error code (0x603F)")
+        except HalInitError as err:
+            out["error_code_error"] = str(err)
+        if 0x1003 in node.object_dictionary:
+            try:
+                if self._up(node, 0x1003, 0, "<B", "error history count (0x1003 sub 0)"):
+                    history = self._up(node, 0x1003, 1, "<I", "newest error (0x1003 sub 1)")
+            except HalInitError as err:
+                out["error_history_error"] = str(err)
+        shown = code if code else (history & 0xFFFF if history else 0)
+        out["error_code"] = None if code is None else f"0x{code:04X}"
+        out["error_history_newest"] = None if history is None else f"0x{history:08X}"
+        out["meaning"] = emcy_meaning(shown) if shown else "no error code given"
+        what = f"error 0x{shown:04X} ({out['meaning']})" if shown else "no error code (0x603F is 0)"
+        if history is not None:
+            what += f"; newest error history entry (0x1003 sub 1) 0x{history:08X}"
+        out["message"] = (f"node {spec.node_id} ({spec.name}) was found in {st.value} at start, before any reset: "
+                          f"{what}. Left so by the previous master or a fault before this start; "
+                          "the NMT reset now clears it")
+        log.warning("%s", out["message"])
+        return out
 
     # SDO helpers for the commissioning module (translate canopen's errors at the boundary)
     def _sdo(self, node, step: str, fn, *args):
@@ -882,8 +931,11 @@ class CanopenHardware(Hardware):
                 state = self._sdo_state(self.nodes[i])
             except HalInitError:
                 state, source = cia402.decode_status(self._values[i][self._isw]).value, "last tpdo"
+            found = self.found_at_start[i]
             out.append({"node_id": spec.node_id, "name": spec.name, "state": state, "state_source": source,
-                        "emcy": [f"0x{c:04X}" for c in self.emcy_log[i]]})
+                        "emcy": [f"0x{c:04X}" for c in self.emcy_log[i]],
+                        "found_at_start": {k: found[k] for k in ("state", "error_code", "meaning", "error_history_newest",
+                                                                  "message") if found.get(k) is not None} or None})
         return out
 
     def clear_emcy_log(self) -> None:
