@@ -4,9 +4,10 @@ The loop's process keeps only the cheap half: ``record()`` appends a tuple to a 
 deque (a full one counts a drop; a deque append takes no lock), and every ``batch``
 records (about 20 cycles at 1 kHz) the thread that recorded the last one sends the
 batch to a writer process of its own: one pickle and one non-blocking ``os.write`` to a
-pipe, about 2 us per cycle amortised (measured against ~50 us of CPU per cycle for the
-JSON encoding and ``mcap.Writer`` that a writer thread took from the loop's GIL, plus
-the GIL hand-overs).  Whatever the pipe cannot take now waits for the next batch; the
+pipe.  Measured: a cycle's 6 records cost the loop's thread 2.6-3.8 us in all, the sends
+included, against the ~60 us of CPU per cycle for the JSON encoding, ``mcap.Writer`` and
+the scene that a writer thread used to take from the loop's GIL (plus the hand-overs;
+~120 us per cycle in all).  Whatever the pipe cannot take now waits for the next batch; the
 deque is the bounded backlog; in lockstep (``backpressure``) the producer waits for the
 pipe instead of dropping.  A helper thread of the recorder sends a batch that has waited
 ``max_age_s`` (the loop stopped recording) at a moment the real-time loop is quiet.
