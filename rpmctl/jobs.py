@@ -518,18 +518,29 @@ def follow(engine: Engine, plan: Plan, *, progress=None, stop: Optional[StopFlag
         ticket = loop.submit(plan)
         fault_at = [None]
 
+        inline = isinstance(engine, InlineEngine)
+        motion = {Mode[m] for m in MOTION_MODES}
+        moving = (Mode.TRACK, Mode.STOPPING)
+
         def done():
-            snap = loop.snapshot()
-            mode = snap["mode"]
-            if mode == "FAULT":
+            # inline, this runs on the loop's own thread after its step: the loop's attributes
+            # are its state (no snapshot dict per cycle); threaded, the published snapshot
+            if inline:
+                mode, plan_seq, sub = loop.mode, loop.plan_seq, loop.submission_result
+            else:
+                snap = loop.snapshot()
+                mode, plan_seq = Mode[snap["mode"]], snap["plan_seq"]
+                sub = None if snap["submission_seq"] is None else (
+                    snap["submission_seq"], snap["submission"] is None, snap["submission"])
+            if mode is Mode.FAULT:
                 if fault_at[0] is None:
                     fault_at[0] = engine.now
-                return engine.now - fault_at[0] >= post_fault_s or not isinstance(engine, InlineEngine)
-            if snap["plan_seq"] != ticket:
-                if snap.get("submission_seq") == ticket and snap.get("submission"):
-                    raise RpmctlError(f"the loop refused the plan: {snap['submission']}")
-                return mode not in MOTION_MODES  # disabled before it started
-            return mode not in ("TRACK", "STOPPING")  # finished or stopped: HOLD (or disabled)
+                return engine.now - fault_at[0] >= post_fault_s or not inline
+            if plan_seq != ticket:
+                if sub is not None and sub[0] == ticket and not sub[1]:
+                    raise RpmctlError(f"the loop refused the plan: {sub[2]}")
+                return mode not in motion  # disabled before it started
+            return mode not in moving  # finished or stopped: HOLD (or disabled)
 
         ok = engine.wait(done, plan.duration + 60.0, progress=progress, stop=stop.event if stop else None,
                          on_stop=lambda now: _stop(loop, now, stop.message or "signal"))
