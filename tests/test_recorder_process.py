@@ -206,3 +206,46 @@ def test_a_corrupt_frame_fails_that_file_only(tmp_path):
     good.record("/loop", 0.001, _loop_values(1))
     good.close()
     assert good.written == 2 and len(LogFile(tmp_path / "good.mcap").by_topic["/loop"]) == 2
+
+
+def test_the_fast_message_append_writes_the_same_bytes_as_mcaps_add_message():
+    """The writer process appends Message records itself (``_message_appender``): the file must
+    be byte-for-byte what ``mcap.Writer.add_message`` writes (chunks, indexes, statistics)."""
+    import io
+    import random
+
+    import numpy as np
+
+    from rpmctl import kinematics as K
+    from rpmctl.scene import SceneTap
+
+    g = K.Geometry.from_mm([[0, 250], [433, 0], [433, 500]], [244] * 3, [244] * 3)
+    rnd = random.Random(7).random
+    items = []
+    for k in range(6000):  # several 64 KiB chunks, a scene every 33 records of /task_state
+        t = k * 1e-3
+        O = (0.22 + 0.05 * rnd(), 0.19 + 0.05 * rnd())
+        q = K.inverse(g, np.array(O))
+        items += [("/joint_state", t, tuple(q) + (rnd(),) * 3 + (1, 2, 3) + (rnd(),) * 3 + (0x237,) * 3 + (7,)),
+                  ("/task_state", t, (O[0], O[1], rnd(), rnd(), 0.5)), ("/loop", t, (k, rnd(), rnd(), 0, 0))]
+        if k == 3000:
+            items += [(R.EVENTS_TOPIC, t, (2, "half way", "test")), (R._METADATA, 0.0, ("mid", {"a": "1"}))]
+    files = []
+    for fast in (True, False):
+        stream = io.BytesIO()
+        stream.close = lambda: None  # keep the bytes readable after finish()
+        cfg = {"start_ns": 1_700_000_000_000_000_000, "chunk_size": 64 * 1024, "flush_interval_s": 0.5,
+               "version": "test", "metadata": [("rpmctl", {"schema_version": "1"})], "attachments": [],
+               "scene": SceneTap(g, start_ns=1_700_000_000_000_000_000), "live": None, "fast": fast}
+        w = R._LogWriter(stream, cfg, {})
+        assert (w._add != w._library_add) is fast  # this mcap has the state the fast path expects
+        for n, item in enumerate(items):
+            w.write(item)
+            if n == 9000:
+                w.flush()  # the 0.5 s chunk flush
+        w.finish()
+        files.append(stream.getvalue())
+    assert files[0] == files[1]
+    with io.BytesIO(files[0]) as f:
+        summary = make_reader(f).get_summary()
+    assert summary.statistics.chunk_count > 3 and summary.statistics.message_count == w.written
