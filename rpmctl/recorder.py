@@ -620,7 +620,18 @@ class Recorder:
                 fcntl.fcntl(data_w, _F_SETPIPE_SZ, _PIPE_BYTES)
             except OSError:  # the default 64 KiB then
                 pass
-            svc.open_session([data_r, status_w, stream.fileno()])
+            try:
+                svc.open_session([data_r, status_w, stream.fileno()])
+            except OSError:
+                if svc.alive():
+                    raise
+                log.warning("recorder: %s; starting a new one", svc.describe_exit())
+                svc = writer_service()  # it died since the check above: once more with a new one
+                if cfg["live"] is not None:
+                    log.warning("live view: its server died with the writer process; not published")
+                    cfg["live"] = None
+                    first = pickle.dumps(cfg, protocol=5)
+                svc.open_session([data_r, status_w, stream.fileno()])
         except BaseException:
             for fd in (data_w, status_r):
                 if fd is not None:
