@@ -357,5 +357,19 @@ class Hardware(abc.ABC):
     def keepalive_between_runs(self, enabled: bool = True) -> None:
         """Optionally keep the drives' heartbeat consumers fed while INACTIVE (no loop)."""
 
+    # the idle rate (every drive disabled, nothing requested: the runner may cycle slowly)
+    def max_idle_period_s(self) -> Optional[float]:
+        """The longest cycle period the drives tolerate while disabled; None: no idle rate."""
+        return None
+
+    def enter_idle_rate(self) -> bool:
+        """Blocking, between cycles, INACTIVE: prepare the drives for cycles at the idle rate
+        (e.g. stop their SYNC supervision); True when the loop may slow down."""
+        return False
+
+    def leave_idle_rate(self) -> None:
+        """Blocking, between cycles: back to what the full rate needs (before any enable).
+        Raises HalOperationError when the drives could not be restored."""
+
 
 __all__ = ["Hardware", "create", "BACKENDS", "HalError", "CONFIGURED", "TRANSITION_TARGET"]

@@ -370,6 +370,18 @@ class ControlLoop:
         sw = js.statusword
         return dec(sw[0]) in _TORQUE_STATES or dec(sw[1]) in _TORQUE_STATES or dec(sw[2]) in _TORQUE_STATES
 
+    def quiescent(self) -> bool:
+        """Nothing can move and nothing is asked (the runner's idle rate): IDLE, the hardware
+        INACTIVE, no request or plan waiting, the last reading fresh from all three drives and
+        none of them in a state that may produce torque.  Loop thread."""
+        if self.mode is not Mode.IDLE or self._req_enable or self._req_reset or self._req_disable \
+                or self._req_stop is not None or self._mailbox:
+            return False
+        js = self.last_state
+        if js is None or not (js.fresh[0] and js.fresh[1] and js.fresh[2]) or self._read_failed is not None:
+            return False
+        return self.hw.state is Lifecycle.INACTIVE and not self.torque_possible()
+
     def event(self, now: float, level: str, message: str) -> None:
         """An event in the log (the runner's injected faults, the job's notes)."""
         self._event(now, level, message)

@@ -23,6 +23,19 @@ between two runs is not left out: it arrives as missed cycles and as one long ga
 the loop's stall check judges.  Only a pause with every drive disabled re-anchors the
 grid (counted in ``RunStats.idle_pause_s``).
 
+The idle rate (real time only): with ``idle_rate_hz`` set, a loop that is IDLE with every drive
+confirmed disabled and nothing requested (``ControlLoop.quiescent()``) for ``idle_after_s`` is
+cycled at that rate instead of the full one: the hardware first stops the drives' SYNC
+supervision (``enter_idle_rate()``: 0x1006 = 0, one SDO per cycle at the full rate); the master
+heartbeat still goes out from each read() when due (the rate is validated against the drives'
+heartbeat consumer time and the loop's stall limit).  When anything is asked (an enable, a plan,
+a reset) or a drive is no longer seen disabled, the runner returns to the full rate and the
+hardware restores 0x1006 (``leave_idle_rate()``) before the loop takes the request: an enable
+from idle waits at most one idle period plus those SDO writes.  Idle cycles are counted apart
+(``RunStats.idle_cycles``, ``idle_s``): they are neither missed cycles nor in the lateness
+figures.  In lockstep the idle rate does not apply (the simulated clock advances only with the
+cycles; nothing runs between them).
+
 Host-side fault injection: ``faults`` of kind ``loop_stall`` block the loop thread for
 ``value`` s at their cycle or time (``self._sleep``: every other thread keeps running); in
 lockstep the loop's clock jumps by ``value`` instead.
@@ -34,6 +47,7 @@ import ctypes
 import ctypes.util
 import gc
 import logging
+import math
 import os
 import struct
 import sys
@@ -43,6 +57,8 @@ from dataclasses import dataclass, field
 from typing import Callable, Optional
 
 import numpy as np
+
+from .errors import ConfigError
 
 log = logging.getLogger(__name__)
 
@@ -185,6 +201,9 @@ class RunStats:
     wall_s: float = 0.0
     sim_s: float = 0.0
     idle_pause_s: float = 0.0  # pauses between runs with every drive disabled (not missed cycles)
+    idle_cycles: int = 0  # cycles at the idle rate (not in the lateness figures, never missed)
+    idle_s: float = 0.0  # loop time spent at the idle rate
+    idle_entries: int = 0
     stalls_injected: int = 0
     lateness_us: np.ndarray = field(default_factory=lambda: np.zeros(0))
     compute_us: np.ndarray = field(default_factory=lambda: np.zeros(0))  # the loop's own work
@@ -203,6 +222,8 @@ class RunStats:
             "missed_cycles": self.missed,
             "missed_pct": round(100.0 * self.missed / max(self.cycles + self.missed, 1), 3),
             "idle_pause_s": round(self.idle_pause_s, 3),
+            "idle_cycles": self.idle_cycles,
+            "idle_s": round(self.idle_s, 3),
             "wall_s": round(self.wall_s, 3),
             "sim_s": round(self.sim_s, 3),
             "speed_x_realtime": round(self.sim_s / self.wall_s, 2) if self.wall_s > 0 else None,
@@ -226,7 +247,8 @@ class Runner:
     def __init__(self, loop, *, lockstep: bool, realtime_setup: bool = True, rt_priority: int = 80,
                  capacity: int = 2_000_000, clock_ns: Callable[[], int] = time.monotonic_ns,
                  sleep: Callable[[float], None] = time.sleep, spin_us: float = 0.0,
-                 realtime: Optional[RealtimeSession] = None, faults=(), gc_interval_s: float = 60.0):
+                 realtime: Optional[RealtimeSession] = None, faults=(), gc_interval_s: float = 60.0,
+                 idle_rate_hz: float = 0.0, idle_after_s: float = 1.0):
         self.loop = loop
         self.period = loop.period
         self.lockstep = lockstep
@@ -256,8 +278,39 @@ class Runner:
         self.gc_interval_s = gc_interval_s  # real time: collect this often while no drive can produce torque
         self._next_gc = gc_interval_s
         self.stats_gc = 0
+        self.idle_rate_hz = self._validated_idle_rate(idle_rate_hz)
+        if not (idle_after_s >= 0.0 and math.isfinite(idle_after_s)):
+            raise ConfigError(f"idle_after_s = {idle_after_s!r}: allowed >= 0 s", field="idle_after_s")
+        self.idle_after_s = float(idle_after_s)
+        self.idle = False  # cycling at the idle rate now
+        self._quiet_since: Optional[float] = None  # loop time since which the loop has been quiescent
+        self._idle_t0 = 0.0
         if hasattr(loop, "_driver"):
             loop._driver = self  # the loop's blocking wrappers (enable(), disable()) cycle through here
+
+    def _validated_idle_rate(self, rate_hz) -> float:
+        """0 (off), or a rate below the loop's whose period the drives tolerate while disabled:
+        at most the hardware's ``max_idle_period_s()`` (the heartbeat goes out from the cycle)
+        and under half of the loop's stall limit (an enable request from idle must not look
+        like a stalled loop)."""
+        if rate_hz is None or rate_hz == 0:
+            return 0.0
+        r = float(rate_hz)
+        full = 1.0 / self.period
+        if not (math.isfinite(r) and 0.0 < r < full):
+            raise ConfigError(f"control.idle_rate_hz = {rate_hz!r}: allowed 0 (off) or > 0 and below the loop's "
+                              f"rate ({full:g} Hz)", field="control.idle_rate_hz")
+        hw = getattr(self.loop, "hw", None)
+        limits = [("what the drives' heartbeat consumer time leaves (the heartbeat goes out from the cycle)",
+                   hw.max_idle_period_s() if hw is not None and hasattr(hw, "max_idle_period_s") else None)]
+        stall = getattr(getattr(self.loop, "limits", None), "max_stall_s", None)
+        if stall is not None:
+            limits.append(("half of limits.max_stall_s", 0.5 * stall))
+        for why, limit in limits:
+            if limit is not None and 1.0 / r > limit + 1e-12:
+                raise ConfigError(f"control.idle_rate_hz = {r:g}: the idle period {1e3 / r:g} ms exceeds {why} "
+                                  f"({limit * 1e3:g} ms): allowed >= {1.0 / limit:g} Hz", field="control.idle_rate_hz")
+        return r
 
     @property
     def realtime(self) -> RealtimeSession:
@@ -299,6 +352,8 @@ class Runner:
         finally:
             if publish:
                 _QUIET_UNTIL_NS[0] = None
+            if self.idle:  # whoever cycles next (or enables by hand) finds the drives as at the full rate
+                self._leave_idle("the run ended")
         self.stats.wall_s += time.perf_counter() - wall0
         self.stats.sim_s += self.now - sim0
         return self.stats
@@ -367,13 +422,16 @@ class Runner:
             sleep = self._sleep
             mono = self._clock_ns
             spin_ns = int(self.spin_us * 1000)
+            idle_ns = int(round(1e9 / self.idle_rate_hz)) if self.idle_rate_hz else 0
             while self.now < end:
                 stall = self._stall_due()
                 if stall:
                     if publish:
                         _QUIET_UNTIL_NS[0] = mono() + int(stall * 1e9)
                     sleep(stall)  # the loop thread blocks; the heartbeat it sends stops with it
-                self._next_ns += period_ns
+                idle = self.idle
+                step_ns = idle_ns if idle else period_ns
+                self._next_ns += step_ns
                 if publish:
                     _QUIET_UNTIL_NS[0] = self._next_ns  # helpers may take the GIL until shortly before
                 delay = self._next_ns - mono() - spin_ns
@@ -385,23 +443,85 @@ class Runner:
                 wake = mono()
                 late = wake - self._next_ns
                 missed = 0
-                if late >= period_ns:
-                    missed = late // period_ns
-                    self._next_ns += missed * period_ns
-                    late -= missed * period_ns
-                    self.stats.missed += missed
+                if late >= step_ns:
+                    skipped = late // step_ns
+                    self._next_ns += skipped * step_ns
+                    late -= skipped * step_ns
+                    if not idle:  # at the idle rate no drive can move: a late wake is no missed cycle
+                        missed = skipped
+                        self.stats.missed += missed
                 if publish:
                     _QUIET_UNTIL_NS[0] = 0  # stepping: helpers keep off the GIL
                 self.now = (self._next_ns - self._t0_ns) * 1e-9
                 c0 = time.perf_counter()
                 loop.step(self.now, late * 1e-9, missed)
-                self._push(late * 1e-3, time.perf_counter() - c0)
+                if idle:
+                    self.stats.idle_cycles += 1
+                else:
+                    self._push(late * 1e-3, time.perf_counter() - c0)
                 if self.now >= self._next_gc:
                     self._next_gc = self.now + self.gc_interval_s
                     if self._rt.is_open and self.collect_garbage():  # only with every drive disabled
                         self.stats_gc += 1
                 if self._after_step(st, stop, on_stop, until, progress):
                     break
+                if idle_ns:
+                    self._idle_rate_step()
+
+    # ------------------------------------------------------------ the idle rate (real time)
+    def _idle_rate_step(self) -> None:
+        """After a cycle: go to the idle rate after ``idle_after_s`` of quiescence, back to the
+        full rate as soon as the loop is not quiescent (a request, a drive seen enabled)."""
+        quiet = self.loop.quiescent()
+        if self.idle:
+            if not quiet:
+                self._leave_idle("a request or a drive not disabled")
+            return
+        if not quiet:
+            self._quiet_since = None
+            return
+        if self._quiet_since is None:
+            self._quiet_since = self.now
+        if self.now - self._quiet_since < self.idle_after_s:
+            return
+        hw = self.loop.hw
+        try:
+            ok = hw.enter_idle_rate()
+        except Exception as err:  # the SDO path failed in a way the HAL did not catch: stay at full rate
+            log.warning("idle rate: %s", err)
+            ok = False
+        self._reanchor()
+        if not ok:
+            self._quiet_since = self.now + 10.0  # try again in 10 s (or at the next quiet stretch)
+            return
+        self.idle = True
+        self._idle_t0 = self.now
+        self.stats.idle_entries += 1
+        self.loop.event(self.now, "info", f"idle rate {self.idle_rate_hz:g} Hz: every drive disabled, nothing asked "
+                                          "(SYNC supervision off, heartbeat on)")
+
+    def _leave_idle(self, why: str) -> None:
+        """Back to the full rate; the hardware restores the drives' SYNC supervision first.  If
+        it cannot, the loop faults (no enable of a drive that does not watch SYNC)."""
+        self.idle = False
+        self._quiet_since = None
+        self.stats.idle_s += max(0.0, self.now - self._idle_t0)
+        try:
+            self.loop.hw.leave_idle_rate()
+        except Exception as err:
+            log.error("leaving the idle rate: %s", err)
+            fault = getattr(self.loop, "external_fault", None)
+            if fault is not None:
+                fault(self.now, "idle_rate", str(err))
+        self._reanchor()
+        self.loop.event(self.now, "info", f"full rate again ({why})")
+
+    def _reanchor(self) -> None:
+        """After blocking work between cycles (the hardware cycled by itself at the full rate
+        meanwhile, its last cycle one period ago): the next cycle goes at once (a drive that
+        watches SYNC again sees no gap), then on the grid from there; nothing counted as missed."""
+        if self._t0_ns is not None and not self.lockstep:
+            self._next_ns = self._clock_ns() - int(round(self.period * 1e9))
 
     def _push(self, lateness_us: float, step_s: float) -> None:
         i = self._n % self._cap

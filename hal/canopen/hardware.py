@@ -36,8 +36,8 @@ from canopen.sdo import SdoAbortedError, SdoCommunicationError
 
 from .. import cia402
 from ..base import Hardware
-from ..errors import DriveFault, HalInitError, HalOperationError, emcy_meaning
-from ..types import HalEvent, HalEventKind, JointCommand, JointState, Lifecycle
+from ..errors import DriveFault, HalInitError, HalOperationError, LifecycleError, emcy_meaning
+from ..types import ZERO_COMMAND, HalEvent, HalEventKind, JointCommand, JointState, Lifecycle
 from ..units import JointUnits
 from . import pdo
 
@@ -183,6 +183,7 @@ class CanopenHardware(Hardware):
         self._qs_since: list[Optional[float]] = [None] * n
         self._reset_t0: list[Optional[float]] = [None] * n  # RESETTING: when each drive was first seen in FAULT
         self._final_disable = False
+        self._idle_sync: dict[int, int] = {}  # at the idle rate: drive index -> the 0x1006 to restore (us)
         self._cycles = 0
         self._now = 0.0  # the loop's clock at the last read()
         self._hb_sent: Optional[float] = None
@@ -753,6 +754,125 @@ class CanopenHardware(Hardware):
                 self._escalate()
             else:  # SDO must not block the cycle
                 threading.Thread(target=self._escalate, name="hal-fault-escalation", daemon=True).start()
+
+    # ================================================================ the idle rate
+    # Real drives with 0x1006 set treat missing SYNCs as a communication error in every CiA 402
+    # state (REAL-DRIVES.md), so a loop that slows down while the drives are disabled first sets
+    # 0x1006 = 0 on the drives that watch SYNC, and restores it at the full rate before any enable.
+    # The heartbeat consumers (0x1016) stay on: read() sends the master heartbeat when due.
+    IDLE_OK_STATES = (S.SWITCH_ON_DISABLED, S.READY_TO_SWITCH_ON, S.SWITCHED_ON)  # no torque, no fault
+
+    def max_idle_period_s(self) -> Optional[float]:
+        """The master heartbeat goes out from read(): at a cycle period P it leaves up to P late,
+        so P may take half of the drives' slack (consumer time heartbeat_timeout_factor x the
+        heartbeat period, minus one heartbeat period).  None in lockstep: the simulated clock
+        runs only with the cycles, there is nothing to save."""
+        if self.config.lockstep:
+            return None
+        c = self.config
+        return max(0.0, (c.heartbeat_timeout_factor - 1.0) * c.master_heartbeat_ms * 1e-3 / 2.0)
+
+    @property
+    def at_idle_rate(self) -> bool:
+        """True between enter_idle_rate() and leave_idle_rate() (0x1006 = 0 on the drives that watch SYNC)."""
+        return bool(self._idle_sync)
+
+    def enter_idle_rate(self) -> bool:
+        """INACTIVE with every drive confirmed disabled (a fresh statusword, no torque, no fault):
+        0x1006 = 0 on each drive that watches SYNC, one SDO write per cycle at the full rate (SYNC
+        keeps its schedule meanwhile).  True when done; False, with the drives as they were, when
+        they are not all confirmed disabled, in lockstep, or a write failed."""
+        if self.config.lockstep or self._state is not Lifecycle.INACTIVE or self.network is None or self._send_broken:
+            return False
+        if self._idle_sync:
+            return True
+        if not (all(self._fresh) and all(s in self.IDLE_OK_STATES for s in self._drive_states())):
+            return False
+        todo = [(i, rep["sync_period_us_raw"]) for i, rep in enumerate(self.commissioning)
+                if rep.get("sync_period_us_raw")]
+        failed = []
+
+        def clear(i, period_us):
+            def task():
+                if failed:
+                    return
+                try:
+                    self.nodes[i].sdo.download(0x1006, 0, struct.pack("<I", 0))
+                    self._idle_sync[i] = period_us
+                except (SdoAbortedError, SdoCommunicationError, can.CanError, OSError) as err:
+                    failed.append(f"node {self.nodes[i].id}: clearing 0x1006 for the idle rate: {err}")
+            return task
+
+        self._cycle_with_tasks([clear(i, us) for i, us in todo])
+        if failed or self._state is not Lifecycle.INACTIVE:
+            log.warning("idle rate not entered: %s", "; ".join(failed) or f"the hardware is {self._state.value}")
+            try:
+                self.leave_idle_rate()
+            except HalOperationError as err:
+                log.error("%s", err)
+            return False
+        log.info("idle rate: SYNC supervision (0x1006) off on nodes %s while every drive is disabled",
+                 [self.nodes[i].id for i in self._idle_sync] or "none")
+        return True
+
+    def leave_idle_rate(self) -> None:
+        """Back to the full rate before any enable: cycles at the full period first, then 0x1006
+        = the period again on each drive that watched SYNC, one SDO write per cycle, each read
+        back.  Raises HalOperationError naming the drive when one could not be restored (its
+        0x1006 stays 0: the loop faults rather than enable a drive that does not watch SYNC)."""
+        if not self._idle_sync:
+            return
+        errors = []
+        tasks = []
+        for i, period_us in sorted(self._idle_sync.items()):
+            node = self.nodes[i]
+
+            def write(node=node, period_us=period_us):
+                try:
+                    node.sdo.download(0x1006, 0, struct.pack("<I", period_us))
+                except (SdoAbortedError, SdoCommunicationError, can.CanError, OSError) as err:
+                    errors.append(f"node {node.id}: restoring 0x1006 = {period_us} us: {err}")
+
+            def check(i=i, node=node, period_us=period_us):
+                try:
+                    back = struct.unpack("<I", node.sdo.upload(0x1006, 0)[:4])[0]
+                except (SdoAbortedError, SdoCommunicationError, can.CanError, OSError) as err:
+                    errors.append(f"node {node.id}: reading 0x1006 back: {err}")
+                    return
+                if back == period_us:
+                    del self._idle_sync[i]
+                elif not any(e.startswith(f"node {node.id}:") for e in errors):
+                    errors.append(f"node {node.id}: 0x1006 reads back {back} us, not {period_us} us")
+
+            tasks += [write, check]
+        if self.network is None or self.config.lockstep:
+            raise HalOperationError("leaving the idle rate: the bus is closed")
+        # one cycle at the full rate before the first write: the drive starts watching at once
+        self._cycle_with_tasks([lambda: None] + tasks)
+        if errors or self._idle_sync:
+            raise HalOperationError("leaving the idle rate: SYNC supervision not restored: " + "; ".join(errors))
+        log.info("idle rate left: SYNC supervision (0x1006) restored")
+
+    def _cycle_with_tasks(self, tasks) -> None:
+        """Real time: one read()/write() per period on the loop's clock (continued by the wall
+        time elapsed), each followed by one of ``tasks`` (an SDO), so that SYNC and the
+        heartbeat keep their schedule while the SDOs go.  The readings are not the loop's (it
+        does not step meanwhile): a drive that faults shows it again in the loop's next read."""
+        period = self.config.period_s
+        offset = (self._last_now - self._last_mono) if self._last_now is not None and self._last_mono is not None else 0.0
+        deadline = time.monotonic()
+        for task in tasks:
+            self.read(time.monotonic() + offset)
+            self.write(ZERO_COMMAND)
+            task()
+            deadline += period
+            time.sleep(max(0.0, deadline - time.monotonic()))
+
+    def begin_enable(self) -> None:
+        if self._idle_sync:
+            raise LifecycleError("begin_enable() at the idle rate: the drives' SYNC supervision (0x1006) is off; "
+                                 "leave_idle_rate() first")
+        super().begin_enable()
 
     # ================================================================ shutdown
     def _cycle_period(self) -> tuple[float, bool]:
