@@ -192,6 +192,8 @@ class ControlLoop:
         self.pd = TaskPD(c.kp_n_per_m, c.kv_n_s_per_m, c.torque_limit_nm)
         self.limits = lim
         self.recorder = recorder  # may be swapped between jobs from another thread: read once per cycle
+        self.record_cycles = True  # False: the recorder gets the events only (replay keeps its own figures)
+        self.last_out = None  # the last cycle's ControlOutput (None: no torque was computed)
         self.truth = truth
         self.mode = Mode.IDLE
         self.plan: Optional[Plan] = None
@@ -546,7 +548,8 @@ class ControlLoop:
             fn(self, now, js, est)
         compute = time.perf_counter() - t_read - (t_start - t_start0)  # estimator, reference, control, checks
         self.last_compute_s = compute
-        if rec is not None:
+        self.last_out = out
+        if rec is not None and self.record_cycles:
             self._record(rec, now, js, est, out, phase, truth, lateness, compute)
         self._last_done = now
         self._publish(now)

@@ -134,17 +134,17 @@ class RecordedPlan:
 
 
 class _Capture:
-    """Stands in for the recorder: keeps the replayed commands and events."""
+    """Stands in for the recorder: keeps the loop's events (the replayed commands are taken
+    from ``loop.last_out`` after each cycle: the loop records no cycle here)."""
 
     dropped = 0
 
     def __init__(self):
-        self.commands: dict[float, tuple] = {}
+        self.commands: dict[float, object] = {}  # t -> the ControlOutput of that cycle
         self.events: list[tuple[float, str]] = []
 
     def record(self, topic, t, values):
-        if topic == "/command":
-            self.commands[t] = values
+        pass
 
     def event(self, t, level, message, name="rpmctl"):
         self.events.append((t, message))
@@ -177,8 +177,9 @@ def _requests(lg: LogFile, index: dict[int, int]) -> dict[int, list[tuple[str, s
     return out
 
 
-def _run(loop: ControlLoop, states, requests, refs, *, missed_cycles, phases):
-    """Cycle the loop over the recorded states, making the live run's requests at their cycles."""
+def _run(loop: ControlLoop, states, requests, refs, *, missed_cycles, phases, commands):
+    """Cycle the loop over the recorded states, making the live run's requests at their cycles;
+    ``commands`` gets each cycle's ControlOutput by the cycle's time."""
     n = len(states)
     diverged: list[str] = []
     recorded_faults = []
@@ -218,6 +219,8 @@ def _run(loop: ControlLoop, states, requests, refs, *, missed_cycles, phases):
         m = missed_cycles.get(now, prev_missed)
         loop.step(now, 0.0, max(0, m - prev_missed))
         prev_missed = m
+        if loop.last_out is not None:  # what the loop would have recorded on /command
+            commands[now] = loop.last_out
         if post_fault is not None and loop.mode is not Mode.FAULT:
             reason, _, detail = post_fault.partition(": ")
             loop.external_fault(now, reason, f"replayed from the log: {detail}")
@@ -241,19 +244,21 @@ def replay(path, profile: Optional[C.RobotProfile] = None) -> ReplayResult:
     hw.configure()
     cap = _Capture()
     loop = ControlLoop(hw, prof, recorder=cap)
+    loop.record_cycles = False
     loop_log = logging.getLogger("rpmctl.loop")
     level = loop_log.level
     loop_log.setLevel(logging.CRITICAL)  # the replayed faults are in the summary, not the journal
     try:
-        diverged, recorded_faults = _run(loop, states, requests, refs, missed_cycles=missed_cum, phases=phases)
+        diverged, recorded_faults = _run(loop, states, requests, refs, missed_cycles=missed_cum, phases=phases,
+                                         commands=cap.commands)
     finally:
         loop_log.setLevel(level)
     wall = time.perf_counter() - t_start  # everything: reading, decoding, recomputing
     rows = []
     for t, c in cap.commands.items():
         rc = cmds.get(t)
-        rows.append((t, (rc["tau1"], rc["tau2"], rc["tau3"]) if rc is not None else (NAN, NAN, NAN), c[:3],
-                     c[5], c[6], refs[t]["mode"] if t in refs else -1))
+        rows.append((t, (rc["tau1"], rc["tau2"], rc["tau3"]) if rc is not None else (NAN, NAN, NAN), c.tau,
+                     c.ex, c.ey, refs[t]["mode"] if t in refs else -1))
     rows.sort(key=lambda r: r[0])
     T = np.array([r[0] for r in rows]) if rows else np.zeros(0)
     rec = np.array([r[1] for r in rows]).reshape(-1, 3)
