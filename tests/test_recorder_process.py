@@ -249,3 +249,23 @@ def test_the_fast_message_append_writes_the_same_bytes_as_mcaps_add_message():
     with io.BytesIO(files[0]) as f:
         summary = make_reader(f).get_summary()
     assert summary.statistics.chunk_count > 3 and summary.statistics.message_count == w.written
+
+
+def test_record_many_writes_what_record_writes(tmp_path):
+    start = 1_700_000_000_000_000_000
+    a = Recorder(tmp_path / "a.mcap", start_ns=start)
+    b = Recorder(tmp_path / "b.mcap", start_ns=start)
+    for k in range(1000):
+        t = k * 1e-3
+        items = (("/task_state", (0.25, 0.25, 0.0, 0.0, 0.5)), ("/loop", _loop_values(k)))
+        for topic, values in items:
+            a.record(topic, t, values)
+        b.record_many(t, items)
+        if k == 500:
+            a.event(t, "info", "half")
+            b.event(t, "info", "half")
+    a.close()
+    b.close()
+    assert a.written == b.written == 2001 and a.dropped == b.dropped == 0
+    la, lb = LogFile(tmp_path / "a.mcap"), LogFile(tmp_path / "b.mcap")
+    assert la.by_topic == lb.by_topic
