@@ -281,10 +281,22 @@ def test_sigkill_loses_at_most_the_last_second(tmp_path):
     kill_ns = time.time_ns()
     p.kill()
     p.wait(10)
+    from mcap.reader import make_reader
+
+    deadline = time.time() + 10
+    while True:  # the recorder's writer process finishes the file itself after its parent died
+        try:
+            with open(log, "rb") as f:
+                if make_reader(f).get_summary() is not None:
+                    break
+        except Exception:
+            pass
+        assert time.time() < deadline, "the writer process did not finish the log"
+        time.sleep(0.05)
     lg = LogFile(log)
-    assert lg.truncated is not None  # it did break: no summary
+    assert lg.truncated is None
     last = max(t for t, _ in lg.by_topic["/joint_state"])
-    assert kill_ns - last < 1.0e9, (kill_ns - last) / 1e9  # flushed every 0.5 s: under a second lost
+    assert kill_ns - last < 1.0e9, (kill_ns - last) / 1e9  # only what was not yet sent is lost: under a second
 
 
 def test_host_death_the_drives_stop_by_themselves(tmp_path):
