@@ -18,6 +18,13 @@ The master heartbeat is sent only by read(), on the loop's clock: a loop that st
 cycling stops the heartbeat, and the drives' own consumer (0x1016) and abort-connection
 reaction (0x6007, written at commissioning) stop the robot.  Between runs,
 ``keepalive_between_runs(True)`` sends it from a thread while the lifecycle is INACTIVE.
+
+configure() first reads, by SDO and before any NMT or fault reset, how the previous master left
+each drive (``found_at_start``: a FAULT it left, e.g. 0x8130 after a host death, is a WARNING
+and the first of the commissioning report's warnings).  At the runner's idle rate (every drive
+disabled) ``enter_idle_rate()`` sets 0x1006 = 0 on the drives that watch SYNC and
+``leave_idle_rate()`` restores it at the full rate before any enable (begin_enable() refuses
+meanwhile).
 """
 
 from __future__ import annotations
