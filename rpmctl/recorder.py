@@ -4,7 +4,7 @@ The loop's process keeps only the cheap half: ``record()`` appends a tuple to a 
 deque (a full one counts a drop; a deque append takes no lock), and every ``batch``
 records (about 20 cycles at 1 kHz) the thread that recorded the last one sends the
 batch to a writer process of its own: one pickle and one non-blocking ``os.write`` to a
-pipe.  Measured: a cycle's 6 records cost the loop's thread 2.6-3.8 us in all, the sends
+pipe.  Measured: a cycle's 6 records cost the loop's thread 2.3-3.8 us in all, the sends
 included, against the ~60 us of CPU per cycle for the JSON encoding, ``mcap.Writer`` and
 the scene that a writer thread used to take from the loop's GIL (plus the hand-overs;
 ~120 us per cycle in all).  Whatever the pipe cannot take now waits for the next batch; the
@@ -670,7 +670,7 @@ class Recorder:
         q = self._q
         if self._accepting and len(q) < self._cap:
             q.append((topic, t, values))
-            if len(q) >= self._batch:
+            if not len(q) % self._batch:  # every batch; while the pipe is full, a retry per batch only
                 self._send(self.backpressure)
         else:
             self._full(topic, t, values)
@@ -692,12 +692,12 @@ class Recorder:
     def record_many(self, t: float, items: tuple) -> None:
         """A cycle's records at one time ``t``: ``items`` is a tuple of ``(topic, values)``
         pairs, the same as ``record(topic, t, values)`` for each, in order, for one append
-        (measured: 1.7 against 2.6 us per cycle of 6 records, the batch sends included).
+        (measured: 2.2-2.9 against 2.9-3.6 us per cycle of 6 records, the batch sends included).
         The tuple is sent as it is: do not change it afterwards."""
         q = self._q
         if self._accepting and len(q) < self._cap:
             q.append((None, t, items))
-            if len(q) >= self._batch_cycles:
+            if not len(q) % self._batch_cycles:
                 self._send(self.backpressure)
         else:
             for topic, values in items:
