@@ -17,6 +17,7 @@ does not record.)
 from __future__ import annotations
 
 import logging
+import operator
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -38,6 +39,7 @@ from .trajectory import Reference
 
 NAN = float("nan")
 NEED = ("/joint_state", "/reference", "/command")
+_YAML_LOADER = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
 
 
 def profile_from_log(lg: LogFile) -> C.RobotProfile:
@@ -45,7 +47,7 @@ def profile_from_log(lg: LogFile) -> C.RobotProfile:
     if data is None:
         raise LogError(f"{lg.path}: no profile.yaml attachment; pass --profile")
     try:
-        d = yaml.safe_load(data)
+        d = yaml.load(data, Loader=_YAML_LOADER)  # libyaml's parser where built in: the same result, 10x faster
     except yaml.YAMLError as err:
         raise LogError(f"{lg.path}: the attached profile.yaml is not YAML: {err}") from None
     return C._validate(C.RobotProfile, d, f"{lg.path}:profile.yaml")
@@ -60,20 +62,23 @@ def _decoded(lg: LogFile, topic: str) -> list[dict]:
     return orjson.loads(b"[" + b",".join([data for _, data in items]) + b"]")
 
 
+_JS_FIELDS = operator.itemgetter("t", "q1", "q2", "q3", "torque_actual1", "torque_actual2", "torque_actual3",
+                                 "counts1", "counts2", "counts3", "statusword1", "statusword2", "statusword3", "fresh")
+_FRESH = tuple((bool(f & 1), bool(f & 2), bool(f & 4)) for f in range(8))
+
+
 def _states(lg: LogFile) -> list[JointState]:
     out = []
     append = out.append
     no = (NAN, NAN, NAN)
+    fields = _JS_FIELDS
     try:
         for d in _decoded(lg, "/joint_state"):
-            f = d["fresh"]
-            t1, t2, t3 = d["torque_actual1"], d["torque_actual2"], d["torque_actual3"]
-            t = d["t"]
+            t, q1, q2, q3, t1, t2, t3, c1, c2, c3, s1, s2, s3, f = fields(d)  # one C call for the 14 keys
             append(JointState(
-                t, (d["q1"], d["q2"], d["q3"]), no,
+                t, (q1, q2, q3), no,
                 no if t1 is None else (t1, NAN if t2 is None else t2, NAN if t3 is None else t3),
-                (d["counts1"], d["counts2"], d["counts3"]), (d["statusword1"], d["statusword2"], d["statusword3"]),
-                (bool(f & 1), bool(f & 2), bool(f & 4)), (), t))  # sample_time: /joint_state does not record it
+                (c1, c2, c3), (s1, s2, s3), _FRESH[f & 7], (), t))  # sample_time: /joint_state does not record it
     except (KeyError, TypeError) as err:
         raise LogError(f"{lg.path}: a /joint_state message lacks a field ({err})") from None
     return out
