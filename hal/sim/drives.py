@@ -28,6 +28,7 @@ watchdog thread for the consumers.
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 import operator
@@ -656,12 +657,10 @@ class SimulatedDrives:
     def _rpdo_cb_for(self, d: _Drive):
         cb = getattr(d, "_rpdo_cb", None)
         if cb is None:
-            def cb(can_id, data, timestamp, d=d):
-                self._on_rpdo(d, can_id, data)
-            d._rpdo_cb = cb
+            cb = d._rpdo_cb = functools.partial(self._on_rpdo, d)  # (can_id, data, timestamp)
         return cb
 
-    def _on_rpdo(self, d: _Drive, can_id: int, data) -> None:
+    def _on_rpdo(self, d: _Drive, can_id: int, data, timestamp=None) -> None:
         p = d.rpdos.get(can_id)
         if p is None or d.nmt._state != NMT_OPERATIONAL_CODE:
             return
@@ -987,8 +986,11 @@ class SimulatedDrives:
             # one step of the period in lockstep; substeps of at most a period for a longer interval
             n = 1 if dt == s.period_s else max(1, int(math.ceil(dt / s.period_s - 1e-9)))
             try:
-                for _ in range(n):
-                    self.physics.step(taus, dt / n)
+                if n == 1:
+                    self.physics.step(taus, dt)  # (dt / 1 is dt)
+                else:
+                    for _ in range(n):
+                        self.physics.step(taus, dt / n)
             except PhysicsError as err:
                 self.mechanical_fault = str(err)
                 for d in self.drives:
@@ -1068,15 +1070,16 @@ class SimulatedDrives:
         for d in self.drives:
             i = d.index
             q = th[i] - bias[i] + eps[i] + d.glitch_rad
-            # d's copies of spec.units (polarity 0: the mechanics; the drive's 0x607E applies on top)
-            c = int(round(d.position_sign * q * d.counts_per_rad)) + d.zero_offset_counts  # JointUnits.rad_to_counts
+            # d's copies of spec.units (polarity 0: the mechanics; the drive's 0x607E applies on top);
+            # round() of a float is already an int (JointUnits.rad_to_counts wraps it in int())
+            c = round(d.position_sign * q * d.counts_per_rad) + d.zero_offset_counts
             if d.polarity & 0x80:
                 c = 2 * d.zero_offset_counts - c  # 0x6064 inverted about its value at joint angle 0
             f = d.pos_factor
             if f != 1.0:  # the factor group scales internal increments into position units
-                c = int(round(c * f))
+                c = round(c * f)
             d.counts = -(2**31) if c < -(2**31) else 2**31 - 1 if c > 2**31 - 1 else c
-            v = int(round(d.direction * w[i] * d.counts_per_rad * f))
+            v = round(d.direction * w[i] * d.counts_per_rad * f)
             d.velocity_counts = -v if d.polarity & 0x40 else v
         p = self.physics
         self.truth = (self.sim_time, p.x, p.y, p.vx, p.vy)

@@ -27,6 +27,7 @@ from typing import Callable, Optional
 import can
 
 log = logging.getLogger(__name__)
+_wall = time.time
 
 
 def _receiver(listener) -> Callable[[can.Message], None]:
@@ -37,7 +38,7 @@ def _receiver(listener) -> Callable[[can.Message], None]:
         return listener.on_message_received
     subs = listener.network.subscribers  # mutated in place by subscribe()/unsubscribe(), never replaced
     scanner = listener.network.scanner
-    seen = scanner.on_message_received
+    seen = scanner.on_message_received  # it adds a node id not yet in scanner.nodes (reset() replaces the list)
 
     def deliver(msg: can.Message) -> None:  # canopen.network.MessageListener + Network.notify
         if msg.is_error_frame or msg.is_remote_frame:
@@ -51,7 +52,8 @@ def _receiver(listener) -> Callable[[can.Message], None]:
                     callback(can_id, data, ts)
             except Exception as err:  # noqa: BLE001 - as canopen's listener: CAN processing goes on
                 log.error("%s", err)
-        seen(can_id)
+        if can_id & 0x7F not in scanner.nodes:  # else seen() would do nothing: skip the call
+            seen(can_id)
 
     return deliver
 
@@ -93,6 +95,7 @@ class LoopbackBus(can.BusABC):
         self._receivers: tuple = ()
         self._peers: tuple = ()  # the hub's receivers of this bus's frames
         self._closed = threading.Event()
+        self._is_shut = False  # _closed.is_set(), without the call per frame
 
     def attach(self, listeners) -> None:
         """Deliver the other nodes' frames synchronously to these python-can listeners."""
@@ -103,11 +106,10 @@ class LoopbackBus(can.BusABC):
                 self._hub._route()
 
     def send(self, msg: can.Message, timeout: Optional[float] = None) -> None:
-        if self._closed.is_set():
+        if self._is_shut:
             raise can.CanOperationError("lockstep loopback bus is shut down")
-        hub = self._hub
-        hub.frames += 1
-        msg.timestamp = time.time()
+        self._hub.frames += 1
+        msg.timestamp = _wall()
         for deliver in self._peers:  # a snapshot: the tuple is replaced, never mutated
             deliver(msg)
 
@@ -124,6 +126,7 @@ class LoopbackBus(can.BusABC):
 
     def shutdown(self) -> None:
         if not self._closed.is_set():
+            self._is_shut = True
             self._closed.set()
             self._hub._remove(self)
         super().shutdown()
