@@ -194,6 +194,7 @@ class ControlLoop:
         self.recorder = recorder  # may be swapped between jobs from another thread: read once per cycle
         self.record_cycles = True  # False: the recorder gets the events only (replay keeps its own figures)
         self.last_out = None  # the last cycle's ControlOutput (None: no torque was computed)
+        self._rec_seen = self._rec_many = None  # the recorder whose record_many was looked up
         self.truth = truth
         self.mode = Mode.IDLE
         self.plan: Optional[Plan] = None
@@ -898,17 +899,28 @@ class ControlLoop:
             self.recorder.event(now, level, message)
 
     def _record(self, recorder, now, js, est, out, phase, truth, lateness, compute):
-        rec = recorder.record
-        q, c, tq, sw, f = js.position, js.counts, js.torque, js.statusword, js.fresh
-        rec("/joint_state", now, (q[0], q[1], q[2], est.qd[0], est.qd[1], est.qd[2], c[0], c[1], c[2],
+        q, c, tq, sw, f, qd = js.position, js.counts, js.torque, js.statusword, js.fresh, est.qd
+        joint = ("/joint_state", (q[0], q[1], q[2], qd[0], qd[1], qd[2], c[0], c[1], c[2],
                                   tq[0], tq[1], tq[2], sw[0], sw[1], sw[2], f[0] | f[1] << 1 | f[2] << 2))
-        rec("/task_state", now, (est.x, est.y, est.vx, est.vy, est.margin))
+        task = ("/task_state", (est.x, est.y, est.vx, est.vy, est.margin))
+        # (the drop count as before this cycle's records: the same unless the queue overflows now)
+        loop = ("/loop", (self.cycle, lateness * 1e6, compute * 1e6, self.missed, recorder.dropped))
         if out is not None:
-            r = self.last_ref
-            rec("/reference", now, (r[0], r[1], r[2], r[3], r[4], r[5], phase, int(self.mode)))
-            rec("/command", now, (out.tau[0], out.tau[1], out.tau[2], out.fx, out.fy, out.ex, out.ey, out.scale,
-                                  int(out.saturated)))
-        rec("/loop", now, (self.cycle, lateness * 1e6, compute * 1e6, self.missed, recorder.dropped))
+            r, tau = self.last_ref, out.tau
+            items = (joint, task, ("/reference", (r[0], r[1], r[2], r[3], r[4], r[5], phase, int(self.mode))),
+                     ("/command", (tau[0], tau[1], tau[2], out.fx, out.fy, out.ex, out.ey, out.scale,
+                                   int(out.saturated))), loop)
+        else:
+            items = (joint, task, loop)
         if truth is not None:
-            rec("/sim/truth", now, (truth[1], truth[2], truth[3], truth[4]))
-
+            items += (("/sim/truth", (truth[1], truth[2], truth[3], truth[4])),)
+        if recorder is not self._rec_seen:  # a recorder swapped in between jobs: look its methods up once
+            self._rec_seen = recorder
+            self._rec_many = getattr(recorder, "record_many", None)
+        many = self._rec_many
+        if many is not None:
+            many(now, items)  # one append: the same records as record() of each, in this order
+        else:
+            rec = recorder.record
+            for topic, values in items:
+                rec(topic, now, values)
