@@ -177,80 +177,23 @@ def bench_cyclic_frames():
     peer.shutdown()
 
 
-# ------------------------------------------------------------------ recorder: thread or process
+# ------------------------------------------------------------------ recorder: what it costs the loop
 def bench_recorder():
-    print("\n== recorder: writer thread (kept) vs writer process, one cycle = 6 records ==")
-    import multiprocessing as mp
-    import queue as queue_mod
+    print("\n== recorder: what it costs the loop's process (one cycle = 6 records; the writer in its own "
+          "process; CPU clocks) ==")
+    from benchmarks.recorder_cost import measure
 
-    from benchmarks.recorder_proc import writer_process
-    from rpmctl.recorder import Recorder
-
-    js = (0.9, 3.0, -1.1, 0.0, 0.0, 0.0, 972217, 3168096, -1204501, float("nan"), float("nan"), float("nan"),
-          0x237, 0x237, 0x237, 7)
-    cycle = [("/joint_state", js), ("/task_state", (0.29, 0.25, 0.0, 0.0, 0.5)),
-             ("/reference", (0.29, 0.25, 0.0, 0.0, 0.0, 0.0, 1, 2)),
-             ("/command", (0.1, 0.2, 0.3, 1.0, 2.0, 1e-4, 2e-4, 1.0, 0)),
-             ("/loop", (1, 20.0, 30.0, 0, 0)), ("/sim/truth", (0.29, 0.25, 0.0, 0.0))]
-    n = 20000
-    with tempfile.TemporaryDirectory() as tmp:
-        rec = Recorder(Path(tmp) / "t.mcap")
-        t = time.perf_counter()
-        for k in range(n):
-            for topic, v in cycle:
-                rec.record(topic, k * 1e-3, v)
-        put_thread = (time.perf_counter() - t) / n * 1e6
-        rec.close()
-        total_thread = time.perf_counter() - t
-        # the writer's own cost per cycle (what it takes from the loop's GIL in lockstep)
-        import rpmctl.recorder as R
-
-        rec = Recorder(Path(tmp) / "w.mcap")
-        rec._q.append(R._STOP)  # its writer thread ends: the MCAP writer is this thread's alone now
-        rec._thread.join()
-        t = time.thread_time()
-        for k in range(n // 4):
-            for topic, v in cycle:
-                rec._write((topic, k * 1e-3, v))
-        writer_us = (time.thread_time() - t) / (n // 4) * 1e6
-        rec._closed = True
-        rec._writer.finish()
-        rec._stream.close()
-        ctx = mp.get_context("spawn")
-        q = ctx.Queue(maxsize=200_000)
-        proc = ctx.Process(target=writer_process, args=(q, str(Path(tmp) / "p.mcap")), daemon=True)
-        proc.start()
-        put_proc = total_proc = None
-        try:
-            time.sleep(1.0)  # let it import
-            t = time.perf_counter()
-            for k in range(n):
-                if k % 1000 == 0 and not proc.is_alive():
-                    raise RuntimeError(f"the writer process exited with {proc.exitcode}")
-                for topic, v in cycle:
-                    q.put((topic, k * 1e-3, v), timeout=10)
-            put_proc = (time.perf_counter() - t) / n * 1e6
-            q.put(None, timeout=10)
-            proc.join(60)
-            total_proc = time.perf_counter() - t
-        except (RuntimeError, queue_mod.Full) as err:
-            print(f"   writer process: {err}")
-        finally:
-            if proc.is_alive():
-                proc.terminate()
-                proc.join(5)
-            q.cancel_join_thread()  # never block the exit on a feeder writing to a dead child's pipe
-            q.close()
-    report("loop side, thread: 6 x record() (deque append)", round(put_thread, 2), "us per cycle", ok=None)
-    report("writer thread's own CPU per cycle (encode + mcap add_message)", round(writer_us, 1), "us per cycle",
-           note="shares the loop's GIL: in lockstep it adds to the wall time")
-    if put_proc is not None:
-        report("loop side, process: 6 x multiprocessing put", round(put_proc, 2), "us per cycle",
-               note=f"{put_proc / put_thread:.1f}x the thread's cost, paid inside the cycle")
-        report("writer throughput, thread / process", f"{6 * n / total_thread:.0f} / {6 * n / total_proc:.0f}",
-               "records/s", note="the thread is kept: the loop pays least; its GIL share shows in the real-time figures")
-    else:
-        report("writer process", "failed", "", ok=False)
+    b = measure()
+    report("loop thread: 6 x record() incl. the batch sends", round(b["record_calls_us"], 2), "us per cycle", "<= 5",
+           b["record_calls_us"] <= 5, note=f"6 calls of a no-op function: {b['noop_calls_us']:.2f} us")
+    report("loop thread: one record_many() of the 6 instead", round(b["record_many_us"], 2), "us per cycle", "<= 5",
+           b["record_many_us"] <= 5)
+    report("loop's process: all the recorder adds (helper thread, close)", round(b["process_us"], 2), "us per cycle",
+           "<= 5", b["process_us"] <= 5)
+    report("writer process CPU (encode + mcap, beside the loop, no scene)", round(b["writer_process_us"], 1),
+           "us per cycle", "< 50 (a 20x lockstep cycle)", b["writer_process_us"] < 50,
+           note="in lockstep the loop waits for it: its throughput bounds the speed")
+    report("lockstep wait for the writer (20000 cycles as fast as possible)", round(b["waited_s"], 2), "s")
 
 
 # ------------------------------------------------------------------ 3. lockstep

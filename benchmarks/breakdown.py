@@ -2,11 +2,11 @@
 
 The paper's line on the lockstep simulator with recording on (as ``rpmctl track line``),
 with perf_counter timers wrapped around the parts of a cycle (inclusive times; the parts
-below a part are indented).  The recorder's writer thread runs beside the loop under the
-same GIL: its CPU time per cycle is measured separately (``thread_time`` in that thread),
-and in lockstep it adds to the wall time almost one for one.  The timers cost about 0.3 us
-each, perf_counter plus thread_time (about 10 us of the cycle, counted in the outer
-parts).  The wall column includes waits for the GIL and for the CPU (2 shared cores); the
+below a part are indented).  The recorder's MCAP writer runs in a process of its own (the
+loop's process pays the record() calls, inside "recording", and a helper thread that is
+measured separately).  The timers' own cost (perf_counter and
+thread_time, about 1 us per wrapped call here) is measured on an empty function and subtracted
+per call from each part and from the parts above it.  The wall column includes waits for the GIL and for the CPU (2 shared cores); the
 CPU column is the loop thread's own time.
 """
 
@@ -72,8 +72,40 @@ def _instrument(acc, cnt):
     return undo
 
 
+def _timer_cost(n: int = 20000) -> tuple[float, float]:
+    """What one wrapped call costs the timers themselves (wall, CPU seconds): measured on an
+    empty function with the same wrapper, subtracted per call from every part."""
+    acc, cnt = collections.Counter(), collections.Counter()
+    pc, tt = time.perf_counter, time.thread_time
+
+    def empty():
+        return None
+
+    def w():
+        t, c = pc(), tt()
+        try:
+            return empty()
+        finally:
+            acc["x"] += pc() - t
+            acc["x", "cpu"] += tt() - c
+            cnt["x"] += 1
+
+    best = None
+    for _ in range(3):
+        t0, c0 = pc(), tt()
+        for _ in range(n):
+            w()
+        bare0, bc0 = pc(), tt()
+        for _ in range(n):
+            empty()
+        bare = (pc() - bare0, tt() - bc0)
+        one = ((bare0 - t0 - bare[0]) / n, (bc0 - c0 - bare[1]) / n)
+        best = one if best is None or one[0] < best[0] else best
+    return best
+
+
 def _writer_cpu():
-    """Wrap the recorder's writer thread to measure its CPU time."""
+    """Wrap the recorder's helper thread (loop's process) to measure its CPU time."""
     from rpmctl import recorder as R
 
     box = {"cpu": 0.0}
@@ -114,6 +146,21 @@ def measure(runs: int = 1) -> dict:
             for cls, name, f in undo:
                 setattr(cls, name, f)
     steps = cnt["loop step"] or 1
+    # every part's inclusive time holds its own timers' cost and that of the wrapped calls
+    # below it: subtract both, per call (the timers are a syscall each here, ~1 us a call)
+    cost_w, cost_c = _timer_cost()
+    children: dict = collections.defaultdict(list)
+    stack: list = []
+    for _, _, label, depth in PARTS:
+        while stack and stack[-1][1] >= depth:
+            stack.pop()
+        for parent, _ in stack:
+            children[parent].append(label)
+        stack.append((label, depth))
+    for _, _, label, _ in PARTS:
+        calls = cnt[label] + sum(cnt[c] for c in children[label])
+        acc[label] -= calls * cost_w
+        acc[label, "cpu"] -= calls * cost_c
     rows = []
     for _, _, label, depth in PARTS:
         rows.append((label, depth, round(acc[label] / steps * 1e6, 1), round(acc[label, "cpu"] / steps * 1e6, 1),
@@ -123,9 +170,16 @@ def measure(runs: int = 1) -> dict:
            for k in (None, "cpu")]
     rows.insert(2, ("loop's own code (step minus the parts below it)", 2, round(own[0] / steps * 1e6, 1),
                     round(own[1] / steps * 1e6, 1), None))
-    rows.append(("recorder writer thread (beside the loop, same GIL)", 0, None, round(box["cpu"] / steps * 1e6, 1), None))
+    whole = [acc["whole run (runner, per cycle)", k] if k else acc["whole run (runner, per cycle)"] for k in (None, "cpu")]
+    step = [acc["loop step", k] if k else acc["loop step"] for k in (None, "cpu")]
+    rows.insert([r[0] for r in rows].index("runner: until/progress after the step"),
+                ("runner's own code incl. the until-predicate (whole run minus loop step)", 1,
+                 round((whole[0] - step[0]) / steps * 1e6, 1), round((whole[1] - step[1]) / steps * 1e6, 1), None))
+    rows.append(("recorder helper thread (loop's process; the writer is a process)", 0, None,
+                 round(box["cpu"] / steps * 1e6, 1), None))
     return {"rows": rows, "cycles": steps, "speed_x_realtime": statistics.median(speeds),
-            "wall_us_per_cycle": round(wall / steps * 1e6, 1)}
+            "wall_us_per_cycle": round(wall / steps * 1e6, 1),
+            "timer_cost_us": (round(cost_w * 1e6, 2), round(cost_c * 1e6, 2))}
 
 
 def print_rows(res: dict, out=print) -> None:
@@ -144,6 +198,8 @@ def main(argv=None) -> int:
     print(f"lockstep, paper's line, recording on: {res['cycles']} cycles, instrumented speed "
           f"{res['speed_x_realtime']}x real time")
     print_rows(res)
+    print(f"   (the timers' own cost, {res['timer_cost_us'][0]} us wall / {res['timer_cost_us'][1]} us CPU per wrapped "
+          "call, is subtracted from every part)")
     return 0
 
 
