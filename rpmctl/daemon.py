@@ -72,7 +72,7 @@ class ServiceConfig(BaseModel):
     progress_interval_s: float = Field(0.25, ge=0.001, le=60)  # a job's progress messages
     client_send_buffer_bytes: Optional[int] = Field(None, ge=1024, le=16 * 1024 * 1024)  # SO_SNDBUF; None: the system's
     # the Foxglove WebSocket live view (off by default): every job's log topics and 3D scene as they
-    # are written, fed from the recorder's writer thread (the loop never waits on a client)
+    # are written, served from the recorder's writer process (the loop never waits on a client)
     live: bool = False
     live_host: str = "127.0.0.1"
     live_port: int = Field(8765, ge=0, le=65535)
@@ -408,6 +408,9 @@ class Daemon:
         from .calibration import collect, params, run  # noqa: F401
 
         jobs.run_metadata("warm-up", self.profile, self.build)  # imports every library it names (ruckig, mcap, ...)
+        from .recorder import writer_service
+
+        writer_service()  # the logs' writer process, started while this process is small (before mlockall)
 
     def _bring_up(self) -> None:
         self._warm_imports()

@@ -415,6 +415,9 @@ class Standalone:
 def open_standalone(kind: str, profile: RobotProfile, build: Optional[SimBuildModel], *, output: Optional[Path],
                     lockstep: Optional[bool] = None, faults: tuple[str, ...] = (), trace_capacity: int = 0,
                     extra_metadata: dict | None = None, attach=(), live=None) -> Standalone:
+    from .recorder import writer_service
+
+    writer_service()  # the log's writer process starts now, importing while the machine comes up
     rig, loop, runner = build_machine(profile, build, lockstep=lockstep, faults=faults, trace_capacity=trace_capacity)
     # lockstep: the job's thread steps the loop (the simulated clock stands still between
     # steps); real time: the loop thread cycles from configure to release (drives watch SYNC)

@@ -143,6 +143,21 @@ class LogFile:
         if self._keep is None or topic in self._keep:
             self.channels[cid] = topic
 
+    def _topics_with_messages(self) -> list[str]:
+        """For an error message: every topic of the log that has messages (from the summary's
+        statistics; a log without a summary: its channels), not only the topics this read kept."""
+        try:
+            from mcap.reader import make_reader
+
+            with open(self.path, "rb") as f:
+                summ = make_reader(f).get_summary()
+            if summ is not None and summ.statistics is not None:
+                counts = summ.statistics.channel_message_counts
+                return sorted(ch.topic for cid, ch in summ.channels.items() if counts.get(cid, 0) > 0)
+        except Exception:  # noqa: BLE001 - a damaged file: fall back to the channels seen
+            pass
+        return sorted(self.all_topics)
+
     def _check(self, need) -> None:
         if self.header.profile != PROFILE:
             raise LogError(f"{self.path}: not an rpmctl log (MCAP profile {self.header.profile!r}, "
@@ -161,7 +176,7 @@ class LogFile:
             raise LogError(f"{self.path}: unknown schema version {version}")
         missing = [t for t in need if t not in self.by_topic]  # a topic with no message counts as missing
         if missing:
-            have = ", ".join(sorted(self.by_topic)) or "none"
+            have = ", ".join(self._topics_with_messages()) or "none"
             raise LogError(f"{self.path}: topic(s) {', '.join(missing)} missing (the log has: {have})")
 
     @property

@@ -222,6 +222,10 @@ def test_identify_bad_inputs(tmp_path, capsys):
     junk.write_bytes(b"not an mcap file at all")
     assert main(["identify", str(junk)]) == 2  # an unusable input: a usage error
     assert "not an MCAP file" in capsys.readouterr().err
+    # a track log: the message lists the topics it does have (not only the ones read)
+    assert main(["identify", str(Path(__file__).parent / "data" / "line.mcap")]) == 2
+    err = capsys.readouterr().err
+    assert "/calibration/sample missing" in err and "/joint_state" in err and "/command" in err, err
 
 
 def test_calibrate_a_random_plausible_build_end_to_end(tmp_path, capsys):
