@@ -172,3 +172,35 @@ def test_lockstep_cycles_at_the_full_rate_whatever_the_idle_setting(profile, bui
         assert runner.now == pytest.approx(1.0)
     finally:
         rig.close()
+
+
+def test_the_idle_rate_sdo_takes_turns_with_another_threads_transfer(machine):
+    """A report's SDO from another thread holds the channel: the loop thread's idle-rate writes
+    wait for it a cycle at a time (SYNC keeps going), never at the same time."""
+    import threading
+
+    rig, loop, runner, spy = machine
+    hw = rig.hardware
+    for _ in range(3):
+        hw.read(time.monotonic())
+        hw.write(ZERO_COMMAND)
+        time.sleep(0.001)
+    held = threading.Event()
+
+    def report():
+        with hw._sdo_lock:  # as drives_report() does around each transfer
+            held.set()
+            time.sleep(0.05)
+
+    th = threading.Thread(target=report)
+    th.start()
+    held.wait(1.0)
+    t0 = time.monotonic()
+    assert hw.enter_idle_rate()
+    th.join()
+    assert time.monotonic() - t0 >= 0.045  # it waited for the other transfer
+    sync = spy.gaps(pdo.SYNC_COB_ID, t0)
+    assert sorted(sync)[len(sync) // 2] < 0.003  # meanwhile SYNC went on at the full rate
+    assert [d.sync_period_us for d in rig.sim.drives] == [0, 0, 0]
+    hw.leave_idle_rate()
+    assert [d.sync_period_us for d in rig.sim.drives] == [1000] * 3

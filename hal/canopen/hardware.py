@@ -191,6 +191,9 @@ class CanopenHardware(Hardware):
         self._reset_t0: list[Optional[float]] = [None] * n  # RESETTING: when each drive was first seen in FAULT
         self._final_disable = False
         self._idle_sync: dict[int, int] = {}  # at the idle rate: drive index -> the 0x1006 to restore (us)
+        # canopen's SDO client has no lock: SDO from other threads (reports) and the loop thread's
+        # idle-rate writes take turns (the loop thread never waits for it: it retries a cycle later)
+        self._sdo_lock = threading.RLock()
         self._cycles = 0
         self._now = 0.0  # the loop's clock at the last read()
         self._hb_sent: Optional[float] = None
@@ -344,7 +347,8 @@ class CanopenHardware(Hardware):
     # SDO helpers for the commissioning module (translate canopen's errors at the boundary)
     def _sdo(self, node, step: str, fn, *args):
         try:
-            return fn(*args)
+            with self._sdo_lock:
+                return fn(*args)
         except SdoAbortedError as err:
             raise HalInitError(f"SDO abort 0x{err.code:08X} ({err})", node.id, step) from err
         except (SdoCommunicationError, can.CanError, OSError) as err:
@@ -802,15 +806,17 @@ class CanopenHardware(Hardware):
         def clear(i, period_us):
             def task():
                 if failed:
-                    return
+                    return True
                 try:
                     self.nodes[i].sdo.download(0x1006, 0, struct.pack("<I", 0))
                     self._idle_sync[i] = period_us
                 except (SdoAbortedError, SdoCommunicationError, can.CanError, OSError) as err:
                     failed.append(f"node {self.nodes[i].id}: clearing 0x1006 for the idle rate: {err}")
+                return True
             return task
 
-        self._cycle_with_tasks([clear(i, us) for i, us in todo])
+        if not self._cycle_with_tasks([clear(i, us) for i, us in todo]):
+            failed.append("another thread kept the SDO channel busy")
         if failed or self._state is not Lifecycle.INACTIVE:
             log.warning("idle rate not entered: %s", "; ".join(failed) or f"the hardware is {self._state.value}")
             try:
@@ -839,41 +845,59 @@ class CanopenHardware(Hardware):
                     node.sdo.download(0x1006, 0, struct.pack("<I", period_us))
                 except (SdoAbortedError, SdoCommunicationError, can.CanError, OSError) as err:
                     errors.append(f"node {node.id}: restoring 0x1006 = {period_us} us: {err}")
+                return True
 
             def check(i=i, node=node, period_us=period_us):
                 try:
                     back = struct.unpack("<I", node.sdo.upload(0x1006, 0)[:4])[0]
                 except (SdoAbortedError, SdoCommunicationError, can.CanError, OSError) as err:
                     errors.append(f"node {node.id}: reading 0x1006 back: {err}")
-                    return
+                    return True
                 if back == period_us:
                     del self._idle_sync[i]
                 elif not any(e.startswith(f"node {node.id}:") for e in errors):
                     errors.append(f"node {node.id}: 0x1006 reads back {back} us, not {period_us} us")
+                return True
 
             tasks += [write, check]
         if self.network is None or self.config.lockstep:
             raise HalOperationError("leaving the idle rate: the bus is closed")
         # one cycle at the full rate before the first write: the drive starts watching at once
-        self._cycle_with_tasks([lambda: None] + tasks)
+        if not self._cycle_with_tasks([lambda: True] + tasks):
+            errors.append("another thread kept the SDO channel busy")
         if errors or self._idle_sync:
             raise HalOperationError("leaving the idle rate: SYNC supervision not restored: " + "; ".join(errors))
         log.info("idle rate left: SYNC supervision (0x1006) restored")
 
-    def _cycle_with_tasks(self, tasks) -> None:
+    def _cycle_with_tasks(self, tasks, max_extra_cycles: int = 200) -> bool:
         """Real time: one read()/write() per period on the loop's clock (continued by the wall
-        time elapsed), each followed by one of ``tasks`` (an SDO), so that SYNC and the
-        heartbeat keep their schedule while the SDOs go.  The readings are not the loop's (it
-        does not step meanwhile): a drive that faults shows it again in the loop's next read."""
+        time elapsed), each followed by the next of ``tasks`` (an SDO; True when done), so that
+        SYNC and the heartbeat keep their schedule while the SDOs go.  A task waits for the SDO
+        channel without blocking (another thread's transfer: the task goes again a cycle later,
+        at most ``max_extra_cycles`` times in all).  False when that ran out.  The readings are
+        not the loop's (it does not step meanwhile): a drive that faults shows it again in the
+        loop's next read."""
         period = self.config.period_s
         offset = (self._last_now - self._last_mono) if self._last_now is not None and self._last_mono is not None else 0.0
         deadline = time.monotonic()
-        for task in tasks:
+        pending = list(tasks)
+        spare = max_extra_cycles
+        while pending:
             self.read(time.monotonic() + offset)
             self.write(ZERO_COMMAND)
-            task()
+            if self._sdo_lock.acquire(blocking=False):
+                try:
+                    if pending[0]():
+                        pending.pop(0)
+                finally:
+                    self._sdo_lock.release()
+            elif spare <= 0:
+                return False
+            else:
+                spare -= 1
             deadline += period
             time.sleep(max(0.0, deadline - time.monotonic()))
+        return True
 
     def begin_enable(self) -> None:
         if self._idle_sync:
