@@ -195,9 +195,9 @@ class FaultScript:
         self._all = self._all + (event,)
         self._pending.append(event)
 
-    def due(self, cycle: int, sim_time: float) -> list[FaultEvent]:
+    def due(self, cycle: int, sim_time: float) -> Sequence[FaultEvent]:
         if not self._pending:
-            return []
+            return ()  # (asked every SYNC: no list made)
         out = [e for e in self._pending if (e.at_cycle is not None and cycle >= e.at_cycle) or
                (e.at_time_s is not None and sim_time >= e.at_time_s)]
         if out:

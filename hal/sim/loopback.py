@@ -38,7 +38,7 @@ def _receiver(listener) -> Callable[[can.Message], None]:
         return listener.on_message_received
     subs = listener.network.subscribers  # mutated in place by subscribe()/unsubscribe(), never replaced
     scanner = listener.network.scanner
-    seen = scanner.on_message_received  # it adds a node id not yet in scanner.nodes (reset() replaces the list)
+    seen = scanner.on_message_received  # adds a new node id of a scanned service (reset() replaces the list)
 
     def deliver(msg: can.Message) -> None:  # canopen.network.MessageListener + Network.notify
         if msg.is_error_frame or msg.is_remote_frame:
@@ -52,8 +52,9 @@ def _receiver(listener) -> Callable[[can.Message], None]:
                     callback(can_id, data, ts)
             except Exception as err:  # noqa: BLE001 - as canopen's listener: CAN processing goes on
                 log.error("%s", err)
-        if can_id & 0x7F not in scanner.nodes:  # else seen() would do nothing: skip the call
-            seen(can_id)
+        nid = can_id & 0x7F
+        if nid and nid not in scanner.nodes and can_id & 0x780 in scanner.SERVICES:
+            seen(can_id)  # (its own test, made here: it does nothing for the other frames)
 
     return deliver
 
