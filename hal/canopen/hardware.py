@@ -443,9 +443,15 @@ class CanopenHardware(Hardware):
         self._now = now
         if self._send_error:
             self._check_send_error(now)
-        # the TPDO callback stamps each frame with this number (a plain store: under the GIL the
-        # callback reads either value whole; a lock here would order nothing more)
-        seq = self._seq = self._seq + 1
+        # the TPDO callback stamps each frame with this number; on a threaded bus under the
+        # condition (a callback storing a late frame's value and stamp is not split by the
+        # increment); on the synchronous loopback no callback runs now: a plain store
+        if self._synchronous_bus:
+            seq = self._seq = self._seq + 1
+        else:
+            with self._cond:
+                self._seq += 1
+                seq = self._seq
         hb = self._hb_sent
         if not self._hb_silent and (hb is None or now - hb >= self._hb_period_s or now < hb):
             self._hb_sent = now
