@@ -408,9 +408,6 @@ class Daemon:
         from .calibration import collect, params, run  # noqa: F401
 
         jobs.run_metadata("warm-up", self.profile, self.build)  # imports every library it names (ruckig, mcap, ...)
-        from .recorder import writer_service
-
-        writer_service()  # the logs' writer process, started while this process is small (before mlockall)
 
     def _bring_up(self) -> None:
         self._warm_imports()
@@ -453,21 +450,45 @@ class Daemon:
         eng.rig.close()
         log.info("stopped: drives %s", states)
 
+    def _spawn_children(self) -> None:
+        """The child processes, before this process takes a real-time priority (they must not
+        inherit it) and while it is small: the logs' writer process and the identification
+        worker (each also lowers itself; a respawned one starts at normal scheduling)."""
+        from .recorder import writer_service
+
+        writer_service()
+        if self.worker is None:
+            self.worker = jobs.IdentifyWorker().start()
+
     def _helper_priority(self) -> None:
-        """Before any thread starts (threads inherit it); children reset to normal scheduling."""
+        """SCHED_FIFO ``helper_rt_priority`` for this thread, before the other threads start:
+        they inherit it (the control socket, the CAN receive thread, job threads; the loop thread
+        raises itself to ``control.rt_priority``).  Not SCHED_RESET_ON_FORK: Linux applies that
+        to new threads too, so nothing would inherit.  Checked on a probe thread, as logged."""
         prio = self.cfg.helper_rt_priority
         if not prio or not self.profile.control.realtime:
             return
         try:
-            os.sched_setscheduler(0, os.SCHED_FIFO | getattr(os, "SCHED_RESET_ON_FORK", 0), os.sched_param(prio))
-            log.info("helper threads at SCHED_FIFO %d", prio)
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
         except (PermissionError, OSError, AttributeError) as err:
             log.info("helper threads at normal priority (SCHED_FIFO refused: %s)", getattr(err, "strerror", err))
+            return
+        seen = {}
+        probe = threading.Thread(target=lambda: seen.update(
+            policy=os.sched_getscheduler(0), prio=os.sched_getparam(0).sched_priority), name="priority-probe")
+        probe.start()
+        probe.join()
+        if seen.get("policy") == os.SCHED_FIFO and seen.get("prio") == prio:
+            log.info("helper threads at SCHED_FIFO %d (a new thread inherits it: checked)", prio)
+        else:
+            log.warning("helper threads: SCHED_FIFO %d set, but a new thread runs at policy %s priority %s",
+                        prio, seen.get("policy"), seen.get("prio"))
 
     def serve(self) -> int:
         # with mlockall(MCL_FUTURE) every new thread's stack is locked in at creation (8 MiB by
         # default): small stacks keep a job's threads (recorder writer, ...) cheap to start
         threading.stack_size(1 << 20)
+        self._spawn_children()
         self._helper_priority()
         self._open_socket()
         self._signal_name = None

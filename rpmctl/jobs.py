@@ -807,6 +807,8 @@ def _worker_init(q, parent: int) -> None:
     global _progress_q
     _progress_q = q
     try:  # background work: the optimiser yields the CPU to everything that serves the robot
+        if os.sched_getscheduler(0) != os.SCHED_OTHER:  # spawned from a real-time thread: not here
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
         os.nice(IDENTIFY_NICE)
     except OSError:
         pass

@@ -581,3 +581,47 @@ def test_live_view_a_websocket_client_receives_the_scene_and_the_errors_during_a
         assert final is not None and final.get("outcome") == "completed", final
     finally:
         c.close()
+
+
+def _task_policies(pid: int) -> dict:
+    """Thread name -> (policy, priority) of every thread of a process (Linux)."""
+    out = {}
+    for tid in os.listdir(f"/proc/{pid}/task"):
+        try:
+            name = open(f"/proc/{pid}/task/{tid}/comm").read().strip()
+            out.setdefault(name, []).append((os.sched_getscheduler(int(tid)), os.sched_getparam(int(tid)).sched_priority))
+        except OSError:
+            pass
+    return out
+
+
+def test_helper_threads_really_run_at_their_priority_and_children_do_not(daemon):
+    """helper_rt_priority reaches the threads (SCHED_RESET_ON_FORK would reset them), the loop
+    thread runs at its own priority, the writer and worker processes at normal scheduling."""
+    allowed = []
+
+    def probe():  # in a thread of its own: SCHED_FIFO permitted here?
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
+            allowed.append(True)
+        except (OSError, AttributeError):
+            pass
+
+    t = threading.Thread(target=probe)
+    t.start()
+    t.join()
+    if not allowed:
+        pytest.skip("needs permission for SCHED_FIFO")
+    p, notify, sock = daemon()
+    pol = [x for v in _task_policies(p.pid).values() for x in v]  # (Python does not name OS threads)
+    assert pol.count((os.SCHED_FIFO, 80)) == 1, pol  # the loop thread
+    # every thread started after the set-up inherits the helpers' priority (the main thread, the
+    # control socket, CAN receive, ...); only those the child processes' start-up made come before
+    assert pol.count((os.SCHED_FIFO, 10)) >= 3 and pol.count((os.SCHED_OTHER, 0)) <= 4, pol
+    children = [int(c) for c in open(f"/proc/{p.pid}/task/{p.pid}/children").read().split()]
+    assert children, "no child processes (writer, identification worker)"
+    for c in children:
+        assert os.sched_getscheduler(c) == os.SCHED_OTHER, (c, open(f"/proc/{c}/cmdline").read())
+    p.send_signal(signal.SIGTERM)
+    _, err = p.communicate(timeout=20)
+    assert "helper threads at SCHED_FIFO 10 (a new thread inherits it: checked)" in err, err[-1500:]
