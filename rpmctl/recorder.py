@@ -18,7 +18,8 @@ Writer: it turns tuples into JSON messages with flat numeric fields (jsonschema 
 so Foxglove plots every field directly), writes zstd chunks of at most 64 KiB, flushes
 the open chunk every 0.5 s, feeds the 3D scene tap and serves the Foxglove live view
 (:class:`rpmctl.live.Live` is a handle on a server in that process).  It runs at normal
-scheduling (never the loop's SCHED_FIFO) at a niceness of ``WRITER_NICE``, ignores
+scheduling from its start (``posix_spawn``'s scheduler attribute: never a spawning
+thread's SCHED_FIFO, not even for its start-up) at a niceness of ``WRITER_NICE``, ignores
 SIGINT/SIGTERM (the parent's signal handling closes the recorder), and when its parent
 dies, even by SIGKILL, it reads what is left in the pipe and finishes the file itself
 (summary, chunk indexes, statistics): a hard kill loses only the records not yet sent,
@@ -386,8 +387,9 @@ class _Session:
 
 
 def _lower_priority() -> None:
-    """Normal scheduling, whatever the thread that started this process ran at (the daemon's
-    helper threads may run at SCHED_FIFO), and a niceness."""
+    """The writer's niceness.  Its normal scheduling is set by ``_spawn`` before the exec (so
+    the start-up never runs at a spawning thread's SCHED_FIFO); set again here for a writer
+    started some other way."""
     try:
         os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
     except (OSError, AttributeError):
@@ -500,6 +502,71 @@ def _control(msg: tuple, fds: list, ctl, sessions: dict, lives: dict, sel) -> No
 
 
 # ================================================================== the loop's side
+class _Child:
+    """The writer process as ``subprocess.Popen`` shows a child (``pid``, ``poll()``, ``wait()``,
+    ``kill()``), for one started with ``os.posix_spawn`` (Popen has no scheduler argument)."""
+
+    def __init__(self, pid: int):
+        self.pid = pid
+        self.returncode: Optional[int] = None
+        self._lock = threading.Lock()  # one waitpid at a time: a pid is reaped once
+
+    def _reap(self, flags: int) -> Optional[int]:
+        with self._lock:
+            if self.returncode is None:
+                try:
+                    pid, status = os.waitpid(self.pid, flags)
+                except ChildProcessError:  # reaped elsewhere (a waitpid(-1) in this process)
+                    pid, status = self.pid, 255 << 8
+                if pid == self.pid:
+                    self.returncode = os.waitstatus_to_exitcode(status)
+            return self.returncode
+
+    def poll(self) -> Optional[int]:
+        return self._reap(os.WNOHANG)
+
+    def wait(self, timeout: Optional[float] = None) -> int:
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while self.poll() is None:
+            if deadline is not None and time.monotonic() > deadline:
+                raise subprocess.TimeoutExpired(f"writer process {self.pid}", timeout)
+            time.sleep(0.01)
+        return self.returncode
+
+    def send_signal(self, sig: int) -> None:
+        if self.poll() is None:  # (never a signal to a reaped pid: it may be someone else's now)
+            os.kill(self.pid, sig)
+
+    def kill(self) -> None:
+        self.send_signal(signal.SIGKILL)
+
+
+def _spawn(argv: list[str], keep_fd: int) -> _Child:
+    """Start ``argv`` at normal scheduling from the start, whatever the calling thread runs at.
+
+    ``posix_spawn``'s scheduler attribute sets SCHED_OTHER in the child before its exec, so the
+    interpreter's start-up and imports (~0.25 s of CPU) never run at the caller's SCHED_FIFO
+    (a Popen child would inherit it until ``_lower_priority()`` runs after those imports).
+    Like Popen(close_fds=True, pass_fds=(keep_fd,)): stdin and stdout on /dev/null, stderr
+    kept (the writer's errors go to the journal), every other inheritable descriptor closed
+    in the child; an empty signal mask.  (vfork-like: no copy of the caller's pages, so no
+    copy-on-write faults for a locked real-time process.)"""
+    actions = [(os.POSIX_SPAWN_OPEN, 0, os.devnull, os.O_RDONLY, 0),
+               (os.POSIX_SPAWN_OPEN, 1, os.devnull, os.O_WRONLY, 0)]
+    for name in os.listdir("/proc/self/fd"):
+        fd = int(name)
+        if fd > 2 and fd != keep_fd:
+            try:
+                if os.get_inheritable(fd):
+                    actions.append((os.POSIX_SPAWN_CLOSE, fd))
+            except OSError:  # closed since the listing (the listing's own descriptor among them)
+                pass
+    os.set_inheritable(keep_fd, True)
+    pid = os.posix_spawn(argv[0], argv, os.environ, file_actions=actions, setsigmask=(),
+                         scheduler=(os.SCHED_OTHER, os.sched_param(0)))
+    return _Child(pid)
+
+
 class WriterService:
     """The writer process of this process, with its control socket (sessions' pipes and the
     file go to it as file descriptors)."""
@@ -508,8 +575,7 @@ class WriterService:
         a, b = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
         code = f"from rpmctl.recorder import _service_main; _service_main({b.fileno()}, {os.getpid()})"
         try:
-            self.proc = subprocess.Popen([sys.executable, "-c", code], pass_fds=(b.fileno(),),
-                                         stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, close_fds=True)
+            self.proc = _spawn([sys.executable, "-c", code], b.fileno())
         finally:
             b.close()
         self.pid = os.getpid()

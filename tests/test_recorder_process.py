@@ -116,18 +116,22 @@ def test_a_full_disk_fails_when_the_recorder_opens():
     assert err.value.errno == errno.ENOSPC
 
 
-def test_the_writer_process_runs_at_normal_scheduling_with_a_niceness():
-    """Started from a SCHED_FIFO thread (as the daemon's helper threads may run), the writer
-    process still drops to SCHED_OTHER and its niceness."""
+def test_the_writer_process_runs_at_normal_scheduling_from_its_start():
+    """Spawned from a SCHED_FIFO thread (the daemon's helper threads, the loop thread), the
+    writer process is at SCHED_OTHER from its first instruction (its ~0.25 s start-up never
+    runs at FIFO), then takes its niceness."""
     box = {}
 
     def start():
         try:
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))  # this thread only
-            box["fifo"] = True
         except (PermissionError, OSError):
-            box["fifo"] = False
-        box["svc"] = R.WriterService()
+            pass
+        box["policy"] = os.sched_getscheduler(0)
+        svc = box["svc"] = R.WriterService()
+        box["child"] = os.sched_getscheduler(svc.proc.pid)  # at once: its interpreter is still starting
+        with open(f"/proc/{svc.proc.pid}/sched") as f:
+            box["sched"] = f.read()
 
     t = threading.Thread(target=start)
     t.start()
@@ -135,15 +139,39 @@ def test_the_writer_process_runs_at_normal_scheduling_with_a_niceness():
     svc = box["svc"]
     pid = svc.proc.pid
     try:
+        if box["policy"] != os.SCHED_FIFO:
+            pytest.skip("cannot set SCHED_FIFO here (not root, no CAP_SYS_NICE)")
+        assert box["child"] == os.SCHED_OTHER
+        policy = [ln for ln in box["sched"].splitlines() if ln.startswith("policy")]
+        assert policy and policy[0].split()[-1] == "0", policy  # 0: SCHED_NORMAL
         deadline = time.monotonic() + 20
         while time.monotonic() < deadline:  # until its start-up has run
-            if os.getpriority(os.PRIO_PROCESS, pid) >= R.WRITER_NICE and os.sched_getscheduler(pid) == os.SCHED_OTHER:
+            if os.getpriority(os.PRIO_PROCESS, pid) >= R.WRITER_NICE:
                 break
             time.sleep(0.05)
         assert os.sched_getscheduler(pid) == os.SCHED_OTHER
         assert os.getpriority(os.PRIO_PROCESS, pid) >= R.WRITER_NICE
     finally:
         svc._ctl.close()  # EOF: it exits
+        svc.proc.wait(20)
+    assert svc.proc.returncode == 0
+
+
+def test_the_writer_process_inherits_no_other_descriptor(tmp_path):
+    """Like Popen(close_fds=True): an inheritable descriptor of this process (a socket systemd
+    passed, say) is not in the writer process; its stdin is /dev/null."""
+    r, w = os.pipe()
+    os.set_inheritable(w, True)
+    svc = R.WriterService()
+    try:
+        fds = {int(n): os.readlink(f"/proc/{svc.proc.pid}/fd/{n}") for n in os.listdir(f"/proc/{svc.proc.pid}/fd")}
+        own = os.readlink(f"/proc/self/fd/{w}")
+        assert own not in fds.values(), fds
+        assert fds[0] == os.devnull and fds[1] == os.devnull
+    finally:
+        os.close(r)
+        os.close(w)
+        svc._ctl.close()
         svc.proc.wait(20)
 
 
