@@ -8,9 +8,12 @@ pipe.  Measured: a cycle's 6 records cost the loop's thread 2.3-3.8 us in all, t
 included, against the ~60 us of CPU per cycle for the JSON encoding, ``mcap.Writer`` and
 the scene that a writer thread used to take from the loop's GIL (plus the hand-overs;
 ~120 us per cycle in all).  Whatever the pipe cannot take now waits for the next batch; the
-deque is the bounded backlog; in lockstep (``backpressure``) the producer waits for the
-pipe instead of dropping.  A helper thread of the recorder sends a batch that has waited
-``max_age_s`` (the loop stopped recording) at a moment the real-time loop is quiet.
+deque is the bounded backlog (5 s of records by default: beyond it, counted drops); in
+lockstep (``backpressure``) the producer waits for the pipe instead of dropping.  However
+long the backlog after a writer stall, one call sends at most ``_SEND_BATCHES`` batches
+(each pickle holds the GIL: ~0.1 ms a batch), never more than the pipe takes.  A helper
+thread of the recorder sends a batch that has waited ``max_age_s`` (the loop stopped
+recording) at a moment the real-time loop is quiet, a batch at a time.
 
 The writer process (one per process that records, started at the first recorder and
 kept for the next ones, so a run never waits for its start-up) owns the ``mcap``
@@ -25,7 +28,10 @@ dies, even by SIGKILL, it reads what is left in the pipe and finishes the file i
 (summary, chunk indexes, statistics): a hard kill loses only the records not yet sent,
 at most ``max_age_s`` plus one batch.  ``close()`` always finishes the file, also on a
 fault or a signal, and raises if the writer failed; a writer that died makes every later
-record a drop.
+record a drop.  No wait for the writer is unbounded: one alive but not reading (stopped,
+stuck in I/O on a hung disk) is given up after ``stall_timeout_s`` without progress
+(close(): also past the backlog's time at 1 MB/s), SIGKILLed (the next recorder gets a
+new one) and reported: close() raises, naming it and what the incomplete log lost.
 """
 
 from __future__ import annotations
@@ -138,6 +144,9 @@ MAGIC = b"\x89MCAP0\r\n"
 _FRAME = struct.Struct("<I")  # a frame on a session's pipe: length, then a pickle
 _PIPE_BYTES = 1 << 20  # F_SETPIPE_SZ: about 2 s of a 1 kHz run's records (unprivileged maximum by default)
 _F_SETPIPE_SZ = 1031
+_MIN_WRITER_RATE = 1e6  # B/s of pickled records close() allows for at least (the writer: ~13 MB/s of CPU)
+_BYTES_PER_RECORD = 64  # pickled (381 B a cycle of 6)
+_SEND_BATCHES = 3  # batches a send pickles at most (one call's GIL hold: ~0.1 ms a batch); drains at 2x
 
 
 # ================================================================== the writer's side
@@ -527,10 +536,12 @@ class _Child:
 
     def wait(self, timeout: Optional[float] = None) -> int:
         deadline = None if timeout is None else time.monotonic() + timeout
+        t0 = time.monotonic()
         while self.poll() is None:
-            if deadline is not None and time.monotonic() > deadline:
+            now = time.monotonic()
+            if deadline is not None and now > deadline:
                 raise subprocess.TimeoutExpired(f"writer process {self.pid}", timeout)
-            time.sleep(0.01)
+            time.sleep(0.01 if now - t0 < 1.0 else 0.1)
         return self.returncode
 
     def send_signal(self, sig: int) -> None:
@@ -582,11 +593,27 @@ class WriterService:
         self._ctl = a
         self._lock = threading.Lock()  # one control exchange at a time (never taken by record())
         self._ids = itertools.count(1)
+        self.abandoned: Optional[str] = None  # why it was killed as stuck (then never used again)
 
     def alive(self) -> bool:
-        return self.proc.poll() is None
+        return self.abandoned is None and self.proc.poll() is None
+
+    def abandon(self, why: str) -> None:
+        """Kill a writer that is stuck (SIGKILL: it ignores the others); ``writer_service()``
+        then starts a new one.  Reaped by a thread (a writer stuck in I/O dies when it returns)."""
+        if self.abandoned is not None:
+            return
+        self.abandoned = why
+        log.error("recorder: killing the writer process (pid %d): %s", self.proc.pid, why)
+        try:
+            self.proc.kill()
+        except OSError:
+            pass
+        threading.Thread(target=self.proc.wait, name="mcap-writer-reap", daemon=True).start()
 
     def describe_exit(self) -> str:
+        if self.abandoned is not None:
+            return f"the writer process (pid {self.proc.pid}) was killed: {self.abandoned}"
         rc = self.proc.poll()
         if rc is None:
             return "the writer process is alive"
@@ -639,27 +666,43 @@ class Recorder:
 
     def __init__(self, path: str | Path, *, metadata: dict[str, dict[str, str]] | None = None,
                  attachments: Sequence[tuple[str, bytes, str]] = (), start_ns: Optional[int] = None,
-                 queue_size: int = 200_000, chunk_size: int = 64 * 1024, flush_interval_s: float = 0.5,
-                 backpressure: bool = False, scene=None, live=None, batch: int = 120, max_age_s: float = 0.2):
+                 queue_size: int = 30_000, chunk_size: int = 64 * 1024, flush_interval_s: float = 0.5,
+                 backpressure: bool = False, scene=None, live=None, batch: int = 120, max_age_s: float = 0.2,
+                 stall_timeout_s: float = 5.0):
         """``scene``: a :class:`rpmctl.scene.SceneTap` fed the records in the writer process (the
         3D view in Foxglove); ``live``: a :class:`rpmctl.live.Live` server (in the same writer
         process) that gets every message as it is written (both optional, both off the loop's
-        process).  ``batch``: records per send; ``max_age_s``: the longest a record waits here."""
+        process).  ``batch``: records per send; ``max_age_s``: the longest a record waits here.
+
+        ``queue_size``: the backlog kept here while the writer does not keep up, in records (a
+        record_many() entry counts as a loop cycle's 6): the default is 5 s of a 1 kHz loop; beyond
+        it records are dropped and counted (real time) or the producer waits (``backpressure``).
+        However long the backlog, a call sends at most ``_SEND_BATCHES`` batches (see ``_send_locked``).
+
+        ``stall_timeout_s``: the longest any wait for the writer (the first frame, lockstep's
+        back-pressure, close()) lasts without progress before the writer is given up (killed;
+        the log is reported incomplete; see ``close()``)."""
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.start_ns = time.time_ns() if start_ns is None else start_ns
         self._q: collections.deque = collections.deque()
-        self._cap = queue_size
+        self._cap = max(1, int(queue_size))
+        self._cap_many = max(1, self._cap // 6)  # record_many(): entries of a cycle's 6 records
         self._batch = max(1, int(batch))
         self._batch_cycles = max(1, self._batch // 6)  # record_many(): entries of 6 records each
         self._age = max_age_s
+        self.stall_timeout_s = stall_timeout_s
+        self._flush_s = flush_interval_s
+        self._waiting_for = "the run waited for it (lockstep back-pressure)"
+        self._deadline_s = stall_timeout_s
         # lockstep runs are not real time: there the producer waits for the writer instead
         # of dropping (the writer may be slower than a loop running at many times real time)
         self.backpressure = backpressure
         self.waited_s = 0.0
         self.dropped = 0
+        self._full_calls = 0  # appends to a full queue (a send is tried at every batch_cycles-th)
         self.written = 0  # messages in the file (the scene's included), known at close()
-        self.sent = 0  # records handed to the writer process
+        self.sent = 0  # entries (a record, or a record_many() cycle) handed to the writer process
         self.scene = scene
         self.live = live
         md = {"schema_version": str(SCHEMA_VERSION), "rpmctl_version": _version(), "start_ns": str(self.start_ns)}
@@ -719,13 +762,19 @@ class Recorder:
         self._status_fd = status_r
         self._lock = threading.Lock()  # the pipe's writer; record() only ever tries it
         self._pending: Optional[memoryview] = None  # the part of a batch the pipe did not take yet
-        self._pending_n = 0
+        self._pending_items: list = []  # the entries of that batch
         self._error: Optional[str] = None
         self._dead = False
         self._closed = False
         self._accepting = True  # neither closed nor dead: the one flag record() reads
         self._last_send = time.monotonic()
+        self._waiting_for = "opening the log"
         self._write_out(_FRAME.pack(len(first)) + first, True)
+        if self._svc.abandoned:  # stuck: no log (not a run without one)
+            os.close(data_w)
+            os.close(status_r)
+            raise RuntimeError(f"MCAP recorder failed: {self._error}")
+        self._waiting_for = "the run waited for it (lockstep back-pressure)"
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="mcap-recorder", daemon=True)
         self._thread.start()
@@ -739,21 +788,25 @@ class Recorder:
             if not len(q) % self._batch:  # every batch; while the pipe is full, a retry per batch only
                 self._send(self.backpressure)
         else:
-            self._full(topic, t, values)
+            self._full((topic, t, values), 1, self._cap)
 
-    def _full(self, topic: str, t: float, values: tuple) -> None:
-        """record() with a full queue (or a closed or failed recorder): a drop, or in lockstep a wait."""
+    def _full(self, entry: tuple, n: int, cap: int) -> None:
+        """An append to a full queue (or to a closed or failed recorder): a drop of the ``n``
+        records of ``entry``, or in lockstep a wait until the queue is half empty."""
         q = self._q
         if self.backpressure and self._accepting:
             t0 = time.perf_counter()
-            while len(q) > self._cap // 2 and self._accepting:
+            while len(q) > cap // 2 and self._accepting:
                 self._send(True)  # (another thread may hold the pipe now: then wait for it)
                 time.sleep(0.001)
             self.waited_s += time.perf_counter() - t0
-        if self._accepting and len(q) < self._cap:
-            q.append((topic, t, values))
+        if self._accepting and len(q) < cap:
+            q.append(entry)
         else:
-            self.dropped += 1
+            self.dropped += n
+            self._full_calls += 1
+            if self._accepting and not self._full_calls % self._batch_cycles:
+                self._send(False)  # the writer may be back: a bounded send now and then, as a batch would
 
     def record_many(self, t: float, items: tuple) -> None:
         """A cycle's records at one time ``t``: ``items`` is a tuple of ``(topic, values)``
@@ -761,13 +814,12 @@ class Recorder:
         (measured: 2.2-2.9 against 2.9-3.6 us per cycle of 6 records, the batch sends included).
         The tuple is sent as it is: do not change it afterwards."""
         q = self._q
-        if self._accepting and len(q) < self._cap:
+        if self._accepting and len(q) < self._cap_many:
             q.append((None, t, items))
             if not len(q) % self._batch_cycles:
                 self._send(self.backpressure)
         else:
-            for topic, values in items:
-                self._full(topic, t, values)
+            self._full((None, t, items), len(items), self._cap_many)
 
     def add_metadata(self, name: str, data: dict) -> None:
         """A metadata record written by the writer (e.g. a calibration result)."""
@@ -782,49 +834,75 @@ class Recorder:
             self.record(_SCENE_PATH, 0.0, (tuple((float(x), float(y)) for x, y in points),))
 
     # ------------------------------------------------------------ to the writer process
-    def _send(self, block: bool) -> None:
-        """Send what is queued as one frame.  Skips if another thread is sending (never waits
-        for the lock); ``block``: wait until the pipe took it all (lockstep, close)."""
+    def _send(self, block: bool, batches: Optional[int] = _SEND_BATCHES) -> bool:
+        """Send what is queued, at most ``batches`` batches.  Skips if another thread is sending
+        (never waits for the lock); ``block``: wait until the pipe took what was sent (lockstep,
+        close).  True when nothing is left here (or another thread is sending it)."""
         if not self._lock.acquire(False):
-            return
+            return True
         try:
-            self._send_locked(block)
+            return self._send_locked(block, batches)
         finally:
             self._lock.release()
 
-    def _send_locked(self, block: bool) -> None:
-        """The pipe is this thread's: what is pending first, then the queue as one pickle."""
-        q = self._q
-        if self._dead:
-            n = len(q)
-            for _ in range(n):  # (an append after len() is counted by the next call)
-                q.popleft()
-            self.dropped += n
-            return
-        if self._pending is not None and not self._write_out(self._pending, block):
-            return
-        n = len(q)
-        if not n:
-            return
-        pop = q.popleft
-        items = [pop() for _ in range(n)]
-        try:
-            data = pickle.dumps(items, protocol=5)
-        except Exception:  # a value pickle cannot take: drop those records, keep the rest
-            items = [it for it in items if _picklable(it)]
-            self.dropped += n - len(items)
-            log.error("recorder %s: %d records with values that cannot be pickled were dropped",
-                      self.path, n - len(items))
-            n = len(items)
-            data = pickle.dumps(items, protocol=5)
-        self.sent += n
-        self._pending_n = n
-        self._last_send = time.monotonic()
-        self._write_out(_FRAME.pack(len(data)) + data, block)
+    def _send_locked(self, block: bool, batches: Optional[int] = _SEND_BATCHES,
+                     deadline: Optional[float] = None) -> bool:
+        """The pipe is this thread's: what is pending first, then the queue, one frame (one
+        pickle) per batch, at most ``batches`` of them (None: all), and none once the pipe is
+        full.  True when the queue is empty and nothing is pending.
 
-    def _write_out(self, buf, block: bool) -> bool:
-        """Write ``buf`` to the pipe; True when all of it went.  What is left waits in ``_pending``."""
+        The bound is for the calling thread's GIL: pickle holds it throughout (~5 us a cycle of
+        records), so after a writer stall (a slow disk) a backlog of seconds sent in one call
+        took the loop's thread for tens of ms (a stall fault).  A call now pickles at most
+        ``_SEND_BATCHES`` batches (~20 cycles each, ~0.1 ms), and never more than one the pipe
+        does not take: the rest waits here, and the loop's next batch sends the next ones
+        (the backlog drains at ``_SEND_BATCHES - 1`` times the rate it grows)."""
+        q = self._q
+        if self._dead:  # the writer is gone: what is queued is lost (counted), a batch a call
+            self.dropped += _records(q, len(q) if batches is None else batches * self._batch)
+            return not q
+        if self._pending is not None and not self._write_out(self._pending, block, deadline):
+            return False
+        pop = q.popleft
+        k = 0
+        while batches is None or k < batches:
+            n = len(q)
+            if not n:
+                return True
+            k += 1
+            if n <= (self._batch_cycles if q[0][0] is None else self._batch):
+                items = [pop() for _ in range(n)]  # a batch as record()/record_many() send it
+            else:  # a backlog: one batch's worth of records, whatever mix of entries it holds
+                items = []
+                count = 0
+                while q and count < self._batch:
+                    e = pop()
+                    items.append(e)
+                    count += 1 if e[0] is not None else len(e[2])
+            try:
+                data = pickle.dumps(items, protocol=5)
+            except Exception:  # a value pickle cannot take: drop those records, keep the rest
+                good = [it for it in items if _picklable(it)]
+                lost = _records(collections.deque(it for it in items if not _picklable(it)))
+                self.dropped += lost
+                log.error("recorder %s: %d records with values that cannot be pickled were dropped", self.path, lost)
+                items = good
+                data = pickle.dumps(items, protocol=5)
+            self.sent += len(items)
+            self._pending_items = items  # (its records are counted only if they are lost)
+            self._last_send = time.monotonic()
+            if not self._write_out(_FRAME.pack(len(data)) + data, block, deadline):
+                return False  # the pipe is full (or the writer gone): the rest waits
+        return not q
+
+    def _write_out(self, buf, block: bool, deadline: Optional[float] = None) -> bool:
+        """Write ``buf`` to the pipe; True when all of it went.  What is left waits in ``_pending``.
+
+        ``block``: wait for the pipe, but never for a writer that takes nothing for
+        ``stall_timeout_s`` (stopped, or stuck in I/O: a hung disk or NFS mount), nor past
+        ``deadline`` (close()): that writer is given up (``_stuck``) and False returned."""
         mv = buf if isinstance(buf, memoryview) else memoryview(buf)
+        stall_at = None
         while True:
             try:
                 k = os.write(self._fd, mv)
@@ -840,12 +918,59 @@ class Recorder:
             if not block:
                 self._pending = mv
                 return False
+            now = time.monotonic()
+            if k or stall_at is None:  # it took something: the writer is reading
+                stall_at = now + self.stall_timeout_s
+            if now > stall_at or (deadline is not None and now > deadline):
+                self._pending = mv
+                self._stuck(now > stall_at)
+                return False
             t0 = time.perf_counter()
             _, w, _ = select.select([], [self._fd], [], 0.05)
             if not w and not self._svc.alive():
+                self._pending = mv
                 self._die(None)
                 return False
             self.waited_s += time.perf_counter() - t0
+
+    def _pipe_bytes(self) -> int:
+        """Bytes in this log's pipe that the writer has not read yet."""
+        try:
+            import fcntl
+            import termios
+
+            return struct.unpack("i", fcntl.ioctl(self._fd, termios.FIONREAD, b"\0\0\0\0"))[0]
+        except (OSError, ImportError):
+            return 0
+
+    def _file_size(self) -> int:
+        try:
+            return os.stat(self.path).st_size
+        except OSError:
+            return -1
+
+    def _stuck(self, stalled: bool) -> None:
+        """The writer is alive but does not read (or too slowly for close()'s deadline): give
+        this log up, say what is lost, and SIGKILL the writer so that the next recorder of this
+        process gets a new one (``writer_service()``; the other logs it wrote end with it)."""
+        svc = self._svc
+        queued = _records(self._q)  # (they will never be sent)
+        pending = _records(collections.deque(self._pending_items)) if self._pending is not None else 0
+        self._pending = None
+        inpipe = self._pipe_bytes()
+        self.dropped += queued + pending
+        how = (f"took nothing from this log's pipe for {self.stall_timeout_s:g} s" if stalled else
+               f"was still not done after {self._deadline_s:.1f} s")
+        svc.abandon(f"it {how} while {self._waiting_for}")
+        self._dead = True
+        self._accepting = False
+        self._error = (
+            f"the writer process (pid {svc.proc.pid}) {how} while {self._waiting_for} (stopped, or stuck in "
+            f"I/O: a hung disk or NFS mount?); it was killed (SIGKILL) and the next recorder starts a new one. "
+            f"The log {self.path} is incomplete: no summary (readable up to the writer's last flush, "
+            f"{self._flush_s:g} s at most before it stopped); lost: {queued + pending} records never sent "
+            f"(counted as dropped) and {inpipe / 1024:.0f} KiB of records it had not read from its pipe")
+        log.error("recorder %s: %s", self.path, self._error)
 
     def _die(self, err) -> None:
         if self._dead:
@@ -853,7 +978,7 @@ class Recorder:
         self._dead = True
         self._accepting = False
         if self._pending is not None:
-            self.dropped += self._pending_n
+            self.dropped += _records(collections.deque(self._pending_items))
             self._pending = None
         why = self._svc.describe_exit() if not self._svc.alive() else "the writer process closed this log's pipe"
         self._error = why if err is None else f"{why} ({err})"
@@ -868,32 +993,46 @@ class Recorder:
             age = time.monotonic() - self._last_send
             if (self._q or self._pending is not None) and age >= self._age and \
                     (loop_is_quiet() or age >= 3 * self._age):
-                self._send(False)
+                # a batch at a time (each pickle holds the GIL ~0.1 ms), the GIL free between
+                # them, until the queue is empty or the pipe full (then at the next wake-up)
+                while not self._send(False, 1) and self._pending is None and not self._stop.is_set():
+                    time.sleep(0.0005)
             if not self._dead and not self._svc.alive():
                 self._die(None)
 
     # ------------------------------------------------------------ end
     def close(self) -> None:
         """Send the rest, let the writer process finish the file (summary, chunk indexes,
-        statistics), wait for it.  Raises if the writer failed.  Idempotent."""
+        statistics), wait for it.  Raises if the writer failed.  Idempotent.
+
+        Never a hang: it gives up on a writer that makes no progress (takes nothing from the
+        pipe, writes nothing to the file) for ``stall_timeout_s``, or that is not done after
+        ``stall_timeout_s`` plus the backlog at 1 MB/s (~1/13 of the writer's measured rate);
+        it then kills that writer and raises, naming it and what the incomplete log lost."""
         if self._closed:
             return
         self._closed = True
         self._accepting = False
         self._stop.set()
         self._thread.join()
+        self._waiting_for = "closing the log"
         status = None
         try:
             # wait for a send in progress in another thread (bounded: a sender interrupted by
             # an exception between acquire and try would hold it for ever)
-            locked = self._lock.acquire(timeout=5.0)
+            locked = self._lock.acquire(timeout=self.stall_timeout_s + 1.0)
             try:
-                self._send_locked(True)
-                ok = not self._dead and self._write_out(_FRAME.pack(len(_END)) + _END, True)
+                backlog = self._pipe_bytes() + (len(self._pending) if self._pending is not None else 0) + \
+                    _BYTES_PER_RECORD * sum(1 if e[0] is not None else len(e[2]) for e in self._q)
+                self._deadline_s = self.stall_timeout_s + backlog / _MIN_WRITER_RATE
+                deadline = time.monotonic() + self._deadline_s
+                ok = self._send_locked(True, None, deadline) and not self._dead and \
+                    self._write_out(_FRAME.pack(len(_END)) + _END, True, deadline)
             finally:
                 if locked:
                     self._lock.release()
-            status = self._read_status()  # also after an EPIPE: the writer may have said why
+            if not self._svc.abandoned:
+                status = self._read_status(deadline)  # also after an EPIPE: the writer may have said why
         finally:
             os.close(self._fd)
             os.close(self._status_fd)
@@ -909,17 +1048,30 @@ class Recorder:
         if self._error is not None:
             raise RuntimeError(f"MCAP recorder failed: {self._error}")
 
-    def _read_status(self) -> Optional[dict]:
+    def _read_status(self, deadline: float) -> Optional[dict]:
+        """The writer's report on this log, once it finished the file; None if it died or is
+        stuck (no progress: neither its pipe drains nor the file grows, for ``stall_timeout_s``)."""
         chunks = []
+        seen = (self._pipe_bytes(), self._file_size())
+        stall_at = time.monotonic() + self.stall_timeout_s
         while True:
-            r, _, _ = select.select([self._status_fd], [], [], 0.2)
+            r, _, _ = select.select([self._status_fd], [], [], 0.1)
             if r:
                 data = os.read(self._status_fd, 1 << 16)
                 if not data:
                     break
                 chunks.append(data)
-            elif not self._svc.alive():
+                continue
+            if not self._svc.alive():
                 self._die(None)
+                return None
+            now = time.monotonic()
+            progress = (self._pipe_bytes(), self._file_size())
+            if progress != seen:
+                seen = progress
+                stall_at = now + self.stall_timeout_s
+            if now > stall_at or now > deadline:
+                self._stuck(now > stall_at)
                 return None
         return pickle.loads(b"".join(chunks)) if chunks else None
 
@@ -931,6 +1083,16 @@ class Recorder:
 
 
 _END = pickle.dumps(None)
+
+
+def _records(q: collections.deque, limit: Optional[int] = None) -> int:
+    """Pop up to ``limit`` entries (None: all) of ``q``; the number of records they held."""
+    n = 0
+    pop = q.popleft
+    for _ in range(len(q) if limit is None else min(limit, len(q))):
+        e = pop()
+        n += 1 if e[0] is not None else len(e[2])
+    return n
 
 
 def _picklable(item) -> bool:

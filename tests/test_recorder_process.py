@@ -1,6 +1,7 @@
 """The recorder's writer process: a hard kill, a dead writer, scheduling, start-up, back-pressure."""
 
 import errno
+import gc
 import json
 import os
 import signal
@@ -164,7 +165,16 @@ def test_the_writer_process_inherits_no_other_descriptor(tmp_path):
     os.set_inheritable(w, True)
     svc = R.WriterService()
     try:
-        fds = {int(n): os.readlink(f"/proc/{svc.proc.pid}/fd/{n}") for n in os.listdir(f"/proc/{svc.proc.pid}/fd")}
+        deadline = time.monotonic() + 20
+        while os.getpriority(os.PRIO_PROCESS, svc.proc.pid) < R.WRITER_NICE:  # its start-up has run
+            assert time.monotonic() < deadline
+            time.sleep(0.05)
+        fds = {}
+        for n in os.listdir(f"/proc/{svc.proc.pid}/fd"):
+            try:
+                fds[int(n)] = os.readlink(f"/proc/{svc.proc.pid}/fd/{n}")
+            except FileNotFoundError:  # (one it closed meanwhile)
+                pass
         own = os.readlink(f"/proc/self/fd/{w}")
         assert own not in fds.values(), fds
         assert fds[0] == os.devnull and fds[1] == os.devnull
@@ -297,3 +307,136 @@ def test_record_many_writes_what_record_writes(tmp_path):
     assert a.written == b.written == 2001 and a.dropped == b.dropped == 0
     la, lb = LogFile(tmp_path / "a.mcap"), LogFile(tmp_path / "b.mcap")
     assert la.by_topic == lb.by_topic
+
+
+def _cycle_items(k, rnd):
+    return (("/joint_state", tuple(rnd() for _ in range(12)) + (1, 2, 3, 7)),
+            ("/task_state", tuple(rnd() for _ in range(5))), ("/reference", tuple(rnd() for _ in range(6)) + (0, 1)),
+            ("/command", tuple(rnd() for _ in range(8)) + (0,)), ("/loop", _loop_values(k)),
+            ("/sim/truth", tuple(rnd() for _ in range(4))))
+
+
+def test_after_a_long_writer_stall_no_record_call_holds_the_loop(tmp_path):
+    """A writer stalled for longer than the pipe and the backlog hold (a slow disk: SIGSTOP
+    here), then back: the worst single record_many() (the loop's thread, CPU time: robust to
+    the machine's load) stays far below the loop's 50 ms stall limit (it pickled the whole
+    backlog in one call: 78 ms after 15 s), and the records beyond the backlog bound are
+    counted drops, none silently lost."""
+    import random
+
+    rnd = random.Random(3).random
+    pre = [_cycle_items(k, rnd) for k in range(2000)]
+    rec = Recorder(tmp_path / "backlog.mcap", max_age_s=1e9)  # (the helper thread out of the picture)
+    pid = rec._svc.proc.pid
+    worst = 0.0
+    clock = time.thread_time
+    gc.disable()  # as the real-time runner does (a collection of the test process's heap is not the recorder's)
+    try:
+        os.kill(pid, signal.SIGSTOP)
+        try:
+            stalled = 9000  # 9 s of a 1 kHz loop: more than the pipe (~2.7 s) and the backlog (5 s) hold
+            for k in range(stalled):
+                t0 = clock()
+                rec.record_many(k * 1e-3, pre[k % 2000])
+                worst = max(worst, clock() - t0)
+            assert rec.dropped > 0  # the bound was hit: counted
+            assert len(rec._q) <= rec._cap_many
+        finally:
+            os.kill(pid, signal.SIGCONT)
+        k = stalled
+        while k < stalled + 2000 or len(rec._q) > 100:  # the writer is back, the loop goes on at 10x real time
+            assert k < stalled + 60_000, f"the backlog does not drain: {len(rec._q)} cycles"
+            t0 = clock()
+            rec.record_many(k * 1e-3, pre[k % 2000])
+            worst = max(worst, clock() - t0)
+            k += 1
+            if not k % 10:
+                time.sleep(0.001)
+    finally:
+        gc.enable()
+    dropped = rec.dropped
+    rec.close()
+    assert worst < 3e-3, f"worst record_many(): {worst * 1e3:.1f} ms of CPU"
+    assert rec.written + rec.dropped == 6 * k and rec.dropped == dropped, (rec.written, rec.dropped, dropped)
+
+
+def _stopped_writer():
+    """This process's writer process, stopped (SIGSTOP: as a writer stuck in I/O, alive but not reading)."""
+    svc = R.writer_service()
+    os.kill(svc.proc.pid, signal.SIGSTOP)
+    return svc
+
+
+def test_close_with_a_stuck_writer_returns_in_time_and_says_what_was_lost(tmp_path):
+    """A writer alive but not reading (a hung disk or NFS mount: SIGSTOP here): close() gives
+    up after stall_timeout_s without progress, kills it (the next recorder gets a new one) and
+    raises, naming the writer process and what the incomplete log lost (it waited for ever)."""
+    path = tmp_path / "hung.mcap"
+    rec = Recorder(path, stall_timeout_s=1.0, max_age_s=0.05)
+    for k in range(500):
+        rec.record_many(k * 1e-3, (("/loop", _loop_values(k)), ("/task_state", (0.25, 0.25, 0.0, 0.0, 0.5))))
+    time.sleep(1.0)  # sent by the helper thread, written, flushed (0.5 s)
+    svc = _stopped_writer()
+    assert rec._svc is svc
+    try:
+        n = 20_000  # more than the pipe holds: some are still queued here at close()
+        for k in range(500, n):
+            rec.record_many(k * 1e-3, (("/loop", _loop_values(k)), ("/task_state", (0.25, 0.25, 0.0, 0.0, 0.5))))
+        queued = sum(len(e[2]) if e[0] is None else 1 for e in rec._q)
+        t0 = time.monotonic()
+        with pytest.raises(RuntimeError) as err:
+            rec.close()
+        took = time.monotonic() - t0
+    finally:
+        if svc.proc.poll() is None:
+            os.kill(svc.proc.pid, signal.SIGCONT)
+    msg = str(err.value)
+    assert took < rec._deadline_s + 1.0 and took < 5.0, (took, rec._deadline_s)
+    assert f"writer process (pid {svc.proc.pid})" in msg and "took nothing from this log's pipe for 1 s" in msg
+    assert f"{path} is incomplete" in msg and "records never sent" in msg and "KiB" in msg, msg
+    assert rec.dropped >= queued > 0, (rec.dropped, queued)
+    assert svc.proc.wait(10) == -signal.SIGKILL  # killed: not left stopped for ever
+    assert not svc.alive() and "was killed" in svc.describe_exit()
+    lg = LogFile(path)  # readable up to the last flush, and says it is incomplete
+    assert lg.truncated is not None and len(lg.by_topic["/loop"]) == 500
+    # the next recorder gets a new writer process and a complete log
+    with Recorder(tmp_path / "next.mcap") as nxt:
+        nxt.record("/loop", 0.0, _loop_values(0))
+    assert nxt._svc is not svc and nxt.written == 1 and nxt.dropped == 0
+
+
+def test_lockstep_back_pressure_gives_up_a_stuck_writer(tmp_path):
+    """Lockstep waits for a slow writer, but not for ever for one that takes nothing: after
+    stall_timeout_s the run goes on without its log (records counted as dropped), close() raises."""
+    rec = Recorder(tmp_path / "bp-hung.mcap", queue_size=2000, backpressure=True, stall_timeout_s=0.5)
+    svc = _stopped_writer()
+    try:
+        t0 = time.monotonic()
+        n = 40_000  # more than pipe and queue hold
+        for k in range(n):
+            rec.record("/loop", k * 1e-3, _loop_values(k))
+        took = time.monotonic() - t0
+        assert rec.dropped > 0 and 0.4 < took < 4.0, (rec.dropped, took)
+        with pytest.raises(RuntimeError, match=r"writer process \(pid \d+\) took nothing .* while the run waited"):
+            rec.close()
+    finally:
+        if svc.proc.poll() is None:
+            os.kill(svc.proc.pid, signal.SIGCONT)
+    assert svc.proc.wait(10) == -signal.SIGKILL
+
+
+def test_a_stuck_writer_fails_the_recorder_when_it_opens(tmp_path):
+    """A first frame the pipe cannot take (large attachments) and a writer that does not read:
+    the Recorder raises after stall_timeout_s (no run without its log, no hang)."""
+    svc = _stopped_writer()
+    try:
+        t0 = time.monotonic()
+        with pytest.raises(RuntimeError, match=r"writer process \(pid \d+\) took nothing .* while opening the log"):
+            Recorder(tmp_path / "open-hung.mcap", stall_timeout_s=0.5,
+                     attachments=[("big.bin", os.urandom(3 << 20), "application/octet-stream")])
+        assert time.monotonic() - t0 < 4.0
+    finally:
+        if svc.proc.poll() is None:
+            os.kill(svc.proc.pid, signal.SIGCONT)
+    assert svc.proc.wait(10) == -signal.SIGKILL
+    assert R.writer_service() is not svc
