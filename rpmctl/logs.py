@@ -99,6 +99,9 @@ class LogFile:
                               f"({type(err).__name__}: {err}); read {n} messages up to where it breaks")
             log.warning("%s", self.truncated)
         if self.header is None:
+            if len(buf) == len(MAGIC):  # what the recorder writes first: its writer never began the file
+                raise LogError(f"{self.path}: an empty recording (the MCAP magic only: the recorder's writer "
+                               f"process was killed or stuck before it wrote the header)")
             raise LogError(f"{self.path}: not an MCAP file (no header)")
 
     _MSG = struct.Struct("<HIQQ")

@@ -440,3 +440,7 @@ def test_a_stuck_writer_fails_the_recorder_when_it_opens(tmp_path):
             os.kill(svc.proc.pid, signal.SIGCONT)
     assert svc.proc.wait(10) == -signal.SIGKILL
     assert R.writer_service() is not svc
+    from rpmctl.errors import LogError
+
+    with pytest.raises(LogError, match="an empty recording"):  # what is on disk says what happened
+        LogFile(tmp_path / "open-hung.mcap")
