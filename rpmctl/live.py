@@ -36,20 +36,40 @@ class Live:
 
     def __init__(self, host: str = DEFAULT_HOST, port: int = DEFAULT_PORT, *, name: str = "rpmctl",
                  backlog: int = 1024):
+        self.host = host
+        self.port = port
+        self._name = name
+        self._backlog = backlog
+        self._closed = False
+        self._start()
+        log.info("live view: ws://%s:%d (Foxglove: open connection, Foxglove WebSocket)", host, self.port)
+
+    def _start(self) -> None:
         from .recorder import writer_service
 
-        self.service = writer_service()
-        self.lid = self.service.new_id()
+        service = writer_service()
+        lid = service.new_id()
         try:
-            status, _, bound, err = self.service.request(("live", self.lid, host, port, name, backlog))
+            status, _, bound, err = service.request(("live", lid, self.host, self.port, self._name, self._backlog))
         except RuntimeError as e:
-            raise LiveError(f"cannot serve Foxglove WebSocket on {host}:{port}: {e}") from e
+            raise LiveError(f"cannot serve Foxglove WebSocket on {self.host}:{self.port}: {e}") from e
         if status != "ok":
             raise LiveError(err)
-        self.host = host
-        self.port = int(bound)
-        self._closed = False
-        log.info("live view: ws://%s:%d (Foxglove: open connection, Foxglove WebSocket)", host, self.port)
+        self.service, self.lid, self.port = service, lid, int(bound)
+
+    def restart(self) -> bool:
+        """The server again, in this process's current writer process, if the one it ran in
+        died or was killed as stuck (a recorder does this when it opens: the daemon keeps one
+        Live for all its jobs).  Same host and port; False (and a warning) if it cannot."""
+        if self._closed or self.service.alive():
+            return not self._closed
+        try:
+            self._start()
+        except LiveError as err:
+            log.warning("live view: its writer process ended and the server cannot start again: %s", err)
+            return False
+        log.warning("live view: its writer process ended; serving again on %s", self.url)
+        return True
 
     @property
     def url(self) -> str:

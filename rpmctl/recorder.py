@@ -712,6 +712,8 @@ class Recorder:
         svc = writer_service()
         lid = None
         if live is not None:
+            if getattr(live, "service", None) is not svc and hasattr(live, "restart"):
+                live.restart()  # its writer process ended (died, or killed as stuck): on the new one
             if getattr(live, "service", None) is svc:
                 lid = live.lid
             else:

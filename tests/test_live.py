@@ -96,3 +96,21 @@ def test_the_recorders_messages_reach_a_client_through_the_writer_process(tmp_pa
     finally:
         rec.close()
         live.close()
+
+
+def test_the_live_view_comes_back_on_a_new_writer_process(tmp_path):
+    """The daemon keeps one Live for all its jobs: when its writer process ended (died, or was
+    killed as stuck), the next recorder starts the server again, on the same port, in the new one."""
+    live = Live(port=0)
+    port, old = live.port, live.service
+    old.proc.kill()
+    old.proc.wait(10)
+    rec = Recorder(tmp_path / "again.mcap", live=live, batch=1)
+    try:
+        assert live.service is rec._svc is not old and live.port == port
+        rec.record("/loop", 0.0, (0, 1.0, 2.0, 0, 0))  # the writer process advertises the channel
+        with connect(live.url, subprotocols=["foxglove.sdk.v1", "foxglove.websocket.v1"], open_timeout=5) as ws:
+            assert _advertised(ws, "/loop")["schemaName"] == "rpmctl.LoopStats"
+    finally:
+        rec.close()
+        live.close()
