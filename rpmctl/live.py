@@ -82,7 +82,7 @@ class Live:
         self._closed = True
         try:
             if self.service.alive():
-                self.service.request(("live_close", self.lid), timeout_s=10.0)
+                self.service.request(("live_close", self.lid), timeout_s=2.0)  # (a stuck writer: no long wait at a shutdown)
         except RuntimeError as err:  # leaving anyway
             log.debug("live view stop: %s", err)
 

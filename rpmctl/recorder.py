@@ -564,8 +564,11 @@ def _spawn(argv: list[str], keep_fd: int) -> _Child:
     copy-on-write faults for a locked real-time process.)"""
     actions = [(os.POSIX_SPAWN_OPEN, 0, os.devnull, os.O_RDONLY, 0),
                (os.POSIX_SPAWN_OPEN, 1, os.devnull, os.O_WRONLY, 0)]
-    for name in os.listdir("/proc/self/fd"):
-        fd = int(name)
+    try:
+        fds = [int(name) for name in os.listdir("/proc/self/fd")]
+    except OSError:  # no /proc: every descriptor number that may be open
+        fds = range(3, min(os.sysconf("SC_OPEN_MAX"), 65536))
+    for fd in fds:
         if fd > 2 and fd != keep_fd:
             try:
                 if os.get_inheritable(fd):
