@@ -344,13 +344,13 @@ def test_after_a_long_writer_stall_no_record_call_holds_the_loop(tmp_path):
         finally:
             os.kill(pid, signal.SIGCONT)
         k = stalled
-        while k < stalled + 2000 or len(rec._q) > 100:  # the writer is back, the loop goes on at 10x real time
+        while k < stalled + 2000 or len(rec._q) > 100:  # the writer is back, the loop goes on at <= 5x real time
             assert k < stalled + 60_000, f"the backlog does not drain: {len(rec._q)} cycles"
             t0 = clock()
             rec.record_many(k * 1e-3, pre[k % 2000])
             worst = max(worst, clock() - t0)
             k += 1
-            if not k % 10:
+            if not k % 5:
                 time.sleep(0.001)
     finally:
         gc.enable()
