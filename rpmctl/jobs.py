@@ -369,7 +369,9 @@ def open_recorder(kind: str, engine: Engine, path: Path, *, attach=(), extra_met
                      true_geometry=build.geometry.to_geometry() if build is not None else None, start_ns=start_ns)
     return Recorder(path, metadata=run_metadata(kind, engine.profile, build, extra_metadata),
                     attachments=attachments_for(engine.profile, build, *attach), start_ns=start_ns,
-                    queue_size=50_000 if engine.rig.lockstep else 200_000, backpressure=engine.rig.lockstep,
+                    # records: lockstep waits when the writer lags; real time keeps the recorder's
+                    # default backlog (5 s of records at 1 kHz), then counts drops
+                    **({"queue_size": 50_000} if engine.rig.lockstep else {}), backpressure=engine.rig.lockstep,
                     scene=scene, live=live)
 
 
