@@ -310,11 +310,17 @@ class CanopenHardware(Hardware):
         one; a FAULT is logged as a WARNING naming node, joint, code and meaning.  Best effort: a
         drive that does not answer (not powered, NMT STOPPED) is noted, and configure goes on."""
         out: dict = {"node_id": spec.node_id, "name": spec.name, "statusword": None, "state": None, "faulted": False}
+        # the probe is short and not retried: a drive in NMT STOPPED (0x1029 = 2) does not answer,
+        # and the NMT reset below is what brings it back
+        timeout, retries = node.sdo.RESPONSE_TIMEOUT, node.sdo.MAX_RETRIES
+        node.sdo.RESPONSE_TIMEOUT, node.sdo.MAX_RETRIES = min(timeout, 0.2), 1  # (canopen: 1 = one try; 0 = for ever)
         try:
             sw = self._up(node, 0x6041, 0, "<H", "statusword (0x6041)")
         except HalInitError as err:
             out["error"] = f"no answer by SDO before the NMT reset: {err}"
             return out
+        finally:
+            node.sdo.RESPONSE_TIMEOUT, node.sdo.MAX_RETRIES = timeout, retries
         st = cia402.decode_status(sw)
         out.update(statusword=f"0x{sw:04X}", state=st.value)
         if st not in FAULT_STATES:
