@@ -942,7 +942,7 @@ class SimulatedDrives:
                 d.last_sync = clock
                 d.sync_lost = False
             if lockstep:
-                self._supervise(clock)
+                self._supervise(clock, sync_seen=True)
                 frames = self._heartbeats()
                 # the TPDO data are sampled at the SYNC, before anything the SYNC triggers...
                 frames += self._tpdo_frames(sync=True)
@@ -950,15 +950,23 @@ class SimulatedDrives:
                 frames = self._tpdo_frames(sync=True)
             # ...then the synchronous RPDOs received since the last SYNC take effect: their result
             # shows in the TPDO of the next SYNC
+            oe = State.OPERATION_ENABLED
             for d in self.drives:
                 if d.rx_latched:
                     latched, d.rx_latched = d.rx_latched, []
                     for p, values in latched:
-                        self._apply_rpdo(d, p, values)
+                        if p.cw_torque:  # _apply_rpdo inline, with _controlword's first test
+                            cw = values[0]
+                            if not (cw == d.controlword and d.state is oe and d.after_brake is None):
+                                self._controlword(d, cw)
+                            d.target_permille = values[1]
+                        else:
+                            self._apply_rpdo(d, p, values)
             net = self.network
         with net.send_lock:
+            send = net.bus.send
             for msg in frames:
-                net.bus.send(msg)
+                send(msg)
         if self.on_cycle is not None:
             self.on_cycle(self.cycle)
 
@@ -1019,10 +1027,13 @@ class SimulatedDrives:
     def _tpdo_frames(self, sync: bool) -> list:
         frames = []
         counts = []
+        oe = State.OPERATION_ENABLED
         for d in self.drives:
             n = 0
             if d.nmt._state == NMT_OPERATIONAL_CODE and d.tpdos:
-                d.sw = self._statusword(d)  # the one computed value; p.get reads the rest off the drive
+                # the one computed value (p.get reads the rest off the drive); inline for the cyclic case
+                st = d.state
+                d.sw = d.sw_base if st is d.sw_state and st is oe and not d.warning else self._statusword(d)
                 for p in d.tpdos:
                     t = p.transmission
                     data = p.pack(*p.get(d))
@@ -1148,8 +1159,10 @@ class SimulatedDrives:
                     self._sample_encoders()
                 self._supervise(now)
 
-    def _supervise(self, now: float) -> None:
-        """Heartbeat consumer (0x1016) and SYNC supervision (0x1006 > 0, a SYNC seen)."""
+    def _supervise(self, now: float, sync_seen: bool = False) -> None:
+        """Heartbeat consumer (0x1016) and SYNC supervision (0x1006 > 0, a SYNC seen).  With
+        ``sync_seen`` (the SYNC handler, which has just set every last_sync to ``now``) the SYNC
+        test is skipped: now - last_sync = 0 is inside any window."""
         for d in self.drives:
             if d.consumer_time_s > 0 and d.last_master_hb is not None and not d.hb_lost:
                 if now - d.last_master_hb > d.consumer_time_s + 1e-9:
@@ -1157,6 +1170,8 @@ class SimulatedDrives:
                     self._communication_error(d, EMCY_HEARTBEAT, "heartbeat")
             # SYNC: watched in every CiA 402 state once 0x1006 is set and a SYNC has been seen, while
             # the drive consumes SYNC (PRE-OPERATIONAL and OPERATIONAL); the window is the drive's
+            if sync_seen:
+                continue
             period_us = d.sync_period_us  # 0x1006 (only a model that has it can be written)
             if period_us and not d.sync_lost and d.last_sync is not None \
                     and now - d.last_sync > d.spec.sync_loss_periods * period_us * 1e-6 + 1e-9:
