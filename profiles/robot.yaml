@@ -19,6 +19,9 @@ control:
   rt_priority: 80
   spin_us: 0                   # e.g. 200: sleep to 200 us before each deadline, then spin (lateness p99 ~20-40 us
                                # instead of ~170, for a fifth of a core; starves other processes on 2 cores)
+  idle_rate_hz: 50             # real time, every drive disabled and nothing asked: cycle at this rate (0: never);
+                               # the drives' SYNC supervision (0x1006) is off meanwhile, their heartbeat consumer watches
+  idle_after_s: 1.0            # quiescent this long first
 limits:
   max_velocity_m_s: 0.5
   max_acceleration_m_s2: 20

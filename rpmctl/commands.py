@@ -801,7 +801,10 @@ def status_lines(r: dict) -> list[str]:
                                               for i, (d, a) in enumerate(zip(drives, hb))))
     if "cycles" in r:
         lat = lp.get("lateness_p99_us")
-        out.append(f"  loop      {lp.get('rate_hz', '?'):g} Hz, {r['cycles']} cycles, {r['missed_cycles']} missed"
+        idle = lp.get("idle_rate_hz")
+        rate = (f"idle at {idle:g} Hz (every drive disabled; {lp['rate_hz']:g} Hz when asked)" if idle
+                else f"{lp.get('rate_hz', '?'):g} Hz")
+        out.append(f"  loop      {rate}, {r['cycles']} cycles, {r['missed_cycles']} missed"
                    + (f" ({lp['missed_pct']} %)" if lp.get("missed_pct") is not None else "")
                    + (f", lateness p99 {lat:.0f} us (last 1000 cycles)" if lat is not None else ""))
     job = r.get("job")

@@ -138,6 +138,10 @@ class ControlModel(BaseModel):
     realtime: bool = Field(True, description="try SCHED_FIFO, mlockall, cpu_dma_latency")
     rt_priority: int = Field(80, ge=1, le=99)
     spin_us: float = Field(0, ge=0, le=1000, description="spin this long before each deadline (0: sleep only)")
+    idle_rate_hz: float = Field(50, ge=0, le=1000, description="real time: the loop's rate while every drive is "
+                                "disabled and nothing is asked (0: always the full rate); the drives' SYNC "
+                                "supervision (0x1006) is off meanwhile, the heartbeat still watches")
+    idle_after_s: float = Field(1.0, ge=0, le=3600, description="quiescent this long before the idle rate")
 
 
 class LimitsModel(BaseModel):

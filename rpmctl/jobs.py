@@ -351,7 +351,8 @@ def build_machine(profile: RobotProfile, build: Optional[SimBuildModel], *, lock
         loop = ControlLoop(rig.hardware, profile, truth=(lambda: rig.sim.truth) if rig.sim else None,
                            trace_capacity=trace_capacity)
         runner = Runner(loop, lockstep=rig.lockstep, realtime_setup=profile.control.realtime,
-                        rt_priority=profile.control.rt_priority, spin_us=profile.control.spin_us, faults=events)
+                        rt_priority=profile.control.rt_priority, spin_us=profile.control.spin_us, faults=events,
+                        idle_rate_hz=profile.control.idle_rate_hz, idle_after_s=profile.control.idle_after_s)
     except BaseException:
         rig.close()
         raise

@@ -625,3 +625,30 @@ def test_helper_threads_really_run_at_their_priority_and_children_do_not(daemon)
     p.send_signal(signal.SIGTERM)
     _, err = p.communicate(timeout=20)
     assert "helper threads at SCHED_FIFO 10 (a new thread inherits it: checked)" in err, err[-1500:]
+
+
+def test_an_idle_daemon_cycles_slowly_and_enables_at_once(daemon):
+    """Every drive disabled and nothing asked: the loop drops to control.idle_rate_hz (SYNC
+    supervision off on the drives, the heartbeat still on time), status says so; an enable
+    from idle brings back the full rate and 0x1006 first, then enables (issue 17)."""
+    p, notify, sock = daemon(config=None)  # the built-in profile: 1 kHz, idle 50 Hz after 1 s
+    deadline = time.time() + 15
+    while (ask(sock, {"cmd": "status"})["loop"].get("idle_rate_hz") is None) and time.time() < deadline:
+        time.sleep(0.2)
+    st = ask(sock, {"cmd": "status"})
+    assert st["loop"]["idle_rate_hz"] == 50, st["loop"]
+    c0, t0 = st["cycles"], time.time()
+    time.sleep(1.0)
+    st = ask(sock, {"cmd": "status"})
+    rate = (st["cycles"] - c0) / (time.time() - t0)
+    assert rate < 200, f"{rate:.0f} cycles/s while idle (expected ~50)"
+    assert st["missed_cycles"] < 20, st  # idle cycles are not missed ones
+    ok(ask(sock, {"cmd": "enable"}), state="holding")
+    st = ask(sock, {"cmd": "status"})
+    assert st["loop"]["idle_rate_hz"] is None and st["fault"] is None, st
+    ok(ask(sock, {"cmd": "disable"}), state="inactive")
+    p.send_signal(signal.SIGTERM)
+    _, err = p.communicate(timeout=20)
+    assert "idle rate: SYNC supervision (0x1006) off on nodes [1, 2, 3]" in err, err[-1500:]
+    assert "idle rate left: SYNC supervision (0x1006) restored" in err, err[-1500:]
+    assert "0x8700" not in err and "0x8130" not in err, err[-1500:]
