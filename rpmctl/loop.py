@@ -235,6 +235,7 @@ class ControlLoop:
         self._ticket = 0
         self._disable_after_stop = False
         self._driver = None  # a Runner registers itself: the blocking wrappers (enable(), ...) cycle through it
+        self._waker: Optional[Callable[[], None]] = None  # set by a Runner: wakes it from an idle-rate sleep
         self._snap: tuple = ()
         # safety state
         self._stale = [0, 0, 0]
@@ -280,15 +281,18 @@ class ControlLoop:
         self.request_result = None
         self._req_disable = False
         self._req_enable = True
+        self._wake()
 
     def request_disable(self, now: Optional[float] = None) -> None:
         """Disable the drives: a ramped stop first if moving, then the HAL's cycle-driven disable."""
         self._req_enable = False
         self._req_disable = True
+        self._wake()
 
     def request_reset(self, now: Optional[float] = None) -> None:
         """Leave FAULT: the HAL's fault reset (rising edge of bit 7), then IDLE."""
         self._req_reset = True
+        self._wake()
 
     def request_stop(self, why="stop requested", *legacy) -> None:
         """A ramped stop from the current reference to rest, then HOLD (thread safe).
@@ -298,6 +302,7 @@ class ControlLoop:
         if isinstance(why, (int, float)) and not isinstance(why, bool):
             why = legacy[0] if legacy else "stop requested"
         self._req_stop = str(why)
+        self._wake()
 
     def submit(self, plan: Plan) -> int:
         """Hand the loop a ready plan (thread safe, one slot, never blocks the loop).
@@ -316,7 +321,14 @@ class ControlLoop:
             self._ticket += 1
             ticket = self._ticket
             self._mailbox.append((ticket, plan))
+        self._wake()
         return ticket
+
+    def _wake(self) -> None:
+        """After a request (any thread): a runner sleeping through an idle-rate period wakes now."""
+        w = self._waker
+        if w is not None:
+            w()
 
     def snapshot(self) -> dict:
         """A small dict for other threads: the state at the end of the last cycle (consistent:
@@ -575,7 +587,9 @@ class ControlLoop:
                     self._begin_stop(now, "disable")
             elif self.mode is Mode.ENABLING:
                 self._begin_disable(now)
-        if self._req_enable:
+        if self._req_enable and not (self.mode is Mode.IDLE and getattr(self.hw, "at_idle_rate", False)):
+            # (at the idle rate the request stays pending: the runner restores the drives' SYNC
+            # supervision first, leave_idle_rate(), and a later cycle takes it; never in lockstep)
             self._req_enable = False
             if self.mode is Mode.IDLE:
                 why = self._readiness(now)

@@ -285,8 +285,10 @@ class Runner:
         self.idle = False  # cycling at the idle rate now
         self._quiet_since: Optional[float] = None  # loop time since which the loop has been quiescent
         self._idle_t0 = 0.0
+        self._wake = threading.Event()  # set by the loop's request_*() and submit(): ends an idle-rate sleep
         if hasattr(loop, "_driver"):
             loop._driver = self  # the loop's blocking wrappers (enable(), disable()) cycle through here
+            loop._waker = self._wake.set
 
     def _validated_idle_rate(self, rate_hz) -> float:
         """0 (off), or a rate below the loop's whose period the drives tolerate while disabled:
@@ -423,6 +425,8 @@ class Runner:
             mono = self._clock_ns
             spin_ns = int(self.spin_us * 1000)
             idle_ns = int(round(1e9 / self.idle_rate_hz)) if self.idle_rate_hz else 0
+            watch_enable = hasattr(loop, "_req_enable")
+            wakeable = sleep is time.sleep  # an idle-rate sleep ends at a request (not with an injected sleep)
             while self.now < end:
                 stall = self._stall_due()
                 if stall:
@@ -435,7 +439,23 @@ class Runner:
                 if publish:
                     _QUIET_UNTIL_NS[0] = self._next_ns  # helpers may take the GIL until shortly before
                 delay = self._next_ns - mono() - spin_ns
-                if delay > 0:
+                if idle:
+                    # the idle period ends early at a request from another thread (the daemon's
+                    # socket, a job): cleared before the check, so a request made after the check
+                    # sets it and one made before fails the check
+                    if delay > 0:
+                        if wakeable:
+                            self._wake.clear()
+                            if loop.quiescent():
+                                self._wake.wait(delay * 1e-9)
+                        else:
+                            sleep(delay * 1e-9)
+                    if not loop.quiescent():
+                        # asked for something (or a drive not seen disabled): the full rate and
+                        # 0x1006 back now, before a cycle takes the request (then at once, on the grid)
+                        self._leave_idle("a request or a drive not disabled")
+                        continue
+                elif delay > 0:
                     sleep(delay * 1e-9)
                 if spin_ns:
                     while mono() < self._next_ns:  # the last stretch: spin (FACTS.md: p99 70-110 us)
@@ -465,20 +485,27 @@ class Runner:
                         self.stats_gc += 1
                 if self._after_step(st, stop, on_stop, until, progress):
                     break
-                if idle_ns:
+                if idle_ns or (watch_enable and loop._req_enable):  # (the second: see _idle_rate_step)
                     self._idle_rate_step()
 
     # ------------------------------------------------------------ the idle rate (real time)
     def _idle_rate_step(self) -> None:
         """After a cycle: go to the idle rate after ``idle_after_s`` of quiescence, back to the
         full rate as soon as the loop is not quiescent (a request, a drive seen enabled)."""
-        quiet = self.loop.quiescent()
+        loop = self.loop
+        quiet = loop.quiescent()
         if self.idle:
             if not quiet:
                 self._leave_idle("a request or a drive not disabled")
             return
         if not quiet:
             self._quiet_since = None
+            if loop.enable_pending and getattr(loop.hw, "at_idle_rate", False):
+                # at the full rate, but a drive still has 0x1006 = 0 (a restore that failed before,
+                # or an enter whose undo failed): the loop keeps the enable pending; try again now
+                self._leave_idle("an enable: SYNC supervision not restored yet")
+            return
+        if not self.idle_rate_hz:
             return
         if self._quiet_since is None:
             self._quiet_since = self.now
@@ -501,11 +528,14 @@ class Runner:
                                           "(SYNC supervision off, heartbeat on)")
 
     def _leave_idle(self, why: str) -> None:
-        """Back to the full rate; the hardware restores the drives' SYNC supervision first.  If
-        it cannot, the loop faults (no enable of a drive that does not watch SYNC)."""
-        self.idle = False
+        """Back to the full rate; the hardware restores the drives' SYNC supervision first (each
+        time it is called while the hardware is at the idle rate, whatever ``self.idle`` says).
+        If it cannot, the loop faults (no enable of a drive that does not watch SYNC); the
+        pending enable goes with the fault, and the next enable after a reset tries again."""
+        if self.idle:
+            self.idle = False
+            self.stats.idle_s += max(0.0, self.now - self._idle_t0)
         self._quiet_since = None
-        self.stats.idle_s += max(0.0, self.now - self._idle_t0)
         try:
             self.loop.hw.leave_idle_rate()
         except Exception as err:

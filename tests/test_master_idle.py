@@ -204,3 +204,162 @@ def test_the_idle_rate_sdo_takes_turns_with_another_threads_transfer(machine):
     assert [d.sync_period_us for d in rig.sim.drives] == [0, 0, 0]
     hw.leave_idle_rate()
     assert [d.sync_period_us for d in rig.sim.drives] == [1000] * 3
+
+
+# ------------------------------------------------------------------ review D1-D3 (requests from other threads, failed and slow SDOs)
+def flaky_restore(hw, index, failures, delay_s=0.0):
+    """The SDO client of drive ``index`` fails its next ``failures`` writes of a non-zero 0x1006
+    (a restore), each after ``delay_s`` (a timeout: canopen waits, then gives up)."""
+    from canopen.sdo import SdoCommunicationError
+
+    node = hw.nodes[index]
+    real = node.sdo.download
+    left = [failures]
+
+    def download(idx, sub, data, *a, **k):
+        if idx == 0x1006 and data != b"\0\0\0\0" and left[0]:
+            left[0] -= 1
+            time.sleep(delay_s)
+            raise SdoCommunicationError("No SDO response received")
+        return real(idx, sub, data, *a, **k)
+
+    node.sdo.download = download
+    return left
+
+
+def later(fn, s=0.005):
+    """``fn`` from another thread ``s`` from now (as the daemon's socket thread would call)."""
+    import threading
+
+    t = threading.Timer(s, fn)
+    t.start()
+    return t
+
+
+def test_an_enable_from_another_thread_during_the_idle_sleep_leaves_the_idle_rate_first(machine, profile):
+    """The daemon's request lands while the runner sleeps through an idle period: the sleep ends,
+    the runner restores 0x1006 before a cycle takes the request, and the drives enable (review D1:
+    the next cycle took it at the idle rate and the HAL refused: a group fault)."""
+    rig, loop, runner, spy = machine
+    period_us = int(round(profile.period_s * 1e6))
+    st = {"t_idle": None, "t_req": None, "idle_cycles": None, "t_hold": None}
+
+    def request():
+        st["idle_cycles"] = runner.stats.idle_cycles
+        st["t_req"] = time.monotonic()
+        loop.request_enable(runner.now)
+
+    def until():
+        now = time.monotonic()
+        if st["t_idle"] is None and runner.idle:
+            st["t_idle"] = now
+        if st["t_idle"] is not None and now - st["t_idle"] > 0.3 and st.get("timer") is None:
+            st["timer"] = later(request)  # 5 ms into the 20 ms idle sleep that follows this cycle
+        if loop.mode is Mode.HOLD and st["t_hold"] is None:
+            st["t_hold"] = now
+        return st["t_hold"] is not None or loop.mode is Mode.FAULT
+
+    runner.run(until, max_s=10.0)
+    st["timer"].join()
+    assert loop.mode is Mode.HOLD and loop.fault is None, loop.fault
+    assert rig.sim.states() == (S.OPERATION_ENABLED,) * 3
+    assert [d.sync_period_us for d in rig.sim.drives] == [period_us] * 3  # read back from the simulated drives
+    assert not rig.hardware.at_idle_rate and not runner.idle
+    # the sleep ended at the request: no further idle cycle (one if the request came during a step)
+    assert runner.stats.idle_cycles - st["idle_cycles"] <= 1
+    assert st["t_hold"] - st["t_req"] < 0.5
+    for d in rig.sim.drives:
+        assert not d.sync_lost and not d.hb_lost and not {0x8700, 0x8130} & set(d.emcy_sent), d.spec.node_id
+
+
+def test_a_failed_restore_is_tried_again_at_the_next_enable(machine, profile):
+    """Review D2: one SDO failure while restoring 0x1006 faults the enable (no drive enabled
+    without its SYNC watch); after the reset the next enable restores it and enables.  Also an
+    idle stretch between the two: the idle rate is entered again on the drives still watching."""
+    rig, loop, runner, spy = machine
+    hw = rig.hardware
+    period_us = int(round(profile.period_s * 1e6))
+    left = flaky_restore(hw, 1, failures=2)  # node 2's next two restores fail
+    st = {"phase": "idle", "t": None, "log": []}
+
+    def until():
+        now, p = time.monotonic(), st["phase"]
+        if p in ("idle", "idle2") and runner.idle:
+            if st["t"] is None:
+                st["t"] = now
+                st["log"].append((p, tuple(d.sync_period_us for d in rig.sim.drives)))
+            elif now - st["t"] > 0.3 and "timer" not in st:
+                st["timer"] = later(lambda: loop.request_enable(runner.now))
+        elif p in ("idle", "idle2") and loop.mode is Mode.FAULT:
+            st["timer"].join()
+            del st["timer"]
+            st["log"].append((p, loop.fault.reason, "node 2: restoring 0x1006" in loop.fault.detail, hw.at_idle_rate, tuple(d.sync_period_us for d in rig.sim.drives)))
+            loop.request_reset(runner.now)
+            st["phase"], st["t"] = ("reset", None) if p == "idle" else ("reset2", None)
+        elif p == "reset" and loop.mode is Mode.IDLE and loop.not_ready is None:
+            st["phase"] = "idle2"  # wait for the idle rate again
+        elif p == "reset2" and loop.mode is Mode.IDLE and loop.not_ready is None:
+            assert not runner.idle and hw.at_idle_rate  # at the full rate, node 2 still without its watch
+            loop.request_enable(runner.now)  # at once: the restore is tried before the enable is taken
+            st["phase"] = "enable"
+        elif p == "enable" and loop.mode in (Mode.HOLD, Mode.FAULT):
+            return True
+        return False
+
+    runner.run(until, max_s=15.0)
+    assert loop.mode is Mode.HOLD and loop.fault is None, (loop.fault, st["log"])
+    assert left[0] == 0
+    off = (0, 0, 0)
+    assert st["log"] == [
+        ("idle", off),
+        ("idle", "idle_rate", True, True, (period_us, 0, period_us)),
+        ("idle2", off),  # the idle rate entered again: nodes 1 and 3 cleared, node 2 still 0
+        ("idle2", "idle_rate", True, True, (period_us, 0, period_us)),
+    ]
+    assert [d.sync_period_us for d in rig.sim.drives] == [period_us] * 3
+    assert rig.sim.states() == (S.OPERATION_ENABLED,) * 3 and not hw.at_idle_rate
+    for d in rig.sim.drives:
+        assert not d.sync_lost and not d.hb_lost and not {0x8700, 0x8130} & set(d.emcy_sent), d.spec.node_id
+
+
+def test_a_restore_sdo_that_times_out_stops_neither_sync_nor_the_heartbeat(machine, profile):
+    """Review D3 (scenario A): node 2 answers its restore write only after canopen's timeout.
+    The SDOs run beside the cycle: SYNC and the master heartbeat keep going, node 1 (restored
+    just before) sees its SYNC, no drive reports a communication error; the enable faults
+    cleanly (idle_rate) and the next one succeeds."""
+    rig, loop, runner, spy = machine
+    hw = rig.hardware
+    period_us = int(round(profile.period_s * 1e6))
+    flaky_restore(hw, 1, failures=1, delay_s=0.6)
+    st = {"t": None, "t_req": None, "t_fault": None}
+
+    def until():
+        now = time.monotonic()
+        if st["t_req"] is None:
+            if runner.idle:
+                st["t"] = st["t"] or now
+                if now - st["t"] > 0.3:
+                    st["t_req"] = now
+                    loop.request_enable(runner.now)
+            return False
+        if st["t_fault"] is None:
+            if loop.mode is Mode.FAULT:
+                st["t_fault"] = now
+                loop.request_reset(runner.now)
+            return False
+        if loop.mode is Mode.IDLE and loop.not_ready is None and not loop.enable_pending and "again" not in st:
+            st["again"] = now
+            loop.request_enable(runner.now)
+        return loop.mode is Mode.HOLD or (loop.mode is Mode.FAULT and "again" in st)
+
+    runner.run(until, max_s=15.0)
+    assert loop.mode is Mode.HOLD, loop.fault
+    assert st["t_fault"] - st["t_req"] > 0.55  # it waited for the slow drive
+    sync = spy.gaps(pdo.SYNC_COB_ID, st["t_req"] + 0.01, st["t_fault"] - 0.01)
+    assert len(sync) > 200 and sorted(sync)[len(sync) // 2] < 0.003  # SYNC at the full rate meanwhile
+    hb = spy.gaps(pdo.HEARTBEAT_BASE + profile.bus.master_node_id, st["t_req"] - 0.2, st["t_fault"] + 0.2)
+    consumer = profile.bus.master_heartbeat_ms * profile.bus.heartbeat_timeout_factor / 1000
+    assert max(hb) < consumer
+    for d in rig.sim.drives:
+        assert not d.sync_lost and not d.hb_lost and not {0x8700, 0x8130} & set(d.emcy_sent), (d.spec.node_id, d.emcy_sent)
+    assert [d.sync_period_us for d in rig.sim.drives] == [period_us] * 3

@@ -105,6 +105,7 @@ class CanopenConfig:
     heartbeat_timeout_factor: float = 3.0
     boot_timeout_s: float = 3.0
     sdo_timeout_s: float = 0.5
+    idle_sdo_busy_s: float = 2.0  # the idle rate's SDOs wait at most this long for another thread's transfer
     tpdo_fields: tuple[str, ...] = pdo.DEFAULT_TPDO_FIELDS
     tpdo_wait_fraction: float = 0.5
     lockstep_timeout_s: float = 0.25
@@ -807,12 +808,13 @@ class CanopenHardware(Hardware):
         they are not all confirmed disabled, in lockstep, or a write failed."""
         if self.config.lockstep or self._state is not Lifecycle.INACTIVE or self.network is None or self._send_broken:
             return False
-        if self._idle_sync:
-            return True
         if not (all(self._fresh) and all(s in self.IDLE_OK_STATES for s in self._drive_states())):
             return False
+        # the drives that watch SYNC now (after a restore that failed on some, only the others)
         todo = [(i, rep["sync_period_us_raw"]) for i, rep in enumerate(self.commissioning)
-                if rep.get("sync_period_us_raw")]
+                if rep.get("sync_period_us_raw") and i not in self._idle_sync]
+        if not todo:
+            return True
         failed = []
 
         def clear(i, period_us):
@@ -874,42 +876,69 @@ class CanopenHardware(Hardware):
             tasks += [write, check]
         if self.network is None or self.config.lockstep:
             raise HalOperationError("leaving the idle rate: the bus is closed")
-        # one cycle at the full rate before the first write: the drive starts watching at once
-        if not self._cycle_with_tasks([lambda: True] + tasks):
+        # (the first cycle at the full rate goes before the first write: the drive starts watching at once)
+        if not self._cycle_with_tasks(tasks):
             errors.append("another thread kept the SDO channel busy")
         if errors or self._idle_sync:
             raise HalOperationError("leaving the idle rate: SYNC supervision not restored: " + "; ".join(errors))
         log.info("idle rate left: SYNC supervision (0x1006) restored")
 
-    def _cycle_with_tasks(self, tasks, max_extra_cycles: int = 200) -> bool:
-        """Real time: one read()/write() per period on the loop's clock (continued by the wall
-        time elapsed), each followed by the next of ``tasks`` (an SDO; True when done), so that
-        SYNC and the heartbeat keep their schedule while the SDOs go.  A task waits for the SDO
-        channel without blocking (another thread's transfer: the task goes again a cycle later,
-        at most ``max_extra_cycles`` times in all).  False when that ran out.  The readings are
-        not the loop's (it does not step meanwhile): a drive that faults shows it again in the
-        loop's next read."""
+    def _cycle_with_tasks(self, tasks) -> bool:
+        """Real time: the SDO ``tasks`` run one after the other on a helper thread, each holding
+        the SDO channel (``_sdo_lock``: another thread's transfer, a report, goes first), while
+        this thread (the loop's) cycles read()/write() at the full period on the loop's clock,
+        from one cycle before the first task until the period in which the last one ended.  So
+        SYNC and the master heartbeat keep their schedule however long an SDO takes: a drive
+        that answers late or not at all (canopen's timeout, one try) fails its task, never the
+        drives' SYNC or heartbeat supervision (a drive whose 0x1006 was just restored watches
+        SYNC at once).  False when another thread kept the SDO channel for longer than
+        ``idle_sdo_busy_s``.  The readings are not the loop's (it does not step meanwhile); the
+        events they collected are kept for the loop's next read (each once: a fault statusword
+        shows it again anyway, a heartbeat loss or an EMCY only here)."""
         period = self.config.period_s
         offset = (self._last_now - self._last_mono) if self._last_now is not None and self._last_mono is not None else 0.0
+        busy_s = self.config.idle_sdo_busy_s
+        done = threading.Event()
+        ok = [True]
+
+        def worker():
+            try:
+                for task in tasks:
+                    if not self._sdo_lock.acquire(timeout=busy_s):
+                        ok[0] = False
+                        return
+                    try:
+                        task()
+                    finally:
+                        self._sdo_lock.release()
+            except Exception:  # a task catches the SDO errors itself: anything else is a bug
+                log.exception("idle rate: an SDO task failed")
+                ok[0] = False
+            finally:
+                done.set()
+
+        helper = None
+        carry: list = []
         deadline = time.monotonic()
-        pending = list(tasks)
-        spare = max_extra_cycles
-        while pending:
-            self.read(time.monotonic() + offset)
-            self.write(ZERO_COMMAND)
-            if self._sdo_lock.acquire(blocking=False):
-                try:
-                    if pending[0]():
-                        pending.pop(0)
-                finally:
-                    self._sdo_lock.release()
-            elif spare <= 0:
-                return False
-            else:
-                spare -= 1
-            deadline += period
-            time.sleep(max(0.0, deadline - time.monotonic()))
-        return True
+        try:
+            while True:
+                js = self.read(time.monotonic() + offset)
+                for ev in js.events:
+                    if ev not in carry:
+                        carry.append(ev)
+                self.write(ZERO_COMMAND)
+                if helper is None:
+                    helper = threading.Thread(target=worker, name="hal-idle-rate-sdo", daemon=True)
+                    helper.start()
+                deadline += period
+                time.sleep(max(0.0, deadline - time.monotonic()))
+                if done.is_set():
+                    break
+        finally:
+            if helper is not None:
+                helper.join()
+            self._events.extend(carry)
+        return ok[0]
 
     def begin_enable(self) -> None:
         if self._idle_sync:
