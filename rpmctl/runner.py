@@ -30,8 +30,11 @@ supervision (``enter_idle_rate()``: 0x1006 = 0, one SDO per cycle at the full ra
 heartbeat still goes out from each read() when due (the rate is validated against the drives'
 heartbeat consumer time and the loop's stall limit).  When anything is asked (an enable, a plan,
 a reset) or a drive is no longer seen disabled, the runner returns to the full rate and the
-hardware restores 0x1006 (``leave_idle_rate()``) before the loop takes the request: an enable
-from idle waits at most one idle period plus those SDO writes.  Idle cycles are counted apart
+hardware restores 0x1006 (``leave_idle_rate()``, the SDOs beside cycles at the full rate) before
+the loop takes the request: a request from another thread ends the idle sleep at once (the loop's
+request_*() set an Event), so an enable from idle waits for the wake-up and those SDOs only; the
+loop keeps an enable pending while the hardware is at the idle rate.  A restore that failed (the
+loop faults ``idle_rate``) is tried again at the next enable.  Idle cycles are counted apart
 (``RunStats.idle_cycles``, ``idle_s``): they are neither missed cycles nor in the lateness
 figures.  In lockstep the idle rate does not apply (the simulated clock advances only with the
 cycles; nothing runs between them).

@@ -363,3 +363,63 @@ def test_a_restore_sdo_that_times_out_stops_neither_sync_nor_the_heartbeat(machi
     for d in rig.sim.drives:
         assert not d.sync_lost and not d.hb_lost and not {0x8700, 0x8130} & set(d.emcy_sent), (d.spec.node_id, d.emcy_sent)
     assert [d.sync_period_us for d in rig.sim.drives] == [period_us] * 3
+
+
+def test_a_drive_that_reboots_is_a_drive_fault_and_gets_no_restore(machine):
+    """Review R5: a boot-up message after commissioning (here an NMT reset from another node, as
+    a power glitch would give) is a DRIVE_FAULT in every state, the HAL refuses an enable and
+    leave_idle_rate() does not write 0x1006 to the drive at its defaults."""
+    rig, loop, runner, spy = machine
+    hw = rig.hardware
+    other = rig.sim.network.bus._hub.bus(channel="other")
+    st = {"t": None, "sent": None}
+
+    def until():
+        now = time.monotonic()
+        if st["sent"] is None:
+            if runner.idle:
+                st["t"] = st["t"] or now
+                if now - st["t"] > 0.3:
+                    st["sent"] = now
+                    other.send(can.Message(arbitration_id=0, data=bytes([0x81, 2]), is_extended_id=False))
+            return False
+        return loop.mode is Mode.FAULT or now - st["sent"] > 2.0
+
+    try:
+        runner.run(until, max_s=10.0)
+        assert loop.mode is Mode.FAULT and loop.fault.reason == "drive_fault", loop.fault
+        assert "node 2" in loop.fault.detail and "rebooted" in loop.fault.detail
+        assert not runner.idle and hw.at_idle_rate  # nodes 1 and 3 restored, node 2 left as it booted
+        assert [d.sync_period_us for d in rig.sim.drives] == [1000, 0, 1000]
+        with pytest.raises(LifecycleError, match="rebooted"):
+            hw.begin_enable()
+        # a fault reset does not hide it: the next cycles report it again
+        loop.request_reset(runner.now)
+        runner.run(lambda: loop.mode is not Mode.RESETTING and not loop._req_reset and loop.cycle > 0, max_s=3.0)
+        runner.run(lambda: loop.mode is Mode.FAULT, max_s=3.0)
+        assert loop.mode is Mode.FAULT and "rebooted" in loop.fault.detail
+    finally:
+        other.shutdown()
+
+
+def test_the_events_of_the_idle_rate_cycles_reach_the_loop(machine):
+    """Review R4: the HAL cycles by itself while the idle-rate SDOs go; an event read then (a
+    heartbeat loss, an EMCY warning) is kept for the loop's next read, once."""
+    from rpmctl_hal.types import HalEvent, HalEventKind
+
+    rig, loop, runner, spy = machine
+    hw = rig.hardware
+    for _ in range(3):
+        hw.read(time.monotonic())
+        hw.write(ZERO_COMMAND)
+        time.sleep(0.001)
+    ev = HalEvent(HalEventKind.DRIVE_WARNING, 3, 0x4210, "temperature (test)", "warning")
+
+    def task():  # as an EMCY callback would queue it while the SDOs go
+        hw._events.append(ev)
+        time.sleep(0.005)  # a few cycles read it meanwhile
+
+    assert hw._cycle_with_tasks([task, lambda: None])
+    assert list(hw.read(time.monotonic()).events).count(ev) == 1
+    hw.write(ZERO_COMMAND)
+    assert ev not in hw.read(time.monotonic() + 0.001).events

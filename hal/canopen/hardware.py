@@ -155,6 +155,11 @@ def _broken_send(msg, timeout=None):
     raise can.CanOperationError("injected send_error: the bus refuses to send")
 
 
+REBOOTED = ("rebooted: a boot-up message after commissioning (power glitch, watchdog or an NMT reset from "
+            "elsewhere); commissioning lost (PDO mapping, SYNC and heartbeat supervision at the drive's defaults): "
+            "shut down and configure again")
+
+
 class CanopenHardware(Hardware):
     def __init__(self, config: CanopenConfig, bus: Optional[can.BusABC] = None):
         super().__init__()
@@ -177,6 +182,8 @@ class CanopenHardware(Hardware):
         self._hb_state = [None] * n
         self._hb_lost_reported = [False] * n
         self._boot = [threading.Event() for _ in range(n)]
+        self._commissioned = False  # configure() done: a boot-up message from now on is a reboot
+        self._rebooted: set = set()  # drive indexes that sent a boot-up since commissioning
         self._events: collections.deque[HalEvent] = collections.deque(maxlen=256)
         self._emcy_pending: collections.deque = collections.deque(maxlen=256)  # (drive index, code, register)
         self._emcy_deferred: list = []  # EMCYs of a cycle without that drive's TPDO: decided at the next
@@ -231,6 +238,8 @@ class CanopenHardware(Hardware):
         from .commission import commission_drive, load_od
 
         cfg = self.config
+        self._commissioned = False
+        self._rebooted = set()
         ods = [load_od(cfg.eds, spec.node_id) for spec in cfg.drives]  # a bad EDS fails before the bus opens
         net = canopen.Network(self._bus)
         net.NOTIFIER_CYCLE = 0.1  # the notifier's recv timeout: bounds how long disconnect() waits
@@ -303,6 +312,7 @@ class CanopenHardware(Hardware):
         self._emcy_pending.clear()
         self._emcy_deferred = []
         self._emcy_last = [0] * len(self.nodes)
+        self._commissioned = True
         log.info("CANopen: %d drives operational", len(self.nodes))
 
     def _state_at_start(self, spec: DriveSpec, node) -> dict:
@@ -376,6 +386,14 @@ class CanopenHardware(Hardware):
             self._hb_state[i] = state
             if state == 0:
                 self._boot[i].set()
+                if self._commissioned and i not in self._rebooted:
+                    # after commissioning only a reboot sends one (a power glitch, a watchdog, an NMT
+                    # reset from elsewhere): the drive is back at its defaults (PRE-OPERATIONAL,
+                    # default PDOs, 0x1006 and 0x1016 as in its EDS): read() reports it in every
+                    # state from now on, until configure() runs again
+                    self._rebooted.add(i)
+                    log.error("node %d rebooted (boot-up message after commissioning): commissioning lost",
+                              self.config.drives[i].node_id)
 
         return cb
 
@@ -499,7 +517,7 @@ class CanopenHardware(Hardware):
         s0, s1, s2 = states = (dec(sw[0]), dec(sw[1]), dec(sw[2]))
         mono = self._now if self.config.lockstep else time.monotonic()
         limit = self._hb_limit_s
-        if not (self._events or self._emcy_pending or self._emcy_deferred) and self._cycles % 100:
+        if not (self._events or self._emcy_pending or self._emcy_deferred or self._rebooted) and self._cycles % 100:
             # the quiet cycle, decided exactly as the full pass below would decide it: nothing
             # queued, every heartbeat within its limit with no loss reported, no drive in FAULT
             # and, while ACTIVE, every drive with a TPDO enabled and every drive OPERATIONAL
@@ -541,6 +559,8 @@ class CanopenHardware(Hardware):
             ev.append(HalEvent(HalEventKind.DRIVE_WARNING, w.node, code,
                                f"{w.meaning} (EMCY, error register 0x{register:02X}; the drive did not fault)",
                                "warning"))
+        for i in sorted(self._rebooted):  # (sorted: a copy made in C, safe against the callback thread)
+            ev.append(HalEvent(HalEventKind.DRIVE_FAULT, drives[i].node_id, 0, REBOOTED))
         for i, spec in enumerate(self.config.drives):
             last = self._hb_last[i]
             if last is not None and mono - last > limit:
@@ -853,6 +873,9 @@ class CanopenHardware(Hardware):
         tasks = []
         for i, period_us in sorted(self._idle_sync.items()):
             node = self.nodes[i]
+            if i in self._rebooted:  # not on a drive at its defaults: nothing it watches is ours
+                errors.append(f"node {node.id}: rebooted since commissioning (commissioning lost): 0x1006 not restored")
+                continue
 
             def write(node=node, period_us=period_us):
                 try:
@@ -882,6 +905,9 @@ class CanopenHardware(Hardware):
         if errors or self._idle_sync:
             raise HalOperationError("leaving the idle rate: SYNC supervision not restored: " + "; ".join(errors))
         log.info("idle rate left: SYNC supervision (0x1006) restored")
+
+    def _rebooted_nodes(self) -> list:
+        return sorted(self.config.drives[i].node_id for i in self._rebooted)
 
     def _cycle_with_tasks(self, tasks) -> bool:
         """Real time: the SDO ``tasks`` run one after the other on a helper thread, each holding
@@ -941,6 +967,9 @@ class CanopenHardware(Hardware):
         return ok[0]
 
     def begin_enable(self) -> None:
+        if self._rebooted:
+            raise LifecycleError(f"begin_enable(): node(s) {self._rebooted_nodes()} rebooted since commissioning "
+                                 "(commissioning lost): configure again")
         if self._idle_sync:
             raise LifecycleError("begin_enable() at the idle rate: the drives' SYNC supervision (0x1006) is off; "
                                  "leave_idle_rate() first")
