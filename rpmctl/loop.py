@@ -236,6 +236,7 @@ class ControlLoop:
         self._disable_after_stop = False
         self._driver = None  # a Runner registers itself: the blocking wrappers (enable(), ...) cycle through it
         self._waker: Optional[Callable[[], None]] = None  # set by a Runner: wakes it from an idle-rate sleep
+        self._enable_after = -1  # a pending enable is taken only by a cycle after this one (pause_ended())
         self._snap: tuple = ()
         # safety state
         self._stale = [0, 0, 0]
@@ -324,11 +325,23 @@ class ControlLoop:
         self._wake()
         return ticket
 
+    def pause_ended(self) -> None:
+        """The loop's thread did blocking work between two cycles (the runner's idle-rate restore,
+        SDOs for up to a few hundred ms): the last reading is that old, so a pending enable waits
+        for the next cycle's fresh one (taken a cycle later, not refused as 'not cycling').  Loop
+        thread."""
+        self._enable_after = self.cycle + 1
+
     def _wake(self) -> None:
         """After a request (any thread): a runner sleeping through an idle-rate period wakes now."""
         w = self._waker
         if w is not None:
             w()
+
+    def wake(self) -> None:
+        """Any thread: a runner sleeping through an idle-rate period runs its next cycle now (for
+        work handed to a listener, e.g. a call posted for the loop's thread).  Harmless otherwise."""
+        self._wake()
 
     def snapshot(self) -> dict:
         """A small dict for other threads: the state at the end of the last cycle (consistent:
@@ -587,9 +600,10 @@ class ControlLoop:
                     self._begin_stop(now, "disable")
             elif self.mode is Mode.ENABLING:
                 self._begin_disable(now)
-        if self._req_enable and not (self.mode is Mode.IDLE and getattr(self.hw, "at_idle_rate", False)):
+        if self._req_enable and not (self.mode is Mode.IDLE and (self.cycle <= self._enable_after
+                                                                  or getattr(self.hw, "at_idle_rate", False))):
             # (at the idle rate the request stays pending: the runner restores the drives' SYNC
-            # supervision first, leave_idle_rate(), and a later cycle takes it; never in lockstep)
+            # supervision first, leave_idle_rate(), and a cycle after that takes it; never in lockstep)
             self._req_enable = False
             if self.mode is Mode.IDLE:
                 why = self._readiness(now)

@@ -449,8 +449,10 @@ class Runner:
                     if delay > 0:
                         if wakeable:
                             self._wake.clear()
-                            if loop.quiescent():
-                                self._wake.wait(delay * 1e-9)
+                            if loop.quiescent() and self._wake.wait(delay * 1e-9):
+                                # woken early (a request, or loop.wake(): a call posted for a
+                                # listener): this idle cycle goes now, the idle grid from here
+                                self._next_ns = min(self._next_ns, mono())
                         else:
                             sleep(delay * 1e-9)
                     if not loop.quiescent():
@@ -547,6 +549,9 @@ class Runner:
             if fault is not None:
                 fault(self.now, "idle_rate", str(err))
         self._reanchor()
+        ended = getattr(self.loop, "pause_ended", None)
+        if ended is not None:
+            ended()
         self.loop.event(self.now, "info", f"full rate again ({why})")
 
     def _reanchor(self) -> None:

@@ -423,3 +423,66 @@ def test_the_events_of_the_idle_rate_cycles_reach_the_loop(machine):
     assert list(hw.read(time.monotonic()).events).count(ev) == 1
     hw.write(ZERO_COMMAND)
     assert ev not in hw.read(time.monotonic() + 0.001).events
+
+
+def test_drives_that_answer_sdo_slowly_keep_their_sync_watch_through_enter_and_leave(machine, profile):
+    """Review D3 (scenario B), scaled to this build's 50 ms SYNC window: every drive answers each
+    0x1006 SDO (write and read-back) 80 ms late.  The SDOs go beside the cycle, so a drive that
+    watches SYNC (before the clear, right after its restore) never misses its window."""
+    rig, loop, runner, spy = machine
+    hw = rig.hardware
+    period_us = int(round(profile.period_s * 1e6))
+    window_s = min(d.spec.sync_loss_periods for d in rig.sim.drives) * profile.period_s
+    delay_s = 0.08
+    assert delay_s > window_s  # one SDO on the loop thread would have stopped SYNC for longer than the window
+    for node in hw.nodes:
+        def slow(fn):
+            def call(idx, sub, *a, **k):
+                if idx == 0x1006:
+                    time.sleep(delay_s)
+                return fn(idx, sub, *a, **k)
+            return call
+        node.sdo.download, node.sdo.upload = slow(node.sdo.download), slow(node.sdo.upload)
+    st = {"t": None, "t_req": None}
+
+    def until():
+        now = time.monotonic()
+        if st["t_req"] is None:
+            if runner.idle:
+                st["t"] = st["t"] or now
+                if now - st["t"] > 0.3:
+                    st["t_req"] = now
+                    later(lambda: loop.request_enable(runner.now))
+            return False
+        return loop.mode in (Mode.HOLD, Mode.FAULT)
+
+    runner.run(until, max_s=15.0)
+    assert loop.mode is Mode.HOLD, loop.fault
+    assert runner.stats.idle_entries == 1
+    assert [d.sync_period_us for d in rig.sim.drives] == [period_us] * 3
+    for d in rig.sim.drives:
+        assert not d.sync_lost and not d.hb_lost and not {0x8700, 0x8130} & set(d.emcy_sent), (d.spec.node_id, d.emcy_sent)
+
+
+def test_loop_wake_runs_the_next_idle_cycle_at_once(machine):
+    """Work handed to a listener (the daemon's engine posts its calls so) need not wait for the
+    rest of the idle period: loop.wake() from another thread ends the idle sleep."""
+    rig, loop, runner, spy = machine
+    st = {"posted": None, "delays": [], "last_idle_step": None}
+
+    def listener(lp, now, js, est):
+        t = time.monotonic()
+        if st["posted"] is not None:
+            st["delays"].append(t - st["posted"])
+            st["posted"] = None
+        elif runner.idle and len(st["delays"]) < 7 and "timer" not in st:
+            def post():
+                st["posted"] = time.monotonic()
+                loop.wake()
+                del st["timer"]
+            st["timer"] = later(post, 0.002)  # early in the 20 ms idle sleep that follows
+
+    loop.listeners.append(listener)
+    runner.run(lambda: len(st["delays"]) >= 7 or loop.mode is Mode.FAULT, max_s=10.0)
+    assert loop.mode is Mode.IDLE and runner.idle is False  # (the run ended: full rate again)
+    assert sorted(st["delays"])[3] < 0.008, st["delays"]  # not the ~18 ms left of the idle period

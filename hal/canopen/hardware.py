@@ -1025,9 +1025,28 @@ class CanopenHardware(Hardware):
     def _end_sync_supervision(self) -> None:
         """The drives are confirmed off: before SYNC stops for good, 0x1006 = 0 on every drive
         that watches SYNC (else it reports a SYNC loss, 0x8700, and faults once the master is
-        gone).  One SDO write per cycle, so that SYNC keeps its schedule meanwhile."""
+        gone).  SYNC keeps its schedule meanwhile: in real time the SDOs go beside the cycles
+        (``_cycle_with_tasks``: a slow drive's SDO does not stop the SYNC the others still watch),
+        in lockstep one SDO write per cycle."""
         todo = [i for i, rep in enumerate(self.commissioning) if rep.get("sync_period_us_raw")]
         if not todo or self._send_broken:
+            return
+        if not self.config.lockstep and self.network is not None:
+            def clear(i):
+                def task():
+                    node = self.nodes[i]
+                    try:
+                        node.sdo.download(0x1006, 0, struct.pack("<I", 0))
+                        self.commissioning[i]["sync_period_us_raw"] = 0
+                    except (SdoAbortedError, SdoCommunicationError, can.CanError, OSError) as err:
+                        log.warning("node %d: clearing 0x1006 (SYNC supervision): %s", node.id, err)
+                return task
+
+            try:
+                if not self._cycle_with_tasks([clear(i) for i in todo]):
+                    log.warning("shutdown: another thread kept the SDO channel busy: 0x1006 left on some drives")
+            except HalOperationError as err:
+                log.warning("shutdown: %s", err)
             return
 
         def done() -> bool:
