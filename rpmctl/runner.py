@@ -288,6 +288,7 @@ class Runner:
         self.idle = False  # cycling at the idle rate now
         self._quiet_since: Optional[float] = None  # loop time since which the loop has been quiescent
         self._idle_t0 = 0.0
+        self._idle_retry_s = 10.0  # after a failed enter_idle_rate(): quiet this much longer before the next try
         self._wake = threading.Event()  # set by the loop's request_*() and submit(): ends an idle-rate sleep
         if hasattr(loop, "_driver"):
             loop._driver = self  # the loop's blocking wrappers (enable(), disable()) cycle through here
@@ -524,8 +525,12 @@ class Runner:
             ok = False
         self._reanchor()
         if not ok:
-            self._quiet_since = self.now + 10.0  # try again in 10 s (or at the next quiet stretch)
+            # try again later (or at the next quiet stretch): 10 s, then twice as long each time
+            # up to 10 min (a drive that refuses 0x1006 in OPERATIONAL refuses it every time)
+            self._quiet_since = self.now + self._idle_retry_s
+            self._idle_retry_s = min(2.0 * self._idle_retry_s, 600.0)
             return
+        self._idle_retry_s = 10.0
         self.idle = True
         self._idle_t0 = self.now
         self.stats.idle_entries += 1

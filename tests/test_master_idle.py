@@ -486,3 +486,17 @@ def test_loop_wake_runs_the_next_idle_cycle_at_once(machine):
     runner.run(lambda: len(st["delays"]) >= 7 or loop.mode is Mode.FAULT, max_s=10.0)
     assert loop.mode is Mode.IDLE and runner.idle is False  # (the run ended: full rate again)
     assert sorted(st["delays"])[3] < 0.008, st["delays"]  # not the ~18 ms left of the idle period
+
+
+def test_a_refused_idle_rate_is_tried_again_less_and_less_often(machine, monkeypatch):
+    """A drive that refuses 0x1006 writes (some do, in OPERATIONAL) makes the HAL log a warning at
+    each try: 10 s, then twice as long each time (review nit)."""
+    rig, loop, runner, spy = machine
+    tries = []
+    monkeypatch.setattr(rig.hardware, "enter_idle_rate", lambda: tries.append(runner.now) or False)
+    monkeypatch.setattr(loop, "quiescent", lambda: True)
+    for k in range(20000):  # 200 s of loop time
+        runner.now = k * 0.01
+        runner._idle_rate_step()
+    gaps = [round(b - a) for a, b in zip(tries, tries[1:])]
+    assert tries[0] == pytest.approx(0.2) and gaps == [10, 20, 40, 80] and not runner.idle

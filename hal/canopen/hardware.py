@@ -925,11 +925,15 @@ class CanopenHardware(Hardware):
         offset = (self._last_now - self._last_mono) if self._last_now is not None and self._last_mono is not None else 0.0
         busy_s = self.config.idle_sdo_busy_s
         done = threading.Event()
+        stop = threading.Event()  # this thread's read() or write() raised: no further SDO
         ok = [True]
 
         def worker():
             try:
                 for task in tasks:
+                    if stop.is_set():
+                        ok[0] = False
+                        return
                     if not self._sdo_lock.acquire(timeout=busy_s):
                         ok[0] = False
                         return
@@ -960,6 +964,9 @@ class CanopenHardware(Hardware):
                 time.sleep(max(0.0, deadline - time.monotonic()))
                 if done.is_set():
                     break
+        except BaseException:
+            stop.set()
+            raise
         finally:
             if helper is not None:
                 helper.join()
