@@ -500,3 +500,17 @@ def test_a_refused_idle_rate_is_tried_again_less_and_less_often(machine, monkeyp
         runner._idle_rate_step()
     gaps = [round(b - a) for a, b in zip(tries, tries[1:])]
     assert tries[0] == pytest.approx(0.2) and gaps == [10, 20, 40, 80] and not runner.idle
+
+
+def test_the_bus_state_is_checked_every_100_ms_at_the_idle_rate_too(machine):
+    """Review nit: every 100 cycles was 2 s at 50 Hz; at the idle rate it is every 5 cycles."""
+    rig, loop, runner, spy = machine
+    hw = rig.hardware
+    for _ in range(3):
+        hw.read(time.monotonic())
+        hw.write(ZERO_COMMAND)
+        time.sleep(0.001)
+    assert hw._bus_every == 100
+    assert hw.enter_idle_rate() and hw._bus_every == 5
+    hw.leave_idle_rate()
+    assert hw._bus_every == 100

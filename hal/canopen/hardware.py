@@ -184,6 +184,9 @@ class CanopenHardware(Hardware):
         self._boot = [threading.Event() for _ in range(n)]
         self._commissioned = False  # configure() done: a boot-up message from now on is a reboot
         self._rebooted: set = set()  # drive indexes that sent a boot-up since commissioning
+        # the bus state (error passive, bus off) is checked every this many cycles: 100 ms at the
+        # full rate (100 at 1 kHz), 5 at the idle rate (100 ms at 50 Hz, not 2 s)
+        self._bus_every = 100
         self._events: collections.deque[HalEvent] = collections.deque(maxlen=256)
         self._emcy_pending: collections.deque = collections.deque(maxlen=256)  # (drive index, code, register)
         self._emcy_deferred: list = []  # EMCYs of a cycle without that drive's TPDO: decided at the next
@@ -517,7 +520,7 @@ class CanopenHardware(Hardware):
         s0, s1, s2 = states = (dec(sw[0]), dec(sw[1]), dec(sw[2]))
         mono = self._now if self.config.lockstep else time.monotonic()
         limit = self._hb_limit_s
-        if not (self._events or self._emcy_pending or self._emcy_deferred or self._rebooted) and self._cycles % 100:
+        if not (self._events or self._emcy_pending or self._emcy_deferred or self._rebooted) and self._cycles % self._bus_every:
             # the quiet cycle, decided exactly as the full pass below would decide it: nothing
             # queued, every heartbeat within its limit with no loss reported, no drive in FAULT
             # and, while ACTIVE, every drive with a TPDO enabled and every drive OPERATIONAL
@@ -584,7 +587,7 @@ class CanopenHardware(Hardware):
                 ev.append(HalEvent(HalEventKind.DRIVE_FAULT, spec.node_id, self._emcy_last[i],
                                    f"left NMT OPERATIONAL by itself (heartbeat state {self._hb_state[i]}): no PDO taken"))
 
-        if self._cycles % 100 == 0 and self.network is not None:
+        if self._cycles % self._bus_every == 0 and self.network is not None:
             try:
                 state = self.network.bus.state
             except (NotImplementedError, AttributeError, can.CanError):
@@ -823,8 +826,8 @@ class CanopenHardware(Hardware):
 
     def enter_idle_rate(self) -> bool:
         """INACTIVE with every drive confirmed disabled (a fresh statusword, no torque, no fault):
-        0x1006 = 0 on each drive that watches SYNC, one SDO write per cycle at the full rate (SYNC
-        keeps its schedule meanwhile).  True when done; False, with the drives as they were, when
+        0x1006 = 0 on each drive that watches SYNC, the SDOs beside cycles at the full rate (SYNC
+        keeps its schedule meanwhile: ``_cycle_with_tasks``).  True when done; False, with the drives as they were, when
         they are not all confirmed disabled, in lockstep, or a write failed."""
         if self.config.lockstep or self._state is not Lifecycle.INACTIVE or self.network is None or self._send_broken:
             return False
@@ -834,6 +837,7 @@ class CanopenHardware(Hardware):
         todo = [(i, rep["sync_period_us_raw"]) for i, rep in enumerate(self.commissioning)
                 if rep.get("sync_period_us_raw") and i not in self._idle_sync]
         if not todo:
+            self._bus_every = 5
             return True
         failed = []
 
@@ -858,15 +862,17 @@ class CanopenHardware(Hardware):
             except HalOperationError as err:
                 log.error("%s", err)
             return False
+        self._bus_every = 5
         log.info("idle rate: SYNC supervision (0x1006) off on nodes %s while every drive is disabled",
                  [self.nodes[i].id for i in self._idle_sync] or "none")
         return True
 
     def leave_idle_rate(self) -> None:
         """Back to the full rate before any enable: cycles at the full period first, then 0x1006
-        = the period again on each drive that watched SYNC, one SDO write per cycle, each read
-        back.  Raises HalOperationError naming the drive when one could not be restored (its
+        = the period again on each drive that watched SYNC, each read back, the SDOs beside the
+        cycles (``_cycle_with_tasks``); a drive rebooted since commissioning is not written.  Raises HalOperationError naming the drive when one could not be restored (its
         0x1006 stays 0: the loop faults rather than enable a drive that does not watch SYNC)."""
+        self._bus_every = 100
         if not self._idle_sync:
             return
         errors = []
