@@ -717,8 +717,9 @@ def cmd_sim(args) -> int:
         script = FaultScript(FaultEvent.parse(s) for s in args.fault)
     except ValueError as err:
         raise ConfigError(f"--fault: {err}") from None
-    bus = {"interface": "socketcand", "channel": "can0", "host": hub.address[0], "port": hub.port, "tcp_tune": True}
-    sim = build_simulator(profile, build, clock="realtime", bus_kwargs_=bus, faults=script)
+    # the simulated drives sit on the hub itself: a TCP client's frame reaches them in the hub's
+    # thread for that client, their answers go straight back (no second TCP client in here)
+    sim = build_simulator(profile, build, clock="realtime", bus_kwargs_={}, bus=hub.local_bus(), faults=script)
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())

@@ -8,6 +8,13 @@ simulator and the master connect to it exactly as they would to a real socketcan
 
 Frames are relayed in the order each client sent them; there is no arbitration or bit
 timing (bus load is computed, not observed).
+
+The simulator of ``rpmctl sim --listen`` sits on the hub itself (``hub.local_bus()``): a
+frame from a TCP client reaches the simulated drives in the hub's thread for that client,
+and their answers go straight out to the TCP clients.  Two TCP hops per exchange instead
+of four (the simulator as a socketcand client of its own server), and no second parser:
+measured at 1 kHz, SYNC -> three TPDOs back at the master p50 ~650 us through the client,
+which faulted ``stale_tpdo`` within a second.
 """
 
 from __future__ import annotations
@@ -17,6 +24,8 @@ import socket
 import threading
 import time
 from typing import Optional
+
+import can
 
 log = logging.getLogger(__name__)
 
@@ -113,6 +122,18 @@ class _Client:
             self.send("< echo >")
 
 
+class _ToClients(can.Listener):
+    """The in-process nodes' frames, out to the TCP clients."""
+
+    def __init__(self, hub: "SocketcandHub"):
+        self.hub = hub
+
+    def on_message_received(self, msg: can.Message) -> None:
+        if msg.is_error_frame or msg.is_remote_frame:
+            return
+        self.hub._relay(None, msg.arbitration_id, msg.is_extended_id, bytes(msg.data))
+
+
 class SocketcandHub:
     """The wire: relays each client's frames to all the others."""
 
@@ -126,6 +147,22 @@ class SocketcandHub:
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self.frames = 0
+        self._local = None  # LoopbackHub of the in-process nodes (local_bus())
+        self._bridge = None  # its bus on which the TCP clients' frames enter
+
+    def local_bus(self, channel: str = "sim"):
+        """A python-can bus for an in-process node on this wire (the simulator): it receives
+        every TCP client's frames synchronously, in the hub's thread for that client, and what
+        it sends goes to every TCP client.  Error and remote frames are not carried (the
+        socketcand protocol's rawmode frames are data frames)."""
+        from .loopback import LoopbackHub
+
+        with self._lock:
+            if self._local is None:
+                self._local = LoopbackHub()
+                self._bridge = self._local.bus(channel="socketcand-bridge")
+                self._bridge.attach([_ToClients(self)])
+        return self._local.bus(channel=channel)
 
     def start(self) -> "SocketcandHub":
         srv = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
@@ -161,13 +198,18 @@ class SocketcandHub:
         with self._lock:
             self._clients = [x for x in self._clients if x is not c]
 
-    def _relay(self, sender: _Client, can_id: int, extended: bool, data: bytes) -> None:
+    def _relay(self, sender: Optional[_Client], can_id: int, extended: bool, data: bytes) -> None:
+        """A frame from ``sender`` (None: an in-process node) to every other client and, from
+        a TCP client, to the in-process nodes."""
         self.frames += 1
         ident = f"{can_id:08X}" if extended else f"{can_id:03X}"
         text = f"< frame {ident} {time.time():.6f} {data.hex().upper()} >"
         for c in self._clients:
             if c is not sender and c.opened and c.alive:
                 c.deliver(text)
+        bridge = self._bridge
+        if bridge is not None and sender is not None:
+            bridge.send(can.Message(arbitration_id=can_id, is_extended_id=extended, data=data))
 
     def stop(self) -> None:
         self._stop.set()
