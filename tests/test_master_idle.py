@@ -514,3 +514,26 @@ def test_the_bus_state_is_checked_every_100_ms_at_the_idle_rate_too(machine):
     assert hw.enter_idle_rate() and hw._bus_every == 5
     hw.leave_idle_rate()
     assert hw._bus_every == 100
+
+
+def test_a_shutdown_with_slow_drives_keeps_the_heartbeat_until_each_consumer_is_off(machine, profile):
+    """The goodbye (0x1006, then 0x1016 = 0 on each drive) goes beside the cycles in real time:
+    drives answering each of those SDOs 100 ms late (3 x 100 ms > the 250 ms consumer time)
+    still hear the master heartbeat until their consumer is off, and none reports 0x8130."""
+    rig, loop, runner, spy = machine
+    hw = rig.hardware
+    for node in hw.nodes:
+        def slow(fn):
+            def call(idx, sub, *a, **k):
+                if idx in (0x1006, 0x1016):
+                    time.sleep(0.1)
+                return fn(idx, sub, *a, **k)
+            return call
+        node.sdo.download = slow(node.sdo.download)
+    runner.run(lambda: loop.cycle >= 200, max_s=5.0)
+    assert loop.mode is Mode.IDLE and loop.not_ready is None
+    hw.shutdown()
+    time.sleep(0.4)  # the drives' consumers would have fired by now
+    for d in rig.sim.drives:
+        assert d.consumer_time_s == 0 and d.sync_period_us == 0, d.spec.node_id
+        assert not d.sync_lost and not d.hb_lost and not {0x8700, 0x8130} & set(d.emcy_sent), (d.spec.node_id, d.emcy_sent)

@@ -1083,11 +1083,26 @@ class CanopenHardware(Hardware):
         self.keepalive_between_runs(False)
         if self.network is not None:
             if confirmed_off:
-                for node in self.nodes:
-                    try:  # an orderly goodbye: the drives stop watching us instead of faulting
-                        node.sdo.download(0x1016, 1, struct.pack("<I", 0))
-                    except (SdoAbortedError, SdoCommunicationError, can.CanError, OSError) as err:
-                        log.warning("node %d: clearing 0x1016: %s", node.id, err)
+                def clear(node):
+                    def task():
+                        try:  # an orderly goodbye: the drives stop watching us instead of faulting
+                            node.sdo.download(0x1016, 1, struct.pack("<I", 0))
+                        except (SdoAbortedError, SdoCommunicationError, can.CanError, OSError) as err:
+                            log.warning("node %d: clearing 0x1016: %s", node.id, err)
+                    return task
+
+                tasks = [clear(node) for node in self.nodes]
+                cycled = False
+                if not self.config.lockstep and not self._send_broken:
+                    # in real time beside the cycles: the master heartbeat goes on while slow drives
+                    # answer (serial SDOs paused it for their total time, near the consumer's)
+                    try:
+                        cycled = self._cycle_with_tasks(tasks)
+                    except HalOperationError as err:
+                        log.warning("shutdown: %s", err)
+                if not cycled:
+                    for task in tasks:
+                        task()
                 try:
                     for node in self.nodes:
                         node.nmt.send_command(0x80)  # PRE-OPERATIONAL: no more PDOs
