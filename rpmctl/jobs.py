@@ -309,6 +309,9 @@ class ThreadedEngine(Engine):
         """Queue ``fn(loop, now)`` for the next cycle without waiting."""
         fut = fut or cf.Future()
         self._calls.put((fn, fut))
+        wake = getattr(self.loop, "wake", None)
+        if wake is not None:  # at the idle rate: the next cycle now, not up to an idle period later
+            wake()
         return fut
 
     def call(self, fn, timeout_s: float = 5.0):

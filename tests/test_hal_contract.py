@@ -49,9 +49,13 @@ def make(request, profile, build):
 
 
 def cycles(hw, n, torque=None, period=1e-3, realtime=False):
+    """``n`` cycles; ``realtime``: paced by sleeping, on the wall clock (the HAL's clock in real
+    time: the master heartbeat is due by it, and a loaded machine's slow sleeps must not make
+    k * period run behind the drives' heartbeat consumers)."""
     js = None
+    t0 = time.monotonic()
     for k in range(n):
-        js = hw.read(k * period)
+        js = hw.read(time.monotonic() - t0 if realtime else k * period)
         if torque is not None:
             hw.write(JointCommand(torque))
         if realtime:
