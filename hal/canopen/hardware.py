@@ -30,6 +30,7 @@ meanwhile).
 from __future__ import annotations
 
 import collections
+import functools
 import logging
 import struct
 import threading
@@ -1044,34 +1045,25 @@ class CanopenHardware(Hardware):
         todo = [i for i, rep in enumerate(self.commissioning) if rep.get("sync_period_us_raw")]
         if not todo or self._send_broken:
             return
-        if not self.config.lockstep and self.network is not None:
-            def clear(i):
-                def task():
-                    node = self.nodes[i]
-                    try:
-                        node.sdo.download(0x1006, 0, struct.pack("<I", 0))
-                        self.commissioning[i]["sync_period_us_raw"] = 0
-                    except (SdoAbortedError, SdoCommunicationError, can.CanError, OSError) as err:
-                        log.warning("node %d: clearing 0x1006 (SYNC supervision): %s", node.id, err)
-                return task
-
-            try:
-                if not self._cycle_with_tasks([clear(i) for i in todo]):
-                    log.warning("shutdown: another thread kept the SDO channel busy: 0x1006 left on some drives")
-            except HalOperationError as err:
-                log.warning("shutdown: %s", err)
-            return
-
-        def done() -> bool:
-            if not todo:
-                return True
-            i = todo.pop(0)
+        def clear(i: int) -> None:
             node = self.nodes[i]
             try:
                 node.sdo.download(0x1006, 0, struct.pack("<I", 0))
                 self.commissioning[i]["sync_period_us_raw"] = 0
             except (SdoAbortedError, SdoCommunicationError, can.CanError, OSError) as err:
                 log.warning("node %d: clearing 0x1006 (SYNC supervision): %s", node.id, err)
+
+        if not self.config.lockstep and self.network is not None:
+            try:
+                if not self._cycle_with_tasks([functools.partial(clear, i) for i in todo]):
+                    log.warning("shutdown: another thread kept the SDO channel busy: 0x1006 left on some drives")
+            except HalOperationError as err:
+                log.warning("shutdown: %s", err)
+            return
+
+        def done() -> bool:
+            if todo:
+                clear(todo.pop(0))
             return not todo
 
         try:
