@@ -169,6 +169,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--listen", default="127.0.0.1:29536", metavar="HOST:PORT",
                    help="socketcand-protocol server address (loopback)")
     p.add_argument("--fault", action="append", default=[], metavar="SPEC")
+    p.add_argument("--rt-priority", type=_int_in(0, 98), default=70, metavar="N",
+                   help="SCHED_FIFO priority of the simulator's threads when permitted (0..98, default 70; "
+                        "0: normal scheduling): the simulated drives stand in for hardware of their own")
 
     for name, text in (("status", "show the daemon's state"), ("enable", "enable the drives (hold position)"),
                        ("disable", "ramp to zero torque and disable"), ("stop", "stop the current job"),

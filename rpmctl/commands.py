@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import sys
 import time
 from pathlib import Path
@@ -708,6 +709,15 @@ def cmd_sim(args) -> int:
 
     profile = load_profile_arg(args)
     build = C.load_sim_build(getattr(args, "sim_build", None))
+    prio = getattr(args, "rt_priority", 0)
+    if prio:  # before any thread starts: the hub's threads run the drives' SYNC handling and inherit it
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
+            rt = f"SCHED_FIFO {prio}"
+        except (PermissionError, OSError, AttributeError) as err:
+            rt = f"normal scheduling (SCHED_FIFO refused: {getattr(err, 'strerror', None) or err})"
+    else:
+        rt = "normal scheduling"
     host, _, port = args.listen.rpartition(":")
     try:
         hub = SocketcandHub((host or "127.0.0.1", int(port))).start()
@@ -727,7 +737,7 @@ def cmd_sim(args) -> int:
     try:
         sim.start()
         print(f"rpmctl sim: {build.name} on socketcand {hub.address[0]}:{hub.port} channel can0 "
-              f"(nodes {', '.join(str(d.node_id) for d in profile.drives)}); ready", flush=True)
+              f"(nodes {', '.join(str(d.node_id) for d in profile.drives)}; {rt}); ready", flush=True)
         while not stop.wait(0.01):
             for i, d in enumerate(sim.drives):
                 st = (d.state.value, d.error_code)

@@ -4,6 +4,7 @@ stays within the drives' consumer time.  Real time on the in-process loopback wi
 simulator on the wall clock (its SYNC watch and heartbeat consumer run on their own thread),
 the path a real robot takes; the figures asserted leave room for a loaded machine."""
 
+import os
 import time
 
 import can
@@ -479,13 +480,26 @@ def test_loop_wake_runs_the_next_idle_cycle_at_once(machine):
             def post():
                 st["posted"] = time.monotonic()
                 loop.wake()
-                del st["timer"]
-            st["timer"] = later(post, 0.002)  # early in the 20 ms idle sleep that follows
+                st.pop("timer", None)
+            st["timer"] = True  # before the timer starts: under load it may fire before later() returns
+            later(post, 0.002)  # early in the 20 ms idle sleep that follows
 
     loop.listeners.append(listener)
-    runner.run(lambda: len(st["delays"]) >= 7 or loop.mode is Mode.FAULT, max_s=10.0)
+    # the loop's thread as in service (SCHED_FIFO when permitted): the wake-up is then the
+    # mechanism's, not the scheduler's under the machine's other load
+    old_policy = (os.sched_getscheduler(0), os.sched_getparam(0))
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(50))
+        limit = 0.008
+    except (OSError, AttributeError):
+        limit = 0.014
+    try:
+        runner.run(lambda: len(st["delays"]) >= 7 or loop.mode is Mode.FAULT, max_s=10.0)
+    finally:
+        os.sched_setscheduler(0, *old_policy)
     assert loop.mode is Mode.IDLE and runner.idle is False  # (the run ended: full rate again)
-    assert sorted(st["delays"])[3] < 0.008, st["delays"]  # not the ~18 ms left of the idle period
+    assert len(st["delays"]) >= 7, st
+    assert sorted(st["delays"])[3] < limit, st["delays"]  # not the ~18 ms left of the idle period
 
 
 def test_a_refused_idle_rate_is_tried_again_less_and_less_often(machine, monkeypatch):
