@@ -7,40 +7,15 @@ enabled, then simulated time passes (the drives' SYNC watch and heartbeat consum
 import logging
 
 import pytest
-import yaml
 
-from rpmctl import config as C
 from rpmctl.rig import build_rig
 from rpmctl_hal import cia402
 from rpmctl_hal.canopen.hardware import CanopenHardware
-from rpmctl_hal.types import ZERO_COMMAND, JointCommand, Lifecycle
-from rpmctl_profiles import PROFILES_DIR
+from rpmctl_hal.types import Lifecycle
+
+from test_real_drives import cycle, profile_with, rigs  # noqa: F401  (the real-drive tests' helpers and fixture)
 
 S = cia402.State
-
-
-@pytest.fixture
-def rigs():
-    made = []
-    yield made
-    for r in made:
-        r.close()
-
-
-def profile_with(tmp_path, edit) -> C.RobotProfile:
-    d = yaml.safe_load((PROFILES_DIR / "robot.yaml").read_text())
-    d["drives"] = yaml.safe_load((PROFILES_DIR / "drives.yaml").read_text())["drives"]
-    d["bus"]["eds"] = str(PROFILES_DIR / "drive.eds")
-    edit(d)
-    p = tmp_path / "robot.yaml"
-    p.write_text(yaml.safe_dump(d))
-    return C.load_profile(p)
-
-
-def cycle(hw, k, torque=(0.0, 0.0, 0.0), period=1e-3):
-    js = hw.read(k * period)
-    hw.write(JointCommand(torque) if hw.state is Lifecycle.ACTIVE else ZERO_COMMAND)
-    return js
 
 
 def die_while_enabled(rig):
