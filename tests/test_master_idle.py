@@ -228,6 +228,33 @@ def flaky_restore(hw, index, failures, delay_s=0.0):
     return left
 
 
+def after_idle(runner, seconds, act, then):
+    """An until() for ``runner.run``: once the runner has cycled at the idle rate for ``seconds``,
+    ``act()`` once (a request, a frame: what arrives while idle); from then on ``then(now)``
+    decides the end.  ``until.st["t_act"]``: when ``act`` ran (time.monotonic())."""
+    st = {"t_idle": None, "t_act": None}
+
+    def until():
+        now = time.monotonic()
+        if st["t_act"] is None:
+            if runner.idle:
+                st["t_idle"] = st["t_idle"] or now
+                if now - st["t_idle"] > seconds:
+                    st["t_act"] = now
+                    act()
+            return False
+        return then(now)
+
+    until.st = st
+    return until
+
+
+def assert_drives_kept_their_watch(rig):
+    """No drive lost SYNC or the master's heartbeat, nor sent the EMCY of either."""
+    for d in rig.sim.drives:
+        assert not d.sync_lost and not d.hb_lost and not {0x8700, 0x8130} & set(d.emcy_sent), (d.spec.node_id, d.emcy_sent)
+
+
 def later(fn, s=0.005):
     """``fn`` from another thread ``s`` from now (as the daemon's socket thread would call)."""
     import threading
@@ -332,17 +359,9 @@ def test_a_restore_sdo_that_times_out_stops_neither_sync_nor_the_heartbeat(machi
     hw = rig.hardware
     period_us = int(round(profile.period_s * 1e6))
     flaky_restore(hw, 1, failures=1, delay_s=0.6)
-    st = {"t": None, "t_req": None, "t_fault": None}
+    st = {"t_fault": None}
 
-    def until():
-        now = time.monotonic()
-        if st["t_req"] is None:
-            if runner.idle:
-                st["t"] = st["t"] or now
-                if now - st["t"] > 0.3:
-                    st["t_req"] = now
-                    loop.request_enable(runner.now)
-            return False
+    def then(now):
         if st["t_fault"] is None:
             if loop.mode is Mode.FAULT:
                 st["t_fault"] = now
@@ -353,7 +372,9 @@ def test_a_restore_sdo_that_times_out_stops_neither_sync_nor_the_heartbeat(machi
             loop.request_enable(runner.now)
         return loop.mode is Mode.HOLD or (loop.mode is Mode.FAULT and "again" in st)
 
+    until = after_idle(runner, 0.3, lambda: loop.request_enable(runner.now), then)
     runner.run(until, max_s=15.0)
+    st["t_req"] = until.st["t_act"]
     assert loop.mode is Mode.HOLD, loop.fault
     assert st["t_fault"] - st["t_req"] > 0.55  # it waited for the slow drive
     sync = spy.gaps(pdo.SYNC_COB_ID, st["t_req"] + 0.01, st["t_fault"] - 0.01)
@@ -361,8 +382,7 @@ def test_a_restore_sdo_that_times_out_stops_neither_sync_nor_the_heartbeat(machi
     hb = spy.gaps(pdo.HEARTBEAT_BASE + profile.bus.master_node_id, st["t_req"] - 0.2, st["t_fault"] + 0.2)
     consumer = profile.bus.master_heartbeat_ms * profile.bus.heartbeat_timeout_factor / 1000
     assert max(hb) < consumer
-    for d in rig.sim.drives:
-        assert not d.sync_lost and not d.hb_lost and not {0x8700, 0x8130} & set(d.emcy_sent), (d.spec.node_id, d.emcy_sent)
+    assert_drives_kept_their_watch(rig)
     assert [d.sync_period_us for d in rig.sim.drives] == [period_us] * 3
 
 
@@ -373,18 +393,13 @@ def test_a_drive_that_reboots_is_a_drive_fault_and_gets_no_restore(machine):
     rig, loop, runner, spy = machine
     hw = rig.hardware
     other = rig.sim.network.bus._hub.bus(channel="other")
-    st = {"t": None, "sent": None}
+    until = None
 
-    def until():
-        now = time.monotonic()
-        if st["sent"] is None:
-            if runner.idle:
-                st["t"] = st["t"] or now
-                if now - st["t"] > 0.3:
-                    st["sent"] = now
-                    other.send(can.Message(arbitration_id=0, data=bytes([0x81, 2]), is_extended_id=False))
-            return False
-        return loop.mode is Mode.FAULT or now - st["sent"] > 2.0
+    def then(now):
+        return loop.mode is Mode.FAULT or now - until.st["t_act"] > 2.0
+
+    until = after_idle(runner, 0.3, lambda: other.send(
+        can.Message(arbitration_id=0, data=bytes([0x81, 2]), is_extended_id=False)), then)
 
     try:
         runner.run(until, max_s=10.0)
@@ -444,25 +459,13 @@ def test_drives_that_answer_sdo_slowly_keep_their_sync_watch_through_enter_and_l
                 return fn(idx, sub, *a, **k)
             return call
         node.sdo.download, node.sdo.upload = slow(node.sdo.download), slow(node.sdo.upload)
-    st = {"t": None, "t_req": None}
-
-    def until():
-        now = time.monotonic()
-        if st["t_req"] is None:
-            if runner.idle:
-                st["t"] = st["t"] or now
-                if now - st["t"] > 0.3:
-                    st["t_req"] = now
-                    later(lambda: loop.request_enable(runner.now))
-            return False
-        return loop.mode in (Mode.HOLD, Mode.FAULT)
-
+    until = after_idle(runner, 0.3, lambda: later(lambda: loop.request_enable(runner.now)),
+                       lambda now: loop.mode in (Mode.HOLD, Mode.FAULT))
     runner.run(until, max_s=15.0)
     assert loop.mode is Mode.HOLD, loop.fault
     assert runner.stats.idle_entries == 1
     assert [d.sync_period_us for d in rig.sim.drives] == [period_us] * 3
-    for d in rig.sim.drives:
-        assert not d.sync_lost and not d.hb_lost and not {0x8700, 0x8130} & set(d.emcy_sent), (d.spec.node_id, d.emcy_sent)
+    assert_drives_kept_their_watch(rig)
 
 
 def test_loop_wake_runs_the_next_idle_cycle_at_once(machine):
