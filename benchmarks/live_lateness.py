@@ -25,12 +25,11 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from benchmarks.sync_gaps import _free_port  # noqa: E402
-from rpmctl.client import DaemonClient, wait_ready  # noqa: E402
+from rpmctl.client import DaemonClient, ask, wait_ready  # noqa: E402
 
 
 def _ask(sock, req, timeout=60):
-    with DaemonClient(sock, timeout=timeout) as c:
-        return c.request(req)
+    return ask(sock, req, timeout)
 
 
 def _subscriber(url: str, stop: threading.Event, counts: dict) -> None:

@@ -14,7 +14,7 @@ from pathlib import Path
 from rpmctl_hal.canopen import pdo
 
 from . import config as C
-from .errors import ConfigError
+from .errors import ConfigError, PlanningError
 
 log = logging.getLogger(__name__)
 
@@ -106,8 +106,6 @@ def cmd_check(args) -> int:
     if prov.get("trusted") is False:
         report["warnings"].append(f"{profile.source}: a calibrated profile marked NOT TRUSTED (provenance.trusted: "
                                   "false): its identification was badly conditioned or at a search bound")
-    from .errors import PlanningError
-
     failed = 0
     for f in args.files:  # every file is checked and reported, the bad ones with their error
         path = Path(f)
@@ -787,9 +785,8 @@ def _simple_line(cmd: str, r: dict) -> str:
     hold = r.get("hold_mm") or (r.get("position_mm") if cmd == "enable" else None)
     if hold:
         text += f" at ({hold[0]:.3f}, {hold[1]:.3f}) mm"
-    extra = {k: v for k, v in r.items() if k not in ("ok", "state", "hold_mm", "position_mm") and v is not None}
-    if extra.get("message"):
-        text += f": {extra['message']}"
+    if r.get("message"):
+        text += f": {r['message']}"
     return text
 
 

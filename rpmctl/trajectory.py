@@ -328,7 +328,6 @@ def plan_trajectory(traj: Trajectory, start, geometry=None, limits: Optional[Lim
             bp = blend_polyline(pts, tolerance_m=m.blend_tolerance_mm * 1e-3, vmax=m.max_velocity_m_s,
                                 amax=m.max_acceleration_m_s2, jmax=jerk, source=str(traj.source or traj.name))
             plan.move(f"path{r}.blended", bp.path, bp.profile)
-            plan.blends = getattr(plan, "blends", []) + [bp]
     plan.dwell("final", plan.end, traj.settle_s)
     return plan
 

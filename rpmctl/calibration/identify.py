@@ -128,14 +128,12 @@ def identify(q: np.ndarray, nominal: Geometry, datum: Datum, settings: DESetting
         counter["n"] += Z.shape[1]
         return objective(space.to_physical(Z.T), q, nominal)
 
-    gen = {"k": 0}
-    history: list[float] = []
+    history: list[float] = []  # the best objective after each generation
 
     def cb(intermediate_result):
-        gen["k"] += 1
         history.append(float(intermediate_result.fun))
         if progress is not None:
-            progress(gen["k"], float(intermediate_result.fun))
+            progress(len(history), history[-1])
 
     t0 = time.perf_counter()
     res = differential_evolution(

@@ -193,10 +193,13 @@ def sha256_of(path) -> str:
 
 
 # ------------------------------------------------------------------ plots (the paper's Fig. 3)
-def plot_target(spec: Path, default_name: str) -> Path:
-    """``--plot`` is a file when it names one (``fig.png``), else a directory to write into."""
+def plot_target(spec: Path, default_name: str, beside: str = "") -> Path:
+    """``--plot`` is a file when it names one (``fig.png``), else a directory to write into.
+    ``beside``: a second figure's infix next to a named file (``fig.identification.png``)."""
     spec = Path(spec)
-    return spec if spec.suffix.lower() in (".png", ".pdf", ".svg") else spec / default_name
+    if spec.suffix.lower() in (".png", ".pdf", ".svg"):
+        return spec.with_name(spec.stem + beside + spec.suffix) if beside else spec
+    return spec / default_name
 
 
 def plot_validation(q_val: np.ndarray, geoms: dict[str, K.Geometry], target: Path) -> list[str]:
@@ -256,9 +259,7 @@ def plot_identification(report: dict, de_history: Sequence[float], target: Path)
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    out = plot_target(target, "identification.png")
-    if out.name == Path(target).name and Path(target).suffix:  # --plot fig.png: the Fig. 3 file; this one beside it
-        out = out.with_name(out.stem + ".identification" + out.suffix)
+    out = plot_target(target, "identification.png", ".identification")  # --plot fig.png: Fig. 3's; this beside it
     out.parent.mkdir(parents=True, exist_ok=True)
     fig, axes = plt.subplots(1, 3, figsize=(15, 4.6), gridspec_kw={"width_ratios": [1.1, 1.5, 0.8]})
     ax = axes[0]
@@ -306,9 +307,7 @@ def plot_line_check(logs: dict, target: Path) -> list[str]:
     """The paper's Fig. 4 from the line check: the nominal and the calibrated run overlaid."""
     from ..plots import track_figure
 
-    out = plot_target(target, "line_check_errors.png")
-    if out.name == Path(target).name and Path(target).suffix:
-        out = out.with_name(out.stem + ".line_check" + out.suffix)
+    out = plot_target(target, "line_check_errors.png", ".line_check")
     track_figure([logs["nominal"], logs["calibrated"]], out, labels=["nominal profile", "calibrated profile"],
                  title="The paper's line on the simulator: nominal vs calibrated profile (the paper's Fig. 4)")
     return [str(out)]
