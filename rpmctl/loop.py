@@ -51,15 +51,7 @@ EVENT_RATE_LIMIT_S = 1.0  # repeated warnings of one kind: at most one event per
 FRESH_CYCLES_TO_ENABLE = 2  # consecutive cycles with a TPDO from every drive before enabling
 
 
-_STATES: dict = {}  # statusword -> CiA 402 state, filled as words are seen (at most 2**16 entries)
-
-
-def _state_of(sw: int) -> cia402.State:
-    """``cia402.decode_status`` with a memo: one dict lookup per statusword per cycle."""
-    st = _STATES.get(sw)
-    if st is None:
-        st = _STATES[sw] = cia402.decode_status(sw)
-    return st
+_state_of = cia402.state_of  # the HAL's memoised decode: one dict lookup per statusword per cycle
 
 
 _STATE_NAMES: dict = {}  # statusword -> the CiA 402 state's name (snapshot(), from other threads)
@@ -282,18 +274,18 @@ class ControlLoop:
         self.request_result = None
         self._req_disable = False
         self._req_enable = True
-        self._wake()
+        self.wake()
 
     def request_disable(self, now: Optional[float] = None) -> None:
         """Disable the drives: a ramped stop first if moving, then the HAL's cycle-driven disable."""
         self._req_enable = False
         self._req_disable = True
-        self._wake()
+        self.wake()
 
     def request_reset(self, now: Optional[float] = None) -> None:
         """Leave FAULT: the HAL's fault reset (rising edge of bit 7), then IDLE."""
         self._req_reset = True
-        self._wake()
+        self.wake()
 
     def request_stop(self, why="stop requested", *legacy) -> None:
         """A ramped stop from the current reference to rest, then HOLD (thread safe).
@@ -303,7 +295,7 @@ class ControlLoop:
         if isinstance(why, (int, float)) and not isinstance(why, bool):
             why = legacy[0] if legacy else "stop requested"
         self._req_stop = str(why)
-        self._wake()
+        self.wake()
 
     def submit(self, plan: Plan) -> int:
         """Hand the loop a ready plan (thread safe, one slot, never blocks the loop).
@@ -322,7 +314,7 @@ class ControlLoop:
             self._ticket += 1
             ticket = self._ticket
             self._mailbox.append((ticket, plan))
-        self._wake()
+        self.wake()
         return ticket
 
     def pause_ended(self) -> None:
@@ -332,16 +324,13 @@ class ControlLoop:
         thread."""
         self._enable_after = self.cycle + 1
 
-    def _wake(self) -> None:
-        """After a request (any thread): a runner sleeping through an idle-rate period wakes now."""
+    def wake(self) -> None:
+        """Any thread: a runner sleeping through an idle-rate period runs its next cycle now (after
+        a request, or for work handed to a listener, e.g. a call posted for the loop's thread).
+        Harmless otherwise."""
         w = self._waker
         if w is not None:
             w()
-
-    def wake(self) -> None:
-        """Any thread: a runner sleeping through an idle-rate period runs its next cycle now (for
-        work handed to a listener, e.g. a call posted for the loop's thread).  Harmless otherwise."""
-        self._wake()
 
     def snapshot(self) -> dict:
         """A small dict for other threads: the state at the end of the last cycle (consistent:

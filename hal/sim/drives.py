@@ -307,7 +307,7 @@ class SimulatedDrives:
 
     @property
     def lockstep(self) -> bool:
-        return self.settings.clock == "lockstep"
+        return self._lockstep
 
     def _clock(self) -> float:
         """Supervision time: the simulated clock in lockstep (deterministic, and no thread can
@@ -733,7 +733,7 @@ class SimulatedDrives:
         if st is State.FAULT:
             bit7, was = cw & cia402.CW_FAULT_RESET_BIT, prev & cia402.CW_FAULT_RESET_BIT
             if bit7 and not was:
-                d.reset_high_since = self.sim_time if self.lockstep else time.monotonic()
+                d.reset_high_since = self._clock()
             if not bit7:
                 d.reset_high_since = None
             hold = d.spec.fault_reset_min_s

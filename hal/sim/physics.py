@@ -88,8 +88,8 @@ class RobotPhysics:
             if c.mode not in (1.0, -1.0):
                 raise ValueError(f"working mode must be +1 or -1, not {c.mode}")
         self._chains = chains
-        self._k = tuple((c.ax, c.ay, c.la, c.lb, c.mode, c.la * c.la - c.lb * c.lb, 0.5 / c.la, 1.0 / c.lb,
-                         c.inertia, c.viscous, c.coulomb, 1.0 / c.eps) for c in chains)
+        self._k = tuple((c.ax, c.ay, c.la, c.lb, c.mode, c.la * c.la - c.lb * c.lb, 0.5 / c.la, 1.0 / c.lb)
+                        for c in chains)
         # the cyclic code's: ax, ay, la, mode, la^2 - lb^2, 1 / (2 la), -la, J la, J lb^2, J, b, fc, 1 / eps
         self._kc = tuple((c.ax, c.ay, c.la, c.mode, c.la * c.la - c.lb * c.lb, 0.5 / c.la, -c.la, c.inertia * c.la,
                           c.inertia * c.lb * c.lb, c.inertia, c.viscous, c.coulomb, 1.0 / c.eps) for c in chains)
@@ -98,7 +98,7 @@ class RobotPhysics:
     # ----------------------------------------------------------- kinematics
     def _chain(self, i: int, x: float, y: float):
         """cos th, sin th, cos qb, sin qb, sin(qb - th), cos(qb - th) of chain i at O = (x, y)."""
-        ax, ay, la, lb, m, d2, h2la, ilb = self._k[i][:8]
+        ax, ay, la, lb, m, d2, h2la, ilb = self._k[i]
         rx, ry = x - ax, y - ay
         L2 = rx * rx + ry * ry
         L = math.sqrt(L2)
@@ -115,7 +115,7 @@ class RobotPhysics:
     def _angles(self, x, y):
         """th_i = atan2(r_i) + mode_i acos(cos gamma_i): the branch the continuous angles start on."""
         out = []
-        for ax, ay, la, lb, m, d2, h2la, ilb in (k[:8] for k in self._k):
+        for ax, ay, la, lb, m, d2, h2la, ilb in self._k:
             self._chain(len(out), x, y)  # raises if the chain cannot close
             rx, ry = x - ax, y - ay
             L2 = rx * rx + ry * ry
