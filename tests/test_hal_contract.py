@@ -213,8 +213,13 @@ def test_quick_stop_then_fault_reset(make):
     cycles(hw, 3, (0.0, 0.0, 0.0))
     hw.mark_fault("test")
     assert hw.state is Lifecycle.FAULT
-    cycles(hw, 2)
-    assert all(s in (cia402.State.QUICK_STOP_ACTIVE, cia402.State.SWITCH_ON_DISABLED) for s in rig.sim.states())
+    stopping = (cia402.State.QUICK_STOP_ACTIVE, cia402.State.SWITCH_ON_DISABLED)
+    cycles(hw, 2)  # in lockstep the quick stop is in the drives after two SYNCs
+    if make.transport == "virtual-realtime":  # the simulator's thread may still be on it: cycle on, paced
+        t0 = time.monotonic()
+        while not all(s in stopping for s in rig.sim.states()) and time.monotonic() - t0 < 2.0:
+            cycles(hw, 1, realtime=True)
+    assert all(s in stopping for s in rig.sim.states()), rig.sim.states()
     with pytest.raises(LifecycleError):
         hw.write(JointCommand((1.0, 0.0, 0.0)))  # no torque outside ACTIVE
     # drive-side fault too, then the reset walks through the rising edge of bit 7
