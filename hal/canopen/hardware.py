@@ -115,6 +115,7 @@ class CanopenConfig:
     stop_timeout_s: float = 2.0  # DISABLING / RESETTING may take state_timeout_s + this: the drive's own stop ramp
     fault_reset_pulse_s: float = 0.01  # fault reset: bit 7 low this long, then high this long, repeated
     send_error: tuple = ()  # FaultEvents of kind send_error (host-side injection, loop clock)
+    other_master_listen_s: float = 0.0  # configure() listens this long for another master first (0: not at all)
 
 
 class _ErrorFrames(can.Listener):
@@ -255,6 +256,15 @@ class CanopenHardware(Hardware):
         if hasattr(net.bus, "attach"):  # the lockstep loopback delivers in the sender's thread
             net.bus.attach(net.listeners)
             self._synchronous_bus = True  # TPDOs are in when send(SYNC) returns: never wait for one
+        if cfg.other_master_listen_s > 0 and not cfg.lockstep:
+            try:
+                self._listen_for_another_master(net)
+            except BaseException:
+                try:
+                    net.disconnect()  # nothing was sent: the other master's drives are left alone
+                except Exception as err:  # noqa: BLE001 - the refusal matters more
+                    log.debug("disconnect: %s", err)
+                raise
         self.network = net
         for i, spec in enumerate(cfg.drives):
             node = canopen.RemoteNode(spec.node_id, ods[i])
@@ -318,6 +328,39 @@ class CanopenHardware(Hardware):
         self._emcy_last = [0] * len(self.nodes)
         self._commissioned = True
         log.info("CANopen: %d drives operational", len(self.nodes))
+
+    def _listen_for_another_master(self, net) -> None:
+        """Before this master sends anything: listen ``other_master_listen_s`` for another
+        master on the bus (CiA 301 allows one SYNC producer and one NMT master): a SYNC, an NMT
+        command, an RPDO to one of these drives, or a heartbeat with this master's node id.
+        Any of them refuses the start (HalInitError, step "bus"), and the drives are not touched:
+        two masters writing one drive's controlword is a robot that nobody controls."""
+        cfg = self.config
+        seen: dict[int, int] = {}
+        ids = {pdo.SYNC_COB_ID: "SYNC (0x080)", 0x000: "NMT commands (0x000)",
+               pdo.HEARTBEAT_BASE + cfg.master_node_id: f"a heartbeat from node {cfg.master_node_id}, this master's "
+                                                        f"node id (0x{pdo.HEARTBEAT_BASE + cfg.master_node_id:03X})"}
+        for d in cfg.drives:
+            for base in (0x200, 0x300, 0x400, 0x500):
+                ids[base + d.node_id] = f"RPDOs to node {d.node_id} (0x{base + d.node_id:03X})"
+
+        def cb(can_id, data, timestamp):
+            seen[can_id] = seen.get(can_id, 0) + 1
+
+        for can_id in ids:
+            net.subscribe(can_id, cb)
+        try:
+            time.sleep(cfg.other_master_listen_s)
+        finally:
+            for can_id in ids:
+                net.unsubscribe(can_id, cb)
+        if seen:
+            what = "; ".join(f"{ids[c]} x{n}" for c, n in sorted(seen.items()))
+            raise HalInitError(
+                f"another CANopen master is active on this bus: within {cfg.other_master_listen_s * 1e3:.0f} ms, "
+                f"before this master sent anything, it saw {what}. Stop the other master first (`rpmctl status` / "
+                "`systemctl stop rpmctl` if it is the rpmctl service, or the other host's master); the drives were "
+                "not touched", step="bus")
 
     def _state_at_start(self, spec: DriveSpec, node) -> dict:
         """The drive's CiA 402 state by SDO before any NMT or fault reset and, in FAULT, its error

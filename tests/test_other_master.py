@@ -1,0 +1,200 @@
+"""One master per bus (CiA 301: one SYNC producer, one NMT master).  Before it sends
+anything, the master listens for another one (``bus.other_master_listen_ms``) and refuses to
+start if it hears one, leaving the drives alone: on python-can's threaded ``virtual`` bus
+shared with a foreign master, and end to end through ``rpmctl sim --listen`` and socketcand,
+the path a second host or a second rpmctl on the robot's bus takes."""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import json
+import os
+import queue
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import can
+import pytest
+import yaml
+
+from rpmctl.rig import build_simulator, bus_kwargs, canopen_config
+from rpmctl_hal.canopen.hardware import CanopenHardware
+from rpmctl_hal.errors import HalInitError
+from rpmctl_hal.types import Lifecycle
+
+ROOT = Path(__file__).resolve().parent.parent
+RPMCTL = [sys.executable, "-m", "rpmctl.cli"]
+_n = itertools.count()
+
+
+class _Observer(can.Listener):
+    """Every frame on the channel, as a bus analyser sees it."""
+
+    def __init__(self):
+        self.ids: list[int] = []
+
+    def on_message_received(self, msg: can.Message) -> None:
+        self.ids.append(msg.arbitration_id)
+
+
+@pytest.fixture
+def shared_bus(profile, build):
+    """The simulated drives on a threaded virtual channel that other buses can join."""
+    channel = f"shared-{os.getpid()}-{next(_n)}"
+    sim = build_simulator(profile, build, clock="realtime", bus_kwargs_=bus_kwargs(profile, channel))
+    sim.start()
+    others = []
+
+    def join():
+        b = can.Bus(interface="virtual", channel=channel)
+        others.append(b)
+        return b
+
+    cfg = dataclasses.replace(canopen_config(profile, lockstep=False, channel=channel), other_master_listen_s=0.15)
+    yield sim, cfg, join
+    for b in others:
+        b.shutdown()
+    sim.stop()
+
+
+def _refused(cfg, must_name: str, observer: _Observer) -> str:
+    hw = CanopenHardware(cfg)
+    with pytest.raises(HalInitError) as exc:
+        hw.configure()
+    msg = str(exc.value)
+    assert exc.value.step == "bus" and "another CANopen master is active on this bus" in msg, msg
+    assert must_name in msg, msg
+    assert hw.state is Lifecycle.UNCONFIGURED
+    hw.shutdown()
+    # nothing from this master reached the drives: no NMT command, no SDO request, no SYNC of its own
+    sdo_requests = [i for i in observer.ids if 0x600 <= i < 0x680]
+    assert not sdo_requests and 0x000 not in observer.ids, observer.ids[:20]
+    return msg
+
+
+def test_a_foreign_sync_producer_refuses_the_start_and_the_drives_are_left_alone(shared_bus):
+    sim, cfg, join = shared_bus
+    obs = _Observer()
+    notifier = can.Notifier(join(), [obs])
+    foreign = join()
+    task = foreign.send_periodic(can.Message(arbitration_id=0x080, data=b"", is_extended_id=False), 0.01)
+    try:
+        states = sim.states()
+        msg = _refused(cfg, "SYNC (0x080)", obs)
+        assert sim.states() == states
+        assert "systemctl stop rpmctl" in msg  # the way out
+    finally:
+        task.stop()
+        notifier.stop()
+
+
+def test_rpdos_to_these_drives_or_this_master_s_node_id_refuse_the_start(shared_bus):
+    sim, cfg, join = shared_bus
+    obs = _Observer()
+    notifier = can.Notifier(join(), [obs])
+    foreign = join()
+    hb = foreign.send_periodic(can.Message(arbitration_id=0x700 + cfg.master_node_id, data=b"\x05",
+                                           is_extended_id=False), 0.02)
+    node = cfg.drives[1].node_id
+    rpdo = foreign.send_periodic(can.Message(arbitration_id=0x200 + node, data=bytes(4), is_extended_id=False), 0.02)
+    try:
+        msg = _refused(cfg, f"RPDOs to node {node} (0x{0x200 + node:03X})", obs)
+        assert f"a heartbeat from node {cfg.master_node_id}, this master's node id" in msg, msg
+    finally:
+        hb.stop()
+        rpdo.stop()
+        notifier.stop()
+
+
+def test_a_quiet_bus_starts_after_listening(shared_bus):
+    """The drives' own heartbeats and boot-up messages are not another master."""
+    sim, cfg, join = shared_bus
+    hw = CanopenHardware(cfg)
+    try:
+        t0 = time.monotonic()
+        hw.configure()
+        assert time.monotonic() - t0 >= cfg.other_master_listen_s
+        assert hw.state is Lifecycle.INACTIVE
+    finally:
+        hw.shutdown()
+
+
+def test_the_profile_key_is_validated_and_the_in_process_simulator_does_not_listen(profile, tmp_path):
+    from rpmctl.config import load_profile
+    from rpmctl.errors import ConfigError
+
+    assert profile.bus.other_master_listen_ms == 250
+    assert canopen_config(profile, lockstep=False).other_master_listen_s == 0.0  # bus.simulate: a channel of its own
+    real = profile.model_copy(update={"bus": profile.bus.model_copy(update={"simulate": False})})
+    assert canopen_config(real, lockstep=False).other_master_listen_s == pytest.approx(0.25)
+    d = yaml.safe_load(open(ROOT / "profiles" / "robot.yaml"))
+    d["drives"] = str(ROOT / "profiles" / "drives.yaml")
+    d["bus"]["other_master_listen_ms"] = -5
+    p = tmp_path / "bad.yaml"
+    p.write_text(yaml.safe_dump(d))
+    with pytest.raises(ConfigError) as exc:
+        load_profile(p)
+    assert "other_master_listen_ms" in str(exc.value) and "5000" in str(exc.value), str(exc.value)
+
+
+def _env():
+    env = dict(os.environ)
+    env["PYTHONPATH"] = str(ROOT)
+    return env
+
+
+def test_end_to_end_a_second_master_on_the_simulator_s_socketcand_bus_is_refused(tmp_path):
+    """``rpmctl sim --listen`` in its own process; a foreign master (a socketcand client sending
+    SYNC every 10 ms, as another rpmctl or another host would) on the same bus.  ``rpmctl drives``
+    exits 1 with the JSON error naming it; the drives report no state change; once the foreign
+    master stops, the same command on the same profile commissions the drives."""
+    sim = subprocess.Popen(RPMCTL + ["sim", "--listen", "127.0.0.1:0", "--rt-priority", "0"], cwd=ROOT, env=_env(),
+                           stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    lines: queue.Queue = queue.Queue()
+    threading.Thread(target=lambda: [lines.put(x) for x in sim.stdout], daemon=True).start()
+    foreign = None
+    try:
+        ready = lines.get(timeout=60)
+        assert "ready" in ready, ready
+        port = int(ready.split(" on socketcand ")[1].split()[0].rpartition(":")[2])
+        prof = yaml.safe_load(open(ROOT / "profiles" / "robot.yaml"))
+        prof["drives"] = str(ROOT / "profiles" / "drives.yaml")
+        prof["bus"]["eds"] = str(ROOT / "profiles" / "drive.eds")
+        prof["bus"].update(interface="socketcand", channel="can0", simulate=False,
+                           options={"host": "127.0.0.1", "port": port, "tcp_tune": True})
+        pfile = tmp_path / "sock.yaml"
+        pfile.write_text(yaml.safe_dump(prof))
+        foreign = can.Bus(interface="socketcand", channel="can0", host="127.0.0.1", port=port, tcp_tune=True)
+        task = foreign.send_periodic(can.Message(arbitration_id=0x080, data=b"", is_extended_id=False), 0.01)
+        time.sleep(0.3)  # the hub holds frames back for 50 ms after rawmode
+        while not lines.empty():
+            lines.get()
+        cmd = RPMCTL + ["drives", "--profile", str(pfile), "--json"]
+        p = subprocess.run(cmd, cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=120)
+        assert p.returncode == 1, (p.returncode, p.stdout[-2000:], p.stderr[-2000:])
+        err = json.loads(p.stdout)
+        assert "another CANopen master is active on this bus" in err["error"] and "SYNC (0x080)" in err["error"], err
+        time.sleep(0.2)
+        changes = []
+        while not lines.empty():
+            changes.append(lines.get())
+        assert not [x for x in changes if " node " in x], changes  # no drive changed state
+        task.stop()
+        foreign.shutdown()
+        foreign = None
+        time.sleep(0.3)  # the last foreign SYNC is well past
+        p = subprocess.run(cmd, cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=120)
+        assert p.returncode == 0, (p.returncode, p.stdout[-2000:], p.stderr[-2000:])
+    finally:
+        if foreign is not None:
+            foreign.shutdown()
+        sim.terminate()
+        try:
+            sim.wait(10)
+        except subprocess.TimeoutExpired:
+            sim.kill()
+            sim.wait(5)
