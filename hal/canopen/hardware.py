@@ -293,7 +293,7 @@ class CanopenHardware(Hardware):
             rep = commission_drive(self, i, spec, node)
             found = self.found_at_start[i]
             rep["found_at_start"] = found
-            if found.get("faulted"):
+            if found.get("message"):  # found in FAULT, or enabled and stopped first
                 rep["warnings"].insert(0, found["message"])
             self.commissioning[i] = rep
             self.identity[i] = rep["identity_raw"]
@@ -381,6 +381,9 @@ class CanopenHardware(Hardware):
             node.sdo.RESPONSE_TIMEOUT, node.sdo.MAX_RETRIES = timeout, retries
         st = cia402.decode_status(sw)
         out.update(statusword=f"0x{sw:04X}", state=st.value)
+        if st is S.OPERATION_ENABLED:  # its power stage applies a torque that nobody controls
+            self._stop_found_enabled(spec, node, out)
+            return out
         if st not in FAULT_STATES:
             return out
         out["faulted"] = True
@@ -407,6 +410,46 @@ class CanopenHardware(Hardware):
                           "the NMT reset now clears it")
         log.warning("%s", out["message"])
         return out
+
+    def _stop_found_enabled(self, spec: DriveSpec, node, out: dict) -> None:
+        """A drive found OPERATION ENABLED before this master sent anything: a previous master
+        left it so and its supervision did not stop it (0x1016 not set, 0x6007 = 0, or a master
+        that is frozen but whose heartbeat goes on).  Stopped on its own quick-stop ramp (SDO
+        controlword: SDO writes act at once) before the NMT reset, which would switch the power
+        stage off mid-motion; waited for up to state_timeout_s + stop_timeout_s, then the NMT
+        reset follows whatever the drive shows."""
+        cfg = self.config
+        out["enabled"] = True
+        torque = None
+        if 0x6077 in node.object_dictionary:
+            try:
+                torque = self._up(node, 0x6077, 0, "<h", "torque actual (0x6077)")
+            except HalInitError:
+                pass
+        out["torque_actual_permille"] = torque
+        t0 = time.monotonic()
+        limit = cfg.state_timeout_s + cfg.stop_timeout_s
+        st = S.OPERATION_ENABLED
+        try:
+            self._down(node, 0x6040, 0, "<H", CW_QUICK_STOP, "quick stop (controlword 0x6040 = 0x0002)")
+            while time.monotonic() - t0 < limit:
+                st = cia402.decode_status(self._up(node, 0x6041, 0, "<H", "statusword (0x6041)"))
+                if st not in (S.OPERATION_ENABLED, S.QUICK_STOP_ACTIVE):
+                    break
+                time.sleep(0.01)
+            took = time.monotonic() - t0
+            result = (f"quick stop by SDO (controlword 0x0002, the drive's own 0x605A ramp): {st.value} after "
+                      f"{took:.2f} s" if st not in (S.OPERATION_ENABLED, S.QUICK_STOP_ACTIVE) else
+                      f"quick stop by SDO sent; still {st.value} after {limit:g} s: the NMT reset now switches "
+                      "its power stage off")
+        except HalInitError as err:
+            result = f"the quick stop by SDO failed ({err}): the NMT reset now switches its power stage off"
+        out["stopped_at_start"] = result
+        held = f" holding {torque} per mille of rated torque (0x6077)" if torque is not None else ""
+        out["message"] = (f"node {spec.node_id} ({spec.name}) was found OPERATION ENABLED at start{held}, before this "
+                          "master sent anything: a previous master left it enabled and the drive's own supervision "
+                          "(0x1016 heartbeat consumer, 0x6007) did not stop it; " + result)
+        log.warning("%s", out["message"])
 
     # SDO helpers for the commissioning module (translate canopen's errors at the boundary)
     def _sdo(self, node, step: str, fn, *args):
@@ -1238,6 +1281,7 @@ class CanopenHardware(Hardware):
             out.append({"node_id": spec.node_id, "name": spec.name, "state": state, "state_source": source,
                         "emcy": [f"0x{c:04X}" for c in self.emcy_log[i]],
                         "found_at_start": {k: found[k] for k in ("state", "error_code", "meaning", "error_history_newest",
+                                                                  "torque_actual_permille", "stopped_at_start",
                                                                   "message") if found.get(k) is not None} or None})
         return out
 
