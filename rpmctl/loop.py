@@ -237,6 +237,7 @@ class ControlLoop:
         self._sat_since: Optional[float] = None
         self._late_streak = 0
         self._prev_q: Optional[tuple] = None
+        self._stale_dt = [0.0, 0.0, 0.0]  # each joint's time since its last fresh reading (to the last cycle)
         self._prev_sample: Optional[float] = None
         self._last_done: Optional[float] = None  # `now` of the last completed cycle
         self._read_failed: Optional[str] = None
@@ -803,13 +804,23 @@ class ControlLoop:
         torque_on = mode in TORQUE_MODES
         fresh = js.fresh
         stale = self._stale
+        # each joint's time since its last fresh reading, up to the previous cycle: a joint whose
+        # TPDOs were lost moved over all that time when its next one arrives (the jump check's span)
+        sdt = self._stale_dt
+        span = None
         if fresh[0] and fresh[1] and fresh[2]:  # the common cycle: what the loop below does then
+            if sdt[0] or sdt[1] or sdt[2]:
+                span = (sdt[0] + dt, sdt[1] + dt, sdt[2] + dt)
+                sdt[0] = sdt[1] = sdt[2] = 0.0
             stale[0] = stale[1] = stale[2] = 0
         else:
+            span = (sdt[0] + dt, sdt[1] + dt, sdt[2] + dt)
             for i in range(3):
                 if fresh[i]:
                     stale[i] = 0
+                    sdt[i] = 0.0
                 else:
+                    sdt[i] += dt
                     stale[i] += 1
                     if stale[i] >= self.profile.bus.stale_cycles_fault:
                         if torque_on:
@@ -826,19 +837,26 @@ class ControlLoop:
         q = self._prev_q = js.position
         if prev is not None:
             # over at least one period: two SYNCs that went out close together (a late cycle, then one
-            # on the grid) may be sampled a whole period apart by drives that sample on receipt
-            bound = self._jump * (dt if dt > self.period else self.period)
+            # on the grid) may be sampled a whole period apart by drives that sample on receipt; a joint
+            # back after lost TPDOs over the whole time since its last fresh reading
+            period = self.period
+            bound = self._jump * (dt if dt > period else period)
             # the common case first: every joint within the bound, no wrap to take out (what the
             # loop's first test finds for each joint)
             if not (bound < math.pi and -bound <= q[0] - prev[0] <= bound and -bound <= q[1] - prev[1] <= bound
                     and -bound <= q[2] - prev[2] <= bound):
                 for i in range(3):
                     d = q[i] - prev[i]
-                    if -bound <= d <= bound and bound < math.pi:
+                    over = dt
+                    b = bound
+                    if span is not None and span[i] > dt:
+                        over = span[i]
+                        b = self._jump * (over if over > period else period)
+                    if -b <= d <= b and b < math.pi:
                         continue
                     d -= 2 * math.pi * round(d / (2 * math.pi))
-                    if abs(d) > bound and fresh[i]:
-                        return "encoder_jump", (f"joint {i + 1} moved {d:.4f} rad in {dt * 1e3:.2f} ms: faster than "
+                    if abs(d) > b and fresh[i]:
+                        return "encoder_jump", (f"joint {i + 1} moved {d:.4f} rad in {over * 1e3:.2f} ms: faster than "
                                                 f"{lim.encoder_jump_factor} x limits.max_joint_velocity_rad_s")
         # only on readings of all three drives from this cycle: a missed TPDO leaves one joint a cycle
         # behind the others while moving (the stale count above watches the missing drive)
