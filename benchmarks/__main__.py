@@ -30,6 +30,7 @@ ROOT = Path(__file__).resolve().parent.parent
 os.chdir(ROOT)
 sys.path.insert(0, str(ROOT))
 
+from benchmarks.procs import end  # noqa: E402
 from rpmctl import config as C  # noqa: E402
 from rpmctl import jobs  # noqa: E402
 from rpmctl import kinematics as K  # noqa: E402
@@ -420,12 +421,7 @@ def bench_realtime_process(seconds: float, tmp: Path):
                   note=f"{type(err).__name__}: {err}"[:200])
         return None
     finally:
-        sim.terminate()
-        try:
-            sim.wait(10)
-        except subprocess.TimeoutExpired:
-            sim.kill()
-            sim.wait(5)
+        end(sim)
 
 
 def _readline(proc, timeout: float) -> str:

@@ -18,7 +18,6 @@ import functools
 import statistics
 import sys
 import tempfile
-import threading
 import time
 from pathlib import Path
 
@@ -134,7 +133,7 @@ def measure(runs: int = 1) -> dict:
         box, wr = _writer_cpu()
         undo = _instrument(acc, cnt) + [wr]
         try:
-            cycles, wall, main_cpu = 0, 0.0, 0.0
+            cycles, wall = 0, 0.0
             speeds = []
             for k in range(runs):
                 res = jobs.track(prof, build, traj, output=Path(tmp) / f"b{k}.mcap")

@@ -24,6 +24,7 @@ import yaml
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+from benchmarks.procs import end  # noqa: E402
 from benchmarks.sync_gaps import _free_port  # noqa: E402
 from rpmctl.client import DaemonClient, ask, wait_ready  # noqa: E402
 
@@ -91,11 +92,7 @@ def one_run(live: bool, repeats: int) -> dict:
                     "live_messages": counts.get("messages", 0)}
         finally:
             stop.set()
-            p.terminate()
-            try:
-                p.wait(15)
-            except subprocess.TimeoutExpired:
-                p.kill()
+            end(p, 15)
 
 
 def main(argv=None) -> int:

@@ -27,6 +27,8 @@ from pathlib import Path
 
 import yaml
 
+from benchmarks.procs import end
+
 ROOT = Path(__file__).resolve().parent.parent
 RPMCTL = [sys.executable, "-m", "rpmctl.cli"]
 RATE_HZ = 250
@@ -193,16 +195,8 @@ def measure(tmp: Path, *, slow_client: bool = False, max_stall_s: float | None =
         if sniffer is not None:
             sniffer.close()
         if daemon is not None:
-            daemon.terminate()
-            try:
-                daemon.wait(20)
-            except subprocess.TimeoutExpired:
-                daemon.kill()
-        sim.terminate()
-        try:
-            sim.wait(10)
-        except subprocess.TimeoutExpired:
-            sim.kill()
+            end(daemon, 20)
+        end(sim)
     out = analyse(sniffer.frames, 1.0 / RATE_HZ)
     out["worst_at"] = [(g, _phase_of(t, marks)) for g, t in out["worst_at"]]
     out.update(session_s=round(wall, 1), jobs=results, daemon_missed_cycles=status.get("missed_cycles"),

@@ -21,6 +21,7 @@ import can
 import pytest
 import yaml
 
+from benchmarks.procs import end
 from rpmctl.rig import build_simulator, bus_kwargs, canopen_config
 from rpmctl_hal.canopen.hardware import CanopenHardware
 from rpmctl_hal.errors import HalInitError
@@ -192,9 +193,4 @@ def test_end_to_end_a_second_master_on_the_simulator_s_socketcand_bus_is_refused
     finally:
         if foreign is not None:
             foreign.shutdown()
-        sim.terminate()
-        try:
-            sim.wait(10)
-        except subprocess.TimeoutExpired:
-            sim.kill()
-            sim.wait(5)
+        end(sim)
