@@ -55,5 +55,5 @@ bus:
   tpdo_fields: [statusword, position_actual]   # 6 bytes; add torque_actual below 1 kHz
   tpdo_wait_fraction: 0.5
   stale_cycles_fault: 3
-  other_master_listen_ms: 250    # on a bus others reach (simulate: false): another master's SYNC, NMT,
-                                 # RPDOs to these drives or node id 127's heartbeat refuses the start
+  other_master_listen_ms: 1100   # on a bus others reach (not the built-in virtual one): another master's SYNC,
+                                 # NMT, SDO with or RPDOs to these drives, or node id 127's heartbeat refuses the start

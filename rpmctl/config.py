@@ -107,10 +107,11 @@ class BusModel(BaseModel):
     )
     tpdo_wait_fraction: float = Field(0.5, gt=0, le=0.9, description="share of the period read() waits for TPDOs")
     stale_cycles_fault: int = Field(3, ge=1, le=100)
-    other_master_listen_ms: float = Field(250, ge=0, le=5000, description="before sending anything, listen this "
-                                          "long for another master (SYNC, NMT, RPDOs to these drives, a heartbeat "
-                                          "with master_node_id); one heard refuses the start (0: don't listen; "
-                                          "never on the simulator's in-process bus, which nobody else can reach)")
+    other_master_listen_ms: float = Field(1100, ge=0, le=5000, description="before sending anything, listen "
+                                          "this long for another master (SYNC, NMT, SDO with these drives, RPDOs to "
+                                          "them, a heartbeat with master_node_id; longer than a 1 s heartbeat); one "
+                                          "heard refuses the start (0: don't listen; never on the simulator's "
+                                          "in-process virtual bus, which nobody else can reach)")
     eds: Optional[str] = Field(None, min_length=1, description="the drives' EDS, relative to this profile's folder "
                                "(default drive.eds beside the profile)")
     sim_build: Optional[str] = Field(None, min_length=1, description="the simulated build (bus.simulate), relative to "

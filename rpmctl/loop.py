@@ -676,6 +676,7 @@ class ControlLoop:
             if s is Lifecycle.INACTIVE:
                 self.mode = Mode.IDLE
                 self._prev_q = None
+                self._stale_dt = [0.0, 0.0, 0.0]
                 self._event(now, "info", "drives disabled")
             elif s is Lifecycle.FAULT:
                 self._group_fault(now, "disable_failed", self.hw.fault_reason or "the drives did not disable")
@@ -686,6 +687,7 @@ class ControlLoop:
                 self.mode = Mode.IDLE
                 self._stale = [0, 0, 0]
                 self._prev_q = None
+                self._stale_dt = [0.0, 0.0, 0.0]
                 self._event(now, "info", "fault cleared")
             elif s is Lifecycle.FAULT:
                 self.mode = Mode.FAULT
@@ -815,12 +817,16 @@ class ControlLoop:
             stale[0] = stale[1] = stale[2] = 0
         else:
             span = (sdt[0] + dt, sdt[1] + dt, sdt[2] + dt)
+            pq = self._prev_q
+            q = js.position
             for i in range(3):
                 if fresh[i]:
                     stale[i] = 0
                     sdt[i] = 0.0
                 else:
-                    sdt[i] += dt
+                    # a value that changed is a late TPDO (of the previous cycle, stored after read() stopped
+                    # waiting): the span restarts from it
+                    sdt[i] = dt if pq is not None and q[i] != pq[i] else sdt[i] + dt
                     stale[i] += 1
                     if stale[i] >= self.profile.bus.stale_cycles_fault:
                         if torque_on:

@@ -70,9 +70,9 @@ def canopen_config(profile: RobotProfile, *, lockstep: bool, channel: Optional[s
         tpdo_fields=tuple(b.tpdo_fields),
         tpdo_wait_fraction=b.tpdo_wait_fraction,
         send_error=faults.host_events("send_error") if faults is not None else (),
-        # a bus others can reach (bus.simulate: false, socketcand to `rpmctl sim --listen` too); the
-        # simulator's in-process bus is a channel of this rig's own
-        other_master_listen_s=0.0 if b.simulate else b.other_master_listen_ms * 1e-3,
+        # a bus others can reach (any real interface, socketcand to `rpmctl sim --listen` too); only the
+        # built-in simulator's in-process virtual bus is a channel of this rig's own
+        other_master_listen_s=0.0 if b.simulate and b.interface == "virtual" else b.other_master_listen_ms * 1e-3,
         **_optional(b, stop_timeout_s="stop_timeout_s", fault_reset_pulse_s="fault_reset_pulse_s"),
     )
 

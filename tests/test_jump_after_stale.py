@@ -41,3 +41,26 @@ def test_a_real_jump_after_lost_tpdos_is_still_a_fault(profile):
     loop = _run(profile, 0.3)
     assert loop.fault is not None and loop.fault.reason == "encoder_jump", loop.fault
     assert "joint 2 moved" in loop.fault.detail and "in 9.00 ms" in loop.fault.detail, loop.fault.detail
+
+
+def test_late_tpdos_of_a_stale_joint_restart_its_span(profile):
+    """A TPDO that arrives after read() stopped waiting is stored but not fresh: the joint's value
+    moves while it is marked stale.  Its span restarts at each such value, so a jump in one
+    period after eight late cycles is judged over two periods, not nine."""
+    prof = profile.model_copy(update={"bus": profile.bus.model_copy(update={"stale_cycles_fault": 20}),
+                                      "limits": profile.limits.model_copy(update={"following_error_mm": 100.0})})
+    lim = prof.limits
+    one = lim.encoder_jump_factor * lim.max_joint_velocity_rad_s * 1e-3  # one period's bound
+    v = 3.0  # rad/s
+    q0 = K.inverse(K.NOMINAL, np.asarray(P0))
+    st = [reading(q0, k * 1e-3) for k in range(6)]
+    st += [reading(q0 + np.array([0.0, v * (k - 6) * 1e-3, 0.0]), k * 1e-3, fresh=(True, False, True))
+           for k in range(6, 14)]
+    jump = 4 * one  # beyond two periods' bound, well within nine
+    st.append(reading(q0 + np.array([0.0, v * 8e-3 + jump, 0.0]), 14e-3))
+    loop, rec, k = enabled(st, prof)
+    loop._closure_tol = 1e9
+    for j in range(k, 15):
+        loop.step(j * 1e-3)
+    assert loop.fault is not None and loop.fault.reason == "encoder_jump", loop.fault
+    assert "in 2.00 ms" in loop.fault.detail, loop.fault.detail

@@ -9,8 +9,10 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import json
+import logging
 import os
 import queue
+import struct
 import subprocess
 import sys
 import threading
@@ -18,6 +20,7 @@ import time
 from pathlib import Path
 
 import can
+import canopen
 import pytest
 import yaml
 
@@ -43,7 +46,7 @@ class _Observer(can.Listener):
 
 
 @pytest.fixture
-def shared_bus(profile, build):
+def shared_bus(profile, build, no_gc_pauses):
     """The simulated drives on a threaded virtual channel that other buses can join."""
     channel = f"shared-{os.getpid()}-{next(_n)}"
     sim = build_simulator(profile, build, clock="realtime", bus_kwargs_=bus_kwargs(profile, channel))
@@ -67,7 +70,8 @@ def _refused(cfg, must_name: str, observer: _Observer) -> str:
     with pytest.raises(HalInitError) as exc:
         hw.configure()
     msg = str(exc.value)
-    assert exc.value.step == "bus" and "another CANopen master is active on this bus" in msg, msg
+    assert exc.value.step == "bus" and "another CANopen master (or a device acting as one) is active on this bus" \
+        in msg, msg
     assert must_name in msg, msg
     assert hw.state is Lifecycle.UNCONFIGURED
     hw.shutdown()
@@ -111,16 +115,73 @@ def test_rpdos_to_these_drives_or_this_master_s_node_id_refuse_the_start(shared_
         notifier.stop()
 
 
-def test_a_quiet_bus_starts_after_listening(shared_bus):
-    """The drives' own heartbeats and boot-up messages are not another master."""
+def test_an_sdo_client_alone_refuses_the_start(shared_bus):
+    """A master commissioning the drives, or a configuration tool: SDO only, no SYNC, no heartbeat."""
     sim, cfg, join = shared_bus
-    hw = CanopenHardware(cfg)
+    obs = _Observer()
+    notifier = can.Notifier(join(), [obs])
+    tool = canopen.Network(join())
+    tool.connect()
+    node = tool.add_node(cfg.drives[0].node_id, canopen.objectdictionary.ObjectDictionary())
+    stop = threading.Event()
+
+    def poll():
+        while not stop.is_set():
+            try:
+                node.sdo.upload(0x6041, 0)
+            except Exception:  # noqa: BLE001 - a tool that keeps trying
+                pass
+            time.sleep(0.005)
+
+    t = threading.Thread(target=poll, daemon=True)
+    t.start()
     try:
+        time.sleep(0.05)
+        n = cfg.drives[0].node_id
+        hw = CanopenHardware(cfg)
+        with pytest.raises(HalInitError) as exc:
+            hw.configure()
+        hw.shutdown()
+        assert f"SDO requests to node {n} (0x{0x600 + n:03X})" in str(exc.value), str(exc.value)
+        assert f"SDO responses from node {n}" in str(exc.value), str(exc.value)
+        assert 0x000 not in obs.ids  # no NMT reset under the tool
+    finally:
+        stop.set()
+        t.join(2)
+        tool.disconnect()
+        notifier.stop()
+
+
+def test_a_busy_bus_of_drives_alone_starts_and_a_stranger_s_heartbeat_is_a_warning(shared_bus, caplog):
+    """During the whole listen the drives heartbeat (0x1017 = 20 ms), are OPERATIONAL with their
+    default PDOs, and one faults (an EMCY) halfway through: none of it is a master.  A
+    heartbeat from node 42 (neither a drive nor this master) is a warning, not a refusal."""
+    sim, cfg, join = shared_bus
+    for d in sim.drives:
+        d.node.sdo.download(0x1017, 0, struct.pack("<H", 20))
+    other = join()
+    other.send(can.Message(arbitration_id=0x000, data=bytes([0x01, 0]), is_extended_id=False))  # NMT start, before
+    time.sleep(0.2)
+    stranger = other.send_periodic(can.Message(arbitration_id=0x700 + 42, data=b"\x05", is_extended_id=False), 0.05)
+    obs = _Observer()
+    notifier = can.Notifier(join(), [obs])
+    hw = CanopenHardware(cfg)
+    fault = threading.Timer(cfg.other_master_listen_s / 2, lambda: sim.fault(sim.drives[1], 0x2310))
+    try:
+        fault.start()
         t0 = time.monotonic()
-        hw.configure()
+        with caplog.at_level(logging.WARNING, logger="rpmctl_hal.canopen.hardware"):
+            hw.configure()
         assert time.monotonic() - t0 >= cfg.other_master_listen_s
         assert hw.state is Lifecycle.INACTIVE
+        during = obs.ids
+        assert sum(1 for i in during if i == 0x701) >= 3, during[:40]  # heartbeats during the listen
+        assert 0x082 in during, sorted(set(during))  # the fault's EMCY
+        assert any("heartbeats on this bus from node 42" in r.getMessage() for r in caplog.records)
     finally:
+        fault.cancel()
+        stranger.stop()
+        notifier.stop()
         hw.shutdown()
 
 
@@ -128,10 +189,11 @@ def test_the_profile_key_is_validated_and_the_in_process_simulator_does_not_list
     from rpmctl.config import load_profile
     from rpmctl.errors import ConfigError
 
-    assert profile.bus.other_master_listen_ms == 250
-    assert canopen_config(profile, lockstep=False).other_master_listen_s == 0.0  # bus.simulate: a channel of its own
-    real = profile.model_copy(update={"bus": profile.bus.model_copy(update={"simulate": False})})
-    assert canopen_config(real, lockstep=False).other_master_listen_s == pytest.approx(0.25)
+    assert profile.bus.other_master_listen_ms == 1100
+    assert canopen_config(profile, lockstep=False).other_master_listen_s == 0.0  # the virtual bus: a channel of its own
+    for update in ({"simulate": False}, {"interface": "socketcan", "channel": "vcan0"}):  # buses others reach
+        real = profile.model_copy(update={"bus": profile.bus.model_copy(update=update)})
+        assert canopen_config(real, lockstep=False).other_master_listen_s == pytest.approx(1.1), update
     d = yaml.safe_load(open(ROOT / "profiles" / "robot.yaml"))
     d["drives"] = str(ROOT / "profiles" / "drives.yaml")
     d["bus"]["other_master_listen_ms"] = -5
@@ -178,7 +240,8 @@ def test_end_to_end_a_second_master_on_the_simulator_s_socketcand_bus_is_refused
         p = subprocess.run(cmd, cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=120)
         assert p.returncode == 1, (p.returncode, p.stdout[-2000:], p.stderr[-2000:])
         err = json.loads(p.stdout)
-        assert "another CANopen master is active on this bus" in err["error"] and "SYNC (0x080)" in err["error"], err
+        assert "another CANopen master (or a device acting as one) is active on this bus" in err["error"], err
+        assert "SYNC (0x080)" in err["error"], err
         time.sleep(0.2)
         changes = []
         while not lines.empty():

@@ -278,7 +278,7 @@ class CanopenHardware(Hardware):
 
         # before any reset: how the previous master left each drive (a FAULT it left behind,
         # e.g. 0x8130 after a host death, is reported here; the NMT reset below clears it)
-        self.found_at_start = [self._state_at_start(spec, node) for spec, node in zip(cfg.drives, self.nodes)]
+        self.found_at_start = self._states_at_start()
 
         # NMT: reset every node and wait for its boot-up message
         for i, node in enumerate(self.nodes):
@@ -332,60 +332,181 @@ class CanopenHardware(Hardware):
     def _listen_for_another_master(self, net) -> None:
         """Before this master sends anything: listen ``other_master_listen_s`` for another
         master on the bus (CiA 301 allows one SYNC producer and one NMT master): a SYNC, an NMT
-        command, an RPDO to one of these drives, or a heartbeat with this master's node id.
+        command, SDO traffic with one of these drives (another master commissioning them, a
+        configuration tool), an RPDO to one of them, or a heartbeat with this master's node id.
         Any of them refuses the start (HalInitError, step "bus"), and the drives are not touched:
-        two masters writing one drive's controlword is a robot that nobody controls."""
+        two masters writing one drive's controlword is a robot that nobody controls.  A heuristic:
+        a master whose only traffic is rarer than the window (a heartbeat slower than it, node
+        guarding by remote frames) is not heard.  Heartbeats of nodes that are neither these
+        drives nor this master are a WARNING (another device, or a master with another id)."""
         cfg = self.config
-        seen: dict[int, int] = {}
+        seen: list[int] = []  # appended by the notifier thread (a list append is atomic)
+        mine = {pdo.HEARTBEAT_BASE + d.node_id for d in cfg.drives}
+        me = pdo.HEARTBEAT_BASE + cfg.master_node_id
         ids = {pdo.SYNC_COB_ID: "SYNC (0x080)", 0x000: "NMT commands (0x000)",
-               pdo.HEARTBEAT_BASE + cfg.master_node_id: f"a heartbeat from node {cfg.master_node_id}, this master's "
-                                                        f"node id (0x{pdo.HEARTBEAT_BASE + cfg.master_node_id:03X})"}
+               me: f"a heartbeat from node {cfg.master_node_id}, this master's node id (0x{me:03X})"}
         for d in cfg.drives:
+            n = d.node_id
             for base in (0x200, 0x300, 0x400, 0x500):
-                ids[base + d.node_id] = f"RPDOs to node {d.node_id} (0x{base + d.node_id:03X})"
+                ids[base + n] = f"RPDOs to node {n} (0x{base + n:03X})"
+            ids[0x600 + n] = f"SDO requests to node {n} (0x{0x600 + n:03X})"
+            ids[0x580 + n] = f"SDO responses from node {n} (0x{0x580 + n:03X})"
+        others = [c for c in range(pdo.HEARTBEAT_BASE + 1, pdo.HEARTBEAT_BASE + 128) if c not in mine and c != me]
 
         def cb(can_id, data, timestamp):
-            seen[can_id] = seen.get(can_id, 0) + 1
+            seen.append(can_id)
 
-        for can_id in ids:
+        for can_id in list(ids) + others:
             net.subscribe(can_id, cb)
         try:
             time.sleep(cfg.other_master_listen_s)
         finally:
-            for can_id in ids:
+            for can_id in list(ids) + others:
                 net.unsubscribe(can_id, cb)
-        if seen:
-            what = "; ".join(f"{ids[c]} x{n}" for c, n in sorted(seen.items()))
+        counts = collections.Counter(seen[:])
+        strangers = sorted(c - pdo.HEARTBEAT_BASE for c in counts if c in others)
+        if strangers:
+            log.warning("heartbeats on this bus from node %s: neither the profile's drives (%s) nor this master (%d); "
+                        "another device, or a master with another node id", ", ".join(map(str, strangers)),
+                        ", ".join(str(d.node_id) for d in cfg.drives), cfg.master_node_id)
+        heard = {c: n for c, n in counts.items() if c in ids}
+        if heard:
+            what = "; ".join(f"{ids[c]} x{n}" for c, n in sorted(heard.items()))
             raise HalInitError(
-                f"another CANopen master is active on this bus: within {cfg.other_master_listen_s * 1e3:.0f} ms, "
-                f"before this master sent anything, it saw {what}. Stop the other master first (`rpmctl status` / "
-                "`systemctl stop rpmctl` if it is the rpmctl service, or the other host's master); the drives were "
-                "not touched", step="bus")
+                f"another CANopen master (or a device acting as one) is active on this bus: within "
+                f"{cfg.other_master_listen_s * 1e3:.0f} ms, before this master sent anything, it saw {what}. Stop it "
+                "first (`rpmctl status` / `systemctl stop rpmctl` if it is the rpmctl service; a configuration tool; "
+                "the other host's master); the drives were not touched", step="bus")
 
-    def _state_at_start(self, spec: DriveSpec, node) -> dict:
-        """The drive's CiA 402 state by SDO before any NMT or fault reset and, in FAULT, its error
-        code (0x603F) and the newest entry of its error history (0x1003 sub 1) where the drive has
-        one; a FAULT is logged as a WARNING naming node, joint, code and meaning.  Best effort: a
-        drive that does not answer (not powered, NMT STOPPED) is noted, and configure goes on."""
-        out: dict = {"node_id": spec.node_id, "name": spec.name, "statusword": None, "state": None, "faulted": False}
-        # the probe is short and not retried: a drive in NMT STOPPED (0x1029 = 2) does not answer,
-        # and the NMT reset below is what brings it back
+    def _states_at_start(self) -> list[dict]:
+        """Each drive's CiA 402 state by SDO before any NMT or fault reset, and what is done about it.
+
+        * FAULT: its error code (0x603F) and the newest entry of its error history (0x1003 sub 1)
+          where the drive has one; a WARNING naming node, joint, code and meaning.
+        * OPERATION ENABLED (a master left it enabled and its supervision did not stop it): a
+          quick stop by SDO (SDO writes act at once) the moment it is seen, before the next drive
+          is probed, so that no joint of the closed chain keeps its torque while another stops;
+          then the NMT reset, which would otherwise cut the power stage mid-motion, waits (one
+          deadline for all, state_timeout_s + stop_timeout_s) until each has stopped: SWITCH ON
+          DISABLED (0x605A = 1..4), or QUICK STOP ACTIVE with "target reached" (5..8).
+        * FAULT REACTION ACTIVE (its own ramp): the reset waits for it to reach FAULT.
+        * No answer: a drive in NMT STOPPED answers no SDO (CiA 301); NMT "enter PRE-OPERATIONAL"
+          (leaving STOPPED is not leaving OPERATIONAL: 0x6007 does not fire), then one more
+          probe; still none: a WARNING that its state is unknown.
+        Best effort: configure goes on (an absent drive fails at the NMT boot that follows)."""
+        cfg = self.config
+        outs = []
+        pending: dict[int, tuple] = {}  # drive index -> (what it is waiting for, t0)
+        for i, (spec, node) in enumerate(zip(cfg.drives, self.nodes)):
+            out: dict = {"node_id": spec.node_id, "name": spec.name, "statusword": None, "state": None,
+                         "faulted": False}
+            outs.append(out)
+            sw, err = self._probe_statusword(node)
+            if sw is None:
+                try:
+                    node.nmt.send_command(0x80)  # enter PRE-OPERATIONAL: SDO works there
+                except (can.CanError, OSError) as e:
+                    err = f"{err}; NMT enter PRE-OPERATIONAL failed: {e}"
+                else:
+                    time.sleep(0.05)
+                    sw, err2 = self._probe_statusword(node)
+                    out["nmt_pre_operational_sent"] = True
+                    err = err if sw is not None else f"{err}; again after NMT enter PRE-OPERATIONAL: {err2}"
+            if sw is None:
+                out["error"] = f"no answer by SDO before the NMT reset: {err}"
+                out["message"] = (f"node {spec.node_id} ({spec.name}) did not answer SDO at start, not even after NMT "
+                                  f"enter PRE-OPERATIONAL ({err}): its state is unknown; had it been enabled, the NMT "
+                                  "reset now switches its power stage off")
+                log.warning("%s", out["message"])
+                continue
+            st = cia402.decode_status(sw)
+            out.update(statusword=f"0x{sw:04X}", state=st.value)
+            if st is S.OPERATION_ENABLED:  # its power stage applies a torque that nobody controls
+                out["enabled"] = True
+                t0 = time.monotonic()
+                try:
+                    self._down(node, 0x6040, 0, "<H", CW_QUICK_STOP, "quick stop (controlword 0x6040 = 0x0002)")
+                except HalInitError as e:
+                    out["stopped_at_start"] = f"the quick stop by SDO failed ({e}): the NMT reset now switches its " \
+                                              "power stage off"
+                else:
+                    pending[i] = ("stop", t0)
+            elif st is S.QUICK_STOP_ACTIVE:  # stopping (or held) on its own ramp already
+                pending[i] = ("stop", time.monotonic())
+            elif st is S.FAULT_REACTION_ACTIVE:
+                pending[i] = ("fault", time.monotonic())
+        for i, out in enumerate(outs):  # the faulted drives' codes, once every enabled drive has its stop
+            if out["state"] in (S.FAULT.value, S.FAULT_REACTION_ACTIVE.value):
+                self._fault_details(cfg.drives[i], self.nodes[i], out)
+        self._wait_stopped_at_start(outs, pending)
+        for i, (spec, out) in enumerate(zip(cfg.drives, outs)):
+            if out.get("enabled"):
+                unchecked = "" if cfg.other_master_listen_s > 0 else \
+                    " (no live master was ruled out: bus.other_master_listen_ms is 0 here)"
+                out["message"] = (f"node {spec.node_id} ({spec.name}) was found OPERATION ENABLED at start, before this "
+                                  "master sent anything: a master left it enabled and the drive's own supervision "
+                                  f"(0x1016 heartbeat consumer, 0x6007) did not stop it{unchecked}; "
+                                  + out["stopped_at_start"])
+                log.warning("%s", out["message"])
+            elif out["faulted"]:
+                log.warning("%s", out["message"])
+        return outs
+
+    def _probe_statusword(self, node):
+        """(statusword, None) or (None, why): short and not retried (a drive in NMT STOPPED does not answer)."""
         timeout, retries = node.sdo.RESPONSE_TIMEOUT, node.sdo.MAX_RETRIES
         node.sdo.RESPONSE_TIMEOUT, node.sdo.MAX_RETRIES = min(timeout, 0.2), 1  # (canopen: 1 = one try; 0 = for ever)
         try:
-            sw = self._up(node, 0x6041, 0, "<H", "statusword (0x6041)")
+            return self._up(node, 0x6041, 0, "<H", "statusword (0x6041)"), None
         except HalInitError as err:
-            out["error"] = f"no answer by SDO before the NMT reset: {err}"
-            return out
+            return None, str(err)
         finally:
             node.sdo.RESPONSE_TIMEOUT, node.sdo.MAX_RETRIES = timeout, retries
-        st = cia402.decode_status(sw)
-        out.update(statusword=f"0x{sw:04X}", state=st.value)
-        if st is S.OPERATION_ENABLED:  # its power stage applies a torque that nobody controls
-            self._stop_found_enabled(spec, node, out)
-            return out
-        if st not in FAULT_STATES:
-            return out
+
+    def _wait_stopped_at_start(self, outs: list[dict], pending: dict) -> None:
+        """Poll the drives that are stopping (a quick stop) or in their fault reaction, all under one deadline."""
+        cfg = self.config
+        limit = cfg.state_timeout_s + cfg.stop_timeout_s
+        deadline = time.monotonic() + limit
+        while pending:
+            for i in list(pending):
+                what, t0 = pending[i]
+                out = outs[i]
+                try:
+                    sw = self._up(self.nodes[i], 0x6041, 0, "<H", "statusword (0x6041)")
+                except HalInitError as err:
+                    out["stopped_at_start" if what == "stop" else "waited"] = (
+                        f"its statusword could not be read back ({err}): the NMT reset follows")
+                    del pending[i]
+                    continue
+                st = cia402.decode_status(sw)
+                took = time.monotonic() - t0
+                if what == "fault" and st is not S.FAULT_REACTION_ACTIVE:
+                    out["waited"] = f"its fault reaction ramp ended ({st.value}) {took:.2f} s later, before the reset"
+                    del pending[i]
+                elif what == "stop" and st not in (S.OPERATION_ENABLED, S.QUICK_STOP_ACTIVE):
+                    out["stopped_at_start"] = (f"quick stop by SDO (controlword 0x0002, the drive's own 0x605A ramp): "
+                                               f"{st.value} after {took:.2f} s")
+                    del pending[i]
+                elif what == "stop" and st is S.QUICK_STOP_ACTIVE and sw & cia402.SW_TARGET_REACHED:
+                    out["stopped_at_start"] = (f"quick stop by SDO (controlword 0x0002): stopped after {took:.2f} s, "
+                                               "held in QUICK STOP ACTIVE (0x605A = 5..8)")
+                    del pending[i]
+            if not pending or time.monotonic() > deadline:
+                break
+            time.sleep(0.01)
+        for i, (what, _) in pending.items():  # the deadline passed
+            if what == "stop":
+                outs[i]["stopped_at_start"] = (f"quick stop by SDO sent; not stopped after {limit:g} s: the NMT reset "
+                                               "now switches its power stage off")
+            else:
+                outs[i]["waited"] = f"its fault reaction ramp did not end within {limit:g} s: the NMT reset cuts it"
+        for i, out in enumerate(outs):
+            if out.get("waited") and out.get("message"):
+                out["message"] += f"; {out['waited']}"
+
+    def _fault_details(self, spec: DriveSpec, node, out: dict) -> None:
+        """A drive found in FAULT (or its reaction): error code, newest history entry, the message."""
         out["faulted"] = True
         code = history = None
         try:
@@ -405,51 +526,9 @@ class CanopenHardware(Hardware):
         what = f"error 0x{shown:04X} ({out['meaning']})" if shown else "no error code (0x603F is 0)"
         if history is not None:
             what += f"; newest error history entry (0x1003 sub 1) 0x{history:08X}"
-        out["message"] = (f"node {spec.node_id} ({spec.name}) was found in {st.value} at start, before any reset: "
+        out["message"] = (f"node {spec.node_id} ({spec.name}) was found in {out['state']} at start, before any reset: "
                           f"{what}. Left so by the previous master or a fault before this start; "
                           "the NMT reset now clears it")
-        log.warning("%s", out["message"])
-        return out
-
-    def _stop_found_enabled(self, spec: DriveSpec, node, out: dict) -> None:
-        """A drive found OPERATION ENABLED before this master sent anything: a previous master
-        left it so and its supervision did not stop it (0x1016 not set, 0x6007 = 0, or a master
-        that is frozen but whose heartbeat goes on).  Stopped on its own quick-stop ramp (SDO
-        controlword: SDO writes act at once) before the NMT reset, which would switch the power
-        stage off mid-motion; waited for up to state_timeout_s + stop_timeout_s, then the NMT
-        reset follows whatever the drive shows."""
-        cfg = self.config
-        out["enabled"] = True
-        torque = None
-        if 0x6077 in node.object_dictionary:
-            try:
-                torque = self._up(node, 0x6077, 0, "<h", "torque actual (0x6077)")
-            except HalInitError:
-                pass
-        out["torque_actual_permille"] = torque
-        t0 = time.monotonic()
-        limit = cfg.state_timeout_s + cfg.stop_timeout_s
-        st = S.OPERATION_ENABLED
-        try:
-            self._down(node, 0x6040, 0, "<H", CW_QUICK_STOP, "quick stop (controlword 0x6040 = 0x0002)")
-            while time.monotonic() - t0 < limit:
-                st = cia402.decode_status(self._up(node, 0x6041, 0, "<H", "statusword (0x6041)"))
-                if st not in (S.OPERATION_ENABLED, S.QUICK_STOP_ACTIVE):
-                    break
-                time.sleep(0.01)
-            took = time.monotonic() - t0
-            result = (f"quick stop by SDO (controlword 0x0002, the drive's own 0x605A ramp): {st.value} after "
-                      f"{took:.2f} s" if st not in (S.OPERATION_ENABLED, S.QUICK_STOP_ACTIVE) else
-                      f"quick stop by SDO sent; still {st.value} after {limit:g} s: the NMT reset now switches "
-                      "its power stage off")
-        except HalInitError as err:
-            result = f"the quick stop by SDO failed ({err}): the NMT reset now switches its power stage off"
-        out["stopped_at_start"] = result
-        held = f" holding {torque} per mille of rated torque (0x6077)" if torque is not None else ""
-        out["message"] = (f"node {spec.node_id} ({spec.name}) was found OPERATION ENABLED at start{held}, before this "
-                          "master sent anything: a previous master left it enabled and the drive's own supervision "
-                          "(0x1016 heartbeat consumer, 0x6007) did not stop it; " + result)
-        log.warning("%s", out["message"])
 
     # SDO helpers for the commissioning module (translate canopen's errors at the boundary)
     def _sdo(self, node, step: str, fn, *args):
@@ -1281,7 +1360,7 @@ class CanopenHardware(Hardware):
             out.append({"node_id": spec.node_id, "name": spec.name, "state": state, "state_source": source,
                         "emcy": [f"0x{c:04X}" for c in self.emcy_log[i]],
                         "found_at_start": {k: found[k] for k in ("state", "error_code", "meaning", "error_history_newest",
-                                                                  "torque_actual_permille", "stopped_at_start",
+                                                                  "stopped_at_start", "waited",
                                                                   "message") if found.get(k) is not None} or None})
         return out
 

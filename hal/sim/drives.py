@@ -277,6 +277,9 @@ class SimulatedDrives:
                 raise ValueError(f"simulated drive node {spec.node_id}: no EDS (drive model) given")
             node = canopen.LocalNode(spec.node_id, canopen.import_od(str(eds), spec.node_id))
             net.add_node(node)
+            # CiA 301: a node in NMT STOPPED answers no SDO (canopen's LocalNode would, in every state)
+            net.unsubscribe(node.sdo.rx_cobid, node.sdo.on_request)
+            net.subscribe(node.sdo.rx_cobid, self._sdo_unless_stopped(node))
             u = spec.units
             d = _Drive(spec=spec, node=node, index=i, max_permille=spec.max_torque_permille, nmt=node.nmt,
                        direction=u.direction, position_sign=u.position_sign, counts_per_rad=u.counts_per_rad,
@@ -472,6 +475,17 @@ class SimulatedDrives:
             if index == 0x6071:
                 return d.target_permille
             return None
+
+        return cb
+
+    @staticmethod
+    def _sdo_unless_stopped(node):
+        serve = node.sdo.on_request
+        nmt = node.nmt
+
+        def cb(can_id, data, timestamp):
+            if nmt.state != NMT_STOPPED:
+                serve(can_id, data, timestamp)
 
         return cb
 
