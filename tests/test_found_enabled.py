@@ -64,7 +64,7 @@ def check_reported(nxt, caplog, stopped_text):
 
 
 @pytest.fixture
-def rig(profile, build):
+def rig(profile, build, no_gc_pauses):  # (the first master's cycles and SDOs must not stop longer than the 50 ms SYNC window)
     # a 1 s quick-stop ramp: every stop must go out while the first drive still ramps, on a loaded machine too
     slow = build.model_copy(update={"drives": tuple(d.model_copy(update={"quick_stop_time_s": 1.0})
                                                     for d in build.drives)})
