@@ -37,7 +37,7 @@ class Spy(can.Listener):
 
 
 @pytest.fixture
-def machine(profile, build):
+def machine(profile, build, no_gc_pauses):
     rig = build_rig(profile, build, lockstep=False)  # loopback, the simulator on the wall clock
     spy = Spy()
     spy_bus = rig.sim.network.bus._hub.bus(channel="spy")
@@ -187,19 +187,33 @@ def test_the_idle_rate_sdo_takes_turns_with_another_threads_transfer(machine):
         hw.write(ZERO_COMMAND)
         time.sleep(0.001)
     held = threading.Event()
+    released = []
 
     def report():
         with hw._sdo_lock:  # as drives_report() does around each transfer
             held.set()
             time.sleep(0.05)
+            released.append(time.monotonic())  # (the lock goes right after)
 
+    sdo_at = []  # when each idle-rate SDO began
+
+    def timed(fn):
+        def call(idx, sub, *a, **k):
+            if idx == 0x1006:
+                sdo_at.append(time.monotonic())
+            return fn(idx, sub, *a, **k)
+        return call
+
+    for node in hw.nodes:
+        node.sdo.download = timed(node.sdo.download)
     th = threading.Thread(target=report)
     th.start()
-    held.wait(1.0)
+    assert held.wait(10.0), "the other thread never took the SDO channel"
     t0 = time.monotonic()
     assert hw.enter_idle_rate()
     th.join()
-    assert time.monotonic() - t0 >= 0.045  # it waited for the other transfer
+    # it waited for the other transfer: no idle-rate SDO began before that one had ended
+    assert len(sdo_at) == 3 and min(sdo_at) >= released[0], ([t - released[0] for t in sdo_at], released)
     sync = spy.gaps(pdo.SYNC_COB_ID, t0)
     assert sorted(sync)[len(sync) // 2] < 0.003  # meanwhile SYNC went on at the full rate
     assert [d.sync_period_us for d in rig.sim.drives] == [0, 0, 0]
