@@ -33,6 +33,8 @@ TRANSPORTS = {
 
 @pytest.fixture(params=list(TRANSPORTS))
 def make(request, profile, build):
+    if request.param != "loopback-lockstep":  # threads: the simulator's answers are timed (conftest)
+        request.getfixturevalue("no_gc_pauses")
     rigs = []
 
     def _make(events=(), **kw):
@@ -46,6 +48,18 @@ def make(request, profile, build):
     yield _make
     for r in rigs:
         r.close()
+
+
+def wait_until(done, timeout=10.0, step=None):
+    """Poll ``done()`` until true or ``timeout`` s have passed (early exit: a generous deadline
+    costs nothing when it holds); ``step()`` between polls (e.g. a paced cycle), else a 1 ms
+    sleep.  The caller asserts the property afterwards, with the values in its message."""
+    t_end = time.monotonic() + timeout
+    while not done() and time.monotonic() < t_end:
+        if step is not None:
+            step()
+        else:
+            time.sleep(0.001)
 
 
 def cycles(hw, n, torque=None, period=1e-3, realtime=False):
@@ -128,9 +142,8 @@ def test_torque_reaches_the_drive_in_per_mille(make):
     hw.activate()
     cycles(hw, 3, (3.2, -1.6, 0.0))
     hw.read(3e-3)  # a synchronous RPDO takes effect at the next SYNC
-    t0 = time.monotonic()
-    while [d.target_permille for d in rig.sim.drives] != [100, -50, 0] and time.monotonic() - t0 < 1.0:
-        time.sleep(0.001)  # threaded transports: the simulator's thread may still be on it
+    # threaded transports: the simulator's thread may still be on it
+    wait_until(lambda: [d.target_permille for d in rig.sim.drives] == [100, -50, 0])
     assert [d.target_permille for d in rig.sim.drives] == [100, -50, 0]
 
 
@@ -140,12 +153,16 @@ def test_emcy_becomes_a_drive_fault_event_with_code_and_meaning(make):
     hw.configure()
     hw.activate()
     events = []
+    realtime = make.transport == "virtual-realtime"
+    t0 = time.monotonic()
     for k in range(150):  # the drive's fault reaction (0x605E = 2: quick-stop ramp, 0.1 s), then FAULT
-        js = hw.read(k * 1e-3)
+        # in real time on the wall clock: the master heartbeat is due by it (k * 1 ms with 2 ms
+        # sleeps, slower under load, would leave the drives' 250 ms consumers unfed)
+        js = hw.read(time.monotonic() - t0 if realtime else k * 1e-3)
         events += js.events
         if hw.state is Lifecycle.ACTIVE:
             hw.write(JointCommand((0.0, 0.0, 0.0)))
-        if make.transport == "virtual-realtime":
+        if realtime:
             time.sleep(0.002)
     emcy = [e for e in events if e.kind is HalEventKind.DRIVE_FAULT and e.code == 0x2310]
     assert emcy and emcy[0].node == 2 and "over-current" in emcy[0].message
@@ -194,15 +211,18 @@ def test_lost_drive_heartbeat_is_reported(make, profile):
     rig = make([FaultEvent("heartbeat_loss", at_cycle=2, node=1)])
     hw = rig.hardware
     hw.configure()
+    realtime = make.transport == "virtual-realtime"
     t0 = time.monotonic()
     seen = None
     k = 0
-    while time.monotonic() - t0 < 2.0 and seen is None:
+    # the loss shows 250 ms after the last heartbeat: of simulated time in lockstep (250 cycles),
+    # of wall time in real time; a generous wall deadline either way (early exit)
+    while time.monotonic() - t0 < 10.0 and seen is None:
         k += 1
-        js = hw.read(k * 1e-3)
+        js = hw.read(time.monotonic() - t0 if realtime else k * 1e-3)
         seen = next((e for e in js.events if e.kind is HalEventKind.HEARTBEAT_LOST), None)
         time.sleep(0.002)
-    assert seen is not None and seen.node == 1
+    assert seen is not None and seen.node == 1, (seen, k, time.monotonic() - t0)
 
 
 def test_quick_stop_then_fault_reset(make):
@@ -216,9 +236,7 @@ def test_quick_stop_then_fault_reset(make):
     stopping = (cia402.State.QUICK_STOP_ACTIVE, cia402.State.SWITCH_ON_DISABLED)
     cycles(hw, 2)  # in lockstep the quick stop is in the drives after two SYNCs
     if make.transport == "virtual-realtime":  # the simulator's thread may still be on it: cycle on, paced
-        t0 = time.monotonic()
-        while not all(s in stopping for s in rig.sim.states()) and time.monotonic() - t0 < 2.0:
-            cycles(hw, 1, realtime=True)
+        wait_until(lambda: all(s in stopping for s in rig.sim.states()), step=lambda: cycles(hw, 1, realtime=True))
     assert all(s in stopping for s in rig.sim.states()), rig.sim.states()
     with pytest.raises(LifecycleError):
         hw.write(JointCommand((1.0, 0.0, 0.0)))  # no torque outside ACTIVE
