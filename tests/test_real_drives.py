@@ -539,7 +539,7 @@ def test_fault_specs_that_are_fine():
 
 
 # ------------------------------------------------------------------ real time: who feeds the consumers
-def test_only_the_cycle_feeds_the_drives_while_enabled_and_the_keepalive_only_between_runs(profile, rigs):
+def test_only_the_cycle_feeds_the_drives_while_enabled_and_the_keepalive_only_between_runs(profile, rigs, no_gc_pauses):
     """Real time on python-can's virtual bus (threads, wall clock).  INACTIVE with the
     keep-alive: the drives stay healthy without any cycle.  ACTIVE and the loop stops
     cycling: nothing else sends the heartbeat, the drives fault on their own (0x8130)."""
@@ -551,20 +551,28 @@ def test_only_the_cycle_feeds_the_drives_while_enabled_and_the_keepalive_only_be
     hw.configure()
     hw.keepalive_between_runs(True)
     for k in range(5):
-        js = hw.read(time.monotonic())
+        before = time.monotonic()
+        js = hw.read(before)
+        after = time.monotonic()
         hw.write(ZERO_COMMAND)
         time.sleep(0.001)
-    assert js.sample_time == pytest.approx(time.monotonic(), abs=0.5)  # real time: time.monotonic()
+    assert before <= js.sample_time <= after  # real time: time.monotonic() at the read
     time.sleep(0.8)  # > 0.25 s consumer time, no cycle: the keep-alive feeds the consumers
     assert rig.sim.states() == (S.SWITCH_ON_DISABLED,) * 3 and not any(d.hb_lost for d in rig.sim.drives)
     hw.activate()
     assert hw.state is Lifecycle.ACTIVE
-    t0 = time.monotonic()
-    time.sleep(0.8)  # the loop "hangs" with the drives enabled
+    t_hang = rig.sim.sim_time  # the loop "hangs" with the drives enabled (the simulated clock follows the wall's)
+    deadline = time.monotonic() + 10.0  # a generous wait (early exit): nothing feeds the consumers
+    while time.monotonic() < deadline and not all(d.hb_lost and d.state in (S.FAULT, S.FAULT_REACTION_ACTIVE)
+                                                  for d in rig.sim.drives):
+        time.sleep(0.01)
     assert all(d.hb_lost for d in rig.sim.drives), "something kept the drives alive"
     assert all(s in (S.FAULT, S.FAULT_REACTION_ACTIVE) for s in rig.sim.states())
     assert all(0x8130 in d.emcy_sent for d in rig.sim.drives)
-    assert time.monotonic() - t0 < 2.0
+    # the drives' own reaction, on their clock, well within 2 s of the hang (consumer: 0.25 s)
+    reacted = [next(t for t, s in d.history if s in (S.FAULT, S.FAULT_REACTION_ACTIVE) and t >= t_hang)
+               for d in rig.sim.drives]
+    assert max(reacted) - t_hang < 2.0, [round(t - t_hang, 3) for t in reacted]
 
 
 def test_the_simulator_takes_its_units_from_the_build_not_from_drives_yaml(tmp_path, rigs):
