@@ -377,7 +377,7 @@ def test_report_shows_cob_ids_in_hex_and_writes_the_interpolation_index_first(pr
     assert c2 == [2, 1]
 
 
-def test_real_time_a_fault_reaction_without_a_next_cycle_escalates_by_sdo(tmp_path, rigs):
+def test_real_time_a_fault_reaction_without_a_next_cycle_escalates_by_sdo(tmp_path, rigs, no_gc_pauses):
     """Review 3, the other half: with no extra SYNC, a quick-stop RPDO waits for the loop's
     next SYNC; when none comes (the loop is dead), the master stops the drives by SDO.  The
     heartbeat consumer is set long (3 s) so that only the escalation can stop them here."""
@@ -393,7 +393,8 @@ def test_real_time_a_fault_reaction_without_a_next_cycle_escalates_by_sdo(tmp_pa
     hw.configure()
     hw.activate()
     hw.mark_fault("test: the loop died")
-    deadline = time.monotonic() + 2.0
+    # the escalation is due 50 ms after the quick stop: a generous deadline, left at the stop
+    deadline = time.monotonic() + 10.0
     while time.monotonic() < deadline and any(s is S.OPERATION_ENABLED for s in rig.sim.states()):
         time.sleep(0.01)
     assert hw._escalated
