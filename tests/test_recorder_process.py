@@ -64,7 +64,11 @@ def test_sigkill_of_the_parent_the_writer_process_finishes_the_file(tmp_path):
             rec.record("/loop", k * 1e-3, (k, 10.0, 20.0, 0, 0))
         rec.event(3.0, "info", "the last one")
         print(R._SERVICE.proc.pid, flush=True)
-        time.sleep(1.0)  # longer than max_age_s: the tail of the queue went by the helper thread
+        # the tail of the queue goes by the helper thread after max_age_s: until every record is
+        # in the pipe (what the writer then has is the file's; what was still here would be lost)
+        deadline = time.monotonic() + 60
+        while (rec._q or rec._pending is not None or rec.sent < 3001) and time.monotonic() < deadline:
+            time.sleep(0.01)
         print("ready", flush=True)
         time.sleep(120)
     """)
@@ -185,7 +189,7 @@ def test_the_writer_process_inherits_no_other_descriptor(tmp_path):
         svc.proc.wait(20)
 
 
-def test_a_recorder_opens_without_waiting_for_the_writer_process(tmp_path):
+def test_a_recorder_opens_without_waiting_for_the_writer_process(tmp_path, no_gc_pauses):
     R._SERVICE = None  # a cold start: a new writer process, still importing while the run begins
     t0 = time.perf_counter()
     rec = Recorder(tmp_path / "cold.mcap")
@@ -201,7 +205,7 @@ def test_a_recorder_opens_without_waiting_for_the_writer_process(tmp_path):
     assert cold < 0.2 and warm < 0.2, (cold, warm)
 
 
-def test_real_time_never_waits_for_a_stalled_writer_and_counts_drops(tmp_path):
+def test_real_time_never_waits_for_a_stalled_writer_and_counts_drops(tmp_path, no_gc_pauses):
     rec = Recorder(tmp_path / "stall.mcap", queue_size=2000)
     pid = rec._svc.proc.pid
     os.kill(pid, signal.SIGSTOP)
@@ -360,6 +364,22 @@ def test_after_a_long_writer_stall_no_record_call_holds_the_loop(tmp_path):
     assert rec.written + rec.dropped == 6 * k and rec.dropped == dropped, (rec.written, rec.dropped, dropped)
 
 
+def on_disk(path, topic, n, timeout=60.0):
+    """Wait until the file (still being written) holds ``n`` messages of ``topic`` up to its
+    last flush; the writer process runs at a niceness of its own, slow on a loaded machine."""
+    deadline = time.monotonic() + timeout
+    got = None
+    while time.monotonic() < deadline:
+        try:
+            got = len(LogFile(path).by_topic.get(topic, ()))
+        except Exception as err:  # nothing flushed yet
+            got = err
+        if got == n:
+            return
+        time.sleep(0.05)
+    raise AssertionError(f"{path}: {got!r} {topic} messages on disk after {timeout} s, expected {n}")
+
+
 def _stopped_writer():
     """This process's writer process, stopped (SIGSTOP: as a writer stuck in I/O, alive but not reading)."""
     svc = R.writer_service()
@@ -367,7 +387,7 @@ def _stopped_writer():
     return svc
 
 
-def test_close_with_a_stuck_writer_returns_in_time_and_says_what_was_lost(tmp_path):
+def test_close_with_a_stuck_writer_returns_in_time_and_says_what_was_lost(tmp_path, no_gc_pauses):
     """A writer alive but not reading (a hung disk or NFS mount: SIGSTOP here): close() gives
     up after stall_timeout_s without progress, kills it (the next recorder gets a new one) and
     raises, naming the writer process and what the incomplete log lost (it waited for ever)."""
@@ -375,7 +395,7 @@ def test_close_with_a_stuck_writer_returns_in_time_and_says_what_was_lost(tmp_pa
     rec = Recorder(path, stall_timeout_s=1.0, max_age_s=0.05)
     for k in range(500):
         rec.record_many(k * 1e-3, (("/loop", _loop_values(k)), ("/task_state", (0.25, 0.25, 0.0, 0.0, 0.5))))
-    time.sleep(1.0)  # sent by the helper thread, written, flushed (0.5 s)
+    on_disk(path, "/loop", 500)  # sent by the helper thread, written, flushed (every 0.5 s)
     svc = _stopped_writer()
     assert rec._svc is svc
     try:
@@ -405,7 +425,7 @@ def test_close_with_a_stuck_writer_returns_in_time_and_says_what_was_lost(tmp_pa
     assert nxt._svc is not svc and nxt.written == 1 and nxt.dropped == 0
 
 
-def test_lockstep_back_pressure_gives_up_a_stuck_writer(tmp_path):
+def test_lockstep_back_pressure_gives_up_a_stuck_writer(tmp_path, no_gc_pauses):
     """Lockstep waits for a slow writer, but not for ever for one that takes nothing: after
     stall_timeout_s the run goes on without its log (records counted as dropped), close() raises."""
     rec = Recorder(tmp_path / "bp-hung.mcap", queue_size=2000, backpressure=True, stall_timeout_s=0.5)
@@ -425,7 +445,7 @@ def test_lockstep_back_pressure_gives_up_a_stuck_writer(tmp_path):
     assert svc.proc.wait(10) == -signal.SIGKILL
 
 
-def test_a_stuck_writer_fails_the_recorder_when_it_opens(tmp_path):
+def test_a_stuck_writer_fails_the_recorder_when_it_opens(tmp_path, no_gc_pauses):
     """A first frame the pipe cannot take (large attachments) and a writer that does not read:
     the Recorder raises after stall_timeout_s (no run without its log, no hang)."""
     svc = _stopped_writer()
