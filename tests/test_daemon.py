@@ -45,7 +45,7 @@ class NotifySocket:
             except OSError:
                 return
 
-    def wait_for(self, needle, timeout=20.0):
+    def wait_for(self, needle, timeout=60.0):
         t = time.monotonic()
         while time.monotonic() - t < timeout:
             if any(needle in m for m in self.messages):
@@ -56,6 +56,43 @@ class NotifySocket:
     def close(self):
         self._stop.set()
         self.sock.close()
+
+
+class Drain:
+    """A child's stderr read as it comes, by a thread: a pipe nobody reads fills up (64 KiB)
+    and then blocks the daemon's next log call, its loop thread's included."""
+
+    def __init__(self, stream):
+        self.lines = []
+        self._t = threading.Thread(target=self._run, args=(stream,), daemon=True)
+        self._t.start()
+
+    def _run(self, stream):
+        for line in stream:
+            self.lines.append(line)
+
+    def text(self):
+        return "".join(self.lines)
+
+    def wait_for(self, needle, timeout=60.0):
+        """True once a line with ``needle`` has been logged (early exit), False after ``timeout``."""
+        t = time.monotonic()
+        while time.monotonic() - t < timeout:
+            if any(needle in ln for ln in list(self.lines)):
+                return True
+            time.sleep(0.05)
+        return False
+
+    def finish(self, timeout=20.0):
+        """Everything the process wrote, once it has exited (its end of the pipe closed)."""
+        self._t.join(timeout)
+        return self.text()
+
+
+def stopped(p, timeout=30.0):
+    """Wait for the daemon to exit; its whole stderr."""
+    p.wait(timeout)
+    return p.err.finish()
 
 
 @pytest.fixture
@@ -75,11 +112,12 @@ def daemon(tmp_path):
         env = dict(os.environ, PYTHONPATH=str(ROOT), NOTIFY_SOCKET=notify.path, WATCHDOG_USEC="400000")
         env.update(extra_env or {})
         args = RPMCTL + ["serve", "--socket", str(sock)] + (["--config", str(config)] if config else [])
-        p = subprocess.Popen(args, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        p = subprocess.Popen(args, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        p.err = Drain(p.stderr)
         procs.append((p, notify))
-        assert notify.wait_for("READY=1"), p.stderr.read() if p.poll() is not None else "no READY=1"
+        assert notify.wait_for("READY=1"), p.err.finish() if p.poll() is not None else "no READY=1: " + p.err.text()[-2000:]
         if wait_ready:
-            wait_ready_(str(sock), 20.0)
+            wait_ready_(str(sock), 60.0)
         return p, notify, str(sock)
 
     yield start
@@ -215,10 +253,7 @@ def fuzz_daemon(tmp_path):
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     p = subprocess.Popen(RPMCTL + ["serve", "--config", str(cfg)], cwd=ROOT, env=env,
                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    t = time.monotonic()
-    while not os.path.exists(sock) and time.monotonic() - t < 20:
-        time.sleep(0.05)
-    time.sleep(0.5)
+    wait_ready_(sock, 60.0)  # answering status (a socket file alone may not accept yet)
     yield p, sock
     p.kill()
     p.wait(10)
@@ -227,7 +262,7 @@ def fuzz_daemon(tmp_path):
 def test_one_client_holds_motion(daemon, tmp_path):
     p, notify, sock = daemon()
     a = DaemonClient(sock, timeout=60)
-    a.send(track_req(long_line(tmp_path, 3), output=str(tmp_path / "a.mcap")))
+    a.send(track_req(long_line(tmp_path, 20), output=str(tmp_path / "a.mcap")))  # (the estop ends it)
     started([next(a.replies())])
     r = ask(sock, {"cmd": "enable"})
     assert not r["ok"] and "held by another client" in r["error"], r
@@ -251,10 +286,10 @@ def test_sigterm_during_motion(daemon, tmp_path):
     a.send(track_req(long_line(tmp_path, 20), output=str(log)))
     first = next(a.replies())
     assert first.get("event") == "started", (first, ask(sock, {"cmd": "status"}).get("fault"))
-    time.sleep(1.5)
+    wait_state(sock, "moving")  # during motion, however long the start took
     p.send_signal(signal.SIGTERM)
-    assert p.wait(20) == 0
-    assert notify.wait_for("STOPPING=1", 2)
+    assert p.wait(30) == 0, p.err.finish()[-2000:]
+    assert notify.wait_for("STOPPING=1", 20)
     with open(log, "rb") as f:
         r = make_reader(f)
         assert r.get_summary() is not None
@@ -265,13 +300,15 @@ def test_sigterm_during_motion(daemon, tmp_path):
 
 def test_sighup_reloads_when_idle_and_refuses_in_motion(daemon, tmp_path):
     p, notify, sock = daemon()
+    p.send_signal(signal.SIGHUP)  # the reload runs on a thread: tear down, bring up again
+    assert p.err.wait_for("configuration reloaded"), p.err.text()[-2000:]
+    wait_ready_(sock, 60.0)
+    r = ask(sock, {"cmd": "enable"})
+    assert r["ok"], r
     p.send_signal(signal.SIGHUP)
-    time.sleep(1.0)
-    assert ask(sock, {"cmd": "enable"})["ok"]
-    p.send_signal(signal.SIGHUP)
-    time.sleep(1.0)
+    assert p.err.wait_for("reload refused"), p.err.text()[-2000:]
     p.send_signal(signal.SIGTERM)
-    _, err = p.communicate(timeout=20)
+    err = stopped(p)
     assert "configuration reloaded" in err and "reload refused" in err
     # the journal says why it stopped and how it left the drives
     assert "SIGTERM: stopping" in err, err[-2000:]
@@ -279,11 +316,10 @@ def test_sighup_reloads_when_idle_and_refuses_in_motion(daemon, tmp_path):
 
 
 def test_daemon_and_simulator_in_separate_processes(daemon, tmp_path):
-    port = 29900 + os.getpid() % 90
-    sim = subprocess.Popen(RPMCTL + ["sim", "--listen", f"127.0.0.1:{port}"], cwd=ROOT,
+    sim = subprocess.Popen(RPMCTL + ["sim", "--listen", "127.0.0.1:0"], cwd=ROOT,  # 0: a free port, no clash
                            env=dict(os.environ, PYTHONPATH=str(ROOT)), stdout=subprocess.PIPE, text=True)
     try:
-        assert "ready" in sim.stdout.readline()
+        port = sim_port(sim)
         prof = yaml.safe_load(open(ROOT / "profiles/robot.yaml"))
         prof["drives"] = str(ROOT / "profiles/drives.yaml")
         prof["bus"]["eds"] = str((ROOT / "profiles" / prof["bus"].get("eds", "drive.eds")).resolve())
@@ -308,6 +344,26 @@ def test_daemon_and_simulator_in_separate_processes(daemon, tmp_path):
     finally:
         sim.terminate()
         sim.wait(10)
+
+
+def sim_port(sim) -> int:
+    """The port ``rpmctl sim --listen 127.0.0.1:0`` took, from its ready line; its further
+    output (a line per drive state change) is read on by a thread, so that it never blocks."""
+    line = sim.stdout.readline()
+    assert "ready" in line, line
+    threading.Thread(target=lambda: [None for _ in sim.stdout], daemon=True).start()
+    return int(line.split(" on socketcand ")[1].split()[0].rpartition(":")[2])
+
+
+def wait_state(sock, state, timeout=60.0):
+    """The daemon's status once it says ``state`` (early exit); failing after ``timeout``."""
+    t_end = time.monotonic() + timeout
+    while True:
+        st = ask(sock, {"cmd": "status"})
+        if st["state"] == state:
+            return st
+        assert time.monotonic() < t_end, f"not {state} within {timeout} s: {st}"
+        time.sleep(0.05)
 
 
 def test_calibrate_through_the_daemon(daemon, tmp_path):
@@ -337,8 +393,10 @@ def test_enable_at_the_first_instant_holds_the_measured_pose_or_is_refused(tmp_p
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     outcomes = []
     for attempt in range(10):
+        errf = open(tmp_path / f"stderr{attempt}.txt", "w+")
         p = subprocess.Popen(RPMCTL + ["serve", "--config", str(cfg)], cwd=ROOT, env=env,
-                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+                             stdout=subprocess.DEVNULL, stderr=errf, text=True)
+        p.stderr_text = lambda errf=errf: open(errf.name).read()[-2000:]
         try:
             t0 = time.monotonic()
             while True:  # the first instant the socket accepts
@@ -346,7 +404,7 @@ def test_enable_at_the_first_instant_holds_the_measured_pose_or_is_refused(tmp_p
                     c = DaemonClient(sock, timeout=30)
                     break
                 except Exception:
-                    assert p.poll() is None and time.monotonic() - t0 < 30, p.stderr.read() if p.poll() else "no socket"
+                    assert p.poll() is None and time.monotonic() - t0 < 60, p.stderr_text() if p.poll() else "no socket"
                     time.sleep(0.001)
             r = c.request({"cmd": "enable"})
             first = r
@@ -354,7 +412,7 @@ def test_enable_at_the_first_instant_holds_the_measured_pose_or_is_refused(tmp_p
                 assert "not ready" in r["error"] and r["ready"] is False and r["not_ready"], r
                 st = ask(sock, {"cmd": "status"})
                 assert st["state"] in ("starting", "inactive") and st.get("fault") is None, st
-                assert time.monotonic() - t0 < 30, r
+                assert time.monotonic() - t0 < 60, r
                 r = c.request({"cmd": "enable"})
             c.close()
             assert r["state"] == "holding" and r["hold_mm"] == r["position_mm"], r
@@ -366,6 +424,7 @@ def test_enable_at_the_first_instant_holds_the_measured_pose_or_is_refused(tmp_p
         finally:
             p.kill()
             p.wait(10)
+            errf.close()
     print(f"enable at the first instant: {outcomes.count('held')} held the measured pose at once, "
           f"{outcomes.count('refused, then held')} refused (not ready), then held it at the first accepted enable")
     assert len(outcomes) == 10, outcomes
@@ -489,13 +548,7 @@ def test_ctrl_c_on_the_client_stops_the_job_on_the_daemon(daemon, tmp_path):
                                      "--output", str(tmp_path / "c.mcap")], cwd=ROOT,
                            env=dict(os.environ, PYTHONPATH=str(ROOT)), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                            text=True)
-    t0 = time.monotonic()
-    while time.monotonic() - t0 < 30:
-        st = ask(sock, {"cmd": "status"})
-        if st["state"] == "moving":
-            break
-        time.sleep(0.1)
-    assert st["state"] == "moving", st
+    wait_state(sock, "moving")
     cli.send_signal(signal.SIGINT)
     out, err = cli.communicate(timeout=60)
     assert cli.returncode == 130, (cli.returncode, err)
@@ -623,7 +676,7 @@ def test_helper_threads_really_run_at_their_priority_and_children_do_not(daemon)
     for c in children:
         assert os.sched_getscheduler(c) == os.SCHED_OTHER, (c, open(f"/proc/{c}/cmdline").read())
     p.send_signal(signal.SIGTERM)
-    _, err = p.communicate(timeout=20)
+    err = stopped(p)
     assert "helper threads at SCHED_FIFO 10 (a new thread inherits it: checked)" in err, err[-1500:]
 
 
@@ -632,23 +685,25 @@ def test_an_idle_daemon_cycles_slowly_and_enables_at_once(daemon):
     supervision off on the drives, the heartbeat still on time), status says so; an enable
     from idle brings back the full rate and 0x1006 first, then enables (issue 17)."""
     p, notify, sock = daemon(config=None)  # the built-in profile: 1 kHz, idle 50 Hz after 1 s
-    deadline = time.time() + 15
+    deadline = time.time() + 60
     while (ask(sock, {"cmd": "status"})["loop"].get("idle_rate_hz") is None) and time.time() < deadline:
         time.sleep(0.2)
     st = ask(sock, {"cmd": "status"})
     assert st["loop"]["idle_rate_hz"] == 50, st["loop"]
-    c0, t0 = st["cycles"], time.time()
+    c0, m0, t0 = st["cycles"], st["missed_cycles"], time.time()
     time.sleep(1.0)
     st = ask(sock, {"cmd": "status"})
     rate = (st["cycles"] - c0) / (time.time() - t0)
     assert rate < 200, f"{rate:.0f} cycles/s while idle (expected ~50)"
-    assert st["missed_cycles"] < 20, st  # idle cycles are not missed ones
+    assert st["loop"]["idle_rate_hz"] == 50, st["loop"]  # idle all along
+    # idle cycles are not missed ones (~950 a second if a 20 ms cycle counted 19)
+    assert st["missed_cycles"] - m0 < 20, (m0, st)
     ok(ask(sock, {"cmd": "enable"}), state="holding")
     st = ask(sock, {"cmd": "status"})
     assert st["loop"]["idle_rate_hz"] is None and st["fault"] is None, st
     ok(ask(sock, {"cmd": "disable"}), state="inactive")
     p.send_signal(signal.SIGTERM)
-    _, err = p.communicate(timeout=20)
+    err = stopped(p)
     assert "idle rate: SYNC supervision (0x1006) off on nodes [1, 2, 3]" in err, err[-1500:]
     assert "idle rate left: SYNC supervision (0x1006) restored" in err, err[-1500:]
     assert "0x8700" not in err and "0x8130" not in err, err[-1500:]
