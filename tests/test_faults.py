@@ -249,11 +249,19 @@ def test_sigterm_mid_motion_finishes_the_log(tmp_path):
     d["repeats"] = 60
     traj.write_text(yaml.safe_dump(d))
     log = tmp_path / "term.mcap"
+    errf = open(tmp_path / "stderr.txt", "w+")
     p = subprocess.Popen(RPMCTL + ["track", str(traj), "--output", str(log), "--standalone", "--json"],
-                         cwd=ROOT, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    time.sleep(3.0)
+                         cwd=ROOT, env=_env(), stdout=subprocess.PIPE, stderr=errf, text=True)
+    # mid-motion, however long the start took on a loaded machine: the log has a few hundred
+    # cycles in it (the tracking starts ~50 cycles into the log; the run lasts ~90 000)
+    deadline = time.time() + 60
+    while time.time() < deadline and (not log.exists() or log.stat().st_size < 300_000) and p.poll() is None:
+        time.sleep(0.05)
+    assert p.poll() is None and log.exists() and log.stat().st_size >= 300_000, \
+        "not in motion: " + open(tmp_path / "stderr.txt").read()[-2000:]
     p.send_signal(signal.SIGTERM)
-    out, err = p.communicate(timeout=30)
+    out, _ = p.communicate(timeout=60)
+    err = open(tmp_path / "stderr.txt").read()[-2000:]
     s = json.loads(out)
     assert s["fault"] is None and s["outcome"] == "stopped (signal)", (s, err)
     assert p.returncode == 130, err  # stopped by a signal: 128 + SIGINT's number, as shells report it
@@ -301,19 +309,13 @@ def test_sigkill_loses_at_most_the_last_second(tmp_path):
 
 def test_host_death_the_drives_stop_by_themselves(tmp_path):
     """Daemon and simulator in separate processes; SIGKILL the controlling process."""
-    port = 29600 + os.getpid() % 300
     prof = yaml.safe_load(open("profiles/robot.yaml"))
     prof["drives"] = str(ROOT / "profiles" / "drives.yaml")
     prof["bus"]["eds"] = str(ROOT / "profiles" / "drive.eds")  # the profile is written elsewhere
     # 250 Hz: the drives apply the RPDO at the next SYNC (4 ms later), and the paper's gains
     # (tuned at 1 kHz) are unstable with that delay; these hold and track the line
     prof["control"].update(rate_hz=250, velocity_filter_hz=60, kp_n_per_m=[10000, 10000], kv_n_s_per_m=[120, 120])
-    prof["bus"].update(interface="socketcand", channel="can0", options={"host": "127.0.0.1", "port": port,
-                                                                         "tcp_tune": True}, simulate=False,
-                       tpdo_wait_fraction=0.8, stale_cycles_fault=10)  # frames cross processes over TCP
-    pfile = tmp_path / "sock.yaml"
-    pfile.write_text(yaml.safe_dump(prof))
-    sim = subprocess.Popen(RPMCTL + ["sim", "--listen", f"127.0.0.1:{port}"], cwd=ROOT, env=_env(),
+    sim = subprocess.Popen(RPMCTL + ["sim", "--listen", "127.0.0.1:0"], cwd=ROOT, env=_env(),  # 0: a free port
                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     import queue
     import threading
@@ -328,7 +330,14 @@ def test_host_death_the_drives_stop_by_themselves(tmp_path):
             return None
 
     try:
-        assert "ready" in next_line(20)
+        ready = next_line(60)
+        assert ready is not None and "ready" in ready, ready
+        port = int(ready.split(" on socketcand ")[1].split()[0].rpartition(":")[2])  # the one it took
+        prof["bus"].update(interface="socketcand", channel="can0", options={"host": "127.0.0.1", "port": port,
+                                                                             "tcp_tune": True}, simulate=False,
+                           tpdo_wait_fraction=0.8, stale_cycles_fault=10)  # frames cross processes over TCP
+        pfile = tmp_path / "sock.yaml"
+        pfile.write_text(yaml.safe_dump(prof))
         traj = tmp_path / "long.yaml"
         d = yaml.safe_load(open("profiles/trajectories/line.yaml"))
         d["repeats"] = 30
@@ -340,7 +349,7 @@ def test_host_death_the_drives_stop_by_themselves(tmp_path):
         enabled = 0
         seen = []
         while enabled < 3:
-            line = next_line(30)
+            line = next_line(60)
             assert line is not None, (seen[-5:], open(tmp_path / "ctl-stderr.txt").read()[-2000:])
             seen.append(line)
             enabled += "OPERATION ENABLED" in line
@@ -350,7 +359,7 @@ def test_host_death_the_drives_stop_by_themselves(tmp_path):
         ctl.wait(5)
         faults = {}
         after = []
-        while len(faults) < 3 and time.monotonic() - t_kill < 3.0:
+        while len(faults) < 3 and time.monotonic() - t_kill < 10.0:  # (early exit; the times are the simulator's)
             line = next_line(0.5)
             if line:
                 after.append(line)
@@ -363,8 +372,8 @@ def test_host_death_the_drives_stop_by_themselves(tmp_path):
                 faults.setdefault(words[2], float(words[0]))
         assert len(faults) == 3, (seen[-5:], after)
         consumer = prof["bus"]["master_heartbeat_ms"] * prof["bus"]["heartbeat_timeout_factor"] / 1000
-        for t in faults.values():
-            assert t - t_kill < consumer + 0.15
+        for t in faults.values():  # a safety bound: the drives stop by themselves within their consumer time
+            assert t - t_kill < consumer + 0.15, ({n: round(t - t_kill, 3) for n, t in faults.items()}, consumer)
     finally:
         sim.terminate()
         sim.wait(10)
