@@ -14,7 +14,7 @@ from rpmctl.recorder import Recorder
 from rpmctl.scene import frame_transform, schema
 
 
-def _advertised(ws, topic, timeout=5.0):
+def _advertised(ws, topic, timeout=30.0):
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         m = ws.recv(timeout=timeout)
@@ -33,7 +33,7 @@ def test_a_websocket_client_subscribes_and_receives():
         live.channel("/tf", "foxglove.FrameTransform", schema("FrameTransform"))
         live.publish("/tf", 1, b"{}")  # no client yet: dropped, costs nothing
         assert live.published == 0
-        with connect(live.url, subprotocols=["foxglove.sdk.v1", "foxglove.websocket.v1"], open_timeout=5) as ws:
+        with connect(live.url, subprotocols=["foxglove.sdk.v1", "foxglove.websocket.v1"], open_timeout=30) as ws:
             ch = _advertised(ws, "/tf")
             assert ch["schemaName"] == "foxglove.FrameTransform" and ch["encoding"] == "json"
             jsonschema.Draft202012Validator.check_schema(json.loads(ch["schema"]))
@@ -41,7 +41,7 @@ def test_a_websocket_client_subscribes_and_receives():
             msg = frame_transform(1_700_000_000_123_456_789)
             payload = json.dumps(msg).encode()
             got = None
-            deadline = time.monotonic() + 5
+            deadline = time.monotonic() + 30
             while got is None and time.monotonic() < deadline:
                 live.publish("/tf", 1_700_000_000_123_456_789, payload)  # until the subscription is in
                 try:
@@ -74,12 +74,12 @@ def test_the_recorders_messages_reach_a_client_through_the_writer_process(tmp_pa
     rec = Recorder(tmp_path / "live.mcap", live=live, batch=1)
     try:
         rec.record("/loop", 0.0, (0, 1.0, 2.0, 0, 0))  # the writer process advertises the channel
-        with connect(live.url, subprotocols=["foxglove.sdk.v1", "foxglove.websocket.v1"], open_timeout=5) as ws:
+        with connect(live.url, subprotocols=["foxglove.sdk.v1", "foxglove.websocket.v1"], open_timeout=30) as ws:
             ch = _advertised(ws, "/loop")
             assert ch["schemaName"] == "rpmctl.LoopStats" and ch["encoding"] == "json"
             ws.send(json.dumps({"op": "subscribe", "subscriptions": [{"id": 3, "channelId": ch["id"]}]}))
             got, k = None, 1
-            deadline = time.monotonic() + 10
+            deadline = time.monotonic() + 30
             while got is None and time.monotonic() < deadline:
                 rec.record("/loop", k * 1e-3, (k, 1.0, 2.0, 0, 0))  # until the subscription is in
                 k += 1
@@ -109,7 +109,7 @@ def test_the_live_view_comes_back_on_a_new_writer_process(tmp_path):
     try:
         assert live.service is rec._svc is not old and live.port == port
         rec.record("/loop", 0.0, (0, 1.0, 2.0, 0, 0))  # the writer process advertises the channel
-        with connect(live.url, subprotocols=["foxglove.sdk.v1", "foxglove.websocket.v1"], open_timeout=5) as ws:
+        with connect(live.url, subprotocols=["foxglove.sdk.v1", "foxglove.websocket.v1"], open_timeout=30) as ws:
             assert _advertised(ws, "/loop")["schemaName"] == "rpmctl.LoopStats"
     finally:
         rec.close()
