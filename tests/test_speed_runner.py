@@ -21,14 +21,16 @@ def test_quiet_while_sleeping_busy_while_stepping_free_after_the_run():
     slept = []
 
     def sleep(s):
-        slept.append((R._QUIET_UNTIL_NS[0], time.monotonic_ns()))
+        # (the runner sleeps only while its next deadline is ahead; a loaded machine may pause
+        # this thread between that test and here, so "now" here can be past it)
+        slept.append((R._QUIET_UNTIL_NS[0], r._next_ns, s))
         time.sleep(s)
 
     assert loop_is_quiet()  # no run: helpers are free
     r = Runner(loop, lockstep=False, realtime_setup=False, sleep=sleep)  # the real monotonic clock
     r.run(lambda: len(loop.seen) >= 5)
     assert loop.seen == [0] * 5  # stepping: keep off the GIL
-    assert all(until > t for until, t in slept)  # sleeping: quiet until the next deadline
+    assert slept and all(until == deadline and s > 0 for until, deadline, s in slept), slept  # sleeping: quiet until the next deadline
     assert R._QUIET_UNTIL_NS[0] is None and loop_is_quiet()
     r.finish()
 
