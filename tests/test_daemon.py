@@ -461,10 +461,14 @@ def test_two_hundred_connection_attempts(daemon, tmp_path):
     """At most max_clients are served, the rest get a clear refusal, status still answers
     (idle clients time out), and the loop misses no more cycles than without them."""
     p, notify, sock = daemon(service={"max_clients": 16, "idle_timeout_s": 1.0})
+    import select
+
     ok(ask(sock, {"cmd": "enable"}), state="holding")
     s0 = ask(sock, {"cmd": "status"})
+    t0 = time.monotonic()
     time.sleep(2.0)
     s1 = ask(sock, {"cmd": "status"})
+    t1 = time.monotonic()
     baseline = s1["missed_cycles"] - s0["missed_cycles"]
     socks, refused = [], 0
     for _ in range(200):
@@ -477,25 +481,38 @@ def test_two_hundred_connection_attempts(daemon, tmp_path):
             except BlockingIOError:  # the listen backlog is full for a moment
                 time.sleep(0.002)
         socks.append(s)
-    served = 0
-    for s in socks:
-        s.settimeout(0.05)
-        try:
+    # a refused client gets the refusal, then EOF; a served one nothing, until its idle timeout
+    # closes it (EOF alone): each told by what it receives, however late the daemon answers
+    served, pending = 0, list(socks)
+    deadline = time.monotonic() + 10
+    while pending and time.monotonic() < deadline:
+        ready, _, _ = select.select(pending, [], [], 0.1)
+        for s in ready:
+            pending.remove(s)
             data = s.recv(4096)
-        except socket.timeout:
-            served += 1  # accepted: waiting for a request
-            continue
-        assert b"too many clients" in data and b"max_clients = 16" in data, data
-        refused += 1
+            if not data:
+                served += 1  # accepted, then closed as idle after idle_timeout_s
+                continue
+            assert b"too many clients" in data and b"max_clients = 16" in data, data
+            refused += 1
+    served += len(pending)  # accepted and still open (waiting for a request)
     assert served <= 16 and served + refused == 200, (served, refused)
     time.sleep(1.5)  # the idle ones are closed after idle_timeout_s
     s2 = ok(ask(sock, {"cmd": "status"}), state="holding")
+    t2 = time.monotonic()
     assert s2["clients"]["refused"] >= 184
     flood = s2["missed_cycles"] - s1["missed_cycles"]
-    print(f"served {served}, refused {refused}; missed cycles: {baseline} in 2 s before, {flood} during and after")
-    assert flood <= baseline + 3, (flood, baseline)
     for s in socks:
         s.close()
+    # without clients again, as long as the flood took: the machine's own share of misses, before
+    # (scaled to the flood's length) and after (a loaded machine's other work comes and goes)
+    time.sleep(t2 - t1)
+    s3 = ask(sock, {"cmd": "status"})
+    after = s3["missed_cycles"] - s2["missed_cycles"]
+    without = max(baseline * (t2 - t1) / (t1 - t0), after)
+    print(f"served {served}, refused {refused}; missed cycles: {baseline} in {t1 - t0:.1f} s before, {flood} in "
+          f"{t2 - t1:.1f} s during and after, {after} in as long again without clients")
+    assert flood <= without + 3, (flood, baseline, after)
 
 
 def test_a_client_that_stops_reading_is_disconnected_and_the_job_completes(daemon, tmp_path):
