@@ -3,6 +3,7 @@ exit code; cleanup in ``finally``."""
 
 from __future__ import annotations
 
+import gc
 import json
 import logging
 import os
@@ -734,6 +735,10 @@ def cmd_sim(args) -> int:
     seen = [None, None, None]
     try:
         sim.start()
+        # as the loop's runner does: what start-up built is moved out of the collector's reach, so that
+        # a full collection (tens of ms in a large heap, every thread stopped) scans only what came later
+        gc.collect()
+        gc.freeze()
         print(f"rpmctl sim: {build.name} on socketcand {hub.address[0]}:{hub.port} channel can0 "
               f"(nodes {', '.join(str(d.node_id) for d in profile.drives)}; {rt}); ready", flush=True)
         while not stop.wait(0.01):

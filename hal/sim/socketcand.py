@@ -80,11 +80,16 @@ class _Client:
                 pass
 
     def _go_raw(self) -> None:
+        # the held-back frames go out before raw is set, under the lock deliver() takes while not raw:
+        # a frame delivered meanwhile waits for them and follows them (order kept)
         with self.lock:
             pending, self.pending = self.pending, []
+            if pending:
+                try:
+                    self.sock.sendall("".join(pending).encode("ascii"))
+                except OSError:
+                    self.alive = False
             self.raw = True
-        for text in pending:
-            self.send(text)
 
     def deliver(self, text: str) -> None:
         if self.raw:
