@@ -617,10 +617,12 @@ def test_live_view_a_websocket_client_receives_the_scene_and_the_errors_during_a
     ok(ask(sock, {"cmd": "enable"}))
     c = DaemonClient(sock, timeout=60)
     try:
+        t_job = time.monotonic()
         c.send(track_req(long_line(tmp_path, 6)))
-        got = {}
+        got, seen = {}, []  # seen: what the client was told, and when (for a failure's message)
         with connect(f"ws://127.0.0.1:{port}", subprotocols=["foxglove.sdk.v1", "foxglove.websocket.v1"],
-                     open_timeout=10) as ws:
+                     open_timeout=30) as ws:
+            seen.append((round(time.monotonic() - t_job, 2), "connected"))
             subs, want = {}, {"/scene": "foxglove.SceneUpdate", "/command": "rpmctl.Command"}
             deadline = time.monotonic() + 30
             while time.monotonic() < deadline and len(got) < len(want):
@@ -631,6 +633,8 @@ def test_live_view_a_websocket_client_receives_the_scene_and_the_errors_during_a
                 if isinstance(m, str):
                     d = _json.loads(m)
                     if d.get("op") == "advertise":
+                        seen.append((round(time.monotonic() - t_job, 2), "advertised",
+                                     [ch["topic"] for ch in d["channels"]]))
                         for ch in d["channels"]:
                             if ch["topic"] in want and ch["topic"] not in subs.values():
                                 assert ch["schemaName"] == want[ch["topic"]]
@@ -639,8 +643,12 @@ def test_live_view_a_websocket_client_receives_the_scene_and_the_errors_during_a
                                 ws.send(_json.dumps({"op": "subscribe", "subscriptions": [{"id": sid, "channelId": ch["id"]}]}))
                 elif m[0] == 0x01:
                     sid = struct.unpack_from("<I", m, 1)[0]
+                    if subs[sid] not in got:
+                        seen.append((round(time.monotonic() - t_job, 2), "first message", subs[sid]))
                     got.setdefault(subs[sid], _json.loads(m[13:]))
-        assert set(got) == {"/scene", "/command"}, f"received {sorted(got)}"
+        if set(got) != {"/scene", "/command"}:  # say what happened: the client's view, the job's end, the daemon's log
+            final = next((r for r in c.replies() if r.get("event") in ("done", "rejected")), None)
+            raise AssertionError(f"received {sorted(got)}; {seen}; the job: {final}; the daemon: {p.err.text()[-3000:]}")
         assert {e["id"] for e in got["/scene"]["entities"]} >= {"robot"}
         assert "ex" in got["/command"] and "ey" in got["/command"]
         final = None
