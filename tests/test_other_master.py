@@ -47,7 +47,8 @@ class _Observer(can.Listener):
 
 @pytest.fixture
 def shared_bus(profile, build, no_gc_pauses):
-    """The simulated drives on a threaded virtual channel that other buses can join."""
+    """The simulated drives on a threaded virtual channel that other buses can join, and a bus
+    analyser on it (every frame from the start)."""
     channel = f"shared-{os.getpid()}-{next(_n)}"
     sim = build_simulator(profile, build, clock="realtime", bus_kwargs_=bus_kwargs(profile, channel))
     sim.start()
@@ -59,7 +60,10 @@ def shared_bus(profile, build, no_gc_pauses):
         return b
 
     cfg = dataclasses.replace(canopen_config(profile, lockstep=False, channel=channel), other_master_listen_s=0.15)
-    yield sim, cfg, join
+    obs = _Observer()
+    notifier = can.Notifier(join(), [obs])
+    yield sim, cfg, join, obs
+    notifier.stop()
     for b in others:
         b.shutdown()
     sim.stop()
@@ -82,9 +86,7 @@ def _refused(cfg, must_name: str, observer: _Observer) -> str:
 
 
 def test_a_foreign_sync_producer_refuses_the_start_and_the_drives_are_left_alone(shared_bus):
-    sim, cfg, join = shared_bus
-    obs = _Observer()
-    notifier = can.Notifier(join(), [obs])
+    sim, cfg, join, obs = shared_bus
     foreign = join()
     task = foreign.send_periodic(can.Message(arbitration_id=0x080, data=b"", is_extended_id=False), 0.01)
     try:
@@ -94,13 +96,10 @@ def test_a_foreign_sync_producer_refuses_the_start_and_the_drives_are_left_alone
         assert "systemctl stop rpmctl" in msg  # the way out
     finally:
         task.stop()
-        notifier.stop()
 
 
 def test_rpdos_to_these_drives_or_this_master_s_node_id_refuse_the_start(shared_bus):
-    sim, cfg, join = shared_bus
-    obs = _Observer()
-    notifier = can.Notifier(join(), [obs])
+    sim, cfg, join, obs = shared_bus
     foreign = join()
     hb = foreign.send_periodic(can.Message(arbitration_id=0x700 + cfg.master_node_id, data=b"\x05",
                                            is_extended_id=False), 0.02)
@@ -112,14 +111,11 @@ def test_rpdos_to_these_drives_or_this_master_s_node_id_refuse_the_start(shared_
     finally:
         hb.stop()
         rpdo.stop()
-        notifier.stop()
 
 
 def test_an_sdo_client_alone_refuses_the_start(shared_bus):
     """A master commissioning the drives, or a configuration tool: SDO only, no SYNC, no heartbeat."""
-    sim, cfg, join = shared_bus
-    obs = _Observer()
-    notifier = can.Notifier(join(), [obs])
+    sim, cfg, join, obs = shared_bus
     tool = canopen.Network(join())
     tool.connect()
     node = tool.add_node(cfg.drives[0].node_id, canopen.objectdictionary.ObjectDictionary())
@@ -149,22 +145,19 @@ def test_an_sdo_client_alone_refuses_the_start(shared_bus):
         stop.set()
         t.join(2)
         tool.disconnect()
-        notifier.stop()
 
 
 def test_a_busy_bus_of_drives_alone_starts_and_a_stranger_s_heartbeat_is_a_warning(shared_bus, caplog):
     """During the whole listen the drives heartbeat (0x1017 = 20 ms), are OPERATIONAL with their
     default PDOs, and one faults (an EMCY) halfway through: none of it is a master.  A
     heartbeat from node 42 (neither a drive nor this master) is a warning, not a refusal."""
-    sim, cfg, join = shared_bus
+    sim, cfg, join, obs = shared_bus
     for d in sim.drives:
         d.node.sdo.download(0x1017, 0, struct.pack("<H", 20))
     other = join()
     other.send(can.Message(arbitration_id=0x000, data=bytes([0x01, 0]), is_extended_id=False))  # NMT start, before
     time.sleep(0.2)
     stranger = other.send_periodic(can.Message(arbitration_id=0x700 + 42, data=b"\x05", is_extended_id=False), 0.05)
-    obs = _Observer()
-    notifier = can.Notifier(join(), [obs])
     hw = CanopenHardware(cfg)
     fault = threading.Timer(cfg.other_master_listen_s / 2, lambda: sim.fault(sim.drives[1], 0x2310))
     try:
@@ -181,7 +174,6 @@ def test_a_busy_bus_of_drives_alone_starts_and_a_stranger_s_heartbeat_is_a_warni
     finally:
         fault.cancel()
         stranger.stop()
-        notifier.stop()
         hw.shutdown()
 
 
