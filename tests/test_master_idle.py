@@ -50,6 +50,14 @@ def machine(profile, build, no_gc_pauses):
     spy_bus.shutdown()
 
 
+def warm_up(hw, n: int = 3) -> None:
+    """A few real-time cycles at zero torque (readings of all three drives in) before the test acts."""
+    for _ in range(n):
+        hw.read(time.monotonic())
+        hw.write(ZERO_COMMAND)
+        time.sleep(0.001)
+
+
 def no_drive_faulted(rig):
     for d in rig.sim.drives:
         assert not d.sync_lost and not d.hb_lost, (d.spec.node_id, d.fault_causes)
@@ -129,10 +137,7 @@ def test_an_enable_from_idle_restores_sync_supervision_first(machine, profile):
 def test_the_hal_refuses_an_enable_while_sync_supervision_is_off(machine):
     rig, loop, runner, spy = machine
     hw = rig.hardware
-    for _ in range(3):
-        hw.read(time.monotonic())
-        hw.write(ZERO_COMMAND)
-        time.sleep(0.001)
+    warm_up(hw)
     assert hw.enter_idle_rate() and hw.at_idle_rate
     with pytest.raises(LifecycleError, match="idle rate"):
         hw.begin_enable()
@@ -182,10 +187,7 @@ def test_the_idle_rate_sdo_takes_turns_with_another_threads_transfer(machine):
 
     rig, loop, runner, spy = machine
     hw = rig.hardware
-    for _ in range(3):
-        hw.read(time.monotonic())
-        hw.write(ZERO_COMMAND)
-        time.sleep(0.001)
+    warm_up(hw)
     held = threading.Event()
     released = []
 
@@ -439,10 +441,7 @@ def test_the_events_of_the_idle_rate_cycles_reach_the_loop(machine):
 
     rig, loop, runner, spy = machine
     hw = rig.hardware
-    for _ in range(3):
-        hw.read(time.monotonic())
-        hw.write(ZERO_COMMAND)
-        time.sleep(0.001)
+    warm_up(hw)
     ev = HalEvent(HalEventKind.DRIVE_WARNING, 3, 0x4210, "temperature (test)", "warning")
 
     def task():  # as an EMCY callback would queue it while the SDOs go
@@ -537,10 +536,7 @@ def test_the_bus_state_is_checked_every_100_ms_at_the_idle_rate_too(machine):
     """Review nit: every 100 cycles was 2 s at 50 Hz; at the idle rate it is every 5 cycles."""
     rig, loop, runner, spy = machine
     hw = rig.hardware
-    for _ in range(3):
-        hw.read(time.monotonic())
-        hw.write(ZERO_COMMAND)
-        time.sleep(0.001)
+    warm_up(hw)
     assert hw._bus_every == 100
     assert hw.enter_idle_rate() and hw._bus_every == 5
     hw.leave_idle_rate()
