@@ -1008,18 +1008,15 @@ class CanopenHardware(Hardware):
         failed = []
 
         def clear(i, period_us):
-            def task():
-                if failed:
-                    return True
-                try:
-                    self.nodes[i].sdo.download(0x1006, 0, struct.pack("<I", 0))
-                    self._idle_sync[i] = period_us
-                except (SdoAbortedError, SdoCommunicationError, can.CanError, OSError) as err:
-                    failed.append(f"node {self.nodes[i].id}: clearing 0x1006 for the idle rate: {err}")
-                return True
-            return task
+            if failed:
+                return
+            try:
+                self.nodes[i].sdo.download(0x1006, 0, struct.pack("<I", 0))
+                self._idle_sync[i] = period_us
+            except (SdoAbortedError, SdoCommunicationError, can.CanError, OSError) as err:
+                failed.append(f"node {self.nodes[i].id}: clearing 0x1006 for the idle rate: {err}")
 
-        if not self._cycle_with_tasks([clear(i, us) for i, us in todo]):
+        if not self._cycle_with_tasks([functools.partial(clear, i, us) for i, us in todo]):
             failed.append("another thread kept the SDO channel busy")
         if failed or self._state is not Lifecycle.INACTIVE:
             log.warning("idle rate not entered: %s", "; ".join(failed) or f"the hardware is {self._state.value}")
@@ -1054,19 +1051,17 @@ class CanopenHardware(Hardware):
                     node.sdo.download(0x1006, 0, struct.pack("<I", period_us))
                 except (SdoAbortedError, SdoCommunicationError, can.CanError, OSError) as err:
                     errors.append(f"node {node.id}: restoring 0x1006 = {period_us} us: {err}")
-                return True
 
             def check(i=i, node=node, period_us=period_us):
                 try:
                     back = struct.unpack("<I", node.sdo.upload(0x1006, 0)[:4])[0]
                 except (SdoAbortedError, SdoCommunicationError, can.CanError, OSError) as err:
                     errors.append(f"node {node.id}: reading 0x1006 back: {err}")
-                    return True
+                    return
                 if back == period_us:
                     del self._idle_sync[i]
                 elif not any(e.startswith(f"node {node.id}:") for e in errors):
                     errors.append(f"node {node.id}: 0x1006 reads back {back} us, not {period_us} us")
-                return True
 
             tasks += [write, check]
         if self.network is None or self.config.lockstep:
@@ -1241,14 +1236,12 @@ class CanopenHardware(Hardware):
         if self.network is not None:
             if confirmed_off:
                 def clear(node):
-                    def task():
-                        try:  # an orderly goodbye: the drives stop watching us instead of faulting
-                            node.sdo.download(0x1016, 1, struct.pack("<I", 0))
-                        except (SdoAbortedError, SdoCommunicationError, can.CanError, OSError) as err:
-                            log.warning("node %d: clearing 0x1016: %s", node.id, err)
-                    return task
+                    try:  # an orderly goodbye: the drives stop watching us instead of faulting
+                        node.sdo.download(0x1016, 1, struct.pack("<I", 0))
+                    except (SdoAbortedError, SdoCommunicationError, can.CanError, OSError) as err:
+                        log.warning("node %d: clearing 0x1016: %s", node.id, err)
 
-                tasks = [clear(node) for node in self.nodes]
+                tasks = [functools.partial(clear, node) for node in self.nodes]
                 cycled = False
                 if not self.config.lockstep and not self._send_broken:
                     # in real time beside the cycles: the master heartbeat goes on while slow drives
