@@ -97,8 +97,8 @@ def load_run(path: Path | str, label: Optional[str] = None) -> Run:
     path = Path(path)
     lg = LogFile(path, need=("/reference",),
                  topics=("/reference", "/command", "/sim/truth", "/loop", "/events"))
-    ref = list(lg.messages("/reference"))
-    cmd = list(lg.messages("/command"))
+    ref = lg.decoded("/reference")
+    cmd = lg.decoded("/command")
     if not cmd:
         raise LogError(f"{path}: no /command messages: the drives never produced torque in this run")
     rt = np.array([r["t"] for r in ref])
@@ -114,7 +114,7 @@ def load_run(path: Path | str, label: Optional[str] = None) -> Run:
     ex = np.array([c["ex"] if c["ex"] is not None else math.nan for c in cmd])
     ey = np.array([c["ey"] if c["ey"] is not None else math.nan for c in cmd])
 
-    truth = list(lg.messages("/sim/truth"))
+    truth = lg.decoded("/sim/truth")
     if truth:
         tt = np.array([d["t"] for d in truth])
         j = np.clip(np.searchsorted(rt, tt), 0, len(rt) - 1)

@@ -24,7 +24,6 @@ from pathlib import Path
 from typing import Optional
 
 import numpy as np
-import orjson
 import yaml
 
 from rpmctl_hal import cia402
@@ -53,15 +52,6 @@ def profile_from_log(lg: LogFile) -> C.RobotProfile:
     return C._validate(C.RobotProfile, d, f"{lg.path}:profile.yaml")
 
 
-def _decoded(lg: LogFile, topic: str) -> list[dict]:
-    """Every message of ``topic`` decoded, in log order: ``list(lg.messages(topic))`` in one
-    orjson call over the payloads joined as a JSON array (the same values; 3-4x faster)."""
-    items = lg.by_topic.get(topic)
-    if not items:
-        return []
-    return orjson.loads(b"[" + b",".join([data for _, data in items]) + b"]")
-
-
 _JS_FIELDS = operator.itemgetter("t", "q1", "q2", "q3", "torque_actual1", "torque_actual2", "torque_actual3",
                                  "counts1", "counts2", "counts3", "statusword1", "statusword2", "statusword3", "fresh")
 _FRESH = tuple((bool(f & 1), bool(f & 2), bool(f & 4)) for f in range(8))
@@ -73,7 +63,7 @@ def _states(lg: LogFile) -> list[JointState]:
     no = (NAN, NAN, NAN)
     fields = _JS_FIELDS
     try:
-        for d in _decoded(lg, "/joint_state"):
+        for d in lg.decoded("/joint_state"):
             t, q1, q2, q3, t1, t2, t3, c1, c2, c3, s1, s2, s3, f = fields(d)  # one C call for the 14 keys
             append(JointState(
                 t, (q1, q2, q3), no,
@@ -238,9 +228,9 @@ def replay(path, profile: Optional[C.RobotProfile] = None) -> ReplayResult:
     prof = profile or profile_from_log(lg)
     states = _states(lg)
     n = len(states)
-    refs = {d["t"]: d for d in _decoded(lg, "/reference")}
-    cmds = {d["t"]: d for d in _decoded(lg, "/command")}
-    missed_cum = {d["t"]: d["missed"] for d in _decoded(lg, "/loop")}
+    refs = {d["t"]: d for d in lg.decoded("/reference")}
+    cmds = {d["t"]: d for d in lg.decoded("/command")}
+    missed_cum = {d["t"]: d["missed"] for d in lg.decoded("/loop")}
     index = {round(s.t * 1e9): k for k, s in enumerate(states)}
     requests = _requests(lg, index)
     n_phases = 1 + max((int(r["phase"]) for r in refs.values()), default=0)
