@@ -6,7 +6,6 @@ from __future__ import annotations
 import gc
 import json
 import logging
-import os
 import sys
 import time
 from pathlib import Path
@@ -86,7 +85,6 @@ def bus_summary(profile: C.RobotProfile, commissioning: list | None = None) -> d
 
 def cmd_check(args) -> int:
     from . import kinematics as K
-    from .trajectory import check_plan, plan_trajectory
 
     profile = load_profile_arg(args)
     g = profile.geometry.to_geometry()
@@ -429,7 +427,7 @@ def cmd_drives(args) -> int:
         miss = d.get("missing") or []
         print(f"node {d.get('node_id')}: {len(wrote)} objects written and read back"
               + (f" ({len(bad)} differ)" if bad else ", all equal") + f"; {len(d.get('pdos_disabled') or [])} PDOs "
-              "disabled" + (f"; missing: " + ", ".join(str(m.get('object')) for m in miss) if miss else ""))
+              "disabled" + ("; missing: " + ", ".join(str(m.get('object')) for m in miss) if miss else ""))
         for w in d.get("warnings") or []:
             print(f"  WARNING: {w}")
     print(f"{'node':>4}  {'name':8} {'vendor':>10} {'product':>10} {'serial':>10}  {'state':20} {'modes':14} "
@@ -705,18 +703,15 @@ def cmd_sim(args) -> int:
     from rpmctl_hal.sim.socketcand import SocketcandHub
 
     from .rig import build_simulator
+    from .runner import set_sched_fifo
 
     profile = load_profile_arg(args)
     build = C.load_sim_build(getattr(args, "sim_build", None))
     prio = getattr(args, "rt_priority", 0)
+    rt = "normal scheduling"
     if prio:  # before any thread starts: the hub's threads run the drives' SYNC handling and inherit it
-        try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
-            rt = f"SCHED_FIFO {prio}"
-        except (PermissionError, OSError, AttributeError) as err:
-            rt = f"normal scheduling (SCHED_FIFO refused: {getattr(err, 'strerror', None) or err})"
-    else:
-        rt = "normal scheduling"
+        refused = set_sched_fifo(prio)
+        rt = f"SCHED_FIFO {prio}" if refused is None else f"normal scheduling (SCHED_FIFO refused: {refused})"
     host, _, port = args.listen.rpartition(":")
     try:
         hub = SocketcandHub((host or "127.0.0.1", int(port))).start()

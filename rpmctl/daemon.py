@@ -43,6 +43,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from . import config as C
 from . import jobs
+from .runner import set_sched_fifo
 from .client import (DEFAULT_SOCKET, PROTOCOL_VERSION, CalibrateRequest, ProtocolError, TrackRequest,
                      parse_request)
 from .errors import ConfigError, PlanningError, RpmctlError, SafetyFault
@@ -468,10 +469,9 @@ class Daemon:
         prio = self.cfg.helper_rt_priority
         if not prio or not self.profile.control.realtime:
             return
-        try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
-        except (PermissionError, OSError, AttributeError) as err:
-            log.info("helper threads at normal priority (SCHED_FIFO refused: %s)", getattr(err, "strerror", err))
+        refused = set_sched_fifo(prio)
+        if refused is not None:
+            log.info("helper threads at normal priority (SCHED_FIFO refused: %s)", refused)
             return
         seen = {}
         probe = threading.Thread(target=lambda: seen.update(

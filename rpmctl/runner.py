@@ -130,10 +130,10 @@ class RealtimeSession:
         self._gc_was_enabled = gc.isenabled()
         try:
             self._old_policy = (os.sched_getscheduler(0), os.sched_getparam(0))
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.priority))
-            self.report.sched_fifo = f"on, priority {self.priority}"
-        except (PermissionError, OSError, AttributeError) as err:
-            self.report.sched_fifo = f"refused ({getattr(err, 'strerror', None) or err})"
+        except (OSError, AttributeError):
+            pass
+        refused = set_sched_fifo(self.priority)
+        self.report.sched_fifo = f"on, priority {self.priority}" if refused is None else f"refused ({refused})"
         try:
             libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
             if libc.mlockall(MCL_CURRENT | MCL_FUTURE) == 0:
@@ -195,6 +195,16 @@ class RealtimeSession:
             except OSError:
                 pass
 
+
+
+def set_sched_fifo(priority: int) -> Optional[str]:
+    """SCHED_FIFO ``priority`` for the calling thread (threads it starts inherit it): None when
+    set, else why it was refused (the reason as the OS words it)."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (PermissionError, OSError, AttributeError) as err:
+        return str(getattr(err, "strerror", None) or err)
+    return None
 
 
 @dataclass
