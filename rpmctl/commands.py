@@ -562,6 +562,19 @@ def cmd_calibrate(args) -> int:
     if handled is not None:
         return handled
     t0 = time.perf_counter()
+    # the identification's worker process starts before the drives are enabled (no spawn with
+    # torque on, as the daemon's) and imports while the path is driven
+    worker = jobs.IdentifyWorker().start(wait=False)
+    try:
+        return _calibrate_standalone(args, profile, build, traj, validation, settings, output, worker, t0)
+    finally:
+        worker.close()
+
+
+def _calibrate_standalone(args, profile, build, traj, validation, settings, output, worker, t0) -> int:
+    from . import jobs
+    from .calibration import run as R
+
     update, close = _progress_bar(1.0, not args.no_progress and not args.json, "calibrate")
     stop = _signal_stop()
     s = jobs.open_standalone("calibrate", profile, build, output=args.log,
@@ -585,7 +598,7 @@ def cmd_calibrate(args) -> int:
             de_update, de_close = _de_progress(not args.no_progress and not args.json, settings.maxiter)
             try:
                 report.update(jobs.identify_and_write(col, profile, build, args.datum, settings, output, s.recorder,
-                                                      de_update, seed=args.seed))
+                                                      de_update, seed=args.seed, worker=worker))
             finally:
                 de_close()
     finally:

@@ -858,8 +858,12 @@ class IdentifyWorker:
         self._ex = cf.ProcessPoolExecutor(max_workers=1, mp_context=self._ctx, initializer=_worker_init,
                                           initargs=(self._q, os.getpid()))
 
-    def start(self) -> "IdentifyWorker":
-        self._ex.submit(_warm).result(120)  # the process exists and has imported everything
+    def start(self, wait: bool = True) -> "IdentifyWorker":
+        """Start the process and have it import everything; ``wait=False`` returns at once
+        (the imports run on the other core while the caller goes on; run() queues behind them)."""
+        fut = self._ex.submit(_warm)
+        if wait:
+            fut.result(120)
         return self
 
     def run(self, args: tuple, kwargs: dict, progress: Optional[Callable] = None):

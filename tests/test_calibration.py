@@ -11,7 +11,7 @@ from mcap.reader import make_reader
 
 from rpmctl import config as C
 from rpmctl import kinematics as K
-from rpmctl.calibration.identify import DESettings, identify, objective, residuals
+from rpmctl.calibration.identify import DESettings, _residuals_reference, identify, objective, residuals
 from rpmctl.calibration.params import (NAMES, SearchSpace, from_vector, invisible_transform, parse_datum,
                                        satisfy_datum, to_vector)
 from rpmctl.calibration.paths import grid_points
@@ -51,6 +51,19 @@ def test_the_invisible_direction_changes_no_joint_angle():
     # but the paper's objective is not invariant away from the optimum: it prefers a smaller robot
     pn = to_vector(NOM)
     assert objective(invisible_transform(pn, NOM, 0.95), q, NOM) < objective(pn, q, NOM)
+
+
+def test_residuals_in_the_linear_form_match_the_angle_form():
+    """The population's residuals (lac/las form, one sine and cosine per reading) agree with the
+    angle form th = q + dq through forward_from_points, for one set and for a population."""
+    q = readings(random_build(3), GRID)
+    rng = np.random.default_rng(4)
+    P = to_vector(NOM) + np.concatenate([rng.uniform(-3e-3, 3e-3, (20, 9)), rng.uniform(-5e-3, 5e-3, (20, 3))], axis=1)
+    E, R = residuals(P, q, NOM), _residuals_reference(P, q, NOM)
+    assert E.shape == R.shape == (20, len(GRID), 3)
+    assert np.abs(E - R).max() < 1e-15 and np.abs(R).max() > 1e-4  # m^2: rounding only, on residuals ~1e-4
+    assert np.abs(residuals(P[7], q, NOM) - R[7]).max() < 1e-15
+    assert np.abs(residuals(to_vector(random_build(3)), q, NOM)).max() < 1e-15  # the true build closes
 
 
 def test_datum_parsing():

@@ -46,7 +46,41 @@ class DESettings:
 
 
 def residuals(P: np.ndarray, q: np.ndarray, template: Geometry) -> np.ndarray:
-    """Closure residuals E (..., M, 3) in m^2 for physical parameters P (..., 12) and readings q (M, 3)."""
+    """Closure residuals E (..., M, 3) in m^2 for physical parameters P (..., 12) and readings q (M, 3).
+
+    In the paper's linear form: B_i = A_i + lac_i (cos q, sin q) + las_i (-sin q, cos q) with
+    lac_i = l_ai cos(dq_ai), las_i = l_ai sin(dq_ai), so the readings' sines and cosines are
+    taken once (M x 3) and each parameter set costs two products per point (no per-member
+    trigonometry over the M x 3 readings: the whole DE population is evaluated at once).
+    """
+    P = np.asarray(P, float)
+    q = np.asarray(q, float)
+    cq, sq = np.cos(q).T, np.sin(q).T  # (3, M)
+    la, lb, dq = P[..., 3:6], P[..., 6:9], P[..., 9:12]
+    lac, las = (la * np.cos(dq))[..., None], (la * np.sin(dq))[..., None]  # (..., 3, 1)
+    base = template.base
+    ax = np.empty(P.shape[:-1] + (3, 1))
+    ay = np.empty(P.shape[:-1] + (3, 1))
+    ax[..., 0, 0], ay[..., 0, 0] = base[0, 0], base[0, 1]
+    ax[..., 1, 0], ay[..., 1, 0] = base[1, 0], P[..., 0]
+    ax[..., 2, 0], ay[..., 2, 0] = P[..., 1], P[..., 2]
+    x = ax + lac * cq - las * sq  # (..., 3, M): B_i
+    y = ay + lac * sq + las * cq
+    lb2 = (lb * lb)[..., None]  # (..., 3, 1)
+    d = x * x + y * y - lb2
+    # the 2x2 linear system of forward_from_points, per point
+    a11, a12 = 2.0 * (x[..., 1, :] - x[..., 0, :]), 2.0 * (y[..., 1, :] - y[..., 0, :])
+    a21, a22 = 2.0 * (x[..., 2, :] - x[..., 0, :]), 2.0 * (y[..., 2, :] - y[..., 0, :])
+    r1, r2 = d[..., 1, :] - d[..., 0, :], d[..., 2, :] - d[..., 0, :]
+    det = a11 * a22 - a12 * a21
+    xo = ((r1 * a22 - a12 * r2) / det)[..., None, :]
+    yo = ((a11 * r2 - a21 * r1) / det)[..., None, :]
+    dx, dy = xo - x, yo - y
+    return np.swapaxes(dx * dx + dy * dy - lb2, -1, -2)
+
+
+def _residuals_reference(P: np.ndarray, q: np.ndarray, template: Geometry) -> np.ndarray:
+    """The same residuals from the angles th = q + dq and forward_from_points (the tests' reference)."""
     P = np.asarray(P, float)
     lead = P.shape[:-1]
     base = np.broadcast_to(template.base, lead + (3, 2)).copy()
@@ -55,7 +89,6 @@ def residuals(P: np.ndarray, q: np.ndarray, template: Geometry) -> np.ndarray:
     base[..., 2, 1] = P[..., 2]
     la, lb, dq = P[..., 3:6], P[..., 6:9], P[..., 9:12]
     th = q + dq[..., None, :]  # (..., M, 3)
-    # B_i = A_i + (lac cos q - las sin q, lac sin q + las cos q) = A_i + la (cos th, sin th)
     B = base[..., None, :, :] + la[..., None, :, None] * np.stack((np.cos(th), np.sin(th)), axis=-1)
     O, _ = forward_from_points(B, lb[..., None, :])
     d = O[..., None, :] - B
