@@ -4,7 +4,6 @@ anywhere) so they can be compared with the recorded ones."""
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from typing import Sequence
 
@@ -17,7 +16,7 @@ class ReplayHardware(Hardware):
     def __init__(self, states: Sequence[JointState]):
         super().__init__()
         # logs older than sample_time: each cycle's time, filled in once here (not per read)
-        self._states = [js if not math.isnan(js.sample_time) else dataclasses.replace(js, sample_time=js.t)
+        self._states = [js if not math.isnan(js.sample_time) else js._replace(sample_time=js.t)
                         for js in states]
         self._i = 0
         self.commands: list[JointCommand] = []

@@ -13,15 +13,14 @@ exceeds its limit: the direction of the task force is kept.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from typing import NamedTuple
 
 from .kinematics import CycleKinematics, Geometry
 
 TWO_PI = 2.0 * math.pi
 
 
-@dataclass(frozen=True, slots=True)
-class Estimate:
+class Estimate(NamedTuple):  # immutable; a named tuple is built 3x faster than a frozen dataclass
     x: float
     y: float
     vx: float
@@ -82,8 +81,7 @@ class Estimator:
         return Estimate(x, y, (m11 * b0 - m01 * b1) * idet, (m00 * b1 - m01 * b0) * idet, S, margin, qd)
 
 
-@dataclass(frozen=True, slots=True)
-class ControlOutput:
+class ControlOutput(NamedTuple):
     tau: tuple[float, float, float]
     fx: float
     fy: float

@@ -12,7 +12,7 @@ from __future__ import annotations
 import bisect
 import math
 from dataclasses import dataclass, field
-from typing import Optional, Sequence
+from typing import NamedTuple, Optional, Sequence
 
 import numpy as np
 import ruckig
@@ -168,8 +168,7 @@ def make_profile(length: float, kind: str, vmax: float, amax: float, jmax: Optio
 
 
 # =================================================================== plans
-@dataclass(frozen=True)
-class Reference:
+class Reference(NamedTuple):  # one per cycle: a named tuple, not a frozen dataclass
     x: float
     y: float
     vx: float
