@@ -147,6 +147,37 @@ def test_an_sdo_client_alone_refuses_the_start(shared_bus):
         tool.disconnect()
 
 
+def test_node_guarding_of_these_drives_refuses_the_start(shared_bus):
+    """A master that guards its nodes (remote frames on 0x700 + node id) instead of producing a
+    heartbeat: heard by its remote frames."""
+    sim, cfg, join, obs = shared_bus
+    n = cfg.drives[2].node_id
+    guard = join().send_periodic(can.Message(arbitration_id=0x700 + n, is_remote_frame=True, dlc=1,
+                                             is_extended_id=False), 0.02)
+    try:
+        _refused(cfg, f"node guarding of node {n} (remote frames on 0x{0x700 + n:03X})", obs)
+    finally:
+        guard.stop()
+
+
+def test_29_bit_frames_with_canopen_numbers_are_not_a_master(shared_bus):
+    """Another protocol's extended frames (say J1939) whose identifiers equal SYNC, NMT or an
+    RPDO's COB-ID are no CANopen master: the start goes on."""
+    sim, cfg, join, obs = shared_bus
+    other = join()
+    tasks = [other.send_periodic(can.Message(arbitration_id=cid, data=bytes(4), is_extended_id=True), 0.01)
+             for cid in (0x080, 0x000, 0x200 + cfg.drives[0].node_id, 0x700 + cfg.master_node_id)]
+    hw = CanopenHardware(cfg)
+    try:
+        hw.configure()
+        assert hw.state is Lifecycle.INACTIVE
+        assert sum(1 for i in obs.ids if i == 0x080) >= 5  # they were on the bus during the listen
+    finally:
+        for t in tasks:
+            t.stop()
+        hw.shutdown()
+
+
 def test_a_busy_bus_of_drives_alone_starts_and_a_stranger_s_heartbeat_is_a_warning(shared_bus, caplog):
     """During the whole listen the drives heartbeat (0x1017 = 20 ms), are OPERATIONAL with their
     default PDOs, and one faults (an EMCY) halfway through: none of it is a master.  A

@@ -118,6 +118,26 @@ class CanopenConfig:
     other_master_listen_s: float = 0.0  # configure() listens this long for another master first (0: not at all)
 
 
+class _HeardOnBus(can.Listener):
+    """The other-master window's listener (on the notifier's thread): (remote, id) of each
+    11-bit frame on ``data_ids`` (data frames) or ``remote_ids`` (remote frames); error
+    frames and 29-bit frames are another matter."""
+
+    def __init__(self, data_ids: set, remote_ids: set):
+        self._data, self._remote = data_ids, remote_ids
+        self.seen: list[tuple[bool, int]] = []  # appended by the notifier thread (atomic)
+
+    def on_message_received(self, msg: can.Message) -> None:
+        if msg.is_error_frame or msg.is_extended_id:
+            return
+        c = msg.arbitration_id
+        if msg.is_remote_frame:
+            if c in self._remote:
+                self.seen.append((True, c))
+        elif c in self._data:
+            self.seen.append((False, c))
+
+
 class _ErrorFrames(can.Listener):
     """python-can error frames (canopen drops them) -> HAL events with a severity.
 
@@ -333,45 +353,44 @@ class CanopenHardware(Hardware):
         """Before this master sends anything: listen ``other_master_listen_s`` for another
         master on the bus (CiA 301 allows one SYNC producer and one NMT master): a SYNC, an NMT
         command, SDO traffic with one of these drives (another master commissioning them, a
-        configuration tool), an RPDO to one of them, or a heartbeat with this master's node id.
-        Any of them refuses the start (HalInitError, step "bus"), and the drives are not touched:
-        two masters writing one drive's controlword is a robot that nobody controls.  A heuristic:
-        a master whose only traffic is rarer than the window (a heartbeat slower than it, node
-        guarding by remote frames) is not heard.  Heartbeats of nodes that are neither these
+        configuration tool), an RPDO to one of them, a heartbeat with this master's node id,
+        or node guarding of one of these drives (remote frames on 0x700 + node id).  Any of
+        them refuses the start (HalInitError, step "bus"), and the drives are not touched: two
+        masters writing one drive's controlword is a robot that nobody controls.  Only 11-bit
+        frames count (CANopen's identifiers; a 29-bit frame with the same number is another
+        protocol's).  A heuristic: a master whose only traffic is rarer than the window (a
+        heartbeat slower than it) is not heard.  Heartbeats of nodes that are neither these
         drives nor this master are a WARNING (another device, or a master with another id)."""
         cfg = self.config
-        seen: list[int] = []  # appended by the notifier thread (a list append is atomic)
         mine = {pdo.HEARTBEAT_BASE + d.node_id for d in cfg.drives}
         me = pdo.HEARTBEAT_BASE + cfg.master_node_id
         ids = {pdo.SYNC_COB_ID: "SYNC (0x080)", 0x000: "NMT commands (0x000)",
                me: f"a heartbeat from node {cfg.master_node_id}, this master's node id (0x{me:03X})"}
+        guarded = {}  # remote frames: another master guarding one of these drives
         for d in cfg.drives:
             n = d.node_id
             for base in (0x200, 0x300, 0x400, 0x500):
                 ids[base + n] = f"RPDOs to node {n} (0x{base + n:03X})"
             ids[0x600 + n] = f"SDO requests to node {n} (0x{0x600 + n:03X})"
             ids[0x580 + n] = f"SDO responses from node {n} (0x{0x580 + n:03X})"
-        others = [c for c in range(pdo.HEARTBEAT_BASE + 1, pdo.HEARTBEAT_BASE + 128) if c not in mine and c != me]
-
-        def cb(can_id, data, timestamp):
-            seen.append(can_id)
-
-        for can_id in list(ids) + others:
-            net.subscribe(can_id, cb)
+            guarded[pdo.HEARTBEAT_BASE + n] = f"node guarding of node {n} (remote frames on 0x{pdo.HEARTBEAT_BASE + n:03X})"
+        others = {c for c in range(pdo.HEARTBEAT_BASE + 1, pdo.HEARTBEAT_BASE + 128) if c not in mine and c != me}
+        listener = _HeardOnBus(set(ids) | others, set(guarded))
+        net.notifier.add_listener(listener)
         try:
             time.sleep(cfg.other_master_listen_s)
         finally:
-            for can_id in list(ids) + others:
-                net.unsubscribe(can_id, cb)
-        counts = collections.Counter(seen[:])
-        strangers = sorted(c - pdo.HEARTBEAT_BASE for c in counts if c in others)
+            net.notifier.remove_listener(listener)
+        counts = collections.Counter(listener.seen[:])
+        strangers = sorted(c - pdo.HEARTBEAT_BASE for (remote, c) in counts if not remote and c in others)
         if strangers:
             log.warning("heartbeats on this bus from node %s: neither the profile's drives (%s) nor this master (%d); "
                         "another device, or a master with another node id", ", ".join(map(str, strangers)),
                         ", ".join(str(d.node_id) for d in cfg.drives), cfg.master_node_id)
-        heard = {c: n for c, n in counts.items() if c in ids}
+        heard = sorted((guarded[c] if remote else ids[c], n) for (remote, c), n in counts.items()
+                       if (remote and c in guarded) or (not remote and c in ids))
         if heard:
-            what = "; ".join(f"{ids[c]} x{n}" for c, n in sorted(heard.items()))
+            what = "; ".join(f"{text} x{n}" for text, n in heard)
             raise HalInitError(
                 f"another CANopen master (or a device acting as one) is active on this bus: within "
                 f"{cfg.other_master_listen_s * 1e3:.0f} ms, before this master sent anything, it saw {what}. Stop it "
