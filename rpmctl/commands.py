@@ -563,8 +563,9 @@ def cmd_calibrate(args) -> int:
         return handled
     t0 = time.perf_counter()
     # the identification's worker process starts before the drives are enabled (no spawn with
-    # torque on, as the daemon's) and imports while the path is driven
-    worker = jobs.IdentifyWorker().start(wait=False)
+    # torque on, as the daemon's); on a real bus it has imported everything before the loop
+    # starts, on the (lockstep) simulator it imports while the path is driven
+    worker = jobs.IdentifyWorker().start(wait=not profile.bus.simulate)
     try:
         return _calibrate_standalone(args, profile, build, traj, validation, settings, output, worker, t0)
     finally:

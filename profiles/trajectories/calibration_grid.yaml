@@ -12,6 +12,13 @@ motion:
   max_velocity_m_s: 0.15
   max_acceleration_m_s2: 2.0
   max_jerk_m_s3: 100.0
+# The approach at the path's own speed, not the default 0.05 m/s: it starts from a pose the
+# master measured (the validation circle's from the calibration path's last station), and
+# the ~200 mm to the first station took 4.3 s of every calibration at the default.
+approach:
+  max_velocity_m_s: 0.15
+  max_acceleration_m_s2: 1.0
+  settle_s: 0.2
 samples:
   count: 100
   settle_s: 0.12

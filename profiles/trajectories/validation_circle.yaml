@@ -10,6 +10,13 @@ motion:
   kind: trapezoidal
   max_velocity_m_s: 0.1
   max_acceleration_m_s2: 1.0
+# The approach at the path's own speed, not the default 0.05 m/s: it starts from a pose the
+# master measured (the validation circle's from the calibration path's last station), and
+# the ~200 mm to the first station took 4.3 s of every calibration at the default.
+approach:
+  max_velocity_m_s: 0.1
+  max_acceleration_m_s2: 1.0
+  settle_s: 0.2
 samples:
   count: 100
   settle_s: 0.1
