@@ -14,11 +14,13 @@ motion:
   max_jerk_m_s3: 100.0
 # The approach at the path's own speed, not the default 0.05 m/s: it starts from a pose the
 # master measured (the validation circle's from the calibration path's last station), and
-# the ~200 mm to the first station took 4.3 s of every calibration at the default.
+# the ~200 mm to the first station took 4.3 s of every calibration at the default.  The
+# trapezoid is not jerk-limited: 0.5 s to settle before the first station (at 0.2 s the
+# noisy builds' AJ-RMSE came out 3 % worse on average over 14 noise seeds, 13 % at worst).
 approach:
   max_velocity_m_s: 0.15
   max_acceleration_m_s2: 1.0
-  settle_s: 0.2
+  settle_s: 0.5
 samples:
   count: 100
   settle_s: 0.12
