@@ -565,11 +565,15 @@ def cmd_calibrate(args) -> int:
     # the identification's worker process starts before the drives are enabled (no spawn with
     # torque on, as the daemon's); on a real bus it has imported everything before the loop
     # starts, on the (lockstep) simulator it imports while the path is driven
-    worker = jobs.IdentifyWorker().start(wait=not profile.bus.simulate)
+    worker = jobs.IdentifyWorker()
+    done = False
     try:
-        return _calibrate_standalone(args, profile, build, traj, validation, settings, output, worker, t0)
+        worker.start(wait=not profile.bus.simulate)
+        rc = _calibrate_standalone(args, profile, build, traj, validation, settings, output, worker, t0)
+        done = True
+        return rc
     finally:
-        worker.close()
+        worker.close(kill=not done)  # an exception (Ctrl-C included) does not wait for the optimiser
 
 
 def _calibrate_standalone(args, profile, build, traj, validation, settings, output, worker, t0) -> int:
@@ -578,9 +582,15 @@ def _calibrate_standalone(args, profile, build, traj, validation, settings, outp
 
     update, close = _progress_bar(1.0, not args.no_progress and not args.json, "calibrate")
     stop = _signal_stop()
-    s = jobs.open_standalone("calibrate", profile, build, output=args.log,
-                             attach=[("calibration_path.yaml", traj.source), ("validation_path.yaml", validation.source)],
-                             extra_metadata={"calibration": {"path": traj.name, "validation": validation.name}})
+    try:
+        s = jobs.open_standalone("calibrate", profile, build, output=args.log,
+                                 attach=[("calibration_path.yaml", traj.source),
+                                         ("validation_path.yaml", validation.source)],
+                                 extra_metadata={"calibration": {"path": traj.name, "validation": validation.name}})
+    except BaseException:  # (a refused start: the bar and the signal handlers go now)
+        close()
+        _restore_signals()
+        raise
     report: dict = {}
     nominal_line = None
     t_collected = None

@@ -27,6 +27,7 @@ import multiprocessing
 import os
 import platform
 import queue
+import signal
 import threading
 import time
 from dataclasses import dataclass, field
@@ -812,6 +813,10 @@ def _worker_init(q, parent: int) -> None:
     killed with SIGKILL must not leave its worker behind)."""
     global _progress_q
     _progress_q = q
+    # a Ctrl-C at the terminal reaches the whole process group: the parent turns it into a ramped
+    # stop and closes this worker itself (killed if identification is running); SIGTERM (systemd)
+    # and the parent's death still end it
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:  # background work: the optimiser yields the CPU to everything that serves the robot
         if os.sched_getscheduler(0) != os.SCHED_OTHER:  # spawned from a real-time thread: not here
             os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
@@ -885,7 +890,15 @@ class IdentifyWorker:
             if progress is not None:
                 progress(k, fun)
 
-    def close(self) -> None:
+    def close(self, kill: bool = False) -> None:
+        """Shut the worker down; ``kill``: terminate it first (an interrupted job does not wait
+        for an identification it no longer wants: with the paper's settings that is minutes)."""
+        if kill:
+            for p in list((getattr(self._ex, "_processes", None) or {}).values()):
+                try:
+                    p.terminate()
+                except (OSError, AttributeError):
+                    pass
         self._ex.shutdown(wait=True, cancel_futures=True)
         self._q.close()
 

@@ -104,3 +104,64 @@ def test_an_injected_fault_that_trips_nothing_is_reported(p250, tmp_path):
     assert inj["spec"] == "torque_limit@1.0s:value=2500" and inj["side"] == "simulator"
     assert inj["fired_cycle"] == pytest.approx(250, abs=2)  # 1.0 s at 250 Hz
     assert any("fired at cycle" in w and "tripped nothing" in w for w in s["warnings"]), s["warnings"]
+
+
+def _readings(n):
+    from rpmctl import kinematics as K
+    from rpmctl.calibration.paths import grid_points
+
+    return (K.inverse(K.TABLE_I, grid_points(K.NOMINAL, (0.04, 0.5), (0.02, 0.48), n, 0.3)),
+            K.inverse(K.TABLE_I, K.circle_points([0.2165, 0.25], 0.07, 20)))
+
+
+def test_the_identification_worker_ignores_ctrl_c_and_an_interrupted_job_kills_it(profile):
+    """A Ctrl-C at the terminal reaches the worker's process group too: the parent turns it into
+    a ramped stop, so the worker ignores it (it used to die with a traceback in the middle of the
+    stop); an interrupted job terminates it instead of waiting for the optimiser."""
+    import os
+    import signal
+    import threading
+    import time
+
+    from rpmctl.calibration.identify import DESettings
+
+    q_cal, q_val = _readings(40)
+    w = jobs.IdentifyWorker().start()  # the process exists and has imported everything
+    (pid,) = list(w._ex._processes)
+    try:
+        os.kill(pid, signal.SIGINT)
+        time.sleep(0.5)
+        os.kill(pid, 0)  # still there
+        ident, report = w.run((q_cal, q_val, profile, "mean_length", DESettings(maxiter=30)), {})
+        assert report["samples"] == len(q_cal) and ident.de.iterations == 30
+        # a long identification (the paper's settings), then the job is interrupted
+        box = []
+        t = threading.Thread(target=lambda: box.append(_run_catching(w, q_cal, q_val, profile)), daemon=True)
+        t.start()
+        time.sleep(1.0)
+        t0 = time.monotonic()
+        w.close(kill=True)
+        closed_in = time.monotonic() - t0
+        t.join(10)
+    finally:
+        w.close(kill=True)
+    assert closed_in < 5.0, f"close(kill=True) took {closed_in:.1f} s"
+    assert box and isinstance(box[0], Exception), box  # the run did not finish: the pool was broken
+    deadline = time.monotonic() + 5
+    while time.monotonic() < deadline:
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            break
+        time.sleep(0.05)
+    else:
+        raise AssertionError(f"worker {pid} still alive after close(kill=True)")
+
+
+def _run_catching(w, q_cal, q_val, profile):
+    from rpmctl.calibration.identify import DESettings
+
+    try:
+        return w.run((q_cal, q_val, profile, "mean_length", DESettings.paper(maxiter=100000)), {})
+    except Exception as err:  # noqa: BLE001 - BrokenProcessPool: what the test expects
+        return err
