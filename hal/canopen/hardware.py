@@ -276,7 +276,7 @@ class CanopenHardware(Hardware):
         if hasattr(net.bus, "attach"):  # the lockstep loopback delivers in the sender's thread
             net.bus.attach(net.listeners)
             self._synchronous_bus = True  # TPDOs are in when send(SYNC) returns: never wait for one
-        if cfg.other_master_listen_s > 0 and not cfg.lockstep:
+        if cfg.other_master_listen_s > 0 and not cfg.lockstep and not self._synchronous_bus:
             try:
                 self._listen_for_another_master(net)
             except BaseException:
@@ -359,7 +359,9 @@ class CanopenHardware(Hardware):
         masters writing one drive's controlword is a robot that nobody controls.  Only 11-bit
         frames count (CANopen's identifiers; a 29-bit frame with the same number is another
         protocol's).  A heuristic: a master whose only traffic is rarer than the window (a
-        heartbeat slower than it) is not heard.  Heartbeats of nodes that are neither these
+        heartbeat slower than it) is not heard, nor node guarding over socketcand (its rawmode
+        carries no remote frames).  Frames reach this window through canopen's notifier thread:
+        never on the synchronous lockstep loopback (nobody else is on it; the caller skips it).  Heartbeats of nodes that are neither these
         drives nor this master are a WARNING (another device, or a master with another id)."""
         cfg = self.config
         mine = {pdo.HEARTBEAT_BASE + d.node_id for d in cfg.drives}
@@ -387,10 +389,10 @@ class CanopenHardware(Hardware):
             log.warning("heartbeats on this bus from node %s: neither the profile's drives (%s) nor this master (%d); "
                         "another device, or a master with another node id", ", ".join(map(str, strangers)),
                         ", ".join(str(d.node_id) for d in cfg.drives), cfg.master_node_id)
-        heard = sorted((guarded[c] if remote else ids[c], n) for (remote, c), n in counts.items()
-                       if (remote and c in guarded) or (not remote and c in ids))
+        heard = sorted((remote, c, n) for (remote, c), n in counts.items()
+                       if (remote and c in guarded) or (not remote and c in ids))  # by COB-ID, data frames first
         if heard:
-            what = "; ".join(f"{text} x{n}" for text, n in heard)
+            what = "; ".join(f"{guarded[c] if remote else ids[c]} x{n}" for remote, c, n in heard)
             raise HalInitError(
                 f"another CANopen master (or a device acting as one) is active on this bus: within "
                 f"{cfg.other_master_listen_s * 1e3:.0f} ms, before this master sent anything, it saw {what}. Stop it "

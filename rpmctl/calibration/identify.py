@@ -55,6 +55,8 @@ def residuals(P: np.ndarray, q: np.ndarray, template: Geometry) -> np.ndarray:
     """
     P = np.asarray(P, float)
     q = np.asarray(q, float)
+    if q.ndim != 2 or q.shape[-1] != 3:
+        raise ValueError(f"readings of shape (M, 3) expected, got {q.shape}")
     cq, sq = np.cos(q).T, np.sin(q).T  # (3, M)
     la, lb, dq = P[..., 3:6], P[..., 6:9], P[..., 9:12]
     lac, las = (la * np.cos(dq))[..., None], (la * np.sin(dq))[..., None]  # (..., 3, 1)
