@@ -139,6 +139,15 @@ LEVELS = {"debug": 1, "info": 2, "warning": 3, "error": 4, "fatal": 5}
 _METADATA = "\x00metadata"
 _SCENE_PATH = "\x00scene_path"
 SCENE_TOPICS = {SCENE_TOPIC: "foxglove.SceneUpdate", TF_TOPIC: "foxglove.FrameTransform"}
+
+
+def live_schemas() -> dict[str, tuple[str, bytes]]:
+    """Topic -> (schema name, JSON schema) of every channel a log (and the live view) carries."""
+    out = {t.name: (t.schema, json_schema(t)) for t in TOPICS.values()}
+    out[EVENTS_TOPIC] = ("foxglove.Log", LOG_SCHEMA)
+    for topic, name in SCENE_TOPICS.items():
+        out[topic] = (name, foxglove_schema(name.split(".")[1]))
+    return out
 WRITER_NICE = 5  # the writer yields to the simulator and the relay; the identification worker runs at 10
 MAGIC = b"\x89MCAP0\r\n"
 _FRAME = struct.Struct("<I")  # a frame on a session's pipe: length, then a pickle
@@ -221,8 +230,7 @@ class _LogWriter:
             self._channels[topic.name] = self._writer.register_channel(topic.name, "json", sid)
         sid = self._writer.register_schema("foxglove.Log", "jsonschema", LOG_SCHEMA)
         self._channels[EVENTS_TOPIC] = self._writer.register_channel(EVENTS_TOPIC, "json", sid)
-        self._schemas = {t.name: (t.schema, json_schema(t)) for t in TOPICS.values()}
-        self._schemas[EVENTS_TOPIC] = ("foxglove.Log", LOG_SCHEMA)
+        self._schemas = live_schemas()  # for the live view
         self.scene = cfg["scene"]
         self.live = lives.get(cfg["live"]) if cfg["live"] is not None else None
         if self.scene is not None:
@@ -230,7 +238,6 @@ class _LogWriter:
                 data = foxglove_schema(name.split(".")[1])
                 sid = self._writer.register_schema(name, "jsonschema", data)
                 self._channels[topic] = self._writer.register_channel(topic, "json", sid)
-                self._schemas[topic] = (name, data)
         for name, data in cfg["metadata"]:
             self._writer.add_metadata(name, data)
         for name, data, media in cfg["attachments"]:
@@ -499,6 +506,11 @@ def _control(msg: tuple, fds: list, ctl, sessions: dict, lives: dict, sel) -> No
 
         try:
             lives[lid] = srv = LiveServer(host, port, name=name, backlog=backlog)
+            # every channel a log can carry, advertised before any client can connect: a channel
+            # first created while a client is connecting was advertised to it and then refused
+            # its subscription ("unknown channel"; seen once in about 15 daemon live-view runs)
+            for topic, (sname, sdata) in live_schemas().items():
+                srv.channel(topic, sname, sdata)
             reply = ("ok", lid, srv.port, None)
         except Exception as err:
             reply = ("error", lid, None, str(err))

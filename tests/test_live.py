@@ -114,3 +114,37 @@ def test_the_live_view_comes_back_on_a_new_writer_process(tmp_path):
     finally:
         rec.close()
         live.close()
+
+
+def test_every_channel_is_advertised_when_the_live_view_starts():
+    """A client that connects before anything is recorded already sees every topic a log can
+    carry, with its schema: no channel is created while a client connects (a channel created
+    then was advertised to it and its subscription refused as unknown)."""
+    from rpmctl.recorder import live_schemas
+
+    live = Live(port=0)
+    try:
+        with connect(live.url, subprotocols=["foxglove.sdk.v1", "foxglove.websocket.v1"], open_timeout=30) as ws:
+            want = live_schemas()
+            seen = {}
+            deadline = time.monotonic() + 30
+            while set(seen) != set(want) and time.monotonic() < deadline:
+                try:
+                    m = ws.recv(timeout=1.0)
+                except TimeoutError:
+                    continue
+                if isinstance(m, str) and json.loads(m).get("op") == "advertise":
+                    seen.update({c["topic"]: c for c in json.loads(m)["channels"]})
+            assert set(seen) == set(want), sorted(set(want) - set(seen))
+            assert {"/scene", "/command", "/joint_state", "/events", "/tf"} <= set(seen)
+            for topic, (name, _) in want.items():
+                assert seen[topic]["schemaName"] == name, topic
+            ch = seen["/scene"]  # and a subscription to one is accepted
+            ws.send(json.dumps({"op": "subscribe", "subscriptions": [{"id": 1, "channelId": ch["id"]}]}))
+            with pytest.raises(TimeoutError):  # no status error comes back
+                while True:
+                    m = ws.recv(timeout=1.0)
+                    if isinstance(m, str) and json.loads(m).get("op") == "status":
+                        raise AssertionError(m)
+    finally:
+        live.close()

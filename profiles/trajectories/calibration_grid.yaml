@@ -12,11 +12,12 @@ motion:
   max_velocity_m_s: 0.15
   max_acceleration_m_s2: 2.0
   max_jerk_m_s3: 100.0
-# The approach at the path's own speed, not the default 0.05 m/s: it starts from a pose the
-# master measured (the validation circle's from the calibration path's last station), and
-# the ~200 mm to the first station took 4.3 s of every calibration at the default.  The
-# trapezoid is not jerk-limited: 0.5 s to settle before the first station (at 0.2 s the
-# noisy builds' AJ-RMSE came out 3 % worse on average over 14 noise seeds, 13 % at worst).
+# The approach from the pose the robot was left in to the first station: 0.15 m/s and 1 m/s^2
+# (the path's own speed, half its acceleration), not the default 0.05 m/s, at which the ~200 mm
+# from the simulator's start took 4.5 s of every calibration.  The trapezoid is not
+# jerk-limited: 0.5 s to settle before the first station (at 0.2 s the noisy builds' AJ-RMSE
+# came out 3 % worse on average over 14 noise seeds, 13 % at worst).  On a new robot, slow it
+# in a copy of this file (approach: max_velocity_m_s) if the first move worries you.
 approach:
   max_velocity_m_s: 0.15
   max_acceleration_m_s2: 1.0

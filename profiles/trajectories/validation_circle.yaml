@@ -10,11 +10,11 @@ motion:
   kind: trapezoidal
   max_velocity_m_s: 0.1
   max_acceleration_m_s2: 1.0
-# The approach at the path's own speed, not the default 0.05 m/s: it starts from a pose the
-# master measured (the validation circle's from the calibration path's last station), and
-# the ~200 mm to the first station took 4.3 s of every calibration at the default.  The
-# trapezoid is not jerk-limited: 0.5 s to settle before the first station (at 0.2 s the
-# noisy builds' AJ-RMSE came out 3 % worse on average over 14 noise seeds, 13 % at worst).
+# The approach from the calibration path's last station (a pose the master planned and
+# measured) to the circle's first: at the circle's own 0.1 m/s and 1 m/s^2, not the default
+# 0.05 m/s, at which it took 4.3 s of every calibration.  The trapezoid is not jerk-limited:
+# 0.5 s to settle before the first station (at 0.2 s the noisy builds' AJ-RMSE came out 3 %
+# worse on average over 14 noise seeds, 13 % at worst).
 approach:
   max_velocity_m_s: 0.1
   max_acceleration_m_s2: 1.0
