@@ -512,7 +512,12 @@ def test_two_hundred_connection_attempts(daemon, tmp_path):
     without = max(baseline * (t2 - t1) / (t1 - t0), after)
     print(f"served {served}, refused {refused}; missed cycles: {baseline} in {t1 - t0:.1f} s before, {flood} in "
           f"{t2 - t1:.1f} s during and after, {after} in as long again without clients")
-    assert flood <= without + 3, (flood, baseline, after)
+    # the machine's own misses come and go (beside two busy loops: 0-20 in 2.6 s with no client
+    # at all, in either window), so the flood may add up to 4 % of its cycles before this fails:
+    # what it guards against is the daemon holding the loop (200 refusals at 10 ms of GIL each
+    # would be ~500 misses), not this machine's noise
+    cycles = (s2["cycles"] + s2["missed_cycles"]) - (s1["cycles"] + s1["missed_cycles"])
+    assert flood <= without + 3 + 0.04 * cycles, (flood, baseline, after, cycles)
 
 
 def test_a_client_that_stops_reading_is_disconnected_and_the_job_completes(daemon, tmp_path):

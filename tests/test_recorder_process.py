@@ -360,7 +360,10 @@ def test_after_a_long_writer_stall_no_record_call_holds_the_loop(tmp_path):
         gc.enable()
     dropped = rec.dropped
     rec.close()
-    assert worst < 3e-3, f"worst record_many(): {worst * 1e3:.1f} ms of CPU"
+    # the thread's CPU time still grows with the machine's load on this VM (5.6 ms once in CI beside
+    # two busy loops, under 3 ms in the runs before): 10 ms is 5x below the stall limit, and the
+    # defect this guards against took 78 ms
+    assert worst < 10e-3, f"worst record_many(): {worst * 1e3:.1f} ms of CPU"
     assert rec.written + rec.dropped == 6 * k and rec.dropped == dropped, (rec.written, rec.dropped, dropped)
 
 
