@@ -534,7 +534,7 @@ class Daemon:
             sock_thread.join(5)
             self._close_socket()
             if self.worker is not None:
-                self.worker.close()
+                self.worker.close(kill=True)  # the service is going: an identification still running is abandoned
             if self.live is not None:
                 self.live.close()
         return self.exit_code
