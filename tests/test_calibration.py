@@ -11,7 +11,8 @@ from mcap.reader import make_reader
 
 from rpmctl import config as C
 from rpmctl import kinematics as K
-from rpmctl.calibration.identify import DESettings, _residuals_reference, identify, objective, residuals
+from rpmctl.calibration.identify import DESettings, identify, objective, residuals
+from rpmctl.kinematics import forward_from_points
 from rpmctl.calibration.params import (NAMES, SearchSpace, from_vector, invisible_transform, parse_datum,
                                        satisfy_datum, to_vector)
 from rpmctl.calibration.paths import grid_points
@@ -51,6 +52,22 @@ def test_the_invisible_direction_changes_no_joint_angle():
     # but the paper's objective is not invariant away from the optimum: it prefers a smaller robot
     pn = to_vector(NOM)
     assert objective(invisible_transform(pn, NOM, 0.95), q, NOM) < objective(pn, q, NOM)
+
+
+def _residuals_reference(P: np.ndarray, q: np.ndarray, template: K.Geometry) -> np.ndarray:
+    """The residuals in the angle form th = q + dq through forward_from_points: the reference."""
+    P = np.asarray(P, float)
+    lead = P.shape[:-1]
+    base = np.broadcast_to(template.base, lead + (3, 2)).copy()
+    base[..., 1, 1] = P[..., 0]
+    base[..., 2, 0] = P[..., 1]
+    base[..., 2, 1] = P[..., 2]
+    la, lb, dq = P[..., 3:6], P[..., 6:9], P[..., 9:12]
+    th = q + dq[..., None, :]  # (..., M, 3)
+    B = base[..., None, :, :] + la[..., None, :, None] * np.stack((np.cos(th), np.sin(th)), axis=-1)
+    O, _ = forward_from_points(B, lb[..., None, :])
+    d = O[..., None, :] - B
+    return np.sum(d * d, axis=-1) - lb[..., None, :] ** 2
 
 
 def test_residuals_in_the_linear_form_match_the_angle_form():

@@ -361,7 +361,8 @@ class CanopenHardware(Hardware):
         protocol's).  A heuristic: a master whose only traffic is rarer than the window (a
         heartbeat slower than it) is not heard, nor node guarding over socketcand (its rawmode
         carries no remote frames).  Frames reach this window through canopen's notifier thread:
-        never on the synchronous lockstep loopback (nobody else is on it; the caller skips it).  Heartbeats of nodes that are neither these
+        never on the synchronous lockstep loopback (nobody else is on it; the caller skips it).
+        Heartbeats of nodes that are neither these
         drives nor this master are a WARNING (another device, or a master with another id)."""
         cfg = self.config
         mine = {pdo.HEARTBEAT_BASE + d.node_id for d in cfg.drives}
@@ -389,8 +390,8 @@ class CanopenHardware(Hardware):
             log.warning("heartbeats on this bus from node %s: neither the profile's drives (%s) nor this master (%d); "
                         "another device, or a master with another node id", ", ".join(map(str, strangers)),
                         ", ".join(str(d.node_id) for d in cfg.drives), cfg.master_node_id)
-        heard = sorted((remote, c, n) for (remote, c), n in counts.items()
-                       if (remote and c in guarded) or (not remote and c in ids))  # by COB-ID, data frames first
+        # (the listener records remote frames on guarded ids only; data frames on ids or others)
+        heard = sorted((remote, c, n) for (remote, c), n in counts.items() if remote or c in ids)  # by COB-ID
         if heard:
             what = "; ".join(f"{guarded[c] if remote else ids[c]} x{n}" for remote, c, n in heard)
             raise HalInitError(

@@ -23,7 +23,7 @@ from typing import Callable, Optional
 import numpy as np
 from scipy.optimize import differential_evolution, least_squares
 
-from ..kinematics import Geometry, forward_from_points
+from ..kinematics import Geometry
 from .params import Datum, SearchSpace, from_vector, keyed
 
 log = logging.getLogger(__name__)
@@ -79,22 +79,6 @@ def residuals(P: np.ndarray, q: np.ndarray, template: Geometry) -> np.ndarray:
     yo = ((a11 * r2 - a21 * r1) / det)[..., None, :]
     dx, dy = xo - x, yo - y
     return np.swapaxes(dx * dx + dy * dy - lb2, -1, -2)
-
-
-def _residuals_reference(P: np.ndarray, q: np.ndarray, template: Geometry) -> np.ndarray:
-    """The same residuals from the angles th = q + dq and forward_from_points (the tests' reference)."""
-    P = np.asarray(P, float)
-    lead = P.shape[:-1]
-    base = np.broadcast_to(template.base, lead + (3, 2)).copy()
-    base[..., 1, 1] = P[..., 0]
-    base[..., 2, 0] = P[..., 1]
-    base[..., 2, 1] = P[..., 2]
-    la, lb, dq = P[..., 3:6], P[..., 6:9], P[..., 9:12]
-    th = q + dq[..., None, :]  # (..., M, 3)
-    B = base[..., None, :, :] + la[..., None, :, None] * np.stack((np.cos(th), np.sin(th)), axis=-1)
-    O, _ = forward_from_points(B, lb[..., None, :])
-    d = O[..., None, :] - B
-    return np.sum(d * d, axis=-1) - lb[..., None, :] ** 2
 
 
 def objective(P, q, template) -> np.ndarray:
