@@ -191,3 +191,60 @@ def test_rk4_matches_the_expanded_closed_forms_over_thousands_of_steps(profile, 
     assert worst[0] < 1e-12 and worst[1] < 1e-10 and worst[2] < 1e-11, worst
     assert abs(new.work_in - old.work_in) <= 1e-9 * abs(old.work_in)
     assert abs(new.work_friction - old.work_friction) <= 1e-9 * old.work_friction
+
+
+def test_the_compiled_step_is_the_python_step_bit_for_bit(profile, build):
+    """hal/sim/_physics.c is the same arithmetic as this module's Python code, operation for
+    operation: 4 s of varying torques with friction, across a fast swing, give identical
+    doubles (state, works, continuous angles, rates).  The README's install builds it; an
+    install without a C compiler runs the Python code (RobotPhysics.compiled is False)."""
+    from rpmctl_hal.sim import physics as P
+
+    assert P._compiled is not None, "hal/sim/_physics.c was not built (pip install -e . needs a C compiler)"
+    fast, slow = physics(build, profile), physics(build, profile)
+    slow.use_compiled(False)
+    assert fast.compiled and not slow.compiled
+    moved = 0.0
+    for k in range(4000):
+        t = k * profile.period_s
+        tau = (0.9 * math.sin(7 * t), -0.6 + 0.5 * math.cos(2 * t), 0.4 * math.cos(3 * t))
+        fast.step(tau, profile.period_s)
+        slow.step(tau, profile.period_s)
+        got = (fast.x, fast.y, fast.vx, fast.vy, fast.work_in, fast.work_friction, fast.time,
+               *fast.joint_angles(), *fast.joint_velocities())
+        want = (slow.x, slow.y, slow.vx, slow.vy, slow.work_in, slow.work_friction, slow.time,
+                *slow.joint_angles(), *slow.joint_velocities())
+        assert got == want, (k, got, want)
+        moved = max(moved, math.hypot(fast.x - 0.29, fast.y - 0.25))
+    assert moved > 0.005
+
+
+def test_the_compiled_step_fails_where_the_python_step_fails(profile, build):
+    """Thrown out of the workspace in one step, at speeds around the one where a chain first
+    cannot close (found by bisection, in several directions), both forms either take the
+    same step or raise PhysicsError naming the same point and leave the same state behind."""
+    from rpmctl_hal.sim.physics import PhysicsError
+
+    def run(compiled, speed, ang):
+        p = physics(build, profile, v0=(speed * math.cos(ang), speed * math.sin(ang)))
+        p.use_compiled(compiled)
+        err = None
+        try:
+            p.step((0.5, -0.5, 0.2), profile.period_s)
+        except PhysicsError as e:
+            err = str(e)
+        return err, p.x, p.y, p.vx, p.vy, p.work_in, p.work_friction, p.time, p.joint_angles()
+
+    failures = 0
+    for ang in (0.0, 1.3, 2.5, 4.0, 5.5):
+        lo, hi = 0.0, 2000.0  # m/s: 2 m in a 1 ms step leaves any workspace
+        assert run(False, hi, ang)[0] is not None
+        for _ in range(60):
+            mid = 0.5 * (lo + hi)
+            lo, hi = (lo, mid) if run(False, mid, ang)[0] is not None else (mid, hi)
+        for k in range(-20, 21):
+            speed = hi * (1 + k * 1e-12)
+            a, b = run(True, speed, ang), run(False, speed, ang)
+            assert a == b, (ang, speed, a, b)
+            failures += a[0] is not None
+    assert failures >= 5

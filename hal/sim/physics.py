@@ -34,6 +34,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+try:  # the same arithmetic compiled (hal/sim/_physics.c); optional: this module is the model
+    from . import _physics as _compiled
+except ImportError:  # not built (no C compiler at install): the Python code below runs
+    _compiled = None
+
 
 class PhysicsError(RuntimeError):
     """The simulated mechanism left its assembly (a chain cannot close)."""
@@ -63,9 +68,11 @@ class RobotPhysics:
     as first written, agrees to rounding: tests/test_physics.py runs both.)
     """
 
-    def __init__(self, chains: tuple[ChainParams, ChainParams, ChainParams], point_mass: float, x0, v0=(0.0, 0.0)):
+    def __init__(self, chains: tuple[ChainParams, ChainParams, ChainParams], point_mass: float, x0, v0=(0.0, 0.0),
+                 compiled: bool = True):
+        self._point_mass = float(point_mass)
+        self._use_compiled = compiled and _compiled is not None
         self.chains = chains
-        self.point_mass = float(point_mass)
         self.x, self.y = float(x0[0]), float(x0[1])
         self.vx, self.vy = float(v0[0]), float(v0[1])
         self.work_in = 0.0  # integral of thdot . tau
@@ -94,6 +101,29 @@ class RobotPhysics:
         self._kc = tuple((c.ax, c.ay, c.la, c.mode, c.la * c.la - c.lb * c.lb, 0.5 / c.la, -c.la, c.inertia * c.la,
                           c.inertia * c.lb * c.lb, c.inertia, c.viscous, c.coulomb, 1.0 / c.eps) for c in chains)
         self._kj = tuple(k[:7] for k in self._kc)  # _update_joints' part
+        self._set_model()
+
+    @property
+    def point_mass(self) -> float:
+        return self._point_mass
+
+    @point_mass.setter
+    def point_mass(self, value: float) -> None:
+        self._point_mass = float(value)
+        self._set_model()
+
+    @property
+    def compiled(self) -> bool:
+        """True when step() runs the compiled form of this module's arithmetic (bit for bit the
+        same doubles); False for the Python code (not built, or asked for)."""
+        return self._model is not None
+
+    def use_compiled(self, on: bool) -> None:
+        self._use_compiled = bool(on) and _compiled is not None
+        self._set_model()
+
+    def _set_model(self) -> None:
+        self._model = _compiled.make(self._kc, self._point_mass) if self._use_compiled else None
 
     # ----------------------------------------------------------- kinematics
     def _chain(self, i: int, x: float, y: float):
@@ -132,7 +162,7 @@ class RobotPhysics:
         and the row of S is (r - la u(th)) / (la lb sin(qb - th)) * lb.
         """
         sqrt, tanh = math.sqrt, math.tanh
-        m00 = m11 = self.point_mass
+        m00 = m11 = self._point_mass
         m01 = fx = fy = p_in = p_fr = 0.0
         for (ax, ay, la, m, d2, h2la, nla, Jla, Jlb2, J, visc, coul, ieps), t in zip(self._kc, tau):
             rx = x - ax
@@ -170,6 +200,26 @@ class RobotPhysics:
 
     def step(self, tau, dt: float) -> None:
         """Advance by dt with joint torques tau (held constant over the step), RK4."""
+        if self._model is not None:
+            r = _compiled.step(self._model, self.x, self.y, self.vx, self.vy, tau[0], tau[1], tau[2], dt,
+                               *self._th)
+            if len(r) == 12:
+                self.x, self.y, self.vx, self.vy, win, wfr, t0, t1, t2, w0, w1, w2 = r
+                self.work_in += win
+                self.work_friction += wfr
+                self.time += dt
+                th, w = self._th, self._w
+                th[0], th[1], th[2] = t0, t1, t2
+                w[0], w[1], w[2] = w0, w1, w2
+                return
+            if r[0] is False:  # chain n fails at the new state: as step() and _update_joints do
+                self.x, self.y, self.vx, self.vy, win, wfr, n = r[1:8]
+                self.work_in += win
+                self.work_friction += wfr
+                self.time += dt
+                self._th[:n] = r[8:8 + n]
+                self._w[:n] = r[11:11 + n]
+            raise PhysicsError(f"chain cannot close at ({r[1] * 1e3:.2f}, {r[2] * 1e3:.2f}) mm")
         ev = self._eval
         x, y, vx, vy = self.x, self.y, self.vx, self.vy
         a1x, a1y, p1, q1 = ev(x, y, vx, vy, tau)
