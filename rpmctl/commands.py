@@ -594,9 +594,16 @@ def _calibrate_standalone(args, profile, build, traj, validation, settings, outp
     report: dict = {}
     nominal_line = None
     t_collected = None
+    pending = []  # the identification, started from the calibration readings while the validation path runs
+
+    def identify(readings):
+        pending.append(worker.identify(readings[0], profile, args.datum, settings))
+        report["_identify_started"] = time.perf_counter()
+
     try:
         try:
-            col = jobs.calibrate_collect_job(s.engine, traj, validation, s.recorder, progress=update, stop=stop)
+            col = jobs.calibrate_collect_job(s.engine, traj, validation, s.recorder, progress=update, stop=stop,
+                                             on_calibration_readings=identify)
         finally:
             close()
             _restore_signals()
@@ -609,9 +616,12 @@ def _calibrate_standalone(args, profile, build, traj, validation, settings, outp
             de_update, de_close = _de_progress(not args.no_progress and not args.json, settings.maxiter)
             try:
                 report.update(jobs.identify_and_write(col, profile, build, args.datum, settings, output, s.recorder,
-                                                      de_update, seed=args.seed, worker=worker))
+                                                      de_update, seed=args.seed, worker=worker,
+                                                      pending=pending[0] if pending else None))
             finally:
                 de_close()
+        elif pending:
+            pending[0].cancel()  # the validation path did not complete: no identification wanted
     finally:
         s.close()
         if nominal_line is not None:
@@ -641,9 +651,14 @@ def _calibrate_standalone(args, profile, build, traj, validation, settings, outp
             report["plots"] += R.plot_line_check({k: lc[k]["log"] for k in lc}, Path(args.plot))
     t_end = time.perf_counter()
     report["time_s"] = round(t_end - t0, 3)
-    if t_collected is not None:  # wall time per part (the nominal line check runs beside the identification)
+    if t_collected is not None:  # wall time per part: the identification starts when the calibration path is
+        # done and runs beside the validation path ("identify" is what is left of it after the path; the nominal
+        # line check runs beside it)
         report["timing_s"] = {"collect": round(t_collected - t0, 3), "identify": round(t_identified - t_collected, 3),
                               "line_check_and_plots": round(t_end - t_identified, 3)}
+    started = report.pop("_identify_started", None)
+    if started is not None and "timing_s" in report:  # since the start, while the validation path was driven
+        report["timing_s"]["identify_started"] = round(started - t0, 3)
     if args.json:
         _print_json(report)
     else:

@@ -816,19 +816,27 @@ class Daemon:
         eng.attach(rec)
         self.server.post(job.conn, {"event": "started", "job": job.id, "duration_s": None, "log": job.log})
         result: dict = {}
+        pending = []  # the identification, started from the calibration readings while the validation path runs
+
+        def identify(readings):
+            pending.append(self.worker.identify(readings[0], self.profile, req.datum, settings))
+
         try:
             col = jobs.calibrate_collect_job(eng, traj, validation, rec, progress=self._progress(job, eng.now, None),
-                                             stop=job.stop)
+                                             stop=job.stop, on_calibration_readings=identify)
             if was_inactive:
                 eng.disable()  # it was off before the job: no torque while the optimiser runs
             result["outcome"] = str(col.outcome)
             if col.outcome.kind == "completed":
                 report = jobs.identify_and_write(col, self.profile, self.build, req.datum, settings, output, rec,
-                                                 seed=req.seed, worker=self.worker)
+                                                 seed=req.seed, worker=self.worker,
+                                                 pending=pending[0] if pending else None)
                 report.pop("_identified_geometry", None)
                 result.update(report)
             result["ok"] = col.outcome.kind == "completed" and bool(result.get("trusted"))
         finally:
+            if pending:
+                pending[0].cancel()  # (done already, unless the job failed: the worker is free for the next)
             self._close_log(rec, result)
         loop = eng.loop
         result.update(log=job.log, drives_after=jobs.drives_report(eng.rig.hardware),

@@ -23,6 +23,7 @@ from __future__ import annotations
 import concurrent.futures as cf
 import datetime as _dt
 import logging
+import math
 import multiprocessing
 import os
 import platform
@@ -802,17 +803,22 @@ def enable_test_job(engine: Engine, hold_s: float = 1.0) -> dict:
 
 
 # ------------------------------------------------------------------ identification in a worker process
-_progress_q = None
+_progress = None  # in the worker: the shared (generation, objective) of the running identification
+_cancel = None  # in the worker: set by the parent to abandon the running identification
 
 
 IDENTIFY_NICE = 10  # the identification worker's niceness
 
 
-def _worker_init(q, parent: int) -> None:
-    """In the worker: keep the progress queue; exit when the parent process is gone (a daemon
-    killed with SIGKILL must not leave its worker behind)."""
-    global _progress_q
-    _progress_q = q
+class IdentificationCancelled(RuntimeError):
+    """The parent abandoned the identification (the job that wanted it failed or was stopped)."""
+
+
+def _worker_init(progress, cancel, parent: int) -> None:
+    """In the worker: keep the progress cell and the cancel flag; exit when the parent process
+    is gone (a daemon killed with SIGKILL must not leave its worker behind)."""
+    global _progress, _cancel
+    _progress, _cancel = progress, cancel
     # a Ctrl-C at the terminal reaches the whole process group: the parent turns it into a ramped
     # stop and closes this worker itself (killed if identification is running); SIGTERM (systemd)
     # and the parent's death still end it
@@ -833,16 +839,25 @@ def _worker_init(q, parent: int) -> None:
 
 
 def _worker_progress(k, fun) -> None:
-    try:
-        _progress_q.put_nowait((k, fun))
-    except (queue.Full, AttributeError):
-        pass
+    """Each DE generation: the latest (generation, objective) for the parent to show (a cell,
+    not a queue: the last generation is never dropped); a cancelled run ends here."""
+    if _cancel is not None and _cancel.is_set():
+        raise IdentificationCancelled("identification abandoned by the job")
+    if _progress is not None:
+        with _progress.get_lock():
+            _progress[0], _progress[1] = k, fun
 
 
-def _identify_in_worker(args: tuple, kwargs: dict):
+def _de_in_worker(args: tuple, kwargs: dict):
     from .calibration import run as R
 
-    return R.run_identify(*args, **kwargs, progress=_worker_progress)
+    return R.run_de(*args, **kwargs, progress=_worker_progress)
+
+
+def _report_in_worker(args: tuple, kwargs: dict):
+    from .calibration import run as R
+
+    return R.build_report(*args, **kwargs)
 
 
 def _warm() -> bool:
@@ -852,16 +867,18 @@ def _warm() -> bool:
 
 
 class IdentifyWorker:
-    """A worker process for identification, with a bounded progress queue.
+    """A worker process for identification, with a progress cell and a cancel flag.
 
     The daemon starts it before its loop runs (spawning later, with torque on, costs the
-    loop a SYNC gap: measured 67 ms on the wire); a standalone job makes one for the job."""
+    loop a SYNC gap: measured 67 ms on the wire); a standalone job makes one for the job.
+    One identification at a time (the worker has one process)."""
 
     def __init__(self):
         self._ctx = multiprocessing.get_context("spawn")
-        self._q = self._ctx.Queue(maxsize=64)
+        self._progress = self._ctx.Array("d", [-1.0, math.nan])
+        self._cancel = self._ctx.Event()
         self._ex = cf.ProcessPoolExecutor(max_workers=1, mp_context=self._ctx, initializer=_worker_init,
-                                          initargs=(self._q, os.getpid()))
+                                          initargs=(self._progress, self._cancel, os.getpid()))
 
     def start(self, wait: bool = True) -> "IdentifyWorker":
         """Start the process and have it import everything; ``wait=False`` returns at once
@@ -871,24 +888,37 @@ class IdentifyWorker:
             fut.result(120)
         return self
 
-    def run(self, args: tuple, kwargs: dict, progress: Optional[Callable] = None):
-        fut = self._ex.submit(_identify_in_worker, args, kwargs)
+    def identify(self, q_cal, profile, datum_spec, settings) -> "PendingIdentification":
+        """Start the identification from the calibration readings; returns at once."""
+        with self._progress.get_lock():
+            self._progress[0], self._progress[1] = -1.0, math.nan
+        self._cancel.clear()
+        fut = self._ex.submit(_de_in_worker, (q_cal, profile, datum_spec, settings), {})
+        return PendingIdentification(self, fut)
+
+    def report(self, *args, **kwargs) -> dict:
+        """calibration.run.build_report in the worker (numpy work off the loop's process)."""
+        return self._ex.submit(_report_in_worker, args, kwargs).result()
+
+    def latest(self) -> Optional[tuple[int, float]]:
+        """The running identification's last (DE generation, objective); None before the first."""
+        with self._progress.get_lock():
+            k, fun = int(self._progress[0]), self._progress[1]
+        return None if k < 0 else (k, fun)
+
+    def _wait(self, fut: cf.Future, progress) -> Any:
+        last = None
         while True:
             try:
                 return fut.result(timeout=0.1)
             except cf.TimeoutError:
                 pass
             finally:
-                self._drain(progress)
-
-    def _drain(self, progress) -> None:
-        while True:
-            try:
-                k, fun = self._q.get_nowait()
-            except (queue.Empty, OSError, ValueError):
-                return
-            if progress is not None:
-                progress(k, fun)
+                if progress is not None:
+                    now = self.latest()
+                    if now is not None and now != last:
+                        last = now
+                        progress(*now)
 
     def close(self, kill: bool = False) -> None:
         """Shut the worker down; ``kill``: terminate it first (an interrupted job does not wait
@@ -900,19 +930,49 @@ class IdentifyWorker:
                 except (OSError, AttributeError):
                     pass
         self._ex.shutdown(wait=True, cancel_futures=True)
-        self._q.close()
 
 
-def identify_in_worker(*args, progress: Optional[Callable] = None, worker: Optional[IdentifyWorker] = None, **kwargs):
+class PendingIdentification:
+    """An identification running in the worker (started as soon as the calibration readings
+    are in, while the validation path is driven: it needs only the former)."""
+
+    def __init__(self, worker: IdentifyWorker, fut: cf.Future):
+        self.worker = worker
+        self._fut = fut
+
+    def result(self, progress: Optional[Callable] = None):
+        """(Identification, seconds) once it is done; DE progress as it goes."""
+        return self.worker._wait(self._fut, progress)
+
+    def cancel(self, max_s: float = 10.0) -> None:
+        """Abandon it: the worker stops at its next generation (its refinement, if running,
+        finishes), so that the worker is free for the next job."""
+        if self._fut.done():
+            return
+        self.worker._cancel.set()
+        try:
+            self._fut.result(timeout=max_s)
+        except BaseException:  # (IdentificationCancelled, as asked; or whatever else ended it)
+            pass
+
+
+def identify_in_worker(q_cal, q_val, profile, datum_spec, settings, *, progress: Optional[Callable] = None,
+                       worker: Optional[IdentifyWorker] = None, pending: Optional[PendingIdentification] = None,
+                       **report_kwargs):
     """``calibration.run.run_identify`` in a worker process (the loop's process keeps one
-    busy thread); DE progress comes back through a bounded queue."""
-    if worker is not None:
-        return worker.run(args, kwargs, progress)
-    w = IdentifyWorker()
+    busy thread): the identification ``pending`` already started, or one started now; then
+    its report against the validation readings."""
+    own = None
+    if pending is None:
+        if worker is None:
+            worker = own = IdentifyWorker()
+        pending = worker.identify(q_cal, profile, datum_spec, settings)
     try:
-        return w.run(args, kwargs, progress)
+        ident, seconds = pending.result(progress)
+        return ident, pending.worker.report(ident, profile, q_val, t_total=seconds, **report_kwargs)
     finally:
-        w.close()
+        if own is not None:
+            own.close()
 
 
 # ------------------------------------------------------------------ calibration
@@ -924,9 +984,12 @@ class CalibrationCollected:
 
 
 def calibrate_collect_job(engine: Engine, traj: Trajectory, validation: Trajectory, recorder: Recorder, *,
-                          progress=None, stop: Optional[StopFlag] = None) -> CalibrationCollected:
+                          progress=None, stop: Optional[StopFlag] = None,
+                          on_calibration_readings: Optional[Callable[[tuple], None]] = None) -> CalibrationCollected:
     """Drive the calibration path and the validation path (both planned before the first
-    moves: the second from the first's end) and collect the averaged readings."""
+    moves: the second from the first's end) and collect the averaged readings.
+    ``on_calibration_readings(readings)``: called with the calibration path's readings before
+    the validation path starts (the identification needs only those)."""
     from .calibration.collect import Collector
 
     loop = engine.loop
@@ -947,6 +1010,8 @@ def calibrate_collect_job(engine: Engine, traj: Trajectory, validation: Trajecto
             raise RpmctlError(f"calibration path {plan.name}: stopped before every station was sampled "
                               f"({int((col.n > 0).sum())} of {len(col.n)})")
         readings.append(col.readings())
+        if set_id == 0 and on_calibration_readings is not None:
+            on_calibration_readings(readings[0])
     return CalibrationCollected(readings[0], readings[1], Outcome("completed"))
 
 
@@ -960,8 +1025,10 @@ def calibration_output_checked(output: Path, profile: RobotProfile) -> Path:
 
 def identify_and_write(collected: CalibrationCollected, profile: RobotProfile, build, datum: str, settings,
                        output: Path, recorder: Optional[Recorder], progress=None, *, seed=None,
-                       worker: Optional[IdentifyWorker] = None) -> dict:
-    """Readings CSV, identification in a worker process, the calibrated profile; the report."""
+                       worker: Optional[IdentifyWorker] = None,
+                       pending: Optional[PendingIdentification] = None) -> dict:
+    """Readings CSV, identification in a worker process (``pending``: the one already started
+    from the calibration readings), the calibrated profile; the report."""
     from .calibration import run as R
     from .calibration.collect import write_csv
 
@@ -970,7 +1037,7 @@ def identify_and_write(collected: CalibrationCollected, profile: RobotProfile, b
     ident, report = identify_in_worker(collected.cal[0], collected.val[0], profile, datum, settings,
                                        build=build if profile.bus.simulate else None,
                                        data_sha=R.sha256_of(csv_path), data_source=str(csv_path), progress=progress,
-                                       worker=worker)
+                                       worker=worker, pending=pending)
     if recorder is not None:
         recorder.add_metadata("calibration_result", {**report["parameters"], "datum": datum, "seed": seed,
                                                      "maxiter": settings.maxiter})

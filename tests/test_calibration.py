@@ -195,6 +195,9 @@ def test_calibrate_on_the_noisy_table_i_build(calibrated):
     # the identification's cost: its wall time (the report's), or where a loaded machine stretched
     # that (the worker runs at niceness 10: it yields to everything), its worker's CPU time
     wall, cpu = r["de"]["time_s"] + r["refinement"]["time_s"], CHILDREN_CPU_S["calibrate"]
+    # it started from the calibration path's readings, while the validation path was driven
+    t = r["timing_s"]
+    assert 0 < t["identify_started"] < t["collect"], t
     assert min(wall, cpu) < 30, f"identification: {wall:.1f} s wall, its worker {cpu:.1f} s of CPU"
     # the paper's line again: smaller true error with the calibrated profile
     lc = r["line_check"]

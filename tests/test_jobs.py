@@ -132,7 +132,8 @@ def test_the_identification_worker_ignores_ctrl_c_and_an_interrupted_job_kills_i
         os.kill(pid, signal.SIGINT)
         time.sleep(0.5)
         os.kill(pid, 0)  # still there
-        ident, report = w.run((q_cal, q_val, profile, "mean_length", DESettings(maxiter=30)), {})
+        ident, report = jobs.identify_in_worker(q_cal, q_val, profile, "mean_length", DESettings(maxiter=30), worker=w,
+                                                build=None, data_sha="", data_source="")
         assert report["samples"] == len(q_cal) and ident.de.iterations == 30
         # a long identification (the paper's settings), then the job is interrupted
         box = []
@@ -162,6 +163,37 @@ def _run_catching(w, q_cal, q_val, profile):
     from rpmctl.calibration.identify import DESettings
 
     try:
-        return w.run((q_cal, q_val, profile, "mean_length", DESettings.paper(maxiter=100000)), {})
+        return w.identify(q_cal, profile, "mean_length", DESettings.paper(maxiter=100000)).result()
     except Exception as err:  # noqa: BLE001 - BrokenProcessPool: what the test expects
         return err
+
+
+def test_an_abandoned_identification_frees_the_worker_for_the_next_job(profile):
+    """The daemon's worker outlives its jobs (it is spawned before torque is on): a calibrate
+    whose validation path fails abandons the identification it started from the calibration
+    readings, and the worker stops at its next generation instead of finishing the paper's
+    settings (minutes) in front of the next job's identification."""
+    import time
+
+    from rpmctl.calibration.identify import DESettings
+
+    q_cal, q_val = _readings(40)
+    w = jobs.IdentifyWorker().start()
+    try:
+        pending = w.identify(q_cal, profile, "mean_length", DESettings.paper(maxiter=100000))
+        deadline = time.monotonic() + 30
+        while w.latest() is None and time.monotonic() < deadline:  # it runs: its progress comes back
+            time.sleep(0.05)
+        assert w.latest() is not None, "no DE progress from the worker in 30 s"
+        t0 = time.monotonic()
+        pending.cancel()
+        cancelled_in = time.monotonic() - t0
+        assert pending._fut.done() and isinstance(pending._fut.exception(), jobs.IdentificationCancelled)
+        ident, report = jobs.identify_in_worker(q_cal, q_val, profile, "mean_length", DESettings(maxiter=30),
+                                                worker=w, build=None, data_sha="", data_source="")
+    finally:
+        w.close(kill=True)
+    assert cancelled_in < 5.0, f"cancel() took {cancelled_in:.1f} s"
+    assert ident.de.iterations == 30 and report["samples"] == len(q_cal)
+    assert report["validation_samples"] == len(q_val)
+

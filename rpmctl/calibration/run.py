@@ -314,13 +314,20 @@ def plot_line_check(logs: dict, target: Path) -> list[str]:
 
 
 # ------------------------------------------------------------------ the commands' bodies
-def run_identify(q_cal, q_val, profile, datum_spec, settings, *, build=None, data_sha="", data_source="",
-                 progress=None):
+def run_de(q_cal, profile, datum_spec, settings, *, progress=None):
+    """The identification from the calibration readings alone (the validation readings only
+    judge it: build_report); the result and its time in seconds."""
     nominal = profile.geometry.to_geometry()
     datum = parse_datum(datum_spec, nominal)
     t0 = time.perf_counter()
     ident = identify(q_cal, nominal, datum, settings, progress=progress)
-    report = build_report(ident, profile, q_val, build, data_sha, data_source, time.perf_counter() - t0)
+    return ident, time.perf_counter() - t0
+
+
+def run_identify(q_cal, q_val, profile, datum_spec, settings, *, build=None, data_sha="", data_source="",
+                 progress=None):
+    ident, seconds = run_de(q_cal, profile, datum_spec, settings, progress=progress)
+    report = build_report(ident, profile, q_val, build, data_sha, data_source, seconds)
     return ident, report
 
 
