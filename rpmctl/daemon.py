@@ -483,6 +483,32 @@ class Daemon:
         else:
             log.warning("helper threads: SCHED_FIFO %d set, but a new thread runs at policy %s priority %s",
                         prio, seen.get("policy"), seen.get("prio"))
+        self._raise_earlier_threads(prio)
+
+    @staticmethod
+    def _raise_earlier_threads(prio: int) -> None:
+        """The threads started before this one took its priority (the identification worker's
+        pool manager and call-queue feeder, the log writer service's thread: _spawn_children
+        runs first, so that the child processes do not inherit a real-time policy) to the same
+        SCHED_FIFO priority.  Each takes the GIL: one left at normal priority, preempted by
+        ordinary work while it holds it, holds the loop thread too (priority inversion; the
+        SYNC gaps of 60-140 ms measured in a daemon calibrate beside two busy processes)."""
+        raised, failed = [], []
+        for t in threading.enumerate():
+            tid = t.native_id
+            if tid is None or tid == threading.get_native_id():
+                continue
+            try:
+                if os.sched_getscheduler(tid) != os.SCHED_OTHER:
+                    continue
+                os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(prio))
+                raised.append(t.name)
+            except OSError as err:  # (it ended meanwhile, or the system refused)
+                failed.append(f"{t.name}: {err.strerror or err}")
+        if raised:
+            log.info("threads started before: raised to SCHED_FIFO %d: %s", prio, ", ".join(raised))
+        if failed:
+            log.warning("threads started before, left at their priority: %s", "; ".join(failed))
 
     def serve(self) -> int:
         # with mlockall(MCL_FUTURE) every new thread's stack is locked in at creation (8 MiB by

@@ -699,8 +699,12 @@ def test_helper_threads_really_run_at_their_priority_and_children_do_not(daemon)
     pol = [x for v in _task_policies(p.pid).values() for x in v]  # (Python does not name OS threads)
     assert pol.count((os.SCHED_FIFO, 80)) == 1, pol  # the loop thread
     # every thread started after the set-up inherits the helpers' priority (the main thread, the
-    # control socket, CAN receive, ...); only those the child processes' start-up made come before
-    assert pol.count((os.SCHED_FIFO, 10)) >= 3 and pol.count((os.SCHED_OTHER, 0)) <= 4, pol
+    # control socket, CAN receive, ...); those the child processes' start-up made before it are
+    # raised to it (a Python thread at normal priority that holds the GIL when ordinary work
+    # preempts it holds the loop thread too); left at normal scheduling: only threads that are not
+    # Python's (numpy's BLAS pool: one per further core), which never take the GIL
+    assert pol.count((os.SCHED_FIFO, 10)) >= 3, pol
+    assert pol.count((os.SCHED_OTHER, 0)) <= (os.cpu_count() or 2) - 1, pol
     children = [int(c) for c in open(f"/proc/{p.pid}/task/{p.pid}/children").read().split()]
     assert children, "no child processes (writer, identification worker)"
     for c in children:
@@ -708,6 +712,8 @@ def test_helper_threads_really_run_at_their_priority_and_children_do_not(daemon)
     p.send_signal(signal.SIGTERM)
     err = stopped(p)
     assert "helper threads at SCHED_FIFO 10 (a new thread inherits it: checked)" in err, err[-1500:]
+    raised = [ln for ln in err.splitlines() if "threads started before: raised to SCHED_FIFO 10" in ln]
+    assert raised and "QueueFeederThread" in raised[0], err[-1500:]  # the worker's call queue
 
 
 def test_an_idle_daemon_cycles_slowly_and_enables_at_once(daemon):
