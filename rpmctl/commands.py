@@ -464,6 +464,21 @@ def _de_progress(enabled: bool, total: int):
     return update, bar.close
 
 
+def _discard_line_check(fut) -> None:
+    """The nominal line check of a calibration that did not complete: not started, it is
+    cancelled; run or running, its log is removed once it is done (an error in it is moot)."""
+    if fut.cancel():
+        return
+    try:
+        res = fut.result()
+    except BaseException:  # noqa: BLE001 - the job's own outcome is what is reported
+        return
+    try:
+        Path(res["log"]).unlink()
+    except OSError:
+        pass
+
+
 def _line_run(name: str, profile, build, log_path: Path) -> dict:
     """The paper's line on the simulator with one profile; its log beside the calibration log."""
     from . import jobs
@@ -473,36 +488,6 @@ def _line_run(name: str, profile, build, log_path: Path) -> dict:
     return {"true_max_error_mm": res.summary["true_max_error_mm"],
             "true_rms_error_mm": res.summary["true_rms_error_mm"],
             "max_error_mm": res.summary["max_error_mm"], "outcome": res.summary["outcome"], "log": str(res.log)}
-
-
-class _Background:
-    """A function on a thread of its own; ``result()`` joins it and re-raises its error.
-
-    The nominal line check needs no identification result: it runs (lockstep, deterministic)
-    while the identification worker process optimises on the other core."""
-
-    def __init__(self, fn, *args):
-        import threading
-
-        self._out: dict = {}
-
-        def run():
-            try:
-                self._out["value"] = fn(*args)
-            except BaseException as err:  # handed to the caller at result()
-                self._out["error"] = err
-
-        self._thread = threading.Thread(target=run, name="line-check", daemon=True)
-        self._thread.start()
-
-    def join(self) -> None:
-        self._thread.join()
-
-    def result(self):
-        self._thread.join()
-        if "error" in self._out:
-            raise self._out["error"]
-        return self._out["value"]
 
 
 def _print_calibration(report: dict) -> None:
@@ -593,6 +578,10 @@ def _calibrate_standalone(args, profile, build, traj, validation, settings, outp
         raise
     report: dict = {}
     nominal_line = None
+    if profile.bus.simulate and not args.no_line_check:
+        # the nominal line check needs no calibration: the worker process runs it (lockstep, deterministic)
+        # while the calibration path is driven here, before it optimises; its log beside the calibration log's
+        nominal_line = worker.call(_line_run, "nominal", profile, build, Path(s.recorder.path))
     t_collected = None
     pending = []  # the identification, started from the calibration readings while the validation path runs
 
@@ -611,8 +600,6 @@ def _calibrate_standalone(args, profile, build, traj, validation, settings, outp
         t_collected = time.perf_counter()
         report["outcome"] = str(col.outcome)
         if col.outcome.kind == "completed":
-            if profile.bus.simulate and not args.no_line_check:
-                nominal_line = _Background(_line_run, "nominal", profile, build, Path(s.recorder.path))
             de_update, de_close = _de_progress(not args.no_progress and not args.json, settings.maxiter)
             try:
                 report.update(jobs.identify_and_write(col, profile, build, args.datum, settings, output, s.recorder,
@@ -624,8 +611,10 @@ def _calibrate_standalone(args, profile, build, traj, validation, settings, outp
             pending[0].cancel()  # the validation path did not complete: no identification wanted
     finally:
         s.close()
-        if nominal_line is not None:
-            nominal_line.join()  # its log is finished on every path (an error here included)
+        if nominal_line is not None and report.get("outcome", "completed") != "completed":
+            _discard_line_check(nominal_line)  # no calibration to compare it with: nothing of it is kept
+        elif nominal_line is not None and "outcome" not in report:
+            nominal_line.cancel()  # an error (Ctrl-C included) before the path's end: the caller ends the worker
     loop = s.engine.loop
     report["fault"] = None if loop.fault is None else {"reason": loop.fault.reason, "detail": loop.fault.detail}
     report["drives_after"] = s.drives_after
@@ -634,7 +623,7 @@ def _calibrate_standalone(args, profile, build, traj, validation, settings, outp
     geometry = report.pop("_identified_geometry", None)
     history = report.pop("_de_history", [])
     t_identified = time.perf_counter()
-    if nominal_line is not None:
+    if nominal_line is not None and report.get("outcome") == "completed":
         line = nominal_line.result()
         if geometry is not None:
             report["line_check"] = {"nominal": line,

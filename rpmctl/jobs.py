@@ -896,6 +896,11 @@ class IdentifyWorker:
         fut = self._ex.submit(_de_in_worker, (q_cal, profile, datum_spec, settings), {})
         return PendingIdentification(self, fut)
 
+    def call(self, fn: Callable, *args) -> cf.Future:
+        """Any other background job for the worker's process (a module-level ``fn``); it runs
+        after what was queued before it, at the worker's niceness."""
+        return self._ex.submit(fn, *args)
+
     def report(self, *args, **kwargs) -> dict:
         """calibration.run.build_report in the worker (numpy work off the loop's process)."""
         return self._ex.submit(_report_in_worker, args, kwargs).result()

@@ -309,3 +309,36 @@ def test_the_identification_figure_shows_the_de_convergence(tmp_path):
     r = identify(q, nom, parse_datum("mean_length", nom), DESettings(maxiter=30))
     h = np.asarray(r.de_history)
     assert h.size == r.de.iterations and np.all(np.diff(h) <= 0) and h[-1] == pytest.approx(r.de.objective)
+
+
+def test_an_interrupted_calibration_keeps_no_line_check(tmp_path):
+    """The nominal line check runs in the worker process from the start (it needs no
+    calibration); a calibration stopped on its path reports no line check and leaves none of
+    its logs behind, and ends promptly."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    log = tmp_path / "cal.mcap"
+    nominal = tmp_path / "cal.line-nominal.mcap"
+    p = subprocess.Popen([sys.executable, "-m", "rpmctl.cli", "calibrate", "--standalone", "--json", "--no-progress",
+                          "--output", str(tmp_path / "calibrated.yaml"), "--log", str(log)],
+                         cwd=Path(__file__).parent.parent, env=dict(os.environ, PYTHONPATH=str(Path(__file__).parent.parent)),
+                         stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 60
+        while not nominal.exists() and p.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.02)  # the worker's line check has begun: the grid is being driven
+        assert nominal.exists(), "the nominal line check did not start in the worker"
+        p.send_signal(signal.SIGINT)
+        out, err = p.communicate(timeout=60)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    r = json.loads(out)
+    assert p.returncode != 0 and r["outcome"].startswith("stopped"), (p.returncode, r.get("outcome"), err[-2000:])
+    assert "line_check" not in r and not nominal.exists(), sorted(x.name for x in tmp_path.iterdir())
+    assert not (tmp_path / "cal.line-calibrated.mcap").exists() and log.exists()
