@@ -464,26 +464,29 @@ def _de_progress(enabled: bool, total: int):
     return update, bar.close
 
 
-def _discard_line_check(fut) -> None:
+def _discard_line_check(fut, log: Path, wait_s: float = 60.0) -> None:
     """The nominal line check of a calibration that did not complete: not started, it is
     cancelled; run or running, its log is removed once it is done (an error in it is moot)."""
-    if fut.cancel():
-        return
+    if not fut.cancel():
+        try:
+            fut.result(timeout=wait_s)
+        except Exception:  # noqa: BLE001 - the job's own outcome is what is reported
+            pass
     try:
-        res = fut.result()
-    except BaseException:  # noqa: BLE001 - the job's own outcome is what is reported
-        return
-    try:
-        Path(res["log"]).unlink()
+        log.unlink()
     except OSError:
         pass
+
+
+def _line_log(log_path: Path, name: str) -> Path:
+    return log_path.with_name(f"{log_path.stem}.line-{name}.mcap")
 
 
 def _line_run(name: str, profile, build, log_path: Path) -> dict:
     """The paper's line on the simulator with one profile; its log beside the calibration log."""
     from . import jobs
 
-    log = log_path.with_name(f"{log_path.stem}.line-{name}.mcap")
+    log = _line_log(log_path, name)
     res = jobs.track(profile, build, C.load_trajectory("line"), output=log)
     return {"true_max_error_mm": res.summary["true_max_error_mm"],
             "true_rms_error_mm": res.summary["true_rms_error_mm"],
@@ -578,21 +581,23 @@ def _calibrate_standalone(args, profile, build, traj, validation, settings, outp
         raise
     report: dict = {}
     nominal_line = None
-    if profile.bus.simulate and not args.no_line_check:
-        # the nominal line check needs no calibration: the worker process runs it (lockstep, deterministic)
-        # while the calibration path is driven here, before it optimises; its log beside the calibration log's
-        nominal_line = worker.call(_line_run, "nominal", profile, build, Path(s.recorder.path))
     t_collected = None
     pending = []  # the identification, started from the calibration readings while the validation path runs
 
     def identify(readings):
         pending.append(worker.identify(readings[0], profile, args.datum, settings))
-        report["_identify_started"] = time.perf_counter()
 
     try:
+        if profile.bus.simulate and not args.no_line_check:
+            # the nominal line check needs no calibration: the worker process runs it (lockstep, deterministic)
+            # while the calibration path is driven here, before it optimises; its log beside the calibration log's
+            nominal_line = worker.call(_line_run, "nominal", profile, build, Path(s.recorder.path))
         try:
+            # in lockstep nothing here is real time: the identification overlaps the validation path; with a
+            # real-time loop in this process it waits for the paths' end (the worker pool's threads in this
+            # process run at normal priority and take the GIL: not while the loop drives the robot)
             col = jobs.calibrate_collect_job(s.engine, traj, validation, s.recorder, progress=update, stop=stop,
-                                             on_calibration_readings=identify)
+                                             on_calibration_readings=identify if s.engine.rig.lockstep else None)
         finally:
             close()
             _restore_signals()
@@ -611,10 +616,9 @@ def _calibrate_standalone(args, profile, build, traj, validation, settings, outp
             pending[0].cancel()  # the validation path did not complete: no identification wanted
     finally:
         s.close()
-        if nominal_line is not None and report.get("outcome", "completed") != "completed":
-            _discard_line_check(nominal_line)  # no calibration to compare it with: nothing of it is kept
-        elif nominal_line is not None and "outcome" not in report:
-            nominal_line.cancel()  # an error (Ctrl-C included) before the path's end: the caller ends the worker
+        if nominal_line is not None and report.get("outcome") != "completed":  # (an error raised: no outcome)
+            # no calibration to compare it with: nothing of it is kept
+            _discard_line_check(nominal_line, _line_log(Path(s.recorder.path), "nominal"))
     loop = s.engine.loop
     report["fault"] = None if loop.fault is None else {"reason": loop.fault.reason, "detail": loop.fault.detail}
     report["drives_after"] = s.drives_after
@@ -645,9 +649,9 @@ def _calibrate_standalone(args, profile, build, traj, validation, settings, outp
         # line check runs beside it)
         report["timing_s"] = {"collect": round(t_collected - t0, 3), "identify": round(t_identified - t_collected, 3),
                               "line_check_and_plots": round(t_end - t_identified, 3)}
-    started = report.pop("_identify_started", None)
+    started = pending[0].started if pending else None  # by the worker's time.monotonic() (system-wide)
     if started is not None and "timing_s" in report:  # since the start, while the validation path was driven
-        report["timing_s"]["identify_started"] = round(started - t0, 3)
+        report["timing_s"]["identify_started"] = round(started - (time.monotonic() - (time.perf_counter() - t0)), 3)
     if args.json:
         _print_json(report)
     else:

@@ -488,22 +488,25 @@ class Daemon:
     @staticmethod
     def _raise_earlier_threads(prio: int) -> None:
         """The threads started before this one took its priority (the identification worker's
-        pool manager and call-queue feeder, the log writer service's thread: _spawn_children
-        runs first, so that the child processes do not inherit a real-time policy) to the same
+        pool manager and call-queue feeder: _spawn_children runs first, so that the child
+        processes do not inherit a real-time policy) to the same
         SCHED_FIFO priority.  Each takes the GIL: one left at normal priority, preempted by
         ordinary work while it holds it, holds the loop thread too (priority inversion; the
         SYNC gaps of 60-140 ms measured in a daemon calibrate beside two busy processes)."""
         raised, failed = [], []
         for t in threading.enumerate():
             tid = t.native_id
-            if tid is None or tid == threading.get_native_id():
+            # (a _DummyThread, a foreign thread that once called into Python, is never removed: its id may be stale)
+            if tid is None or tid == threading.get_native_id() or isinstance(t, threading._DummyThread):
                 continue
             try:
                 if os.sched_getscheduler(tid) != os.SCHED_OTHER:
                     continue
                 os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(prio))
                 raised.append(t.name)
-            except OSError as err:  # (it ended meanwhile, or the system refused)
+            except ProcessLookupError:  # it ended meanwhile
+                continue
+            except OSError as err:  # the system refused
                 failed.append(f"{t.name}: {err.strerror or err}")
         if raised:
             log.info("threads started before: raised to SCHED_FIFO %d: %s", prio, ", ".join(raised))
@@ -851,19 +854,27 @@ class Daemon:
             col = jobs.calibrate_collect_job(eng, traj, validation, rec, progress=self._progress(job, eng.now, None),
                                              stop=job.stop, on_calibration_readings=identify)
             if was_inactive:
-                eng.disable()  # it was off before the job: no torque while the optimiser runs
+                eng.disable()  # it was off before the job: no torque while the rest of the optimisation runs
             result["outcome"] = str(col.outcome)
             if col.outcome.kind == "completed":
-                report = jobs.identify_and_write(col, self.profile, self.build, req.datum, settings, output, rec,
-                                                 seed=req.seed, worker=self.worker,
-                                                 pending=pending[0] if pending else None)
-                report.pop("_identified_geometry", None)
-                result.update(report)
-            result["ok"] = col.outcome.kind == "completed" and bool(result.get("trusted"))
+                try:
+                    report = jobs.identify_and_write(col, self.profile, self.build, req.datum, settings, output, rec,
+                                                     seed=req.seed, worker=self.worker,
+                                                     pending=pending[0] if pending else None, stop=job.stop)
+                except jobs.IdentificationCancelled:  # a stop (client, estop, SIGTERM) during the identification
+                    result["outcome"] = str(jobs.Outcome("stopped", job.stop.why))
+                    result["error"] = f"calibrate: stopped during the identification ({job.stop.message}); " \
+                                      "no calibrated profile written"
+                else:
+                    report.pop("_identified_geometry", None)
+                    result.update(report)
+            result["ok"] = result["outcome"] == "completed" and bool(result.get("trusted"))
         finally:
-            if pending:
-                pending[0].cancel()  # (done already, unless the job failed: the worker is free for the next)
+            if pending:  # (done already, unless the job failed: the worker stops it at its next generation)
+                pending[0].cancel(wait_s=0.0)
             self._close_log(rec, result)
+            if pending:
+                pending[0].cancel()  # and it has stopped before the next job can queue behind it
         loop = eng.loop
         result.update(log=job.log, drives_after=jobs.drives_report(eng.rig.hardware),
                       fault=None if loop.fault is None else {"reason": loop.fault.reason, "detail": loop.fault.detail})

@@ -803,22 +803,23 @@ def enable_test_job(engine: Engine, hold_s: float = 1.0) -> dict:
 
 
 # ------------------------------------------------------------------ identification in a worker process
-_progress = None  # in the worker: the shared (generation, objective) of the running identification
-_cancel = None  # in the worker: set by the parent to abandon the running identification
+_cells = None  # in the worker: the parent's (wanted job, progress) cells
+_job = 0  # in the worker: the identification running now (its job number)
 
 
 IDENTIFY_NICE = 10  # the identification worker's niceness
 
 
 class IdentificationCancelled(RuntimeError):
-    """The parent abandoned the identification (the job that wanted it failed or was stopped)."""
+    """The parent abandoned the identification (the job that wanted it failed or was stopped,
+    or a newer identification superseded it)."""
 
 
-def _worker_init(progress, cancel, parent: int) -> None:
-    """In the worker: keep the progress cell and the cancel flag; exit when the parent process
-    is gone (a daemon killed with SIGKILL must not leave its worker behind)."""
-    global _progress, _cancel
-    _progress, _cancel = progress, cancel
+def _worker_init(cells, parent: int) -> None:
+    """In the worker: keep the shared cells; exit when the parent process is gone (a daemon
+    killed with SIGKILL must not leave its worker behind)."""
+    global _cells
+    _cells = cells
     # a Ctrl-C at the terminal reaches the whole process group: the parent turns it into a ramped
     # stop and closes this worker itself (killed if identification is running); SIGTERM (systemd)
     # and the parent's death still end it
@@ -840,18 +841,30 @@ def _worker_init(progress, cancel, parent: int) -> None:
 
 def _worker_progress(k, fun) -> None:
     """Each DE generation: the latest (generation, objective) for the parent to show (a cell,
-    not a queue: the last generation is never dropped); a cancelled run ends here."""
-    if _cancel is not None and _cancel.is_set():
+    not a queue: the last generation is never dropped); an identification the parent no longer
+    wants (cancelled, or superseded by a newer one) ends here."""
+    wanted, cell = _cells
+    if wanted.value != _job:
         raise IdentificationCancelled("identification abandoned by the job")
-    if _progress is not None:
-        with _progress.get_lock():
-            _progress[0], _progress[1] = k, fun
+    cell[0] = -1.0  # the job number last: a reader that sees it on both sides read one generation's pair
+    cell[1], cell[2] = k, fun
+    cell[0] = _job
 
 
-def _de_in_worker(args: tuple, kwargs: dict):
+def _de_in_worker(job: int, args: tuple, kwargs: dict):
+    """(Identification, seconds, when it started by time.monotonic(): system-wide here)."""
+    global _job
     from .calibration import run as R
 
-    return R.run_de(*args, **kwargs, progress=_worker_progress)
+    _job = job
+    started = time.monotonic()
+    try:
+        if _cells is not None and _cells[0].value != job:  # abandoned while it was queued
+            raise IdentificationCancelled("identification abandoned by the job")
+        ident, seconds = R.run_de(*args, **kwargs, progress=_worker_progress)
+        return ident, seconds, started
+    finally:
+        _job = 0
 
 
 def _report_in_worker(args: tuple, kwargs: dict):
@@ -867,22 +880,26 @@ def _warm() -> bool:
 
 
 class IdentifyWorker:
-    """A worker process for identification, with a progress cell and a cancel flag.
+    """A worker process for identification, with a progress cell and the number of the
+    identification the parent wants (lock-free shared memory: a worker killed at any instant
+    leaves no lock behind for the parent to block on).
 
     The daemon starts it before its loop runs (spawning later, with torque on, costs the
     loop a SYNC gap: measured 67 ms on the wire); a standalone job makes one for the job.
-    One identification at a time (the worker has one process)."""
+    One identification at a time (the worker has one process): a new one supersedes any
+    earlier one still running, which stops at its next generation."""
 
     def __init__(self):
         self._ctx = multiprocessing.get_context("spawn")
-        self._progress = self._ctx.Array("d", [-1.0, math.nan])
-        self._cancel = self._ctx.Event()
+        self._wanted = self._ctx.RawValue("q", 0)  # 0: none; an aligned 8-byte store, read whole
+        self._cell = self._ctx.RawArray("d", [0.0, -1.0, math.nan])  # job, generation, objective
+        self._jobs = 0
         self._ex = cf.ProcessPoolExecutor(max_workers=1, mp_context=self._ctx, initializer=_worker_init,
-                                          initargs=(self._progress, self._cancel, os.getpid()))
+                                          initargs=((self._wanted, self._cell), os.getpid()))
 
     def start(self, wait: bool = True) -> "IdentifyWorker":
         """Start the process and have it import everything; ``wait=False`` returns at once
-        (the imports run on the other core while the caller goes on; run() queues behind them)."""
+        (the imports run on the other core while the caller goes on; identify() queues behind them)."""
         fut = self._ex.submit(_warm)
         if wait:
             fut.result(120)
@@ -890,11 +907,11 @@ class IdentifyWorker:
 
     def identify(self, q_cal, profile, datum_spec, settings) -> "PendingIdentification":
         """Start the identification from the calibration readings; returns at once."""
-        with self._progress.get_lock():
-            self._progress[0], self._progress[1] = -1.0, math.nan
-        self._cancel.clear()
-        fut = self._ex.submit(_de_in_worker, (q_cal, profile, datum_spec, settings), {})
-        return PendingIdentification(self, fut)
+        self._jobs += 1
+        job = self._jobs
+        self._wanted.value = job
+        fut = self._ex.submit(_de_in_worker, job, (q_cal, profile, datum_spec, settings), {})
+        return PendingIdentification(self, fut, job)
 
     def call(self, fn: Callable, *args) -> cf.Future:
         """Any other background job for the worker's process (a module-level ``fn``); it runs
@@ -905,29 +922,22 @@ class IdentifyWorker:
         """calibration.run.build_report in the worker (numpy work off the loop's process)."""
         return self._ex.submit(_report_in_worker, args, kwargs).result()
 
-    def latest(self) -> Optional[tuple[int, float]]:
-        """The running identification's last (DE generation, objective); None before the first."""
-        with self._progress.get_lock():
-            k, fun = int(self._progress[0]), self._progress[1]
-        return None if k < 0 else (k, fun)
+    def latest(self, job: Optional[int] = None) -> Optional[tuple[int, float]]:
+        """The last (DE generation, objective) of identification ``job`` (default: the newest);
+        None before its first generation."""
+        job = self._jobs if job is None else job
+        c = self._cell
+        j0, k, fun, j1 = c[0], c[1], c[2], c[0]
+        return (int(k), fun) if j0 == j1 == job else None
 
-    def _wait(self, fut: cf.Future, progress) -> Any:
-        last = None
-        while True:
-            try:
-                return fut.result(timeout=0.1)
-            except cf.TimeoutError:
-                pass
-            finally:
-                if progress is not None:
-                    now = self.latest()
-                    if now is not None and now != last:
-                        last = now
-                        progress(*now)
+    def _cancel(self, job: int) -> None:
+        if self._wanted.value == job:
+            self._wanted.value = 0
 
     def close(self, kill: bool = False) -> None:
         """Shut the worker down; ``kill``: terminate it first (an interrupted job does not wait
         for an identification it no longer wants: with the paper's settings that is minutes)."""
+        self._wanted.value = 0
         if kill:
             for p in list((getattr(self._ex, "_processes", None) or {}).values()):
                 try:
@@ -941,29 +951,49 @@ class PendingIdentification:
     """An identification running in the worker (started as soon as the calibration readings
     are in, while the validation path is driven: it needs only the former)."""
 
-    def __init__(self, worker: IdentifyWorker, fut: cf.Future):
+    def __init__(self, worker: IdentifyWorker, fut: cf.Future, job: int):
         self.worker = worker
+        self.job = job
+        self.started: Optional[float] = None  # time.monotonic() when the worker began it
         self._fut = fut
 
-    def result(self, progress: Optional[Callable] = None):
-        """(Identification, seconds) once it is done; DE progress as it goes."""
-        return self.worker._wait(self._fut, progress)
+    def result(self, progress: Optional[Callable] = None, stop=None):
+        """(Identification, seconds) once it is done, DE progress as it goes; a ``stop`` flag
+        set meanwhile (``is_set()``) abandons it: IdentificationCancelled."""
+        last = None
+        while True:
+            try:
+                ident, seconds, self.started = self._fut.result(timeout=0.1)
+                return ident, seconds
+            except cf.TimeoutError:
+                pass
+            finally:
+                if progress is not None:
+                    now = self.worker.latest(self.job)
+                    if now is not None and now != last:
+                        last = now
+                        progress(*now)
+            if stop is not None and stop.is_set():
+                self.cancel(wait_s=0.0)
+                raise IdentificationCancelled("identification abandoned: the job was stopped")
 
-    def cancel(self, max_s: float = 10.0) -> None:
+    def cancel(self, wait_s: float = 10.0) -> None:
         """Abandon it: the worker stops at its next generation (its refinement, if running,
-        finishes), so that the worker is free for the next job."""
+        finishes); wait up to ``wait_s`` for that.  A newer identification is never touched."""
         if self._fut.done():
             return
-        self.worker._cancel.set()
-        try:
-            self._fut.result(timeout=max_s)
-        except BaseException:  # (IdentificationCancelled, as asked; or whatever else ended it)
-            pass
+        self._fut.cancel()  # (only if still queued behind other work)
+        self.worker._cancel(self.job)
+        if wait_s > 0:
+            try:
+                self._fut.result(timeout=wait_s)
+            except Exception:  # noqa: BLE001 - IdentificationCancelled, as asked; or whatever else ended it
+                pass
 
 
 def identify_in_worker(q_cal, q_val, profile, datum_spec, settings, *, progress: Optional[Callable] = None,
                        worker: Optional[IdentifyWorker] = None, pending: Optional[PendingIdentification] = None,
-                       **report_kwargs):
+                       stop=None, build=None, data_sha: str = "", data_source: str = ""):
     """``calibration.run.run_identify`` in a worker process (the loop's process keeps one
     busy thread): the identification ``pending`` already started, or one started now; then
     its report against the validation readings."""
@@ -973,8 +1003,8 @@ def identify_in_worker(q_cal, q_val, profile, datum_spec, settings, *, progress:
             worker = own = IdentifyWorker()
         pending = worker.identify(q_cal, profile, datum_spec, settings)
     try:
-        ident, seconds = pending.result(progress)
-        return ident, pending.worker.report(ident, profile, q_val, t_total=seconds, **report_kwargs)
+        ident, seconds = pending.result(progress, stop)
+        return ident, pending.worker.report(ident, profile, q_val, build, data_sha, data_source, seconds)
     finally:
         if own is not None:
             own.close()
@@ -1031,7 +1061,7 @@ def calibration_output_checked(output: Path, profile: RobotProfile) -> Path:
 def identify_and_write(collected: CalibrationCollected, profile: RobotProfile, build, datum: str, settings,
                        output: Path, recorder: Optional[Recorder], progress=None, *, seed=None,
                        worker: Optional[IdentifyWorker] = None,
-                       pending: Optional[PendingIdentification] = None) -> dict:
+                       pending: Optional[PendingIdentification] = None, stop=None) -> dict:
     """Readings CSV, identification in a worker process (``pending``: the one already started
     from the calibration readings), the calibrated profile; the report."""
     from .calibration import run as R
@@ -1042,7 +1072,7 @@ def identify_and_write(collected: CalibrationCollected, profile: RobotProfile, b
     ident, report = identify_in_worker(collected.cal[0], collected.val[0], profile, datum, settings,
                                        build=build if profile.bus.simulate else None,
                                        data_sha=R.sha256_of(csv_path), data_source=str(csv_path), progress=progress,
-                                       worker=worker, pending=pending)
+                                       worker=worker, pending=pending, stop=stop)
     if recorder is not None:
         recorder.add_metadata("calibration_result", {**report["parameters"], "datum": datum, "seed": seed,
                                                      "maxiter": settings.maxiter})

@@ -702,9 +702,9 @@ def test_helper_threads_really_run_at_their_priority_and_children_do_not(daemon)
     # control socket, CAN receive, ...); those the child processes' start-up made before it are
     # raised to it (a Python thread at normal priority that holds the GIL when ordinary work
     # preempts it holds the loop thread too); left at normal scheduling: only threads that are not
-    # Python's (numpy's BLAS pool: one per further core), which never take the GIL
+    # Python's (numpy's BLAS pool: at most one per further core it may run on), which never take the GIL
     assert pol.count((os.SCHED_FIFO, 10)) >= 3, pol
-    assert pol.count((os.SCHED_OTHER, 0)) <= (os.cpu_count() or 2) - 1, pol
+    assert pol.count((os.SCHED_OTHER, 0)) <= len(os.sched_getaffinity(p.pid)) - 1, pol
     children = [int(c) for c in open(f"/proc/{p.pid}/task/{p.pid}/children").read().split()]
     assert children, "no child processes (writer, identification worker)"
     for c in children:

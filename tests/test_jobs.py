@@ -197,3 +197,36 @@ def test_an_abandoned_identification_frees_the_worker_for_the_next_job(profile):
     assert ident.de.iterations == 30 and report["samples"] == len(q_cal)
     assert report["validation_samples"] == len(q_val)
 
+
+
+def test_a_new_identification_supersedes_one_not_yet_stopped_and_a_stop_abandons_it(profile):
+    """The cancel is per identification: one abandoned without waiting is not revived by the
+    next one (which used to clear a worker-wide flag), it stops at its next generation and the
+    next one runs; a job's stop flag set while it waits for the result abandons it."""
+    import threading
+    import time
+
+    from rpmctl.calibration.identify import DESettings
+
+    q_cal, q_val = _readings(40)
+    w = jobs.IdentifyWorker().start()
+    try:
+        a = w.identify(q_cal, profile, "mean_length", DESettings.paper(maxiter=100000))
+        deadline = time.monotonic() + 30
+        while w.latest(a.job) is None and time.monotonic() < deadline:
+            time.sleep(0.05)
+        a.cancel(wait_s=0.0)  # flagged, not waited for
+        b = w.identify(q_cal, profile, "mean_length", DESettings(maxiter=30))
+        ident, seconds = b.result()
+        assert ident.de.iterations == 30 and b.started is not None
+        assert isinstance(a._fut.exception(timeout=10), jobs.IdentificationCancelled)
+        c = w.identify(q_cal, profile, "mean_length", DESettings.paper(maxiter=100000))
+        stop = jobs.StopFlag()
+        threading.Timer(0.5, stop.set, ("client",)).start()
+        t0 = time.monotonic()
+        with pytest.raises(jobs.IdentificationCancelled, match="stopped"):
+            c.result(stop=stop)
+        assert time.monotonic() - t0 < 5.0
+        assert isinstance(c._fut.exception(timeout=10), jobs.IdentificationCancelled)
+    finally:
+        w.close(kill=True)

@@ -175,6 +175,7 @@ def test_rk4_matches_the_expanded_closed_forms_over_thousands_of_steps(profile, 
     """The one-square-root form integrates to the same trajectory as the expanded form, to
     rounding (1e-12 m over 4 s of varying torques, friction on)."""
     new, old = physics(build, profile), physics(build, profile)
+    old.use_compiled(False)  # (the compiled step never calls _eval)
     old._eval = lambda x, y, vx, vy, tau: _expanded_eval(old, x, y, vx, vy, tau)
     worst = [0.0, 0.0, 0.0]
     reach = 0.0
@@ -233,7 +234,7 @@ def test_the_compiled_step_fails_where_the_python_step_fails(profile, build):
             p.step((0.5, -0.5, 0.2), profile.period_s)
         except PhysicsError as e:
             err = str(e)
-        return err, p.x, p.y, p.vx, p.vy, p.work_in, p.work_friction, p.time, p.joint_angles()
+        return err, p.x, p.y, p.vx, p.vy, p.work_in, p.work_friction, p.time, p.joint_angles(), p.joint_velocities()
 
     failures = 0
     for ang in (0.0, 1.3, 2.5, 4.0, 5.5):

@@ -20,7 +20,15 @@
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
+#include <float.h>
 #include <math.h>
+
+#if defined(FLT_EVAL_METHOD) && FLT_EVAL_METHOD != 0
+#error "doubles evaluated at a wider precision (x87): not Python's arithmetic; the Python form runs instead"
+#endif
+
+/* what physics.py expects of this module (the arguments and the tuples above) */
+#define PROTOCOL 1
 
 #define NCHAIN 3
 #define NK 13
@@ -68,14 +76,16 @@ static PyObject *make(PyObject *self, PyObject *args)
             return NULL;
         }
         for (int j = 0; j < NK; j++) {
-            m->k[i][j] = PyFloat_AsDouble(PySequence_Fast_GET_ITEM(row, j));
+            double v = PyFloat_AsDouble(PySequence_Fast_GET_ITEM(row, j));
+            if (v == -1.0 && PyErr_Occurred()) {
+                Py_DECREF(row);
+                PyMem_Free(m);
+                Py_DECREF(seq);
+                return NULL;
+            }
+            m->k[i][j] = v;
         }
         Py_DECREF(row);
-        if (PyErr_Occurred()) {
-            PyMem_Free(m);
-            Py_DECREF(seq);
-            return NULL;
-        }
     }
     Py_DECREF(seq);
     m->point_mass = pm;
@@ -99,6 +109,8 @@ static int eval(const model_t *m, double x, double y, double vx, double vy, cons
         double rx = x - ax;
         double ry = y - ay;
         double L2 = rx * rx + ry * ry;
+        if (!(L2 > 0.0)) /* O on the base joint (Python: the same test) */
+            return -1;
         double Ac = (d2 + L2) * h2la;
         double iL2 = 1.0 / L2;
         double a = Ac * iL2;
@@ -152,9 +164,9 @@ static PyObject *step(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
     double v[11];
     for (int i = 0; i < 11; i++) {
         v[i] = PyFloat_AsDouble(args[i + 1]);
+        if (v[i] == -1.0 && PyErr_Occurred())
+            return NULL;
     }
-    if (PyErr_Occurred())
-        return NULL;
     double x = v[0], y = v[1], vx = v[2], vy = v[3];
     double tau[3] = {v[4], v[5], v[6]};
     double dt = v[7];
@@ -193,7 +205,7 @@ static PyObject *step(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
         double iL2 = 1.0 / L2;
         double a = (d2 + L2) * h2la * iL2;
         double b2 = iL2 - a * a;
-        if (!(b2 > 0.0)) { /* as in Python: the state has moved on, the chains before i too */
+        if (!(L2 > 0.0 && b2 > 0.0)) { /* as in Python: the state has moved on, the chains before i too */
             for (int j = i; j < NCHAIN; j++)
                 th[j] = w[j] = 0.0;
             return Py_BuildValue("(Oddddddidddddd)", Py_False, nx, ny, nvx, nvy, win, wfr, i, th[0], th[1],
@@ -221,5 +233,10 @@ static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_physics", NULL, -1,
 
 PyMODINIT_FUNC PyInit__physics(void)
 {
-    return PyModule_Create(&module);
+    PyObject *mod = PyModule_Create(&module);
+    if (mod != NULL && PyModule_AddIntConstant(mod, "PROTOCOL", PROTOCOL) < 0) {
+        Py_DECREF(mod);
+        return NULL;
+    }
+    return mod;
 }

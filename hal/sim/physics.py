@@ -34,9 +34,19 @@ from dataclasses import dataclass
 
 import numpy as np
 
+PROTOCOL = 1  # the compiled module's calling convention this file speaks
+
 try:  # the same arithmetic compiled (hal/sim/_physics.c); optional: this module is the model
     from . import _physics as _compiled
 except ImportError:  # not built (no C compiler at install): the Python code below runs
+    _compiled = None
+if _compiled is not None and getattr(_compiled, "PROTOCOL", None) != PROTOCOL:
+    # an in-place build older than this file (an editable install after a pull): not used
+    import logging
+
+    logging.getLogger(__name__).warning("%s speaks protocol %s, not %d: the Python physics runs (rebuild: pip "
+                                        "install -e .)", _compiled.__file__, getattr(_compiled, "PROTOCOL", None),
+                                        PROTOCOL)
     _compiled = None
 
 
@@ -168,6 +178,8 @@ class RobotPhysics:
             rx = x - ax
             ry = y - ay
             L2 = rx * rx + ry * ry
+            if not L2 > 0.0:  # O on the base joint
+                raise PhysicsError(f"chain cannot close at ({x * 1e3:.2f}, {y * 1e3:.2f}) mm")
             Ac = (d2 + L2) * h2la  # L cos(gamma)
             iL2 = 1.0 / L2
             a = Ac * iL2
@@ -252,6 +264,8 @@ class RobotPhysics:
             rx = x - ax
             ry = y - ay
             L2 = rx * rx + ry * ry
+            if not L2 > 0.0:  # O on the base joint
+                raise PhysicsError(f"chain cannot close at ({x * 1e3:.2f}, {y * 1e3:.2f}) mm")
             iL2 = 1.0 / L2
             a = (d2 + L2) * h2la * iL2
             b2 = iL2 - a * a
