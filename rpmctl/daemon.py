@@ -491,23 +491,12 @@ class Daemon:
         pool manager and call-queue feeder: _spawn_children runs first, so that the child
         processes do not inherit a real-time policy) to the same
         SCHED_FIFO priority.  Each takes the GIL: one left at normal priority, preempted by
-        ordinary work while it holds it, holds the loop thread too (priority inversion; the
-        SYNC gaps of 60-140 ms measured in a daemon calibrate beside two busy processes)."""
-        raised, failed = [], []
-        for t in threading.enumerate():
-            tid = t.native_id
-            # (a _DummyThread, a foreign thread that once called into Python, is never removed: its id may be stale)
-            if tid is None or tid == threading.get_native_id() or isinstance(t, threading._DummyThread):
-                continue
-            try:
-                if os.sched_getscheduler(tid) != os.SCHED_OTHER:
-                    continue
-                os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(prio))
-                raised.append(t.name)
-            except ProcessLookupError:  # it ended meanwhile
-                continue
-            except OSError as err:  # the system refused
-                failed.append(f"{t.name}: {err.strerror or err}")
+        ordinary work while it holds it, holds the loop thread too (priority inversion: a
+        candidate cause of the rare 60-140 ms SYNC gaps seen in a daemon calibrate beside two
+        busy processes)."""
+        from .runner import raise_python_threads
+
+        raised, failed = raise_python_threads(prio)
         if raised:
             log.info("threads started before: raised to SCHED_FIFO %d: %s", prio, ", ".join(raised))
         if failed:

@@ -389,6 +389,7 @@ class Standalone:
     engine: Engine
     recorder: Recorder
     drives_after: Optional[list] = None
+    helpers_policy: Optional[tuple] = None  # the calling thread's scheduling before helper_priority()
 
     def release(self) -> None:
         """Disable the drives, read their report, release the bus (the log stays open).  Idempotent."""
@@ -410,6 +411,28 @@ class Standalone:
                     eng.stop()
                 eng.rig.close()
 
+    def helper_priority(self) -> None:
+        """A real-time run: this thread and every other Python thread of the process at
+        SCHED_FIFO HELPER_RT_PRIORITY (below the loop's), as rpmctl serve runs its helpers: the
+        CAN receive threads, the recorder's, the identification pool's.  At normal priority, one
+        preempted by ordinary work while it holds the GIL holds the loop thread too.  Undone for
+        this thread by close()."""
+        from .runner import HELPER_RT_PRIORITY, raise_python_threads, set_sched_fifo
+
+        try:
+            old = (os.sched_getscheduler(0), os.sched_getparam(0))
+        except OSError:
+            return
+        refused = set_sched_fifo(HELPER_RT_PRIORITY)
+        if refused is not None:
+            log.info("helper threads at normal priority (SCHED_FIFO refused: %s)", refused)
+            return
+        self.helpers_policy = old
+        raised, failed = raise_python_threads(HELPER_RT_PRIORITY)
+        log.info("helper threads at SCHED_FIFO %d: this one and %s", HELPER_RT_PRIORITY, ", ".join(raised) or "no other")
+        if failed:
+            log.warning("threads left at their priority: %s", "; ".join(failed))
+
     def close(self) -> None:
         try:
             self.release()
@@ -417,7 +440,16 @@ class Standalone:
             try:
                 self.engine.runner.finish()  # closes the runner's real-time session (gc back on)
             finally:
-                self.recorder.close()
+                try:
+                    self.recorder.close()
+                finally:
+                    if self.helpers_policy is not None:  # the rest of the command (plots, ...) at its old policy
+                        policy, param = self.helpers_policy
+                        self.helpers_policy = None
+                        try:
+                            os.sched_setscheduler(0, policy, param)
+                        except OSError as err:
+                            log.warning("could not restore this thread's scheduling: %s", err)
 
 
 def open_standalone(kind: str, profile: RobotProfile, build: Optional[SimBuildModel], *, output: Optional[Path],
@@ -443,6 +475,8 @@ def open_standalone(kind: str, profile: RobotProfile, build: Optional[SimBuildMo
         rec.event(0.0, "info", f"hardware configured ({'lockstep simulator' if rig.lockstep else 'real time'})")
         if isinstance(eng, ThreadedEngine):
             eng.start()
+            if profile.control.realtime:
+                s.helper_priority()
         c0 = loop.cycle
         eng.wait(lambda: loop.cycle - c0 >= 5, 5.0)  # a measured pose and a warm joint-rate filter first
     except BaseException:

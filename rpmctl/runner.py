@@ -197,6 +197,33 @@ class RealtimeSession:
 
 
 
+HELPER_RT_PRIORITY = 10  # a standalone real-time run's other Python threads (rpmctl serve: helper_rt_priority)
+
+
+def raise_python_threads(priority: int) -> tuple[list[str], list[str]]:
+    """SCHED_FIFO ``priority`` for every other Python thread of this process still at normal
+    scheduling: each takes the GIL, and one preempted by ordinary work while it holds it holds a
+    real-time loop thread too (priority inversion).  Threads at a real-time policy already
+    (the loop thread) are left alone.  Returns (the names raised, "name: why" of those refused)."""
+    raised, failed = [], []
+    me = threading.get_native_id()
+    for t in threading.enumerate():
+        tid = t.native_id
+        # (a _DummyThread, a foreign thread that once called into Python, is never removed: its id may be stale)
+        if tid is None or tid == me or isinstance(t, threading._DummyThread):
+            continue
+        try:
+            if os.sched_getscheduler(tid) != os.SCHED_OTHER:
+                continue
+            os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
+            raised.append(t.name)
+        except ProcessLookupError:  # it ended meanwhile
+            continue
+        except OSError as err:  # the system refused
+            failed.append(f"{t.name}: {err.strerror or err}")
+    return raised, failed
+
+
 def set_sched_fifo(priority: int) -> Optional[str]:
     """SCHED_FIFO ``priority`` for the calling thread (threads it starts inherit it): None when
     set, else why it was refused (the reason as the OS words it)."""

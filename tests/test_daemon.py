@@ -743,3 +743,48 @@ def test_an_idle_daemon_cycles_slowly_and_enables_at_once(daemon):
     assert "idle rate: SYNC supervision (0x1006) off on nodes [1, 2, 3]" in err, err[-1500:]
     assert "idle rate left: SYNC supervision (0x1006) restored" in err, err[-1500:]
     assert "0x8700" not in err and "0x8130" not in err, err[-1500:]
+
+
+def test_a_standalone_real_time_run_puts_its_python_threads_at_the_helpers_priority(tmp_path):
+    """rpmctl track --standalone --realtime, as on a robot without the daemon: the loop thread at
+    control.rt_priority and every other Python thread (the CAN receive threads, the recorder's,
+    the simulated drives' here) at SCHED_FIFO 10, as rpmctl serve runs its helpers; a thread left
+    at normal priority that holds the GIL when ordinary work preempts it holds the loop too."""
+    import time
+
+    allowed = []
+    def probe():  # in a thread of its own: SCHED_FIFO permitted here?
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
+            allowed.append(True)
+        except (OSError, AttributeError):
+            pass
+
+    t = threading.Thread(target=probe)
+    t.start()
+    t.join()
+    if not allowed:
+        pytest.skip("needs permission for SCHED_FIFO")
+    p = subprocess.Popen(RPMCTL + ["track", "line", "--standalone", "--realtime", "--no-progress", "--json",
+                                   "--output", str(tmp_path / "rt.mcap")], cwd=ROOT,
+                         env=dict(os.environ, PYTHONPATH=str(ROOT)), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                         text=True)
+    try:
+        pol, deadline = [], time.monotonic() + 60
+        while p.poll() is None and time.monotonic() < deadline:
+            pol = [x for v in _task_policies(p.pid).values() for x in v] or pol  # (the last while it ran)
+            if (os.SCHED_FIFO, 80) in pol:
+                time.sleep(0.5)  # the loop runs: every thread is there, each at its priority
+                pol = [x for v in _task_policies(p.pid).values() for x in v] or pol
+                break
+            time.sleep(0.02)
+        out, err = p.communicate(timeout=120)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    assert p.returncode == 0 and json.loads(out)["outcome"] == "completed", err[-2000:]
+    assert pol.count((os.SCHED_FIFO, 80)) == 1, pol  # the loop thread
+    assert pol.count((os.SCHED_FIFO, 10)) >= 4, pol  # this thread, CAN receive, the recorder's, ...
+    # left at normal scheduling: only threads that are not Python's (numpy's BLAS pool; the run's
+    # cores are this process's, which it inherited)
+    assert pol.count((os.SCHED_OTHER, 0)) <= len(os.sched_getaffinity(0)) - 1, pol
