@@ -593,11 +593,11 @@ def _calibrate_standalone(args, profile, build, traj, validation, settings, outp
             # while the calibration path is driven here, before it optimises; its log beside the calibration log's
             nominal_line = worker.call(_line_run, "nominal", profile, build, Path(s.recorder.path))
         try:
-            # in lockstep nothing here is real time: the identification overlaps the validation path; with a
-            # real-time loop in this process it waits for the paths' end (the worker pool's threads in this
-            # process run at normal priority and take the GIL: not while the loop drives the robot)
+            # the identification overlaps the validation path: in lockstep nothing here is real time; in real
+            # time the worker pool's threads here (they take the GIL) run at the helpers' SCHED_FIFO priority
+            # whenever the loop thread runs at its own (open_standalone: Standalone.helper_priority)
             col = jobs.calibrate_collect_job(s.engine, traj, validation, s.recorder, progress=update, stop=stop,
-                                             on_calibration_readings=identify if s.engine.rig.lockstep else None)
+                                             on_calibration_readings=identify)
         finally:
             close()
             _restore_signals()
