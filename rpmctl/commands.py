@@ -464,20 +464,6 @@ def _de_progress(enabled: bool, total: int):
     return update, bar.close
 
 
-def _discard_line_check(fut, log: Path, wait_s: float = 60.0) -> None:
-    """The nominal line check of a calibration that did not complete: not started, it is
-    cancelled; run or running, its log is removed once it is done (an error in it is moot)."""
-    if not fut.cancel():
-        try:
-            fut.result(timeout=wait_s)
-        except Exception:  # noqa: BLE001 - the job's own outcome is what is reported
-            pass
-    try:
-        log.unlink()
-    except OSError:
-        pass
-
-
 def _line_log(log_path: Path, name: str) -> Path:
     return log_path.with_name(f"{log_path.stem}.line-{name}.mcap")
 
@@ -555,16 +541,24 @@ def cmd_calibrate(args) -> int:
     # starts, on the (lockstep) simulator it imports while the path is driven
     worker = jobs.IdentifyWorker()
     done = False
+    lines = {"logs": [], "keep": False}  # the line check's logs, kept only with the report that names them
     try:
         worker.start(wait=not profile.bus.simulate)
-        rc = _calibrate_standalone(args, profile, build, traj, validation, settings, output, worker, t0)
+        rc = _calibrate_standalone(args, profile, build, traj, validation, settings, output, worker, t0, lines)
         done = True
         return rc
     finally:
-        worker.close(kill=not done)  # an exception (Ctrl-C included) does not wait for the optimiser
+        # an exception (Ctrl-C included) does not wait for the optimiser, nor an unwanted line check for its end
+        worker.close(kill=not (done and lines["keep"]))
+        if not lines["keep"]:  # a calibration that did not complete (any path): none of its line checks is kept
+            for log in lines["logs"]:
+                try:
+                    log.unlink()
+                except OSError:
+                    pass
 
 
-def _calibrate_standalone(args, profile, build, traj, validation, settings, output, worker, t0) -> int:
+def _calibrate_standalone(args, profile, build, traj, validation, settings, output, worker, t0, lines) -> int:
     from . import jobs
     from .calibration import run as R
 
@@ -591,13 +585,14 @@ def _calibrate_standalone(args, profile, build, traj, validation, settings, outp
         if profile.bus.simulate and not args.no_line_check:
             # the nominal line check needs no calibration: the worker process runs it (lockstep, deterministic)
             # while the calibration path is driven here, before it optimises; its log beside the calibration log's
+            lines["logs"] = [_line_log(Path(s.recorder.path), k) for k in ("nominal", "calibrated")]
             nominal_line = worker.call(_line_run, "nominal", profile, build, Path(s.recorder.path))
         try:
-            # the identification overlaps the validation path: in lockstep nothing here is real time; in real
-            # time the worker pool's threads here (they take the GIL) run at the helpers' SCHED_FIFO priority
-            # whenever the loop thread runs at its own (open_standalone: Standalone.helper_priority)
+            # the identification overlaps the validation path unless the worker pool's threads here (they take
+            # the GIL) would run at normal priority beside a SCHED_FIFO loop (helpers refused or left out): then
+            # it waits for the paths' end, with the drives released
             col = jobs.calibrate_collect_job(s.engine, traj, validation, s.recorder, progress=update, stop=stop,
-                                             on_calibration_readings=identify)
+                                             on_calibration_readings=identify if s.no_priority_inversion else None)
         finally:
             close()
             _restore_signals()
@@ -616,9 +611,6 @@ def _calibrate_standalone(args, profile, build, traj, validation, settings, outp
             pending[0].cancel()  # the validation path did not complete: no identification wanted
     finally:
         s.close()
-        if nominal_line is not None and report.get("outcome") != "completed":  # (an error raised: no outcome)
-            # no calibration to compare it with: nothing of it is kept
-            _discard_line_check(nominal_line, _line_log(Path(s.recorder.path), "nominal"))
     loop = s.engine.loop
     report["fault"] = None if loop.fault is None else {"reason": loop.fault.reason, "detail": loop.fault.detail}
     report["drives_after"] = s.drives_after
@@ -627,12 +619,12 @@ def _calibrate_standalone(args, profile, build, traj, validation, settings, outp
     geometry = report.pop("_identified_geometry", None)
     history = report.pop("_de_history", [])
     t_identified = time.perf_counter()
-    if nominal_line is not None and report.get("outcome") == "completed":
+    if nominal_line is not None and geometry is not None:  # (a completed calibration)
         line = nominal_line.result()
-        if geometry is not None:
-            report["line_check"] = {"nominal": line,
-                                    "calibrated": _line_run("calibrated", C.load_profile(output), build,
-                                                            Path(report["log"]))}
+        report["line_check"] = {"nominal": line,
+                                "calibrated": _line_run("calibrated", C.load_profile(output), build,
+                                                        Path(report["log"]))}
+        lines["keep"] = True
     if geometry is not None and args.plot:
         models = {"nominal": profile.geometry.to_geometry(), "identified": geometry}
         if build is not None and profile.bus.simulate:

@@ -367,6 +367,7 @@ class Daemon:
         self._job_thread: Optional[threading.Thread] = None
         self._commands: queue.Queue = queue.Queue(maxsize=8)
         self.worker: Optional[jobs.IdentifyWorker] = None
+        self.helpers_realtime = False  # every Python thread here at helper_rt_priority (_helper_priority)
         self.live = None  # rpmctl.live.Live when the configuration asks for the live view
         self.exit_code = 0
         self.loaded_at = time.time()
@@ -461,6 +462,15 @@ class Daemon:
         if self.worker is None:
             self.worker = jobs.IdentifyWorker().start()
 
+    def _check_priorities(self) -> None:
+        """helper_rt_priority below the loop's control.rt_priority (else the helpers would run at
+        or above the loop), before anything starts."""
+        prio, loop_prio = self.cfg.helper_rt_priority, self.profile.control.rt_priority
+        if prio and self.profile.control.realtime and prio >= loop_prio:
+            raise ConfigError(f"helper_rt_priority = {prio}: allowed 0..{loop_prio - 1}, below the loop's "
+                              f"control.rt_priority ({loop_prio}) of {self.profile.source or self.profile.name}",
+                              field="helper_rt_priority")
+
     def _helper_priority(self) -> None:
         """SCHED_FIFO ``helper_rt_priority`` for this thread, before the other threads start:
         they inherit it (the control socket, the CAN receive thread, job threads; the loop thread
@@ -484,6 +494,7 @@ class Daemon:
             log.warning("helper threads: SCHED_FIFO %d set, but a new thread runs at policy %s priority %s",
                         prio, seen.get("policy"), seen.get("prio"))
         self._raise_earlier_threads(prio)
+        self.helpers_realtime = True
 
     @staticmethod
     def _raise_earlier_threads(prio: int) -> None:
@@ -498,7 +509,7 @@ class Daemon:
 
         raised, failed = raise_python_threads(prio)
         if raised:
-            log.info("threads started before: raised to SCHED_FIFO %d: %s", prio, ", ".join(raised))
+            log.info("threads started before: raised to SCHED_FIFO %d: %s", prio, ", ".join(t.name for t, _ in raised))
         if failed:
             log.warning("threads started before, left at their priority: %s", "; ".join(failed))
 
@@ -506,6 +517,7 @@ class Daemon:
         # with mlockall(MCL_FUTURE) every new thread's stack is locked in at creation (8 MiB by
         # default): small stacks keep a job's threads (recorder writer, ...) cheap to start
         threading.stack_size(1 << 20)
+        self._check_priorities()
         self._spawn_children()
         self._helper_priority()
         self._open_socket()
@@ -839,9 +851,14 @@ class Daemon:
         def identify(readings):
             pending.append(self.worker.identify(readings[0], self.profile, req.datum, settings))
 
+        # the identification overlaps the validation path unless the worker pool's threads here (they take
+        # the GIL) run at normal priority beside a SCHED_FIFO loop (helper_rt_priority 0 or refused): then it
+        # follows the paths
+        inversion = not self.helpers_realtime and eng.runner.realtime.report.sched_fifo.startswith("on")
+
         try:
             col = jobs.calibrate_collect_job(eng, traj, validation, rec, progress=self._progress(job, eng.now, None),
-                                             stop=job.stop, on_calibration_readings=identify)
+                                             stop=job.stop, on_calibration_readings=None if inversion else identify)
             if was_inactive:
                 eng.disable()  # it was off before the job: no torque while the rest of the optimisation runs
             result["outcome"] = str(col.outcome)
@@ -851,8 +868,9 @@ class Daemon:
                                                      seed=req.seed, worker=self.worker,
                                                      pending=pending[0] if pending else None, stop=job.stop)
                 except jobs.IdentificationCancelled:  # a stop (client, estop, SIGTERM) during the identification
-                    result["outcome"] = str(jobs.Outcome("stopped", job.stop.why))
-                    result["error"] = f"calibrate: stopped during the identification ({job.stop.message}); " \
+                    result["outcome"] = str(jobs.Outcome("stopped", job.stop.why or "abandoned"))
+                    result["error"] = f"calibrate: stopped during the identification " \
+                                      f"({job.stop.message or 'the identification was abandoned'}); " \
                                       "no calibrated profile written"
                 else:
                     report.pop("_identified_geometry", None)

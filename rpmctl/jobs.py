@@ -390,6 +390,7 @@ class Standalone:
     recorder: Recorder
     drives_after: Optional[list] = None
     helpers_policy: Optional[tuple] = None  # the calling thread's scheduling before helper_priority()
+    helpers_raised: list = field(default_factory=list)  # (thread, its scheduling before) of the others raised
 
     def release(self) -> None:
         """Disable the drives, read their report, release the bus (the log stays open).  Idempotent."""
@@ -411,27 +412,62 @@ class Standalone:
                     eng.stop()
                 eng.rig.close()
 
-    def helper_priority(self) -> None:
-        """A real-time run: this thread and every other Python thread of the process at
-        SCHED_FIFO HELPER_RT_PRIORITY (below the loop's), as rpmctl serve runs its helpers: the
-        CAN receive threads, the recorder's, the identification pool's.  At normal priority, one
-        preempted by ordinary work while it holds the GIL holds the loop thread too.  Undone for
-        this thread by close()."""
+    def helper_priority(self, loop_priority: int) -> None:
+        """A real-time run, before the loop thread starts: this thread and every other Python
+        thread of the process at SCHED_FIFO min(HELPER_RT_PRIORITY, loop_priority - 1), below
+        the loop's, as rpmctl serve runs its helpers: the CAN receive threads, the recorder's,
+        the identification pool's; threads started later inherit it (the loop thread raises
+        itself).  At normal priority, one preempted by ordinary work while it holds the GIL
+        holds the loop thread too.  Undone by close()."""
         from .runner import HELPER_RT_PRIORITY, raise_python_threads, set_sched_fifo
 
+        prio = min(HELPER_RT_PRIORITY, loop_priority - 1)
+        if prio < 1:
+            log.info("helper threads at normal priority (control.rt_priority %d leaves no priority below it)",
+                     loop_priority)
+            return
         try:
             old = (os.sched_getscheduler(0), os.sched_getparam(0))
         except OSError:
             return
-        refused = set_sched_fifo(HELPER_RT_PRIORITY)
+        refused = set_sched_fifo(prio)
         if refused is not None:
             log.info("helper threads at normal priority (SCHED_FIFO refused: %s)", refused)
             return
         self.helpers_policy = old
-        raised, failed = raise_python_threads(HELPER_RT_PRIORITY)
-        log.info("helper threads at SCHED_FIFO %d: this one and %s", HELPER_RT_PRIORITY, ", ".join(raised) or "no other")
+        raised, failed = raise_python_threads(prio)
+        self.helpers_raised = raised
+        log.info("helper threads at SCHED_FIFO %d: this one and %s", prio,
+                 ", ".join(t.name for t, _ in raised) or "no other")
         if failed:
             log.warning("threads left at their priority: %s", "; ".join(failed))
+
+    def _restore_helpers(self) -> None:
+        """The scheduling helper_priority() changed, back (the rest of the command, and a caller
+        using this as a library, run as before)."""
+        for t, (policy, param) in self.helpers_raised:
+            if t.is_alive() and t.native_id is not None:
+                try:
+                    os.sched_setscheduler(t.native_id, policy, param)
+                except OSError:
+                    pass
+        self.helpers_raised = []
+        if self.helpers_policy is not None:
+            policy, param = self.helpers_policy
+            self.helpers_policy = None
+            try:
+                os.sched_setscheduler(0, policy, param)
+            except OSError as err:
+                log.warning("could not restore this thread's scheduling: %s", err)
+
+    @property
+    def no_priority_inversion(self) -> bool:
+        """No thread here can hold a real-time loop up by holding the GIL at normal priority:
+        lockstep (no real-time loop), the helpers raised below the loop, or a loop thread that
+        is not at SCHED_FIFO itself."""
+        if self.engine.rig.lockstep or self.helpers_policy is not None:
+            return True
+        return not self.engine.runner.realtime.report.sched_fifo.startswith("on")
 
     def close(self) -> None:
         try:
@@ -443,13 +479,7 @@ class Standalone:
                 try:
                     self.recorder.close()
                 finally:
-                    if self.helpers_policy is not None:  # the rest of the command (plots, ...) at its old policy
-                        policy, param = self.helpers_policy
-                        self.helpers_policy = None
-                        try:
-                            os.sched_setscheduler(0, policy, param)
-                        except OSError as err:
-                            log.warning("could not restore this thread's scheduling: %s", err)
+                    self._restore_helpers()  # the rest of the command (plots, ...) at its old policy
 
 
 def open_standalone(kind: str, profile: RobotProfile, build: Optional[SimBuildModel], *, output: Optional[Path],
@@ -474,9 +504,9 @@ def open_standalone(kind: str, profile: RobotProfile, build: Optional[SimBuildMo
         rig.hardware.configure()
         rec.event(0.0, "info", f"hardware configured ({'lockstep simulator' if rig.lockstep else 'real time'})")
         if isinstance(eng, ThreadedEngine):
+            if profile.control.realtime:  # before the loop thread starts: it inherits this and raises itself
+                s.helper_priority(profile.control.rt_priority)
             eng.start()
-            if profile.control.realtime:
-                s.helper_priority()
         c0 = loop.cycle
         eng.wait(lambda: loop.cycle - c0 >= 5, 5.0)  # a measured pose and a warm joint-rate filter first
     except BaseException:
@@ -880,9 +910,10 @@ def _worker_progress(k, fun) -> None:
     wanted, cell = _cells
     if wanted.value != _job:
         raise IdentificationCancelled("identification abandoned by the job")
-    cell[0] = -1.0  # the job number last: a reader that sees it on both sides read one generation's pair
-    cell[1], cell[2] = k, fun
-    cell[0] = _job
+    seq = cell[0]  # a sequence number, odd while the cell is written (one writer: this process)
+    cell[0] = seq + 1.0
+    cell[1], cell[2], cell[3] = _job, k, fun
+    cell[0] = seq + 2.0
 
 
 def _de_in_worker(job: int, args: tuple, kwargs: dict):
@@ -926,7 +957,7 @@ class IdentifyWorker:
     def __init__(self):
         self._ctx = multiprocessing.get_context("spawn")
         self._wanted = self._ctx.RawValue("q", 0)  # 0: none; an aligned 8-byte store, read whole
-        self._cell = self._ctx.RawArray("d", [0.0, -1.0, math.nan])  # job, generation, objective
+        self._cell = self._ctx.RawArray("d", [0.0, 0.0, -1.0, math.nan])  # sequence, job, generation, objective
         self._jobs = 0
         self._ex = cf.ProcessPoolExecutor(max_workers=1, mp_context=self._ctx, initializer=_worker_init,
                                           initargs=((self._wanted, self._cell), os.getpid()))
@@ -961,8 +992,11 @@ class IdentifyWorker:
         None before its first generation."""
         job = self._jobs if job is None else job
         c = self._cell
-        j0, k, fun, j1 = c[0], c[1], c[2], c[0]
-        return (int(k), fun) if j0 == j1 == job else None
+        for _ in range(3):  # a read across a write is seen and retried: the sequence moved or is odd
+            s0, j, k, fun, s1 = c[0], c[1], c[2], c[3], c[0]
+            if s0 == s1 and not int(s0) & 1:
+                return (int(k), fun) if j == job else None
+        return None
 
     def _cancel(self, job: int) -> None:
         if self._wanted.value == job:
@@ -1001,6 +1035,8 @@ class PendingIdentification:
                 return ident, seconds
             except cf.TimeoutError:
                 pass
+            except cf.CancelledError:  # cancelled while queued (cancel(), or the worker's shutdown)
+                raise IdentificationCancelled("identification abandoned before it started") from None
             finally:
                 if progress is not None:
                     now = self.worker.latest(self.job)
@@ -1089,6 +1125,15 @@ def calibration_output_checked(output: Path, profile: RobotProfile) -> Path:
     output = Path(output)
     if profile.source and output.resolve() == Path(profile.source).resolve():
         raise ConfigError(f"--output {output}: refusing to overwrite the nominal profile; choose another file")
+    # the folder, made if missing (as the write at the end does), must take files: found before any motion
+    folder = output.resolve().parent
+    existing = next((p for p in (folder, *folder.parents) if p.exists()), None)
+    if existing is not None and (not existing.is_dir() or not os.access(existing, os.W_OK | os.X_OK)):
+        what = "is not a folder" if not existing.is_dir() else "is not writable"
+        raise ConfigError(f"--output {output}: {existing} {what}; the calibrated profile and its readings "
+                          "could not be written after the paths", field="--output")
+    if output.is_dir():
+        raise ConfigError(f"--output {output}: is a folder; name the calibrated profile's file", field="--output")
     return output
 
 

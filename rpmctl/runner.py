@@ -130,10 +130,19 @@ class RealtimeSession:
         self._gc_was_enabled = gc.isenabled()
         try:
             self._old_policy = (os.sched_getscheduler(0), os.sched_getparam(0))
+            self._tid = threading.get_native_id()  # the thread whose policy this sets (the loop's)
         except (OSError, AttributeError):
             pass
         refused = set_sched_fifo(self.priority)
-        self.report.sched_fifo = f"on, priority {self.priority}" if refused is None else f"refused ({refused})"
+        if refused is None:
+            self.report.sched_fifo = f"on, priority {self.priority}"
+        else:
+            self.report.sched_fifo = f"refused ({refused})"
+            try:  # a policy inherited from the thread that started this one (the helpers' SCHED_FIFO)
+                if os.sched_getscheduler(0) == os.SCHED_FIFO:
+                    self.report.sched_fifo += f"; runs at the inherited SCHED_FIFO {os.sched_getparam(0).sched_priority}"
+            except OSError:
+                pass
         try:
             libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
             if libc.mlockall(MCL_CURRENT | MCL_FUTURE) == 0:
@@ -190,8 +199,9 @@ class RealtimeSession:
             os.close(self._dma_fd)
             self._dma_fd = None
         if self._old_policy is not None and self.report.sched_fifo.startswith("on"):
-            try:
-                os.sched_setscheduler(0, self._old_policy[0], self._old_policy[1])
+            try:  # the thread it was set on (closed from another, when that one has ended: nothing to undo)
+                if getattr(self, "_tid", None) == threading.get_native_id():
+                    os.sched_setscheduler(0, self._old_policy[0], self._old_policy[1])
             except OSError:
                 pass
 
@@ -200,11 +210,12 @@ class RealtimeSession:
 HELPER_RT_PRIORITY = 10  # a standalone real-time run's other Python threads (rpmctl serve: helper_rt_priority)
 
 
-def raise_python_threads(priority: int) -> tuple[list[str], list[str]]:
-    """SCHED_FIFO ``priority`` for every other Python thread of this process still at normal
-    scheduling: each takes the GIL, and one preempted by ordinary work while it holds it holds a
-    real-time loop thread too (priority inversion).  Threads at a real-time policy already
-    (the loop thread) are left alone.  Returns (the names raised, "name: why" of those refused)."""
+def raise_python_threads(priority: int) -> tuple[list, list[str]]:
+    """SCHED_FIFO ``priority`` for every other Python thread of this process at SCHED_OTHER:
+    each takes the GIL, and one preempted by ordinary work while it holds it holds a real-time
+    loop thread too (priority inversion).  Threads at any other policy (real time already,
+    SCHED_BATCH or IDLE by choice) are left alone; call it before the loop thread starts.
+    Returns ([(thread, (policy, param) before)], ["name: why" of those refused])."""
     raised, failed = [], []
     me = threading.get_native_id()
     for t in threading.enumerate():
@@ -213,10 +224,12 @@ def raise_python_threads(priority: int) -> tuple[list[str], list[str]]:
         if tid is None or tid == me or isinstance(t, threading._DummyThread):
             continue
         try:
-            if os.sched_getscheduler(tid) != os.SCHED_OTHER:
+            policy = os.sched_getscheduler(tid)
+            if policy != os.SCHED_OTHER:
                 continue
+            before = (policy, os.sched_getparam(tid))
             os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
-            raised.append(t.name)
+            raised.append((t, before))
         except ProcessLookupError:  # it ended meanwhile
             continue
         except OSError as err:  # the system refused

@@ -342,3 +342,31 @@ def test_an_interrupted_calibration_keeps_no_line_check(tmp_path):
     assert p.returncode != 0 and r["outcome"].startswith("stopped"), (p.returncode, r.get("outcome"), err[-2000:])
     assert "line_check" not in r and not nominal.exists(), sorted(x.name for x in tmp_path.iterdir())
     assert not (tmp_path / "cal.line-calibrated.mcap").exists() and log.exists()
+
+
+def test_an_output_that_cannot_be_written_is_refused_before_motion(tmp_path, capsys):
+    """The calibrated profile's folder is checked before the paths, not found unwritable after
+    them: a file where the folder should be is exit 2 naming --output."""
+    (tmp_path / "afile").write_text("x")
+    rc = main(["calibrate", "--standalone", "--json", "--no-progress", "--output", str(tmp_path / "afile" / "cal.yaml"),
+               "--log", str(tmp_path / "cal.mcap")])
+    out = capsys.readouterr().out
+    assert rc == 2 and "--output" in out and "is not a folder" in out, out
+    assert not (tmp_path / "cal.mcap").exists()  # nothing ran
+
+
+def test_a_calibration_failing_after_its_paths_keeps_no_line_check(tmp_path, monkeypatch, capsys):
+    """An error after a completed collection (here the profile's write) ends the command with the
+    error; the nominal line check the worker ran during the grid leaves no log behind."""
+    from rpmctl import jobs
+
+    def fail(*a, **k):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(jobs, "identify_and_write", fail)
+    log = tmp_path / "cal.mcap"
+    with pytest.raises(OSError, match="No space left"):
+        main(["calibrate", "--standalone", "--json", "--no-progress", "--output", str(tmp_path / "cal.yaml"),
+              "--log", str(log)])
+    assert log.exists()
+    assert sorted(x.name for x in tmp_path.iterdir() if "line" in x.name) == []

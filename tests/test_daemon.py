@@ -788,3 +788,17 @@ def test_a_standalone_real_time_run_puts_its_python_threads_at_the_helpers_prior
     # left at normal scheduling: only threads that are not Python's (numpy's BLAS pool; the run's
     # cores are this process's, which it inherited)
     assert pol.count((os.SCHED_OTHER, 0)) <= len(os.sched_getaffinity(0)) - 1, pol
+
+
+def test_helpers_at_or_above_the_loops_priority_are_refused_at_start(tmp_path):
+    """helper_rt_priority at or above control.rt_priority would run the helpers at or above the
+    loop: exit 2 before anything starts, naming the key, the allowed range and the profile."""
+    cfg = tmp_path / "svc.yaml"
+    cfg.write_text(yaml.safe_dump({"profile": str(ROOT / "tests/data/profile-service.yaml"),
+                                   "socket": str(tmp_path / "c.sock"), "log_dir": str(tmp_path),
+                                   "helper_rt_priority": 85}))
+    r = subprocess.run(RPMCTL + ["serve", "--config", str(cfg)], cwd=ROOT, env=dict(os.environ, PYTHONPATH=str(ROOT)),
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2, r.stderr[-2000:]
+    assert "helper_rt_priority = 85: allowed 0..79, below the loop's control.rt_priority (80)" in r.stderr, r.stderr
+    assert not (tmp_path / "c.sock").exists()
