@@ -348,13 +348,16 @@ def test_after_a_long_writer_stall_no_record_call_holds_the_loop(tmp_path):
         finally:
             os.kill(pid, signal.SIGCONT)
         k = stalled
-        while k < stalled + 2000 or len(rec._q) > 100:  # the writer is back, the loop goes on at <= 5x real time
+        # the writer is back, the loop goes on at <= 2x real time: the writer (niceness 5) beside two busy
+        # processes gets 14-25 % of a core, 4400-7900 cycles/s at 31.5 us each; at 5x (~4700 cycles/s here)
+        # it could fall behind for good (a clean-clone CI run beside two busy loops: 4580 left after 60000)
+        while k < stalled + 2000 or len(rec._q) > 100:
             assert k < stalled + 60_000, f"the backlog does not drain: {len(rec._q)} cycles"
             t0 = clock()
             rec.record_many(k * 1e-3, pre[k % 2000])
             worst = max(worst, clock() - t0)
             k += 1
-            if not k % 5:
+            if not k % 2:
                 time.sleep(0.001)
     finally:
         gc.enable()
