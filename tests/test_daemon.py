@@ -666,6 +666,24 @@ def test_live_view_a_websocket_client_receives_the_scene_and_the_errors_during_a
         c.close()
 
 
+def _skip_unless_fifo_permitted() -> None:
+    """Skip the test where this system refuses SCHED_FIFO (probed in a thread of its own)."""
+    allowed = []
+
+    def probe():
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
+            allowed.append(True)
+        except (OSError, AttributeError):
+            pass
+
+    t = threading.Thread(target=probe)
+    t.start()
+    t.join()
+    if not allowed:
+        pytest.skip("needs permission for SCHED_FIFO")
+
+
 def _task_policies(pid: int) -> dict:
     """Thread name -> (policy, priority) of every thread of a process (Linux)."""
     out = {}
@@ -681,20 +699,7 @@ def _task_policies(pid: int) -> dict:
 def test_helper_threads_really_run_at_their_priority_and_children_do_not(daemon):
     """helper_rt_priority reaches the threads (SCHED_RESET_ON_FORK would reset them), the loop
     thread runs at its own priority, the writer and worker processes at normal scheduling."""
-    allowed = []
-
-    def probe():  # in a thread of its own: SCHED_FIFO permitted here?
-        try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
-            allowed.append(True)
-        except (OSError, AttributeError):
-            pass
-
-    t = threading.Thread(target=probe)
-    t.start()
-    t.join()
-    if not allowed:
-        pytest.skip("needs permission for SCHED_FIFO")
+    _skip_unless_fifo_permitted()
     p, notify, sock = daemon()
     pol = [x for v in _task_policies(p.pid).values() for x in v]  # (Python does not name OS threads)
     assert pol.count((os.SCHED_FIFO, 80)) == 1, pol  # the loop thread
@@ -752,19 +757,7 @@ def test_a_standalone_real_time_run_puts_its_python_threads_at_the_helpers_prior
     at normal priority that holds the GIL when ordinary work preempts it holds the loop too."""
     import time
 
-    allowed = []
-    def probe():  # in a thread of its own: SCHED_FIFO permitted here?
-        try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
-            allowed.append(True)
-        except (OSError, AttributeError):
-            pass
-
-    t = threading.Thread(target=probe)
-    t.start()
-    t.join()
-    if not allowed:
-        pytest.skip("needs permission for SCHED_FIFO")
+    _skip_unless_fifo_permitted()
     p = subprocess.Popen(RPMCTL + ["track", "line", "--standalone", "--realtime", "--no-progress", "--json",
                                    "--output", str(tmp_path / "rt.mcap")], cwd=ROOT,
                          env=dict(os.environ, PYTHONPATH=str(ROOT)), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
