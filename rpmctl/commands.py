@@ -596,7 +596,7 @@ def _calibrate_standalone(args, profile, build, traj, validation, settings, outp
         finally:
             close()
             _restore_signals()
-        s.release()  # no torque, no bus while the optimiser runs; the log stays open
+        s.release()  # no torque, no bus while the rest of the optimisation runs; the log stays open
         t_collected = time.perf_counter()
         report["outcome"] = str(col.outcome)
         if col.outcome.kind == "completed":
