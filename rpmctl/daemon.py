@@ -43,7 +43,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from . import config as C
 from . import jobs
-from .runner import set_sched_fifo
+from .runner import inversion_possible, raise_python_threads, set_sched_fifo
 from .client import (DEFAULT_SOCKET, PROTOCOL_VERSION, CalibrateRequest, ProtocolError, TrackRequest,
                      parse_request)
 from .errors import ConfigError, PlanningError, RpmctlError, SafetyFault
@@ -493,25 +493,16 @@ class Daemon:
         else:
             log.warning("helper threads: SCHED_FIFO %d set, but a new thread runs at policy %s priority %s",
                         prio, seen.get("policy"), seen.get("prio"))
-        self._raise_earlier_threads(prio)
-        self.helpers_realtime = True
-
-    @staticmethod
-    def _raise_earlier_threads(prio: int) -> None:
-        """The threads started before this one took its priority (the identification worker's
-        pool manager and call-queue feeder: _spawn_children runs first, so that the child
-        processes do not inherit a real-time policy) to the same
-        SCHED_FIFO priority.  Each takes the GIL: one left at normal priority, preempted by
-        ordinary work while it holds it, holds the loop thread too (priority inversion: a
-        candidate cause of the rare 60-140 ms SYNC gaps seen in a daemon calibrate beside two
-        busy processes)."""
-        from .runner import raise_python_threads
-
+        # the threads started before this one took its priority (the identification pool's manager and
+        # call-queue feeder: _spawn_children runs first, so that the child processes do not inherit a
+        # real-time policy), to the same priority: each takes the GIL, and one left at normal priority,
+        # preempted by ordinary work while it holds it, holds the loop thread too (priority inversion)
         raised, failed = raise_python_threads(prio)
         if raised:
             log.info("threads started before: raised to SCHED_FIFO %d: %s", prio, ", ".join(t.name for t, _ in raised))
         if failed:
             log.warning("threads started before, left at their priority: %s", "; ".join(failed))
+        self.helpers_realtime = True
 
     def serve(self) -> int:
         # with mlockall(MCL_FUTURE) every new thread's stack is locked in at creation (8 MiB by
@@ -854,7 +845,7 @@ class Daemon:
         # the identification overlaps the validation path unless the worker pool's threads here (they take
         # the GIL) run at normal priority beside a SCHED_FIFO loop (helper_rt_priority 0 or refused): then it
         # follows the paths
-        inversion = not self.helpers_realtime and eng.runner.realtime.report.sched_fifo.startswith("on")
+        inversion = inversion_possible(eng.runner, self.helpers_realtime)
 
         try:
             col = jobs.calibrate_collect_job(eng, traj, validation, rec, progress=self._progress(job, eng.now, None),

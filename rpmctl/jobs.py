@@ -462,12 +462,10 @@ class Standalone:
 
     @property
     def no_priority_inversion(self) -> bool:
-        """No thread here can hold a real-time loop up by holding the GIL at normal priority:
-        lockstep (no real-time loop), the helpers raised below the loop, or a loop thread that
-        is not at SCHED_FIFO itself."""
-        if self.engine.rig.lockstep or self.helpers_policy is not None:
-            return True
-        return not self.engine.runner.realtime.report.sched_fifo.startswith("on")
+        """No thread here can hold a real-time loop up by holding the GIL at normal priority."""
+        from .runner import inversion_possible
+
+        return not inversion_possible(self.engine.runner, self.helpers_policy is not None)
 
     def close(self) -> None:
         try:

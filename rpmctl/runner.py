@@ -99,6 +99,11 @@ class RealtimeReport:
     def as_dict(self):
         return dict(self.__dict__)
 
+    @property
+    def fifo_on(self) -> bool:
+        """The thread that opened the session got its SCHED_FIFO priority."""
+        return self.sched_fifo.startswith("on")
+
     def summary(self) -> str:
         return ", ".join(f"{k}: {v}" for k, v in self.__dict__.items())
 
@@ -198,7 +203,7 @@ class RealtimeSession:
         if self._dma_fd is not None:
             os.close(self._dma_fd)
             self._dma_fd = None
-        if self._old_policy is not None and self.report.sched_fifo.startswith("on"):
+        if self._old_policy is not None and self.report.fifo_on:
             try:  # the thread it was set on (closed from another, when that one has ended: nothing to undo)
                 if getattr(self, "_tid", None) == threading.get_native_id():
                     os.sched_setscheduler(0, self._old_policy[0], self._old_policy[1])
@@ -235,6 +240,12 @@ def raise_python_threads(priority: int) -> tuple[list, list[str]]:
         except OSError as err:  # the system refused
             failed.append(f"{t.name}: {err.strerror or err}")
     return raised, failed
+
+
+def inversion_possible(runner: "Runner", helpers_raised: bool) -> bool:
+    """Whether a Python thread at normal priority could hold this runner's real-time loop up by
+    holding the GIL: only when the loop thread is at SCHED_FIFO and the helpers were not raised."""
+    return not runner.lockstep and not helpers_raised and runner.realtime.report.fifo_on
 
 
 def set_sched_fifo(priority: int) -> Optional[str]:
