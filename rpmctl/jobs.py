@@ -937,6 +937,8 @@ def _report_in_worker(args: tuple, kwargs: dict):
 
 
 def _warm() -> bool:
+    import scipy.optimize  # noqa: F401  (identify() imports it when it runs)
+
     from .calibration import run  # noqa: F401
 
     return True
@@ -957,13 +959,14 @@ class IdentifyWorker:
         self._wanted = self._ctx.RawValue("q", 0)  # 0: none; an aligned 8-byte store, read whole
         self._cell = self._ctx.RawArray("d", [0.0, 0.0, -1.0, math.nan])  # sequence, job, generation, objective
         self._jobs = 0
+        self._futures: list[cf.Future] = []  # what was submitted (close() ends an idle worker at once)
         self._ex = cf.ProcessPoolExecutor(max_workers=1, mp_context=self._ctx, initializer=_worker_init,
                                           initargs=((self._wanted, self._cell), os.getpid()))
 
     def start(self, wait: bool = True) -> "IdentifyWorker":
         """Start the process and have it import everything; ``wait=False`` returns at once
         (the imports run on the other core while the caller goes on; identify() queues behind them)."""
-        fut = self._ex.submit(_warm)
+        fut = self._submit(_warm)
         if wait:
             fut.result(120)
         return self
@@ -973,17 +976,22 @@ class IdentifyWorker:
         self._jobs += 1
         job = self._jobs
         self._wanted.value = job
-        fut = self._ex.submit(_de_in_worker, job, (q_cal, profile, datum_spec, settings), {})
+        fut = self._submit(_de_in_worker, job, (q_cal, profile, datum_spec, settings), {})
         return PendingIdentification(self, fut, job)
 
     def call(self, fn: Callable, *args) -> cf.Future:
         """Any other background job for the worker's process (a module-level ``fn``); it runs
         after what was queued before it, at the worker's niceness."""
-        return self._ex.submit(fn, *args)
+        return self._submit(fn, *args)
 
     def report(self, *args, **kwargs) -> dict:
         """calibration.run.build_report in the worker (numpy work off the loop's process)."""
-        return self._ex.submit(_report_in_worker, args, kwargs).result()
+        return self._submit(_report_in_worker, args, kwargs).result()
+
+    def _submit(self, fn: Callable, *args) -> cf.Future:
+        fut = self._ex.submit(fn, *args)
+        self._futures = [f for f in self._futures if not f.done()] + [fut]
+        return fut
 
     def latest(self, job: Optional[int] = None) -> Optional[tuple[int, float]]:
         """The last (DE generation, objective) of identification ``job`` (default: the newest);
@@ -1002,9 +1010,12 @@ class IdentifyWorker:
 
     def close(self, kill: bool = False) -> None:
         """Shut the worker down; ``kill``: terminate it first (an interrupted job does not wait
-        for an identification it no longer wants: with the paper's settings that is minutes)."""
+        for an identification it no longer wants: with the paper's settings that is minutes).
+        A worker with nothing left to do is ended the same way: nothing of it is lost, and its
+        orderly exit (the interpreter's teardown with scipy loaded) took 0.26 s here, after the
+        report was out."""
         self._wanted.value = 0
-        if kill:
+        if kill or all(f.done() for f in self._futures):
             for p in list((getattr(self._ex, "_processes", None) or {}).values()):
                 try:
                     p.terminate()

@@ -230,3 +230,35 @@ def test_a_new_identification_supersedes_one_not_yet_stopped_and_a_stop_abandons
         assert isinstance(c._fut.exception(timeout=10), jobs.IdentificationCancelled)
     finally:
         w.close(kill=True)
+
+
+def _sleep_then(value, seconds):  # module level: the worker imports it by name
+    import time
+
+    time.sleep(seconds)
+    return value
+
+
+def test_close_ends_an_idle_worker_at_once_but_waits_for_work_in_progress():
+    """close() without kill: a worker with nothing left to do is terminated (its orderly exit
+    only tears an interpreter down), while one still running a job is waited for and the job's
+    result is delivered."""
+    import signal
+    import time
+
+    w = jobs.IdentifyWorker().start()
+    (proc,) = list(w._ex._processes.values())
+    w.close()
+    proc.join(10)
+    assert proc.exitcode == -signal.SIGTERM, f"an idle worker exited with {proc.exitcode}, not by SIGTERM"
+
+    w = jobs.IdentifyWorker().start()
+    (proc,) = list(w._ex._processes.values())
+    fut = w.call(_sleep_then, "done", 1.0)
+    deadline = time.monotonic() + 10
+    while not fut.running() and time.monotonic() < deadline:  # handed to the process (close() cancels a queued one)
+        time.sleep(0.01)
+    w.close()
+    assert fut.result(0) == "done"
+    proc.join(10)
+    assert proc.exitcode == 0, f"a worker closed with work in progress exited with {proc.exitcode}"

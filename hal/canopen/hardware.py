@@ -274,7 +274,7 @@ class CanopenHardware(Hardware):
         except (can.CanError, OSError, ValueError, ImportError) as err:
             raise HalInitError(f"cannot open the CAN bus {cfg.bus_kwargs or '(python-can configuration)'}: {err}", step="bus") from err
         if hasattr(net.bus, "attach"):  # the lockstep loopback delivers in the sender's thread
-            net.bus.attach(net.listeners)
+            net.bus.attach(net.listeners, net.notifier)
             self._synchronous_bus = True  # TPDOs are in when send(SYNC) returns: never wait for one
         if cfg.other_master_listen_s > 0 and not cfg.lockstep and not self._synchronous_bus:
             try:

@@ -46,6 +46,7 @@ from canopen.sdo import SdoAbortedError
 
 from .. import cia402
 from ..canopen import pdo
+from ..canopen.commission import import_od_cached
 from ..units import JointUnits
 from .faults import FaultEvent, FaultScript
 from .physics import PhysicsError, RobotPhysics
@@ -269,13 +270,13 @@ class SimulatedDrives:
         net.NOTIFIER_CYCLE = 0.1  # the notifier's recv timeout: bounds how long disconnect() waits
         net.connect(**({} if self._bus is not None else self._bus_kwargs))
         if hasattr(net.bus, "attach"):  # the lockstep loopback delivers in the sender's thread
-            net.bus.attach(net.listeners)
+            net.bus.attach(net.listeners, net.notifier)
         self.network = net
         for i, spec in enumerate(self._specs):
             eds = spec.eds or self._default_eds
             if not eds:
                 raise ValueError(f"simulated drive node {spec.node_id}: no EDS (drive model) given")
-            node = canopen.LocalNode(spec.node_id, canopen.import_od(str(eds), spec.node_id))
+            node = canopen.LocalNode(spec.node_id, import_od_cached(str(eds), spec.node_id))
             net.add_node(node)
             # CiA 301: a node in NMT STOPPED answers no SDO (canopen's LocalNode would, in every state)
             net.unsubscribe(node.sdo.rx_cobid, node.sdo.on_request)

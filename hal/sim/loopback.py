@@ -98,13 +98,20 @@ class LoopbackBus(can.BusABC):
         self._closed = threading.Event()
         self._is_shut = False  # _closed.is_set(), without the call per frame
 
-    def attach(self, listeners) -> None:
-        """Deliver the other nodes' frames synchronously to these python-can listeners."""
+    def attach(self, listeners, notifier: Optional[can.Notifier] = None) -> None:
+        """Deliver the other nodes' frames synchronously to these python-can listeners.
+
+        ``notifier``: the python-can Notifier that reads this bus for them (canopen's
+        network.notifier).  It has nothing to receive here, so its thread is stopped now:
+        no wake-ups while the simulation runs, and a disconnect that does not wait up to a
+        receive timeout (50 ms measured in each simulated drives' stop)."""
         self._listeners = list(listeners)
         with self._hub._lock:
             self._receivers = tuple(_receiver(x) for x in self._listeners)
             if not self._closed.is_set():
                 self._hub._route()
+        if notifier is not None:
+            notifier.stop(timeout=0)  # (the thread ends at its current recv(); nobody waits for it)
 
     def send(self, msg: can.Message, timeout: Optional[float] = None) -> None:
         if self._is_shut:

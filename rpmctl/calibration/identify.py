@@ -21,7 +21,6 @@ from dataclasses import dataclass, field
 from typing import Callable, Optional
 
 import numpy as np
-from scipy.optimize import differential_evolution, least_squares
 
 from ..kinematics import Geometry
 from .params import Datum, SearchSpace, from_vector, keyed
@@ -135,6 +134,9 @@ def _fd_jacobian(fun: Callable[[np.ndarray], np.ndarray], x: np.ndarray, steps: 
 def identify(q: np.ndarray, nominal: Geometry, datum: Datum, settings: DESettings = DESettings(), *,
              progress: Optional[Callable[[int, float], None]] = None, refine: bool = True) -> Identification:
     """Identify the 12 parameters from encoder readings ``q`` (M, 3) in rad."""
+    # (imported here: 0.4 s that a process driving the robot, which only reads the result, never pays)
+    from scipy.optimize import differential_evolution, least_squares
+
     q = np.asarray(q, float)
     if q.ndim != 2 or q.shape[1] != 3 or q.shape[0] < 12:
         raise ValueError(f"identification needs readings of shape (M >= 12, 3), got {q.shape}")
