@@ -382,6 +382,44 @@ def test_calibrate_through_the_daemon(daemon, tmp_path):
     assert ask(sock, {"cmd": "status"})["state"] == "inactive"  # no torque after a calibration
 
 
+def test_a_stop_during_the_identification_ends_the_job_stopped_and_frees_the_worker(daemon, tmp_path):
+    """The paths driven and the drives off again, the identification runs in the daemon's worker
+    (the paper's settings: about 6 s more here).  A stop on the control socket then ends the
+    job "stopped (client)" with no profile written (fails if the stop is not watched during
+    the identification: the job completes), and the next calibration completes."""
+    p, notify, sock = daemon()
+    mini = {"path": (ROOT / "tests/data/calibration_mini.yaml").read_text(),
+            "validation": (ROOT / "tests/data/validation_mini.yaml").read_text()}
+    c = DaemonClient(sock, timeout=120)
+    c.send({"cmd": "calibrate", **mini, "paper_settings": True, "maxiter": 100000, "output": str(tmp_path / "slow.yaml")})
+    wait_state(sock, "moving")
+    t_end = time.monotonic() + 120
+    while True:  # the collection done: inactive again with the job still running
+        st = ask(sock, {"cmd": "status"})
+        if st["state"] == "inactive" and st["job"] is not None:
+            break
+        assert st["job"] is not None, f"the job ended before its identification could be stopped: {st['last_result']}"
+        assert time.monotonic() < t_end, f"the paths did not end within 120 s: {st}"
+        time.sleep(0.02)
+    ok(ask(sock, {"cmd": "stop"}))
+    got = []
+    for r in c.replies():
+        got.append(r)
+        if r.get("event") in ("done", "rejected"):
+            break
+    c.close()
+    done = got[-1]
+    assert done["event"] == "done" and done["outcome"] == "stopped (client)", done
+    assert "stopped during the identification" in done.get("error", ""), done
+    assert not (tmp_path / "slow.yaml").exists()
+    # the daemon and its worker take the next calibration
+    c = DaemonClient(sock, timeout=120)
+    got = job_replies(c, {"cmd": "calibrate", **mini, "output": str(tmp_path / "cal.yaml")})
+    c.close()
+    assert got[-1]["event"] == "done" and got[-1]["outcome"] == "completed", got[-1]
+    assert (tmp_path / "cal.yaml").exists()
+
+
 # ------------------------------------------------------------------ issue 19: readiness, protocol, clients
 def test_enable_at_the_first_instant_holds_the_measured_pose_or_is_refused(tmp_path):
     """10 of 10: `enable` sent the moment the socket accepts never faults and never holds
