@@ -249,3 +249,22 @@ def test_the_compiled_step_fails_where_the_python_step_fails(profile, build):
             assert a == b, (ang, speed, a, b)
             failures += a[0] is not None
     assert failures >= 5
+
+
+@pytest.mark.parametrize("compiled", [True, False])
+def test_bad_torques_and_masses_are_refused_alike_by_both_forms(profile, build, compiled):
+    """Three torques, a positive point mass: the same ValueError naming the field in both forms
+    of the step (before, a short tau dropped chains in Python's zip and indexed past the end in
+    C, and a zero mass divided by zero in Python and gave inf in C)."""
+    p = physics(build, profile)
+    p.use_compiled(compiled)
+    state = (p.x, p.y, p.vx, p.vy, list(p._th))
+    for tau in ((0.1, 0.2), (0.1, 0.2, 0.3, 0.4)):
+        with pytest.raises(ValueError, match="tau: three joint torques"):
+            p.step(tau, profile.period_s)
+    assert (p.x, p.y, p.vx, p.vy, list(p._th)) == state  # refused before any change
+    for m in (0.0, -1.0, float("nan")):
+        with pytest.raises(ValueError, match="point_mass: must be > 0 kg"):
+            p.point_mass = m
+        with pytest.raises(ValueError, match="point_mass: must be > 0 kg"):
+            type(p)(p.chains, m, (p.x, p.y))

@@ -67,6 +67,15 @@ class ChainParams:
     eps: float  # rad/s
 
 
+def _positive_mass(value) -> float:
+    """The point mass: > 0, so that the task-space mass matrix m I + sum J s s^T is positive
+    definite and its determinant >= m^2 (no division by zero in either form of the step)."""
+    m = float(value)
+    if not m > 0.0:
+        raise ValueError(f"point_mass: must be > 0 kg, got {value!r}")
+    return m
+
+
 class RobotPhysics:
     """The true robot: task-space state (X, Xdot) and continuous joint angles.
 
@@ -80,7 +89,7 @@ class RobotPhysics:
 
     def __init__(self, chains: tuple[ChainParams, ChainParams, ChainParams], point_mass: float, x0, v0=(0.0, 0.0),
                  compiled: bool = True):
-        self._point_mass = float(point_mass)
+        self._point_mass = _positive_mass(point_mass)
         self._use_compiled = compiled and _compiled is not None
         self.chains = chains
         self.x, self.y = float(x0[0]), float(x0[1])
@@ -119,7 +128,7 @@ class RobotPhysics:
 
     @point_mass.setter
     def point_mass(self, value: float) -> None:
-        self._point_mass = float(value)
+        self._point_mass = _positive_mass(value)
         self._set_model()
 
     @property
@@ -212,6 +221,8 @@ class RobotPhysics:
 
     def step(self, tau, dt: float) -> None:
         """Advance by dt with joint torques tau (held constant over the step), RK4."""
+        if len(tau) != 3:  # (both forms: the compiled one would index past it, zip() would drop chains)
+            raise ValueError(f"tau: three joint torques (N m), got {len(tau)}")
         if self._model is not None:
             r = _compiled.step(self._model, self.x, self.y, self.vx, self.vy, tau[0], tau[1], tau[2], dt,
                                *self._th)
