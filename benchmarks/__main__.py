@@ -58,12 +58,16 @@ def table_row(figure, value, target, met, reference="", note=""):
 def rpmctl_json(args, timeout=600):
     """``rpmctl ARGS --json`` in a child process (the command as a user runs it): its JSON, or an error dict."""
     cmd = [sys.executable, "-m", "rpmctl.cli"] + list(args) + ["--json"]
+    t0 = time.perf_counter()
     try:
         p = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=timeout)
     except subprocess.TimeoutExpired:
         return {"error": f"timed out after {timeout} s: {' '.join(args)}"}
+    wall = time.perf_counter() - t0
     try:
-        return json.loads(p.stdout)
+        out = json.loads(p.stdout)
+        out["_command_wall_s"] = round(wall, 3)  # the whole command as a user waits for it: start to exit
+        return out
     except json.JSONDecodeError:
         return {"error": f"exit {p.returncode}: {(p.stderr or p.stdout)[-400:]}"}
 
@@ -203,7 +207,7 @@ def bench_lockstep(tmp: Path) -> Path:
     print("\n== lockstep simulator: rpmctl track line --json (paper's line, 1 kHz, recording on) ==")
     from benchmarks import breakdown
 
-    speeds, per_cycle, compute = [], [], []
+    speeds, per_cycle, compute, command, loop_wall = [], [], [], [], []
     log = tmp / "line0.mcap"
     for k in range(3):
         s = rpmctl_json(["track", "line", "--standalone", "--no-progress", "--output", str(tmp / f"line{k}.mcap")])
@@ -214,6 +218,8 @@ def bench_lockstep(tmp: Path) -> Path:
         speeds.append(lp["speed_x_realtime"])
         per_cycle.append(lp["wall_s"] / max(1, s["cycles"]) * 1e6)
         compute.append(lp["compute_us"]["p50"])
+        command.append(s["_command_wall_s"])
+        loop_wall.append(lp["wall_s"])
     if not speeds:
         table_row("lockstep simulator, paper's line at 1 kHz, recording on", "failed", ">= 20x", False)
         return log
@@ -223,6 +229,10 @@ def bench_lockstep(tmp: Path) -> Path:
            spread=f"{min(speeds)}-{max(speeds)}")
     report("lockstep cycle, all in (wall / cycles)", round(cyc, 1), "us",
            note=f"{cyc / cmp_:.1f}x the controller's own compute p50 ({cmp_} us) in the same runs")
+    report("rpmctl track line, the whole command (start to exit)", statistics.median(command), "s",
+           spread=f"{min(command)}-{max(command)}",
+           note=f"of which the loop's cycles {statistics.median(loop_wall):.2f} s; the rest is start-up "
+                "(imports, EDS, commissioning by SDO) and shut-down")
     print("   where one cycle goes (instrumented run, python -m benchmarks.breakdown):")
     try:
         b = breakdown.measure(1)
@@ -298,8 +308,11 @@ def bench_calibrate(tmp: Path):
     ident = (s.get("de") or {}).get("time_s", 0.0) + (s.get("refinement") or {}).get("time_s", 0.0)
     report("calibrate time_s", s["time_s"], "s", "<= 8", s["time_s"] <= 8,
            note=f"identification {ident:.2f} s, outcome {s.get('outcome')}")
+    report("rpmctl calibrate, the whole command (start to exit)", s["_command_wall_s"], "s",
+           note="time_s runs from the job's start (after the imports and the profile) to the report")
     table_row("rpmctl calibrate on the simulator, wall time (time_s), default grid path", f"{s['time_s']} s",
-              "<= 8 s", s["time_s"] <= 8, f"of which identification {ident:.2f} s")
+              "<= 8 s", s["time_s"] <= 8, f"of which identification {ident:.2f} s; the whole command "
+              f"{s['_command_wall_s']} s")
 
 
 # ------------------------------------------------------------------ 6. bus load
