@@ -666,3 +666,46 @@ def test_rig_lets_time_pass_for_the_drives_own_reaction(profile, rigs):
     report = hw.drives_report()  # the master cannot send: what it heard (EMCY) and the last TPDO
     assert all(d["emcy"] == ["0x8130"] for d in report)
     assert rig.sim.states() == (S.FAULT,) * 3
+
+
+def test_object_dictionary_cache_gives_each_caller_its_own_copy_of_the_parse(tmp_path):
+    """import_od_cached: the same dictionary as canopen's parse, object by object; a copy per
+    call (a change to one is not seen by the next); per node id ($NODEID); and an EDS replaced
+    on disk is parsed again even with the same size and modification time (cp -p, a tarball)."""
+    import os
+    import shutil
+
+    import canopen
+
+    from rpmctl_hal.canopen.commission import import_od_cached
+
+    eds = tmp_path / "drive.eds"
+    shutil.copy(Path(PROFILES_DIR) / "drive.eds", eds)
+
+    def dump(od):
+        out = [od.node_id, od.bitrate, vars(od.device_information)]
+        for index in sorted(od.indices):
+            obj = od[index]
+            subs = [obj] if isinstance(obj, canopen.objectdictionary.ODVariable) else [obj[k] for k in sorted(obj.subindices)]
+            for v in subs:
+                out.append((v.index, v.subindex, v.name, v.data_type, v.access_type, v.default, v.value, v.min, v.max,
+                            v.pdo_mappable, dict(v.value_descriptions), dict(v.bit_definitions)))
+        return out
+
+    fresh = canopen.import_od(str(eds), 2)
+    first, second = import_od_cached(str(eds), 2), import_od_cached(str(eds), 2)
+    assert dump(first) == dump(fresh) and dump(second) == dump(fresh)
+    assert first is not second and first[0x1018] is not second[0x1018]
+    first[0x1000].default = 12345
+    assert import_od_cached(str(eds), 2)[0x1000].default == fresh[0x1000].default
+    assert dump(import_od_cached(str(eds), 3)) == dump(canopen.import_od(str(eds), 3))
+    # the same size and mtime, other content: parsed again
+    st = eds.stat()
+    text = eds.read_text()
+    name = fresh.device_information.product_name
+    changed = text.replace(name, name[::-1], 1)
+    assert changed != text and len(changed) == len(text)
+    eds.write_text(changed)
+    os.utime(eds, ns=(st.st_atime_ns, st.st_mtime_ns))
+    assert eds.stat().st_size == st.st_size and eds.stat().st_mtime_ns == st.st_mtime_ns
+    assert import_od_cached(str(eds), 2).device_information.product_name == name[::-1]

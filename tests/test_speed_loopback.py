@@ -79,9 +79,12 @@ def test_attach_stops_the_notifier_thread_and_delivery_goes_on():
     hub = LoopbackHub()
     a, b = hub.bus(channel="a"), hub.bus(channel="b")
     nets = []
+    reader = can.BufferedReader()  # a listener with a stop() of its own: it must go on receiving
     for bus in (a, b):
         net = canopen.Network(bus)
         net.NOTIFIER_CYCLE = 0.05
+        if bus is b:
+            net.listeners.append(reader)
         net.connect()
         bus.attach(net.listeners, net.notifier)
         nets.append(net)
@@ -94,40 +97,9 @@ def test_attach_stops_the_notifier_thread_and_delivery_goes_on():
                 assert not th.is_alive(), "the notifier's receive thread still runs after attach()"
         a.send(can.Message(arbitration_id=0x181, data=b"\x07", is_extended_id=False))
         assert got == [b"\x07"]
+        msg = reader.get_message(0)
+        assert msg is not None and bytes(msg.data) == b"\x07", "a listener was stopped with the notifier's thread"
     finally:
         for net in nets:
             net.disconnect()
 
-
-def test_object_dictionary_cache_gives_each_caller_its_own_copy_of_the_parse(tmp_path):
-    """import_od_cached: the same dictionary as canopen's parse, object by object; a copy per
-    call (a change to one is not seen by the next); a file changed on disk is parsed again."""
-    import shutil
-    from pathlib import Path
-
-    from rpmctl_hal.canopen.commission import import_od_cached
-
-    eds = tmp_path / "drive.eds"
-    shutil.copy(Path(__file__).resolve().parents[1] / "profiles" / "drive.eds", eds)
-
-    def dump(od):
-        out = [od.node_id]
-        for index in sorted(od.indices):
-            obj = od[index]
-            subs = [obj] if isinstance(obj, canopen.objectdictionary.ODVariable) else [obj[k] for k in sorted(obj.subindices)]
-            for v in subs:
-                out.append((v.index, v.subindex, v.name, v.data_type, v.access_type, v.default, v.value, v.min, v.max,
-                            v.pdo_mappable, dict(v.value_descriptions), dict(v.bit_definitions)))
-        return out
-
-    fresh = canopen.import_od(str(eds), 2)
-    first, second = import_od_cached(str(eds), 2), import_od_cached(str(eds), 2)
-    assert dump(first) == dump(fresh) and dump(second) == dump(fresh)
-    assert first is not second and first[0x1018] is not second[0x1018]
-    first[0x1000].default = 12345
-    assert import_od_cached(str(eds), 2)[0x1000].default == fresh[0x1000].default
-    assert dump(import_od_cached(str(eds), 3)) == dump(canopen.import_od(str(eds), 3))  # per node id ($NODEID)
-    text = eds.read_text()
-    assert "ProductName=" in text
-    eds.write_text(text.replace("ProductName=", "ProductName=changed ", 1))
-    assert import_od_cached(str(eds), 2).device_information.product_name.startswith("changed")

@@ -28,6 +28,8 @@ counts exactly the frames it expects.
 from __future__ import annotations
 
 import configparser
+import hashlib
+import io
 import logging
 import pickle
 import threading
@@ -63,20 +65,24 @@ _OD_CACHE_LOCK = threading.Lock()
 
 
 def import_od_cached(eds: str, node_id: int):
-    """``canopen.import_od(eds, node_id)``, parsed once per file version and node id in this
+    """``canopen.import_od(eds, node_id)``, parsed once per file content and node id in this
     process: a job opens the same EDS for three drives, on the master's side and (simulated)
     on the drives' side, and a calibration opens it again for its line check; canopen's
-    parser took 8.5 ms a file here, a copy from the pickled parse 2 ms.  Every call returns
-    an object dictionary of its own (nothing is shared between nodes), and a file changed on
-    disk (size, mtime, inode) is parsed again."""
+    parser took 8.5 ms a file here, a copy from the pickled parse 2 ms.  The key is a hash of
+    the file's bytes (tens of us), so an EDS replaced on disk, whatever its size and times,
+    is parsed again (a daemon's SIGHUP reload sees a new drive firmware's file).  Every call
+    returns an object dictionary of its own: nothing is shared between nodes or callers."""
     p = Path(eds)
-    st = p.stat()
-    key = (str(p.resolve()), st.st_size, st.st_mtime_ns, st.st_ino, node_id)
+    data = p.read_bytes()
+    key = (hashlib.sha256(data).digest(), node_id)
     with _OD_CACHE_LOCK:
         blob = _OD_CACHE.get(key)
     if blob is not None:
         return pickle.loads(blob)
-    od = canopen.import_od(str(p), node_id)
+    raw = io.BytesIO(data)
+    raw.name = str(p)  # (import_od picks the format by the name's suffix)
+    with io.TextIOWrapper(raw) as text:  # the bytes hashed, decoded as open() would decode the file
+        od = canopen.import_od(text, node_id)
     try:
         blob = pickle.dumps(od, protocol=pickle.HIGHEST_PROTOCOL)
     except (pickle.PicklingError, TypeError, AttributeError, RecursionError):
