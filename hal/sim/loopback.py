@@ -3,10 +3,10 @@
 For lockstep simulation in one process: when the master sends SYNC, the simulated
 drives handle it, step the physics and send their TPDOs before ``send()`` returns, so a
 cycle costs no thread hand-offs and is deterministic.  It is a real ``can.BusABC``: the
-master and the simulator use it exactly as any other python-can bus (canopen's Notifier
-threads still run; they simply find nothing to receive).  Owners hand their listeners to
-:meth:`LoopbackBus.attach` after connecting (both HAL network owners do so when the bus
-has that method).  Bit timing and arbitration are not simulated (nor are they by
+master and the simulator use it exactly as any other python-can bus.  Owners hand their
+listeners, and canopen's Notifier (which would find nothing to receive: its thread is
+stopped), to :meth:`LoopbackBus.attach` after connecting (both HAL network owners do so
+when the bus has that method).  Bit timing and arbitration are not simulated (nor are they by
 python-can's ``virtual``): bus load is computed, see :func:`rpmctl_hal.canopen.pdo.bus_load`.
 
 Delivery is one call per receiving listener: the hub keeps, per sending bus, the flat list
@@ -111,7 +111,13 @@ class LoopbackBus(can.BusABC):
             if not self._closed.is_set():
                 self._hub._route()
         if notifier is not None:
-            notifier.stop(timeout=0)  # (the thread ends at its current recv(); nobody waits for it)
+            # only its thread: Notifier.stop() also stops every listener, and these go on
+            # receiving (a can.Logger would be closed); they are stopped once, at disconnect
+            listening, notifier.listeners = notifier.listeners, []
+            try:
+                notifier.stop(timeout=0)  # (the thread ends at its current recv(); nobody waits for it)
+            finally:
+                notifier.listeners = listening
 
     def send(self, msg: can.Message, timeout: Optional[float] = None) -> None:
         if self._is_shut:
