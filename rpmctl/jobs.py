@@ -960,6 +960,8 @@ class IdentifyWorker:
         self._cell = self._ctx.RawArray("d", [0.0, 0.0, -1.0, math.nan])  # sequence, job, generation, objective
         self._jobs = 0
         self._futures: list[cf.Future] = []  # what was submitted (close() ends an idle worker at once)
+        self._lock = threading.Lock()  # submissions (the daemon's job and service threads) against close()
+        self._closed = False
         self._ex = cf.ProcessPoolExecutor(max_workers=1, mp_context=self._ctx, initializer=_worker_init,
                                           initargs=((self._wanted, self._cell), os.getpid()))
 
@@ -973,15 +975,18 @@ class IdentifyWorker:
 
     def identify(self, q_cal, profile, datum_spec, settings) -> "PendingIdentification":
         """Start the identification from the calibration readings; returns at once."""
-        self._jobs += 1
-        job = self._jobs
-        self._wanted.value = job
-        fut = self._submit(_de_in_worker, job, (q_cal, profile, datum_spec, settings), {})
+        with self._lock:
+            self._jobs += 1
+            job = self._jobs
+            self._wanted.value = job
+            fut = self._submit_locked(_de_in_worker, job, (q_cal, profile, datum_spec, settings), {})
         return PendingIdentification(self, fut, job)
 
     def call(self, fn: Callable, *args) -> cf.Future:
         """Any other background job for the worker's process (a module-level ``fn``); it runs
-        after what was queued before it, at the worker's niceness."""
+        after what was queued before it, at the worker's niceness.  ``fn`` must leave nothing
+        running in the worker when it returns (no thread still writing, no buffered file):
+        close() terminates a worker the moment every job it was given is done."""
         return self._submit(fn, *args)
 
     def report(self, *args, **kwargs) -> dict:
@@ -989,6 +994,12 @@ class IdentifyWorker:
         return self._submit(_report_in_worker, args, kwargs).result()
 
     def _submit(self, fn: Callable, *args) -> cf.Future:
+        with self._lock:
+            return self._submit_locked(fn, *args)
+
+    def _submit_locked(self, fn: Callable, *args) -> cf.Future:
+        if self._closed:
+            raise RuntimeError("the identification worker is closed")
         fut = self._ex.submit(fn, *args)
         self._futures = [f for f in self._futures if not f.done()] + [fut]
         return fut
@@ -1014,8 +1025,11 @@ class IdentifyWorker:
         A worker with nothing left to do is ended the same way: nothing of it is lost, and its
         orderly exit (the interpreter's teardown with scipy loaded) took 0.26 s here, after the
         report was out."""
+        with self._lock:  # nothing is submitted after this: an idle worker stays idle until terminated
+            self._closed = True
+            idle = all(f.done() for f in self._futures)
         self._wanted.value = 0
-        if kill or all(f.done() for f in self._futures):
+        if kill or idle:
             for p in list((getattr(self._ex, "_processes", None) or {}).values()):
                 try:
                     p.terminate()

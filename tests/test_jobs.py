@@ -232,18 +232,22 @@ def test_a_new_identification_supersedes_one_not_yet_stopped_and_a_stop_abandons
         w.close(kill=True)
 
 
-def _sleep_then(value, seconds):  # module level: the worker imports it by name
+def _wait_for_file(value, path):  # module level: the worker imports it by name
+    import os
     import time
 
-    time.sleep(seconds)
+    deadline = time.monotonic() + 60
+    while not os.path.exists(path) and time.monotonic() < deadline:
+        time.sleep(0.01)
     return value
 
 
-def test_close_ends_an_idle_worker_at_once_but_waits_for_work_in_progress():
+def test_close_ends_an_idle_worker_at_once_but_waits_for_work_in_progress(tmp_path):
     """close() without kill: a worker with nothing left to do is terminated (its orderly exit
     only tears an interpreter down), while one still running a job is waited for and the job's
-    result is delivered."""
+    result is delivered; nothing can be given to a closed worker."""
     import signal
+    import threading
     import time
 
     w = jobs.IdentifyWorker().start()
@@ -251,14 +255,25 @@ def test_close_ends_an_idle_worker_at_once_but_waits_for_work_in_progress():
     w.close()
     proc.join(10)
     assert proc.exitcode == -signal.SIGTERM, f"an idle worker exited with {proc.exitcode}, not by SIGTERM"
+    with pytest.raises(RuntimeError, match="closed"):
+        w.call(_wait_for_file, "late", str(tmp_path / "never"))
 
     w = jobs.IdentifyWorker().start()
     (proc,) = list(w._ex._processes.values())
-    fut = w.call(_sleep_then, "done", 1.0)
+    release = tmp_path / "release"
+    fut = w.call(_wait_for_file, "done", str(release))  # runs until the test releases it
     deadline = time.monotonic() + 10
-    while not fut.running() and time.monotonic() < deadline:  # handed to the process (close() cancels a queued one)
+    while not fut.running() and time.monotonic() < deadline:  # in the call queue: close() no longer cancels it
         time.sleep(0.01)
-    w.close()
+    closer = threading.Thread(target=w.close)
+    closer.start()
+    while not w._closed and closer.is_alive():  # close() has decided (under its lock) with the job running
+        time.sleep(0.01)
+    with w._lock:
+        pass
+    release.touch()
+    closer.join(30)
+    assert not closer.is_alive()
     assert fut.result(0) == "done"
     proc.join(10)
     assert proc.exitcode == 0, f"a worker closed with work in progress exited with {proc.exitcode}"
