@@ -404,9 +404,9 @@ class Daemon:
     def _warm_imports(self) -> None:
         """Import what jobs need before the loop thread starts: a C extension's module
         initialisation holds the GIL for tens of milliseconds (measured: a 49 ms SYNC gap at
-        the first calibrate when scipy was imported by the job thread)."""
-        import scipy.optimize  # noqa: F401
-
+        the first calibrate when scipy was imported by the job thread).  scipy.optimize is not
+        among them: the identification and its report run in the worker process, which
+        imports it (jobs._warm); this process never does."""
         from .calibration import collect, params, run  # noqa: F401
 
         jobs.run_metadata("warm-up", self.profile, self.build)  # imports every library it names (ruckig, mcap, ...)
