@@ -66,10 +66,12 @@ def rpmctl_json(args, timeout=600):
     wall = time.perf_counter() - t0
     try:
         out = json.loads(p.stdout)
-        out["_command_wall_s"] = round(wall, 3)  # the whole command as a user waits for it: start to exit
-        return out
     except json.JSONDecodeError:
         return {"error": f"exit {p.returncode}: {(p.stderr or p.stdout)[-400:]}"}
+    if not isinstance(out, dict):
+        return {"error": f"exit {p.returncode}: not a JSON object: {p.stdout[:200]}"}
+    out["_command_wall_s"] = round(wall, 3)  # the whole command as a user waits for it: start to exit
+    return out
 
 
 def timeit(fn, n=20000, repeat=5):

@@ -263,8 +263,8 @@ def test_bad_torques_and_masses_are_refused_alike_by_both_forms(profile, build, 
         with pytest.raises(ValueError, match="tau: three joint torques"):
             p.step(tau, profile.period_s)
     assert (p.x, p.y, p.vx, p.vy, list(p._th)) == state  # refused before any change
-    for m in (0.0, -1.0, float("nan")):
-        with pytest.raises(ValueError, match="point_mass: must be > 0 kg"):
+    for m in (0.0, -1.0, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="point_mass: must be finite and > 0 kg"):
             p.point_mass = m
-        with pytest.raises(ValueError, match="point_mass: must be > 0 kg"):
+        with pytest.raises(ValueError, match="point_mass: must be finite and > 0 kg"):
             type(p)(p.chains, m, (p.x, p.y))

@@ -68,11 +68,12 @@ class ChainParams:
 
 
 def _positive_mass(value) -> float:
-    """The point mass: > 0, so that the task-space mass matrix m I + sum J s s^T is positive
-    definite and its determinant >= m^2 (no division by zero in either form of the step)."""
+    """The point mass: finite and > 0, so that with the joints' inertias >= 0 (the sim build's
+    ranges) the task-space mass matrix m I + sum J s s^T is positive definite, its
+    determinant >= m^2: no division by zero in either form of the step, no 0 * inf."""
     m = float(value)
-    if not m > 0.0:
-        raise ValueError(f"point_mass: must be > 0 kg, got {value!r}")
+    if not (math.isfinite(m) and m > 0.0):
+        raise ValueError(f"point_mass: must be finite and > 0 kg, got {value!r}")
     return m
 
 
