@@ -6,7 +6,7 @@ records every frame with the hub's own timestamp.  The session: ``enable``, two 
 jobs back to back, a ``calibrate`` (small paths; identification in its worker process
 while the robot holds), ``disable``.  Reported: the largest gap between two SYNC frames
 while any drive's last TPDO statusword said OPERATION ENABLED, in periods (target <= 5),
-and the gap distribution.
+the gap distribution, and the largest gap less the machine's own stalls (see CANARY).
 
     .venv/bin/python -m benchmarks.sync_gaps [--repeats 1]
 
@@ -66,7 +66,65 @@ class Sniffer:
         self.bus.shutdown()
 
 
-def analyse(frames, period_s: float, nodes=(1, 2, 3)) -> dict:
+# One per CPU, pinned, at SCHED_FIFO 99, in a process of its own (no GIL shared with anyone):
+# sleeps 1 ms at a time and records every wake-up more than 2 ms late.  This VM's host
+# sometimes does not run a vCPU for tens of ms (a kernel trace showed a SCHED_FIFO 80 thread
+# woken on an idle vCPU and run 16 ms later, nothing else running there): a canary on that
+# vCPU sees the same stall, rpmctl's own pauses it does not see.
+CANARY = r"""
+import json, os, signal, sys, time
+os.sched_setaffinity(0, {int(sys.argv[1])})
+try:
+    os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(99))
+    rt = True
+except OSError:
+    rt = False
+stop = []
+signal.signal(signal.SIGTERM, lambda *a: stop.append(1))
+stalls = []
+print(json.dumps({"ready": True, "rt": rt}), flush=True)
+while not stop:
+    t0 = time.time()
+    time.sleep(0.001)
+    t1 = time.time()
+    if t1 - t0 > 0.003:
+        stalls.append((t0 + 0.001, t1))
+print(json.dumps({"rt": rt, "stalls": stalls}), flush=True)
+"""
+
+
+class Canaries:
+    """The machine's own stalls during a session, per CPU (see CANARY)."""
+
+    def __init__(self):
+        self.procs = []
+        for cpu in sorted(os.sched_getaffinity(0)):
+            p = subprocess.Popen([sys.executable, "-c", CANARY, str(cpu)], stdout=subprocess.PIPE, text=True)
+            self.procs.append((cpu, p))
+        self.rt = all(json.loads(p.stdout.readline()).get("rt") for _, p in self.procs)
+        self.stalls: dict[int, list[tuple[float, float]]] = {}
+
+    def close(self) -> None:
+        for cpu, p in self.procs:
+            p.terminate()
+        for cpu, p in self.procs:
+            try:
+                out, _ = p.communicate(timeout=10)
+                self.stalls[cpu] = [tuple(x) for x in json.loads(out.strip().splitlines()[-1])["stalls"]]
+            except (subprocess.TimeoutExpired, ValueError, IndexError, KeyError):
+                p.kill()
+                p.wait(5)
+                self.stalls[cpu] = []
+
+    def stalled_within(self, a: float, b: float) -> float:
+        """The longest time any one CPU's canary was stalled inside [a, b] (s)."""
+        best = 0.0
+        for intervals in self.stalls.values():
+            best = max(best, sum(max(0.0, min(b, y) - max(a, x)) for x, y in intervals))
+        return best
+
+
+def analyse(frames, period_s: float, nodes=(1, 2, 3), canaries: "Canaries | None" = None) -> dict:
     """Largest SYNC gap while any drive was OPERATION ENABLED (by its last TPDO statusword)."""
     from rpmctl_hal import cia402
 
@@ -97,10 +155,25 @@ def analyse(frames, period_s: float, nodes=(1, 2, 3)) -> dict:
         return round(gaps[min(n - 1, int(p / 100 * n))] / period_s, 2) if n else None
 
     top = sorted(((g, t) for g, t in zip(gaps_raw, times)), reverse=True)[:5]
-    return {"worst_at": [(round(g / period_s, 1), t) for g, t in top], "sync_gaps_with_torque": n, "max_gap_ms": round(worst[0] * 1e3, 2),
-            "max_gap_periods": round(worst[0] / period_s, 2), "p50_periods": pct(50), "p99_periods": pct(99),
-            "p999_periods": pct(99.9), "gaps_over_5_periods": sum(1 for g in gaps if g > 5 * period_s),
-            "frames": len(frames)}
+    out = {"worst_at": [(round(g / period_s, 1), t) for g, t in top], "sync_gaps_with_torque": n, "max_gap_ms": round(worst[0] * 1e3, 2),
+           "max_gap_periods": round(worst[0] / period_s, 2), "p50_periods": pct(50), "p99_periods": pct(99),
+           "p999_periods": pct(99.9), "gaps_over_5_periods": sum(1 for g in gaps if g > 5 * period_s),
+           "frames": len(frames)}
+    if canaries is not None and canaries.rt:
+        # each gap less the longest stall of one CPU inside it: what the machine itself does not explain
+        rest = [(g - canaries.stalled_within(t - g, t), g, t) for g, t in zip(gaps_raw, times)]
+        r, g, t = max(rest, default=(0.0, 0.0, None))
+        all_stalls = [y - x for iv in canaries.stalls.values() for x, y in iv]
+        left = sorted(x[0] for x in rest)
+        out.update(max_unexplained_gap_periods=round(r / period_s, 2),
+                   p999_unexplained_periods=round(left[min(n - 1, int(0.999 * n))] / period_s, 2) if n else None,
+                   unexplained_worst=(round(g / period_s, 1), t),
+                   machine_stalls={"count": len(all_stalls), "max_ms": round(max(all_stalls, default=0.0) * 1e3, 2)})
+    else:
+        out.update(max_unexplained_gap_periods=out["max_gap_periods"], p999_unexplained_periods=out["p999_periods"],
+                   unexplained_worst=None,
+                   machine_stalls=None)  # no SCHED_FIFO canary here: every gap counts
+    return out
 
 
 def _phase_of(t: float, marks: dict) -> str:
@@ -139,6 +212,7 @@ def measure(tmp: Path, *, slow_client: bool = False, max_stall_s: float | None =
                            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
     daemon = None
     sniffer = None
+    canaries = Canaries()
     try:
         if "ready" not in sim.stdout.readline():
             raise RuntimeError("rpmctl sim did not start")
@@ -197,8 +271,12 @@ def measure(tmp: Path, *, slow_client: bool = False, max_stall_s: float | None =
         if daemon is not None:
             end(daemon, 20)
         end(sim)
-    out = analyse(sniffer.frames, 1.0 / RATE_HZ)
+        canaries.close()
+    out = analyse(sniffer.frames, 1.0 / RATE_HZ, canaries=canaries)
     out["worst_at"] = [(g, _phase_of(t, marks)) for g, t in out["worst_at"]]
+    if out["unexplained_worst"] is not None:
+        g, t = out["unexplained_worst"]
+        out["unexplained_worst"] = (g, _phase_of(t, marks) if t is not None else None)
     out.update(session_s=round(wall, 1), jobs=results, daemon_missed_cycles=status.get("missed_cycles"),
                daemon_fault=status.get("fault"))
     return out
@@ -211,14 +289,18 @@ def main() -> int:
     ap.add_argument("--repeats", type=int, default=1)
     ap.add_argument("--slow-client", action="store_true", help="a client that stops reading, during the session")
     args = ap.parse_args()
-    worst = 0.0
+    worst = unexplained = stall = 0.0
     for k in range(args.repeats):
         with tempfile.TemporaryDirectory() as tmp:
             r = measure(Path(tmp), slow_client=args.slow_client)
         print(json.dumps(r), flush=True)
         worst = max(worst, r["max_gap_periods"])
+        unexplained = max(unexplained, r["max_unexplained_gap_periods"])
+        stall = max(stall, (r["machine_stalls"] or {}).get("max_ms", 0.0))
     print(f"largest SYNC gap with a drive OPERATION ENABLED: {worst} periods (target <= 5): "
           + ("met" if worst <= 5 else "NOT MET"))
+    print(f"  less the machine's own stalls (a SCHED_FIFO 99 canary per CPU; the longest {stall} ms): "
+          f"{unexplained} periods")
     return 0
 
 
