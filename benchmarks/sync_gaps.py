@@ -66,30 +66,46 @@ class Sniffer:
         self.bus.shutdown()
 
 
-# One per CPU, pinned, at SCHED_FIFO 99, in a process of its own (no GIL shared with anyone):
-# sleeps 1 ms at a time and records every wake-up more than 2 ms late.  This VM's host
-# sometimes does not run a vCPU for tens of ms (a kernel trace showed a SCHED_FIFO 80 thread
-# woken on an idle vCPU and run 16 ms later, nothing else running there): a canary on that
-# vCPU sees the same stall, rpmctl's own pauses it does not see.
+# One per CPU, pinned, at SCHED_FIFO 99, memory locked, in a process of its own (no GIL
+# shared with anyone): sleeps 1 ms at a time and records a wake-up more than 2 ms late only
+# when the guest's scheduler did not keep it waiting (its schedstat run_delay grew by less
+# than 0.5 ms over that sleep): then the lateness is the vCPU itself not running, the VM's
+# host, and not RT throttling, a non-preemptible kernel path or a higher-priority task in
+# this guest, which would delay rpmctl's threads as rpmctl's own doing.  A kernel trace of
+# one late SYNC showed the daemon's SCHED_FIFO 80 loop thread woken on an idle vCPU and run
+# 16 ms later with nothing else running there.  It exits with its parent, and at once where
+# SCHED_FIFO is refused (then nothing is subtracted).
 CANARY = r"""
-import json, os, signal, sys, time
+import ctypes, json, os, signal, sys, time
 os.sched_setaffinity(0, {int(sys.argv[1])})
+parent = os.getppid()
 try:
     os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(99))
-    rt = True
 except OSError:
-    rt = False
+    print(json.dumps({"ready": True, "rt": False}), flush=True)
+    print(json.dumps({"rt": False, "stalls": []}), flush=True)
+    sys.exit(0)
+try:
+    ctypes.CDLL("libc.so.6", use_errno=True).mlockall(3)  # MCL_CURRENT | MCL_FUTURE: no page fault counts
+except OSError:
+    pass
 stop = []
 signal.signal(signal.SIGTERM, lambda *a: stop.append(1))
+def run_delay(f=open("/proc/thread-self/schedstat")):
+    f.seek(0)
+    return int(f.read().split()[1]) * 1e-9
 stalls = []
-print(json.dumps({"ready": True, "rt": rt}), flush=True)
-while not stop:
+print(json.dumps({"ready": True, "rt": True}), flush=True)
+d0 = run_delay()
+while not stop and os.getppid() == parent:
     t0 = time.time()
     time.sleep(0.001)
     t1 = time.time()
-    if t1 - t0 > 0.003:
+    d1 = run_delay()
+    if t1 - t0 > 0.003 and d1 - d0 < 0.0005:
         stalls.append((t0 + 0.001, t1))
-print(json.dumps({"rt": rt, "stalls": stalls}), flush=True)
+    d0 = d1
+print(json.dumps({"rt": True, "stalls": stalls}), flush=True)
 """
 
 
@@ -98,15 +114,23 @@ class Canaries:
 
     def __init__(self):
         self.procs = []
-        for cpu in sorted(os.sched_getaffinity(0)):
-            p = subprocess.Popen([sys.executable, "-c", CANARY, str(cpu)], stdout=subprocess.PIPE, text=True)
-            self.procs.append((cpu, p))
-        self.rt = all(json.loads(p.stdout.readline()).get("rt") for _, p in self.procs)
         self.stalls: dict[int, list[tuple[float, float]]] = {}
+        self.rt = False
+        try:
+            for cpu in sorted(os.sched_getaffinity(0)):
+                p = subprocess.Popen([sys.executable, "-c", CANARY, str(cpu)], stdout=subprocess.PIPE, text=True)
+                self.procs.append((cpu, p))
+            ready = [json.loads(p.stdout.readline() or "{}") for _, p in self.procs]
+            self.rt = bool(ready) and all(r.get("rt") for r in ready)
+        except (OSError, ValueError):
+            self.rt = False
+        if not self.rt:  # refused or failed: no canary, every gap counts
+            self.close()
 
     def close(self) -> None:
         for cpu, p in self.procs:
-            p.terminate()
+            if p.poll() is None:
+                p.terminate()
         for cpu, p in self.procs:
             try:
                 out, _ = p.communicate(timeout=10)
@@ -115,12 +139,17 @@ class Canaries:
                 p.kill()
                 p.wait(5)
                 self.stalls[cpu] = []
+        self.procs = []
 
-    def stalled_within(self, a: float, b: float) -> float:
-        """The longest time any one CPU's canary was stalled inside [a, b] (s)."""
+    def excused(self, t_prev: float, t: float, period_s: float) -> float:
+        """How much of the SYNC gap (t_prev, t] one host stall explains: a single stall of one
+        CPU that began by the time the SYNC was due (t_prev + a period, with half a period's
+        slack) and ended within 1.5 periods before the SYNC came; its overlap with the gap."""
         best = 0.0
         for intervals in self.stalls.values():
-            best = max(best, sum(max(0.0, min(b, y) - max(a, x)) for x, y in intervals))
+            for a, b in intervals:
+                if a <= t_prev + 1.5 * period_s and t - 1.5 * period_s <= b <= t:
+                    best = max(best, min(b, t) - max(a, t_prev))
         return best
 
 
@@ -160,18 +189,24 @@ def analyse(frames, period_s: float, nodes=(1, 2, 3), canaries: "Canaries | None
            "p999_periods": pct(99.9), "gaps_over_5_periods": sum(1 for g in gaps if g > 5 * period_s),
            "frames": len(frames)}
     if canaries is not None and canaries.rt:
-        # each gap less the longest stall of one CPU inside it: what the machine itself does not explain
-        rest = [(g - canaries.stalled_within(t - g, t), g, t) for g, t in zip(gaps_raw, times)]
+        # each gap less the one host stall that explains it (Canaries.excused): what the machine does not explain
+        rest = [(g - canaries.excused(t - g, t, period_s), g, t) for g, t in zip(gaps_raw, times)]
         r, g, t = max(rest, default=(0.0, 0.0, None))
         all_stalls = [y - x for iv in canaries.stalls.values() for x, y in iv]
+        adjusted = [(gg, rr) for rr, gg, tt in rest if rr < gg]
         left = sorted(x[0] for x in rest)
+        raw_worst = max(rest, key=lambda x: x[1], default=(0.0, 0.0, None))
         out.update(max_unexplained_gap_periods=round(r / period_s, 2),
                    p999_unexplained_periods=round(left[min(n - 1, int(0.999 * n))] / period_s, 2) if n else None,
-                   unexplained_worst=(round(g / period_s, 1), t),
-                   machine_stalls={"count": len(all_stalls), "max_ms": round(max(all_stalls, default=0.0) * 1e3, 2)})
+                   unexplained_worst={"raw_periods": round(g / period_s, 1), "unexplained_periods": round(r / period_s, 2),
+                                      "t": t},
+                   largest_gap_left_periods=round(raw_worst[0] / period_s, 2),
+                   machine_stalls={"count": len(all_stalls), "max_ms": round(max(all_stalls, default=0.0) * 1e3, 2),
+                                   "total_ms": round(sum(all_stalls) * 1e3, 1), "gaps_adjusted": len(adjusted),
+                                   "excused_ms": round(sum(gg - rr for gg, rr in adjusted) * 1e3, 1)})
     else:
         out.update(max_unexplained_gap_periods=out["max_gap_periods"], p999_unexplained_periods=out["p999_periods"],
-                   unexplained_worst=None,
+                   unexplained_worst=None, largest_gap_left_periods=out["max_gap_periods"],
                    machine_stalls=None)  # no SCHED_FIFO canary here: every gap counts
     return out
 
@@ -212,8 +247,9 @@ def measure(tmp: Path, *, slow_client: bool = False, max_stall_s: float | None =
                            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
     daemon = None
     sniffer = None
-    canaries = Canaries()
+    canaries = None
     try:
+        canaries = Canaries()
         if "ready" not in sim.stdout.readline():
             raise RuntimeError("rpmctl sim did not start")
         sniffer = Sniffer(port)
@@ -271,12 +307,12 @@ def measure(tmp: Path, *, slow_client: bool = False, max_stall_s: float | None =
         if daemon is not None:
             end(daemon, 20)
         end(sim)
-        canaries.close()
+        if canaries is not None:
+            canaries.close()
     out = analyse(sniffer.frames, 1.0 / RATE_HZ, canaries=canaries)
     out["worst_at"] = [(g, _phase_of(t, marks)) for g, t in out["worst_at"]]
-    if out["unexplained_worst"] is not None:
-        g, t = out["unexplained_worst"]
-        out["unexplained_worst"] = (g, _phase_of(t, marks) if t is not None else None)
+    if out["unexplained_worst"] is not None and out["unexplained_worst"]["t"] is not None:
+        out["unexplained_worst"]["t"] = _phase_of(out["unexplained_worst"]["t"], marks)
     out.update(session_s=round(wall, 1), jobs=results, daemon_missed_cycles=status.get("missed_cycles"),
                daemon_fault=status.get("fault"))
     return out
@@ -290,17 +326,24 @@ def main() -> int:
     ap.add_argument("--slow-client", action="store_true", help="a client that stops reading, during the session")
     args = ap.parse_args()
     worst = unexplained = stall = 0.0
+    canaries = True
     for k in range(args.repeats):
         with tempfile.TemporaryDirectory() as tmp:
             r = measure(Path(tmp), slow_client=args.slow_client)
         print(json.dumps(r), flush=True)
         worst = max(worst, r["max_gap_periods"])
         unexplained = max(unexplained, r["max_unexplained_gap_periods"])
-        stall = max(stall, (r["machine_stalls"] or {}).get("max_ms", 0.0))
+        if r["machine_stalls"] is None:
+            canaries = False
+        else:
+            stall = max(stall, r["machine_stalls"]["max_ms"])
     print(f"largest SYNC gap with a drive OPERATION ENABLED: {worst} periods (target <= 5): "
           + ("met" if worst <= 5 else "NOT MET"))
-    print(f"  less the machine's own stalls (a SCHED_FIFO 99 canary per CPU; the longest {stall} ms): "
-          f"{unexplained} periods")
+    if canaries:
+        print(f"  less the host's stalls of the vCPUs (a SCHED_FIFO 99 canary per CPU; the longest {stall} ms): "
+              f"{unexplained} periods (target <= 5): " + ("met" if unexplained <= 5 else "NOT MET"))
+    else:
+        print("  (no canary: SCHED_FIFO refused here; nothing subtracted)")
     return 0
 
 

@@ -5,16 +5,18 @@ ENABLED.  The published figure (target <= 5 periods) comes from
 ``python -m benchmarks.sync_gaps``; this test bounds it with the slack a machine with both
 cores busy needs, far below the 15-61 periods of the old pauses.
 
-What the machine itself does is taken out: this VM's host sometimes does not run a vCPU
-for tens of ms (kernel trace: a SCHED_FIFO 80 thread woken on an idle vCPU ran 16 ms later,
-with nothing else running there; gaps of 16-28 periods came and went with the code of the
-last round as with this one).  A SCHED_FIFO 99 canary per CPU (benchmarks.sync_gaps.CANARY)
-records those stalls, and each gap is judged less the longest stall of one CPU inside it;
-rpmctl's own pauses no canary sees.  Without SCHED_FIFO for the canaries every gap counts."""
+What the VM's host does is taken out: it sometimes does not run a vCPU for tens of ms (a
+kernel trace of a late SYNC: the SCHED_FIFO 80 loop thread woken on an idle vCPU ran 16 ms
+later, nothing else running there).  A SCHED_FIFO 99 canary per CPU (benchmarks.sync_gaps.
+CANARY) records such stalls, only those the guest's scheduler did not cause (RT throttling,
+a kernel path, a higher priority: rpmctl's doing, they count), and a gap is judged less the
+one stall that explains it (began by the SYNC's due time, ended just before it came).  The
+bound is then tighter than before (12 periods): 8, far below the old pauses.  Without
+SCHED_FIFO for the canaries every gap counts."""
 
 from benchmarks.sync_gaps import measure
 
-BOUND_PERIODS = 12  # the benchmark's target is 5; VM scheduling alone gives 4-6 here
+BOUND_PERIODS = 8  # the benchmark's target is 5; what is left of VM scheduling gave up to 6 here
 
 
 def test_sync_never_pauses_with_torque_on_across_a_daemon_session(tmp_path):
@@ -23,7 +25,8 @@ def test_sync_never_pauses_with_torque_on_across_a_daemon_session(tmp_path):
     assert (r["jobs"]["track1"], r["jobs"]["track2"], r["jobs"]["calibrate"]) == ("completed",) * 3, r["jobs"]
     assert r["jobs"]["disable"]["state"] == "inactive" and r["daemon_fault"] is None, r
     assert r["sync_gaps_with_torque"] > 1000, r
-    why = (f"largest gap {r['max_gap_periods']} periods, {r['max_unexplained_gap_periods']} less the machine's own "
-           f"stalls {r['machine_stalls']} (worst unexplained at {r['unexplained_worst']}); {r}")
+    why = (f"largest gap unexplained by the host's vCPU stalls {r['max_unexplained_gap_periods']} periods "
+           f"({r['unexplained_worst']}); the largest raw gap {r['max_gap_periods']} periods, "
+           f"{r['largest_gap_left_periods']} of it left; stalls {r['machine_stalls']}; {r}")
     assert r["max_unexplained_gap_periods"] <= BOUND_PERIODS, why
     assert r["p999_unexplained_periods"] <= 5, why
