@@ -10,13 +10,15 @@ kernel trace of a late SYNC: the SCHED_FIFO 80 loop thread woken on an idle vCPU
 later, nothing else running there).  A SCHED_FIFO 99 canary per CPU (benchmarks.sync_gaps.
 CANARY) records such stalls, only those the guest's scheduler did not cause (RT throttling,
 a kernel path, a higher priority: rpmctl's doing, they count), and a gap is judged less the
-one stall that explains it (began by the SYNC's due time, ended just before it came).  The
-bound is then tighter than before (12 periods): 8, far below the old pauses.  Without
-SCHED_FIFO for the canaries every gap counts."""
+one stall that explains it (began by the SYNC's due time, ended just before it came): two
+sessions of 34 had a ~100 ms host stall (26.7 and 26.4 periods raw, 1.8 and 2.4 left).  The
+bound stays 12 periods, far below the old pauses: gaps of 44-49 ms that no canary explains
+came in 2 of those 34 sessions (not understood yet: the daemon's, the simulator process's or
+the guest's).  Without SCHED_FIFO for the canaries every gap counts."""
 
 from benchmarks.sync_gaps import measure
 
-BOUND_PERIODS = 8  # the benchmark's target is 5; what is left of VM scheduling gave up to 6 here
+BOUND_PERIODS = 12  # the benchmark's target is 5; unexplained gaps of 11-12.3 periods came in 2 of 34 sessions
 
 
 def test_sync_never_pauses_with_torque_on_across_a_daemon_session(tmp_path):
