@@ -153,6 +153,12 @@ class Canaries:
         return best
 
 
+def _quantile(sorted_values, q: float, period_s: float):
+    """The q-quantile of sorted gaps (s), in periods; None without any."""
+    n = len(sorted_values)
+    return round(sorted_values[min(n - 1, int(q * n))] / period_s, 2) if n else None
+
+
 def analyse(frames, period_s: float, nodes=(1, 2, 3), canaries: "Canaries | None" = None) -> dict:
     """Largest SYNC gap while any drive was OPERATION ENABLED (by its last TPDO statusword)."""
     from rpmctl_hal import cia402
@@ -162,7 +168,6 @@ def analyse(frames, period_s: float, nodes=(1, 2, 3), canaries: "Canaries | None
     gaps = []
     gaps_raw, times = [], []
     worst = (0.0, None)
-    enabled_seen = 0
     for t, cid, data in sorted(frames, key=lambda f: f[0]):
         if 0x181 <= cid <= 0x1FF and cid - 0x180 in state and len(data) >= 2:
             state[cid - 0x180] = cia402.decode_status(int.from_bytes(data[:2], "little"))
@@ -173,7 +178,6 @@ def analyse(frames, period_s: float, nodes=(1, 2, 3), canaries: "Canaries | None
                 gaps.append(g)
                 gaps_raw.append(g)
                 times.append(t)
-                enabled_seen += 1
                 if g > worst[0]:
                     worst = (g, t)
             last_sync = t
@@ -181,7 +185,7 @@ def analyse(frames, period_s: float, nodes=(1, 2, 3), canaries: "Canaries | None
     n = len(gaps)
 
     def pct(p):
-        return round(gaps[min(n - 1, int(p / 100 * n))] / period_s, 2) if n else None
+        return _quantile(gaps, p / 100, period_s)
 
     top = sorted(((g, t) for g, t in zip(gaps_raw, times)), reverse=True)[:5]
     out = {"worst_at": [(round(g / period_s, 1), t) for g, t in top], "sync_gaps_with_torque": n, "max_gap_ms": round(worst[0] * 1e3, 2),
@@ -194,13 +198,12 @@ def analyse(frames, period_s: float, nodes=(1, 2, 3), canaries: "Canaries | None
         r, g, t = max(rest, default=(0.0, 0.0, None))
         all_stalls = [y - x for iv in canaries.stalls.values() for x, y in iv]
         adjusted = [(gg, rr) for rr, gg, tt in rest if rr < gg]
-        left = sorted(x[0] for x in rest)
-        raw_worst = max(rest, key=lambda x: x[1], default=(0.0, 0.0, None))
+        worst_left = worst[0] - canaries.excused(worst[1] - worst[0], worst[1], period_s) if n else 0.0
         out.update(max_unexplained_gap_periods=round(r / period_s, 2),
-                   p999_unexplained_periods=round(left[min(n - 1, int(0.999 * n))] / period_s, 2) if n else None,
+                   p999_unexplained_periods=_quantile(sorted(x[0] for x in rest), 0.999, period_s),
                    unexplained_worst={"raw_periods": round(g / period_s, 1), "unexplained_periods": round(r / period_s, 2),
                                       "t": t},
-                   largest_gap_left_periods=round(raw_worst[0] / period_s, 2),
+                   largest_gap_left_periods=round(worst_left / period_s, 2),
                    machine_stalls={"count": len(all_stalls), "max_ms": round(max(all_stalls, default=0.0) * 1e3, 2),
                                    "total_ms": round(sum(all_stalls) * 1e3, 1), "gaps_adjusted": len(adjusted),
                                    "excused_ms": round(sum(gg - rr for gg, rr in adjusted) * 1e3, 1)})
