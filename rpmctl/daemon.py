@@ -404,10 +404,14 @@ class Daemon:
     def _warm_imports(self) -> None:
         """Import what jobs need before the loop thread starts: a C extension's module
         initialisation holds the GIL for tens of milliseconds (measured: a 49 ms SYNC gap at
-        the first calibrate when scipy was imported by the job thread).  scipy.optimize is not
-        among them: the identification and its report run in the worker process, which
-        imports it (jobs._warm); this process never does."""
-        from .calibration import collect, params, run  # noqa: F401
+        the first calibrate when scipy was imported by the job thread), and a module of ours
+        is compiled at its first import where no .pyc can be written (PYTHONDONTWRITEBYTECODE,
+        a read-only install): compile() holds the GIL throughout (blend 7.5 ms here; an audit
+        hook saw calibration.paths first imported by a calibrate's job thread with torque on).
+        scipy.optimize is not among them: the identification and its report run in the worker
+        process, which imports it (jobs._warm); this process never does."""
+        from . import blend  # noqa: F401  (a blended path's planning)
+        from .calibration import collect, params, paths, run  # noqa: F401  (paths: a grid path's planning)
 
         jobs.run_metadata("warm-up", self.profile, self.build)  # imports every library it names (ruckig, mcap, ...)
 

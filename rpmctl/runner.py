@@ -47,7 +47,6 @@ lockstep the loop's clock jumps by ``value`` instead.
 from __future__ import annotations
 
 import ctypes
-import ctypes.util
 import gc
 import logging
 import math
@@ -108,6 +107,14 @@ class RealtimeReport:
         return ", ".join(f"{k}: {v}" for k, v in self.__dict__.items())
 
 
+def _libc() -> ctypes.CDLL:
+    """The C library's functions from the symbols the process already has (dlopen(NULL)):
+    ``ctypes.util.find_library("c")`` runs ``/sbin/ldconfig -p`` in a subprocess (a fork of a
+    large, memory-locked process; 4 ms in a small one) at every open and close of a session (an
+    audit-hook trace of ``rpmctl serve`` showed both)."""
+    return ctypes.CDLL(None, use_errno=True)
+
+
 class RealtimeSession:
     """Apply what the system permits; undo on exit."""
 
@@ -149,7 +156,7 @@ class RealtimeSession:
             except OSError:
                 pass
         try:
-            libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+            libc = _libc()
             if libc.mlockall(MCL_CURRENT | MCL_FUTURE) == 0:
                 self.report.mlockall = "on"
             else:
@@ -193,7 +200,7 @@ class RealtimeSession:
             return
         if self.report.mlockall == "on":
             try:
-                ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True).munlockall()
+                _libc().munlockall()
             except OSError:
                 pass
         if self._gc_was_enabled:

@@ -833,3 +833,43 @@ def test_helpers_at_or_above_the_loops_priority_are_refused_at_start(tmp_path):
     assert r.returncode == 2, r.stderr[-2000:]
     assert "helper_rt_priority = 85: allowed 0..79, below the loop's control.rt_priority (80)" in r.stderr, r.stderr
     assert not (tmp_path / "c.sock").exists()
+
+
+WARM_CHECK = r"""
+import json, sys, types
+from pathlib import Path
+from rpmctl import config as C, daemon, jobs
+from rpmctl.trajectory import check_plan, plan_trajectory
+
+profile = C.load_profile()
+build = None
+daemon.Daemon._warm_imports(types.SimpleNamespace(profile=profile, build=build))
+before = set(sys.modules)
+g = profile.geometry.to_geometry()
+planned = []
+for f in sorted(Path(sys.argv[1]).glob("*.yaml")):
+    traj = C.load_trajectory(f)
+    plan = plan_trajectory(traj, (0.2165, 0.25), g, profile.limits)
+    check_plan(plan, g, profile.limits, profile.control.torque_limit_nm, profile.limits.task_mass_estimate_kg)
+    plan.sample(0.5 * plan.duration)
+    planned.append(f.name)
+new = sorted(m for m in set(sys.modules) - before if getattr(sys.modules[m], "__file__", None))
+print(json.dumps({"planned": planned, "new": new}))
+"""
+
+
+def test_the_daemon_imports_before_its_loop_runs_every_module_a_job_plans_with(tmp_path):
+    """A job thread that imports a module with torque on takes the loop's GIL for the whole
+    of a C extension's initialisation, or of compile() where no .pyc can be written (this
+    environment's PYTHONDONTWRITEBYTECODE, a read-only install): planning every shipped
+    trajectory (line, square, blended square, ruckig, the calibration grid and circles)
+    after the daemon's warm-up imports no module from a file."""
+    import rpmctl_profiles
+
+    folder = Path(rpmctl_profiles.__file__).parent / "trajectories"
+    out = subprocess.run([sys.executable, "-c", WARM_CHECK, str(folder)], capture_output=True, text=True, timeout=120,
+                         env=dict(os.environ, PYTHONDONTWRITEBYTECODE="1"))
+    assert out.returncode == 0, out.stderr[-3000:]
+    got = json.loads(out.stdout.strip().splitlines()[-1])
+    assert len(got["planned"]) >= 7, got
+    assert got["new"] == [], f"imported by a job's planning after the warm-up: {got['new']}"
