@@ -31,6 +31,7 @@ import queue
 import signal
 import threading
 import time
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Optional
@@ -989,9 +990,24 @@ class IdentifyWorker:
         close() terminates a worker the moment every job it was given is done."""
         return self._submit(fn, *args)
 
-    def report(self, *args, **kwargs) -> dict:
-        """calibration.run.build_report in the worker (numpy work off the loop's process)."""
-        return self._submit(_report_in_worker, args, kwargs).result()
+    def report(self, *args, stop=None, **kwargs) -> dict:
+        """calibration.run.build_report in the worker (numpy work off the loop's process); a
+        ``stop`` flag set meanwhile abandons it (IdentificationCancelled), as it does the
+        identification: a stopped job writes no calibrated profile."""
+        fut = self._submit(_report_in_worker, args, kwargs)
+        while True:
+            try:
+                return fut.result(timeout=0.1)
+            except cf.TimeoutError:
+                pass
+            except BrokenProcessPool as err:
+                if stop is not None and stop.is_set():
+                    raise IdentificationCancelled("identification report abandoned: the job was stopped and "
+                                                  "its worker closed") from err
+                raise
+            if stop is not None and stop.is_set():
+                fut.cancel()  # (if still queued; a report that runs is short and harmless)
+                raise IdentificationCancelled("identification report abandoned: the job was stopped")
 
     def _submit(self, fn: Callable, *args) -> cf.Future:
         with self._lock:
@@ -1060,6 +1076,11 @@ class PendingIdentification:
                 pass
             except cf.CancelledError:  # cancelled while queued (cancel(), or the worker's shutdown)
                 raise IdentificationCancelled("identification abandoned before it started") from None
+            except BrokenProcessPool as err:  # the worker was terminated: close(kill=True)
+                if stop is not None and stop.is_set():  # by the service going down after this job's stop
+                    raise IdentificationCancelled("identification abandoned: the job was stopped and its "
+                                                  "worker closed") from err
+                raise
             finally:
                 if progress is not None:
                     now = self.worker.latest(self.job)
@@ -1097,7 +1118,7 @@ def identify_in_worker(q_cal, q_val, profile, datum_spec, settings, *, progress:
         pending = worker.identify(q_cal, profile, datum_spec, settings)
     try:
         ident, seconds = pending.result(progress, stop)
-        return ident, pending.worker.report(ident, profile, q_val, build, data_sha, data_source, seconds)
+        return ident, pending.worker.report(ident, profile, q_val, build, data_sha, data_source, seconds, stop=stop)
     finally:
         if own is not None:
             own.close()

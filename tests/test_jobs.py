@@ -232,6 +232,56 @@ def test_a_new_identification_supersedes_one_not_yet_stopped_and_a_stop_abandons
         w.close(kill=True)
 
 
+def test_a_stopped_job_ends_cancelled_when_the_service_kills_the_worker_and_the_report_obeys_the_stop(profile, tmp_path):
+    """At shutdown the service stops the job, then terminates the worker (close(kill=True)):
+    a job that sees the kill before its stop ends as IdentificationCancelled (outcome stopped),
+    not as BrokenProcessPool; and a stop while the report after the identification waits
+    abandons the report too (no calibrated profile from a stopped job)."""
+    import threading
+    import time
+
+    from rpmctl.calibration.identify import DESettings
+
+    q_cal, q_val = _readings(40)
+    w = jobs.IdentifyWorker().start()
+    box = []
+    try:
+        ident, seconds = w.identify(q_cal, profile, "mean_length", DESettings(maxiter=30)).result()
+        release = tmp_path / "release"
+        busy = w.call(_wait_for_file, "done", str(release))  # the worker busy: the report waits behind it
+        stop = jobs.StopFlag()
+        threading.Timer(0.3, stop.set, ("client",)).start()
+        t0 = time.monotonic()
+        with pytest.raises(jobs.IdentificationCancelled, match="report abandoned"):
+            w.report(ident, profile, q_val, None, "", "", seconds, stop=stop)
+        assert time.monotonic() - t0 < 5.0
+        release.touch()
+        assert busy.result(30) == "done"
+
+        p = w.identify(q_cal, profile, "mean_length", DESettings.paper(maxiter=100000))
+        deadline = time.monotonic() + 30
+        while w.latest(p.job) is None and time.monotonic() < deadline:
+            time.sleep(0.05)
+
+        class SeenAfterTheKill:  # the job's stop flag, set, but noticed only once the worker is gone
+            def is_set(self):
+                return p._fut.done()
+
+        def wait():
+            try:
+                box.append(p.result(stop=SeenAfterTheKill()))
+            except Exception as err:  # noqa: BLE001 - what the test looks at
+                box.append(err)
+
+        t = threading.Thread(target=wait, daemon=True)
+        t.start()
+        w.close(kill=True)
+        t.join(10)
+    finally:
+        w.close(kill=True)
+    assert box and isinstance(box[0], jobs.IdentificationCancelled), box
+
+
 def _wait_for_file(value, path):  # module level: the worker imports it by name
     import os
     import time
