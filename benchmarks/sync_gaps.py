@@ -67,9 +67,9 @@ class Sniffer:
 
 
 # One per CPU, pinned, at SCHED_FIFO 99, memory locked, in a process of its own (no GIL
-# shared with anyone): sleeps 1 ms at a time and records a wake-up more than 2 ms late only
-# when the guest's scheduler did not keep it waiting (its schedstat run_delay grew by less
-# than 0.5 ms over that sleep): then the lateness is the vCPU itself not running, the VM's
+# shared with anyone): sleeps 1 ms at a time and records a wake-up more than 2 ms after the
+# one before it was due only when the guest's scheduler did not keep it waiting (its schedstat
+# run_delay grew by less than 0.5 ms since): then the lateness is the vCPU itself not running, the VM's
 # host, and not RT throttling, a non-preemptible kernel path or a higher-priority task in
 # this guest, which would delay rpmctl's threads as rpmctl's own doing.  A kernel trace of
 # one late SYNC showed the daemon's SCHED_FIFO 80 loop thread woken on an idle vCPU and run
@@ -97,14 +97,16 @@ def run_delay(f=open("/proc/thread-self/schedstat")):
 stalls = []
 print(json.dumps({"ready": True, "rt": True}), flush=True)
 d0 = run_delay()
+t0 = time.time()
 while not stop and os.getppid() == parent:
-    t0 = time.time()
     time.sleep(0.001)
     t1 = time.time()
     d1 = run_delay()
+    # from the last wake-up, not from the sleep: a stall of the vCPU while this loop itself runs
+    # (between its wake-up and its next sleep) counts too
     if t1 - t0 > 0.003 and d1 - d0 < 0.0005:
         stalls.append((t0 + 0.001, t1))
-    d0 = d1
+    t0, d0 = t1, d1
 print(json.dumps({"rt": True, "stalls": stalls}), flush=True)
 """
 
@@ -142,14 +144,23 @@ class Canaries:
         self.procs = []
 
     def excused(self, t_prev: float, t: float, period_s: float) -> float:
-        """How much of the SYNC gap (t_prev, t] one host stall explains: a single stall of one
-        CPU that began by the time the SYNC was due (t_prev + a period, with half a period's
-        slack) and ended within 1.5 periods before the SYNC came; its overlap with the gap."""
+        """How much of the SYNC gap (t_prev, t] the host's stalls explain: on one CPU, the time
+        its stalls overlap the gap, provided one of them ended within 1.5 periods before the
+        SYNC came (that stall is what held the SYNC back); the best CPU's.  What the stalls do
+        not cover stays the daemon's: the time before the first of them began (a loop already
+        late when the host took its vCPU), between them and after them.
+
+        (Until this round a single stall had to begin by the time the SYNC was due, with half a
+        period's slack, or nothing was excused.  A kernel trace of a 45 ms gap that rule left
+        unexplained showed the loop thread woken on time and kept off its vCPU 4 ms by a run of
+        short host stalls, timer interrupts arriving in a batch (the canary's run_delay grew by
+        1.4 ms there, so that part was not recorded as the host's), then 33 ms of the vCPU not
+        running at all: no event of any kind on it, the armed 1 ms canary timer included.)"""
         best = 0.0
         for intervals in self.stalls.values():
-            for a, b in intervals:
-                if a <= t_prev + 1.5 * period_s and t - 1.5 * period_s <= b <= t:
-                    best = max(best, min(b, t) - max(a, t_prev))
+            if not any(t_prev < b <= t and b >= t - 1.5 * period_s for a, b in intervals):
+                continue
+            best = max(best, sum(max(0.0, min(b, t) - max(a, t_prev)) for a, b in intervals))
         return best
 
 

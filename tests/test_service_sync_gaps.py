@@ -32,3 +32,47 @@ def test_sync_never_pauses_with_torque_on_across_a_daemon_session(tmp_path):
            f"{r['largest_gap_left_periods']} of it left; stalls {r['machine_stalls']}; {r}")
     assert r["max_unexplained_gap_periods"] <= BOUND_PERIODS, why
     assert r["p999_unexplained_periods"] <= 5, why
+
+
+def test_a_gap_is_excused_only_by_the_host_stalls_that_held_the_sync_back():
+    """benchmarks.sync_gaps.analyse on made-up frames at 250 Hz with a drive enabled: the part
+    of a gap a CPU's stalls cover is taken out when one of them ended just before the SYNC came
+    (wherever the first began: a loop late when the host took its vCPU keeps that lateness);
+    a stall that ended long before the SYNC explains nothing; a gap without a stall counts whole."""
+    from benchmarks.sync_gaps import Canaries, analyse
+
+    p = 0.004
+    enabled = (0x0027).to_bytes(2, "little") + bytes(6)  # statusword OPERATION ENABLED
+    t, frames = 100.0, []
+
+    def sync_at(when):
+        frames.append((when, 0x181, enabled))
+        frames.append((when + 1e-5, 0x080, b""))
+
+    for k in range(100):
+        sync_at(t + k * p)
+    t = 100.0 + 99 * p
+    gaps = {}
+    for name, length in (("stalled", 0.045), ("fragments", 0.030), ("early", 0.040), ("none", 0.032)):
+        t += length
+        sync_at(t)
+        gaps[name] = t + 1e-5
+        for k in range(1, 50):
+            sync_at(t + k * p)
+        t += 49 * p
+    c = Canaries.__new__(Canaries)
+    c.rt, c.procs = True, []
+    c.stalls = {
+        0: [(gaps["stalled"] - 0.036, gaps["stalled"] - 0.0035)],  # began 9 ms into the gap, ended 3.5 ms before
+        1: [(gaps["fragments"] - 0.026, gaps["fragments"] - 0.016), (gaps["fragments"] - 0.015, gaps["fragments"] - 0.002),
+            (gaps["early"] - 0.038, gaps["early"] - 0.020)],  # ended 20 ms (5 periods) before its SYNC
+    }
+    length = {"stalled": 0.045, "fragments": 0.030, "early": 0.040, "none": 0.032}
+    rest = {name: (length[name] - c.excused(end - length[name], end, p)) / p for name, end in gaps.items()}
+    assert abs(rest["stalled"] - (0.045 - 0.0325) / p) < 0.01, rest  # 9 ms before + 3.5 ms after it
+    assert abs(rest["fragments"] - (0.030 - 0.023) / p) < 0.01, rest  # both fragments of CPU 1 taken out
+    assert abs(rest["early"] - 0.040 / p) < 0.01, rest
+    assert abs(rest["none"] - 0.032 / p) < 0.01, rest
+    r = analyse(frames, p, canaries=c)
+    assert r["max_unexplained_gap_periods"] == round(0.040 / p, 2), r  # the early stall's gap, whole
+    assert r["unexplained_worst"]["raw_periods"] == 10.0 and r["max_gap_periods"] == round(0.045 / p, 2), r
