@@ -1000,6 +1000,8 @@ class IdentifyWorker:
                 return fut.result(timeout=0.1)
             except cf.TimeoutError:
                 pass
+            except cf.CancelledError:  # cancelled while queued: the worker's shutdown
+                raise IdentificationCancelled("identification report abandoned before it started") from None
             except BrokenProcessPool as err:
                 if stop is not None and stop.is_set():
                     raise IdentificationCancelled("identification report abandoned: the job was stopped and "

@@ -235,8 +235,9 @@ def test_a_new_identification_supersedes_one_not_yet_stopped_and_a_stop_abandons
 def test_a_stopped_job_ends_cancelled_when_the_service_kills_the_worker_and_the_report_obeys_the_stop(profile, tmp_path):
     """At shutdown the service stops the job, then terminates the worker (close(kill=True)):
     a job that sees the kill before its stop ends as IdentificationCancelled (outcome stopped),
-    not as BrokenProcessPool; and a stop while the report after the identification waits
-    abandons the report too (no calibrated profile from a stopped job)."""
+    not as BrokenProcessPool; a stop while the report after the identification waits abandons
+    the report too (no calibrated profile from a stopped job), and so does a worker shut down
+    with the report still queued (not a CancelledError out of the job)."""
     import threading
     import time
 
@@ -257,6 +258,32 @@ def test_a_stopped_job_ends_cancelled_when_the_service_kills_the_worker_and_the_
         assert time.monotonic() - t0 < 5.0
         release.touch()
         assert busy.result(30) == "done"
+
+        # a report still queued when the worker shuts down (two jobs ahead of it): cancelled, and
+        # that is an abandoned report too, not a CancelledError out of the job
+        hold = tmp_path / "hold"
+        ahead = [w.call(_wait_for_file, k, str(hold)) for k in ("a", "b")]
+        got = []
+
+        def queued_report():
+            try:
+                got.append(w.report(ident, profile, q_val, None, "", "", seconds))
+            except Exception as err:  # noqa: BLE001 - what the test looks at
+                got.append(err)
+
+        r = threading.Thread(target=queued_report, daemon=True)
+        r.start()
+        deadline = time.monotonic() + 10
+        while len(w._futures) < 3 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        closer = threading.Thread(target=w.close, daemon=True)
+        closer.start()
+        r.join(10)
+        hold.touch()
+        closer.join(30)
+        assert [f.result(0) for f in ahead] == ["a", "b"]
+        assert got and isinstance(got[0], jobs.IdentificationCancelled), got
+        w = jobs.IdentifyWorker().start()
 
         p = w.identify(q_cal, profile, "mean_length", DESettings.paper(maxiter=100000))
         deadline = time.monotonic() + 30
