@@ -43,7 +43,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from . import config as C
 from . import jobs
-from .runner import inversion_possible, raise_python_threads, set_sched_fifo
+from .runner import inversion_possible, off_cycle_delay, raise_python_threads, set_sched_fifo
 from .client import (DEFAULT_SOCKET, PROTOCOL_VERSION, CalibrateRequest, ProtocolError, TrackRequest,
                      parse_request)
 from .errors import ConfigError, PlanningError, RpmctlError, SafetyFault
@@ -165,7 +165,7 @@ class ControlServer:
         last_idle_check = time.monotonic()
         while not self.stop.is_set():
             try:
-                events = self.sel.select(timeout=0.01)
+                events = self.sel.select(timeout=off_cycle_delay(0.01))  # idle wake-ups between the loop's steps
             except OSError:
                 return
             for key, mask in events:
@@ -543,7 +543,7 @@ class Daemon:
         threading.Thread(target=self._watchdog, name="sd-watchdog", daemon=True).start()
         threading.Thread(target=self._command_worker, name="commands", daemon=True).start()
         try:
-            while not self.shutdown.wait(0.2):
+            while not self.shutdown.wait(off_cycle_delay(0.2)):
                 if self.engine is not None and self.engine.error is not None:
                     log.error("the control loop failed: %s", self.engine.error)
                     self.exit_code = 1
@@ -924,7 +924,7 @@ class Daemon:
     def _watchdog(self) -> None:
         period = self.notify.watchdog_s / 2 if self.notify.watchdog_s else 1.0
         last_status = 0.0
-        while not self.shutdown.wait(period):
+        while not self.shutdown.wait(off_cycle_delay(period)):
             eng = self.engine
             cycle = eng.loop.cycle if eng else -1
             healthy = cycle > self._last_cycle  # the loop thread is cycling

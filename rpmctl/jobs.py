@@ -47,7 +47,7 @@ from .errors import ConfigError, RpmctlError, SafetyFault
 from .loop import ControlLoop, Mode, TrackingStats
 from .recorder import Recorder
 from .rig import Rig, build_rig
-from .runner import Runner
+from .runner import Runner, off_cycle_delay
 from .trajectory import Plan, check_plan, plan_trajectory
 
 log = logging.getLogger(__name__)
@@ -336,7 +336,7 @@ class ThreadedEngine(Engine):
             if progress is not None and time.monotonic() - last >= self.progress_interval_s:
                 last = time.monotonic()
                 progress(self.now)
-            time.sleep(0.005)
+            time.sleep(off_cycle_delay(0.005))  # between the loop's steps: its compute keeps the GIL
         return True
 
 

@@ -1004,9 +1004,9 @@ class Recorder:
     def _run(self) -> None:
         """Send records that waited ``max_age_s`` (the loop stopped recording, or records only
         come from other threads), at a moment the real-time loop is quiet; notice a dead writer."""
-        from .runner import loop_is_quiet
+        from .runner import loop_is_quiet, off_cycle_delay
 
-        while not self._stop.wait(self._age / 2):
+        while not self._stop.wait(off_cycle_delay(self._age / 2)):
             age = time.monotonic() - self._last_send
             if (self._q or self._pending is not None) and age >= self._age and \
                     (loop_is_quiet() or age >= 3 * self._age):

@@ -74,6 +74,7 @@ MCL_CURRENT, MCL_FUTURE = 1, 2
 # publishes here when its next deadline is (0 while it steps); :func:`loop_is_quiet` tells a
 # helper whether it may take the GIL now.
 _QUIET_UNTIL_NS: list = [None]  # None: no real-time loop cycling in this process
+_STEP_NS: list = [0]  # the period of the steps it takes now (the full rate's or the idle rate's)
 
 
 def loop_is_quiet(margin_us: float = 150.0) -> bool:
@@ -85,6 +86,26 @@ def loop_is_quiet(margin_us: float = 150.0) -> bool:
     """
     until = _QUIET_UNTIL_NS[0]
     return until is None or time.monotonic_ns() < until - margin_us * 1000.0
+
+
+def off_cycle_delay(min_s: float) -> float:
+    """Seconds from now to the middle of a cycle period at least ``min_s`` ahead; ``min_s``
+    when no real-time loop cycles in this process.
+
+    For threads of the loop's process that wake by themselves to poll (a job waiting for
+    its plan, the control socket's idle timeout, the recorder's helper): the loop steps at
+    the start of each period and sleeps through most of it, so a poll there finds the GIL
+    free; at any other phase a poll sometimes lands in the loop's compute, which then waits
+    for it through at least one switch interval (measured at 1 kHz: compute p99 87-172 us,
+    against a p50 of 28 us, with 200 polls a second in the cycle at random phase)."""
+    until, step = _QUIET_UNTIL_NS[0], _STEP_NS[0]
+    if until is None or step <= 0:
+        return min_s
+    now = time.monotonic_ns()
+    if until == 0:  # stepping now: the next step about a period after this one began
+        until = now + step
+    k = math.ceil((now + min_s * 1e9 - until) / step + 0.5)
+    return max(0.0, (until + (k - 0.5) * step - now) * 1e-9)
 
 
 @dataclass
@@ -509,6 +530,7 @@ class Runner:
                 step_ns = idle_ns if idle else period_ns
                 self._next_ns += step_ns
                 if publish:
+                    _STEP_NS[0] = step_ns
                     _QUIET_UNTIL_NS[0] = self._next_ns  # helpers may take the GIL until shortly before
                 delay = self._next_ns - mono() - spin_ns
                 if idle:

@@ -105,6 +105,18 @@ class SimDriveSpec:
     polarity: int = 0  # 0x607E as stored at power-on
 
 
+def watch_wait(now: float, last_sync: Optional[float], period_s: float, poll_s: float) -> float:
+    """How long the real-time supervision thread sleeps: a poll, stretched to the middle of a
+    SYNC period while SYNCs come (at most a period more).  The master's cycle follows each
+    SYNC (its read, compute and write); in one process with it, this thread's turn at the GIL
+    there lands in the middle of the master's compute (measured at 1 kHz: the loop's compute
+    p99 104-165 us with a 5 ms poll at any phase, 67-80 us with the thread waking every 50 ms)."""
+    if last_sync is None or not period_s > 0:
+        return poll_s
+    k = math.ceil((now + poll_s - last_sync) / period_s - 0.5)
+    return max(last_sync + (k + 0.5) * period_s - now, 0.5 * poll_s)
+
+
 @dataclass(frozen=True)
 class SimSettings:
     period_s: float
@@ -1162,7 +1174,9 @@ class SimulatedDrives:
         """Real time: supervision on the wall clock, and time goes on without SYNC (a real drive
         keeps applying its torque while the master stalls, and brakes on its own ramps)."""
         period = self.settings.period_s
-        while not self._stopping.wait(self.settings.watchdog_period_s):
+        poll = self.settings.watchdog_period_s
+        wait = poll
+        while not self._stopping.wait(wait):
             with self._lock:
                 now = time.monotonic()
                 last = self._last_sync_wall
@@ -1173,6 +1187,7 @@ class SimulatedDrives:
                     self._update_timers()
                     self._sample_encoders()
                 self._supervise(now)
+            wait = watch_wait(time.monotonic(), self._last_sync_wall, period, poll)
 
     def _supervise(self, now: float, sync_seen: bool = False) -> None:
         """Heartbeat consumer (0x1016) and SYNC supervision (0x1006 > 0, a SYNC seen).  With
