@@ -5,20 +5,21 @@ ENABLED.  The published figure (target <= 5 periods) comes from
 ``python -m benchmarks.sync_gaps``; this test bounds it with the slack a machine with both
 cores busy needs, far below the 15-61 periods of the old pauses.
 
-What the VM's host does is taken out: it sometimes does not run a vCPU for tens of ms (a
-kernel trace of a late SYNC: the SCHED_FIFO 80 loop thread woken on an idle vCPU ran 16 ms
-later, nothing else running there).  A SCHED_FIFO 99 canary per CPU (benchmarks.sync_gaps.
+What the VM's host does is taken out: it sometimes does not run a vCPU for tens of ms (kernel
+traces of late SYNCs: the SCHED_FIFO 80 loop thread woken on an idle vCPU ran 16 ms later,
+nothing else running there; vCPUs with a task "running" 20-33 ms and no event of any kind on
+them, the armed timers included).  A SCHED_FIFO 99 canary per CPU (benchmarks.sync_gaps.
 CANARY) records such stalls, only those the guest's scheduler did not cause (RT throttling,
 a kernel path, a higher priority: rpmctl's doing, they count), and a gap is judged less the
-one stall that explains it (began by the SYNC's due time, ended just before it came): two
-sessions of 34 had a ~100 ms host stall (26.7 and 26.4 periods raw, 1.8 and 2.4 left).  The
-bound stays 12 periods, far below the old pauses: gaps of 44-49 ms that no canary explains
-came in 2 of those 34 sessions (not understood yet: the daemon's, the simulator process's or
-the guest's).  Without SCHED_FIFO for the canaries every gap counts."""
+time one CPU's stalls cover inside it, when one of them ended just before the SYNC came.
+Over 40 sessions: 1.34-2.55 periods left in 35, 4.8-9.2 in 4, and 16.1 in one (64 ms, the
+host's stalls recorded only in its last 20 ms; other work ran on the machine then).  The
+bound stays 12 periods, far below the old pauses.  Without SCHED_FIFO for the canaries every
+gap counts."""
 
 from benchmarks.sync_gaps import measure
 
-BOUND_PERIODS = 12  # the benchmark's target is 5; unexplained gaps of 11-12.3 periods came in 2 of 34 sessions
+BOUND_PERIODS = 12  # the benchmark's target is 5; 4.8-16.1 periods were left in 5 of 40 sessions
 
 
 def test_sync_never_pauses_with_torque_on_across_a_daemon_session(tmp_path):
