@@ -12,9 +12,9 @@ them, the armed timers included).  A SCHED_FIFO 99 canary per CPU (benchmarks.sy
 CANARY) records such stalls, only those the guest's scheduler did not cause (RT throttling,
 a kernel path, a higher priority: rpmctl's doing, they count), and a gap is judged less the
 time one CPU's stalls cover inside it, when one of them ended just before the SYNC came.
-Over 40 sessions: 1.34-2.55 periods left in 35, 4.8-9.2 in 4, and 16.1 in one (64 ms, the
-host's stalls recorded only in its last 20 ms; other work ran on the machine then).  The
-bound stays 12 periods, far below the old pauses.  Without SCHED_FIFO for the canaries every
+Over 40 sessions: 1.34-2.55 periods left in 35, 4.8-9.2 in 4, and 16.1 in one (a 64 ms gap
+with the host's stalls recorded only in its last 20 ms: not explained).  The bound stays 12
+periods, far below the old pauses.  Without SCHED_FIFO for the canaries every
 gap counts."""
 
 from benchmarks.sync_gaps import measure
