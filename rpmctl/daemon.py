@@ -412,6 +412,13 @@ class Daemon:
         process, which imports it (jobs._warm); this process never does."""
         from . import blend  # noqa: F401  (a blended path's planning)
         from .calibration import collect, params, paths, run  # noqa: F401  (paths: a grid path's planning)
+        import numpy as np
+
+        from .runner import RunStats
+
+        # numpy imports numpy.ma at the first percentile (12 ms here): the first status request's
+        # lateness and every job's summary take them
+        RunStats().percentiles(np.arange(3.0))
 
         jobs.run_metadata("warm-up", self.profile, self.build)  # imports every library it names (ruckig, mcap, ...)
 

@@ -837,6 +837,7 @@ def test_helpers_at_or_above_the_loops_priority_are_refused_at_start(tmp_path):
 
 WARM_CHECK = r"""
 import json, sys, types
+import numpy as np
 from pathlib import Path
 from rpmctl import config as C, daemon, jobs
 from rpmctl.trajectory import check_plan, plan_trajectory
@@ -853,6 +854,8 @@ for f in sorted(Path(sys.argv[1]).glob("*.yaml")):
     check_plan(plan, g, profile.limits, profile.control.torque_limit_nm, profile.limits.task_mass_estimate_kg)
     plan.sample(0.5 * plan.duration)
     planned.append(f.name)
+from rpmctl.runner import RunStats
+RunStats(lateness_us=np.arange(10.0)).as_dict()  # a job's summary (and status's lateness): percentiles
 new = sorted(m for m in set(sys.modules) - before if getattr(sys.modules[m], "__file__", None))
 print(json.dumps({"planned": planned, "new": new}))
 """
@@ -862,8 +865,9 @@ def test_the_daemon_imports_before_its_loop_runs_every_module_a_job_plans_with(t
     """A job thread that imports a module with torque on takes the loop's GIL for the whole
     of a C extension's initialisation, or of compile() where no .pyc can be written (this
     environment's PYTHONDONTWRITEBYTECODE, a read-only install): planning every shipped
-    trajectory (line, square, blended square, ruckig, the calibration grid and circles)
-    after the daemon's warm-up imports no module from a file."""
+    trajectory (line, square, blended square, ruckig, the calibration grid and circles) and
+    a job's summary after the daemon's warm-up import no module from a file (numpy imports
+    numpy.ma at its first percentile)."""
     import rpmctl_profiles
 
     folder = Path(rpmctl_profiles.__file__).parent / "trajectories"
@@ -872,4 +876,4 @@ def test_the_daemon_imports_before_its_loop_runs_every_module_a_job_plans_with(t
     assert out.returncode == 0, out.stderr[-3000:]
     got = json.loads(out.stdout.strip().splitlines()[-1])
     assert len(got["planned"]) >= 7, got
-    assert got["new"] == [], f"imported by a job's planning after the warm-up: {got['new']}"
+    assert got["new"] == [], f"imported by a job's planning or summary after the warm-up: {got['new']}"
