@@ -58,6 +58,12 @@ from typing import Optional, Sequence
 import orjson
 from mcap.writer import CompressionType, Writer
 
+try:  # POSIX: the pipe's size (F_SETPIPE_SZ) and fill level (FIONREAD); imported here, not at a job's end
+    import fcntl
+    import termios
+except ImportError:  # pragma: no cover - elsewhere the defaults stay
+    fcntl = termios = None
+
 from .scene import SCENE_TOPIC, TF_TOPIC, encode as encode_scene, schema as foxglove_schema
 
 log = logging.getLogger(__name__)
@@ -746,9 +752,8 @@ class Recorder:
             data_r, data_w = os.pipe()
             status_r, status_w = os.pipe()
             try:
-                import fcntl
-
-                fcntl.fcntl(data_w, _F_SETPIPE_SZ, _PIPE_BYTES)
+                if fcntl is not None:
+                    fcntl.fcntl(data_w, _F_SETPIPE_SZ, _PIPE_BYTES)
             except OSError:  # the default 64 KiB then
                 pass
             try:
@@ -952,12 +957,11 @@ class Recorder:
 
     def _pipe_bytes(self) -> int:
         """Bytes in this log's pipe that the writer has not read yet."""
+        if fcntl is None:
+            return 0
         try:
-            import fcntl
-            import termios
-
             return struct.unpack("i", fcntl.ioctl(self._fd, termios.FIONREAD, b"\0\0\0\0"))[0]
-        except (OSError, ImportError):
+        except OSError:
             return 0
 
     def _file_size(self) -> int:
