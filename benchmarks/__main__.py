@@ -363,7 +363,7 @@ def bench_realtime(seconds: float, tmp: Path):
            "p99 <= 200" + ("" if fifo else " (SCHED_FIFO refused)"), lat["p99"] <= 200 if fifo else None)
     report("missed cycles", f"{s['missed_cycles']} ({lp['missed_pct']} %)", "", "<= 0.5 %", lp["missed_pct"] <= 0.5)
     stp = lp["step_us"]
-    report("compute p50 / p99 (estimate, reference, control, checks; not the HAL, not recording)", f"{cmp_['p50']} / {cmp_['p99']}", "us",
+    report("compute p50 / p99 (estimate, reference, control, checks, listeners; not the HAL, not recording)", f"{cmp_['p50']} / {cmp_['p99']}", "us",
            "p99 <= 100", cmp_["p99"] <= 100)
     report("whole step p50 / p99 incl. the HAL and the inline simulator", f"{stp['p50']} / {stp['p99']}", "us",
            note="the loopback simulator runs inside read(): its physics and frames count here")

@@ -550,7 +550,7 @@ class Daemon:
         threading.Thread(target=self._watchdog, name="sd-watchdog", daemon=True).start()
         threading.Thread(target=self._command_worker, name="commands", daemon=True).start()
         try:
-            while not self.shutdown.wait(off_cycle_delay(0.2)):
+            while not self.shutdown.wait(0.2):
                 if self.engine is not None and self.engine.error is not None:
                     log.error("the control loop failed: %s", self.engine.error)
                     self.exit_code = 1
@@ -931,7 +931,7 @@ class Daemon:
     def _watchdog(self) -> None:
         period = self.notify.watchdog_s / 2 if self.notify.watchdog_s else 1.0
         last_status = 0.0
-        while not self.shutdown.wait(off_cycle_delay(period)):
+        while not self.shutdown.wait(period):  # (not aligned to the loop's cycle: the pings keep their period)
             eng = self.engine
             cycle = eng.loop.cycle if eng else -1
             healthy = cycle > self._last_cycle  # the loop thread is cycling

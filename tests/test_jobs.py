@@ -259,10 +259,16 @@ def test_a_stopped_job_ends_cancelled_when_the_service_kills_the_worker_and_the_
         release.touch()
         assert busy.result(30) == "done"
 
-        # a report still queued when the worker shuts down (two jobs ahead of it): cancelled, and
-        # that is an abandoned report too, not a CancelledError out of the job
+        # a report still queued when the worker shuts down (three jobs ahead of it: the pool hands
+        # at most two to its process's call queue, the rest stay cancellable): cancelled, and that
+        # is an abandoned report too, not a CancelledError out of the job
+        for f in list(w._futures):  # the report abandoned above runs to its end first
+            try:
+                f.result(30)
+            except Exception:  # noqa: BLE001 - whatever it ended with
+                pass
         hold = tmp_path / "hold"
-        ahead = [w.call(_wait_for_file, k, str(hold)) for k in ("a", "b")]
+        ahead = [w.call(_wait_for_file, k, str(hold)) for k in ("a", "b", "c")]
         got = []
 
         def queued_report():
@@ -274,14 +280,15 @@ def test_a_stopped_job_ends_cancelled_when_the_service_kills_the_worker_and_the_
         r = threading.Thread(target=queued_report, daemon=True)
         r.start()
         deadline = time.monotonic() + 10
-        while len(w._futures) < 3 and time.monotonic() < deadline:
+        while len(w._futures) < 4 and time.monotonic() < deadline:
             time.sleep(0.01)
+        assert len(w._futures) == 4 and not w._futures[-1].running(), w._futures  # the report: queued
         closer = threading.Thread(target=w.close, daemon=True)
         closer.start()
         r.join(10)
         hold.touch()
         closer.join(30)
-        assert [f.result(0) for f in ahead] == ["a", "b"]
+        assert [f.result(0) for f in ahead] == ["a", "b", "c"]
         assert got and isinstance(got[0], jobs.IdentificationCancelled), got
         w = jobs.IdentifyWorker().start()
 
