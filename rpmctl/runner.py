@@ -74,7 +74,7 @@ MCL_CURRENT, MCL_FUTURE = 1, 2
 # publishes here when its next deadline is (0 while it steps); :func:`loop_is_quiet` tells a
 # helper whether it may take the GIL now.
 _QUIET_UNTIL_NS: list = [None]  # None: no real-time loop cycling in this process
-_STEP_NS: list = [0]  # the period of the steps it takes now (the full rate's or the idle rate's)
+_STEP_NS: list = [0]  # the period of its steps at the full rate; 0 at the idle rate (no torque: no alignment)
 
 
 def loop_is_quiet(margin_us: float = 150.0) -> bool:
@@ -89,8 +89,8 @@ def loop_is_quiet(margin_us: float = 150.0) -> bool:
 
 
 def off_cycle_delay(min_s: float) -> float:
-    """Seconds from now to the middle of a cycle period at least ``min_s`` ahead; ``min_s``
-    when no real-time loop cycles in this process.
+    """Seconds from now to the middle of a cycle period at least ``min_s`` ahead (at most a
+    period more); ``min_s`` when no real-time loop cycles in this process at its full rate.
 
     For threads of the loop's process that wake by themselves to poll (a job waiting for
     its plan, the control socket's idle timeout, the recorder's helper): the loop steps at
@@ -530,7 +530,7 @@ class Runner:
                 step_ns = idle_ns if idle else period_ns
                 self._next_ns += step_ns
                 if publish:
-                    _STEP_NS[0] = step_ns
+                    _STEP_NS[0] = 0 if idle else step_ns  # (at the idle rate a poll would wait up to its long period)
                     _QUIET_UNTIL_NS[0] = self._next_ns  # helpers may take the GIL until shortly before
                 delay = self._next_ns - mono() - spin_ns
                 if idle:

@@ -52,8 +52,9 @@ def test_lockstep_and_fake_clocks_publish_nothing():
 
 def test_pollers_wake_in_the_middle_of_a_cycle_period(monkeypatch):
     """off_cycle_delay: the first middle of a period at least the asked delay ahead, on the grid
-    the running loop publishes (its next step and the period of its steps; the idle rate's too);
-    the asked delay itself when nothing cycles in real time.  The loop's compute follows each
+    the running loop publishes (its next step and the period of its steps at the full rate);
+    the asked delay itself when nothing cycles in real time or the loop is at its idle rate
+    (no torque, and a long period a poll would wait out).  The loop's compute follows each
     step's start, so a poll there keeps off its GIL."""
     now = [10_000_000_000]
     monkeypatch.setattr(R.time, "monotonic_ns", lambda: now[0])
@@ -66,6 +67,9 @@ def test_pollers_wake_in_the_middle_of_a_cycle_period(monkeypatch):
         assert abs(got - expect) < 1e-9 and got >= asked, (asked, got, expect)
     R._QUIET_UNTIL_NS[0], R._STEP_NS[0] = now[0] + 3_000_000, 4_000_000  # 250 Hz, next step in 3 ms
     assert abs(R.off_cycle_delay(0.0) - 0.001) < 1e-9 and abs(R.off_cycle_delay(0.002) - 0.005) < 1e-9
+    R._STEP_NS[0] = 0  # the idle rate: the asked delay
+    assert R.off_cycle_delay(0.005) == 0.005
+    R._STEP_NS[0] = 4_000_000
     R._QUIET_UNTIL_NS[0] = 0  # stepping now: the next step about a period away
     assert abs(R.off_cycle_delay(0.005) - 0.006) < 1e-9
     for asked in (0.0, 0.001, 0.0123, 0.25):  # always a middle: half a period off the grid
