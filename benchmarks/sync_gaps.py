@@ -16,6 +16,7 @@ the gap distribution, and the largest gap less the machine's own stalls (see CAN
 from __future__ import annotations
 
 import json
+import math
 import os
 import socket
 import subprocess
@@ -99,13 +100,14 @@ print(json.dumps({"ready": True, "rt": True}), flush=True)
 d0 = run_delay()
 t0 = time.time()
 while not stop and os.getppid() == parent:
+    ts = time.time()
+    if ts - t0 > 0.002:  # the vCPU stalled while this loop ran (from its wake-up to its sleep)
+        stalls.append((t0, ts))
     time.sleep(0.001)
     t1 = time.time()
     d1 = run_delay()
-    # from the last wake-up, not from the sleep: a stall of the vCPU while this loop itself runs
-    # (between its wake-up and its next sleep) counts too
-    if t1 - t0 > 0.003 and d1 - d0 < 0.0005:
-        stalls.append((t0 + 0.001, t1))
+    if t1 - ts > 0.003 and d1 - d0 < 0.0005:  # a wake-up more than 2 ms late, not kept waiting
+        stalls.append((ts + 0.001, t1))
     t0, d0 = t1, d1
 print(json.dumps({"rt": True, "stalls": stalls}), flush=True)
 """
@@ -143,25 +145,86 @@ class Canaries:
                 self.stalls[cpu] = []
         self.procs = []
 
-    def excused(self, t_prev: float, t: float, period_s: float) -> float:
-        """How much of the SYNC gap (t_prev, t] the host's stalls explain: on one CPU, the time
-        its stalls overlap the gap, provided one of them ended within 1.5 periods before the
-        SYNC came (that stall is what held the SYNC back); the best CPU's.  What the stalls do
-        not cover stays the daemon's: the time before the first of them began (a loop already
-        late when the host took its vCPU), between them and after them.
+    def excused(self, t_prev: float, t: float, period_s: float, cpus=None) -> float:
+        """How much of the SYNC gap (t_prev, t] the host's stalls explain: on a CPU the loop
+        thread was seen on in the gap (``cpus``; any CPU when not known), the run of stalls that
+        ended within 1.5 periods before the SYNC came (that one held it back), with the stalls
+        before it that follow one another by less than a period; their overlap with the gap,
+        the best CPU's.  The holes between the stalls of the run, and all before the run began,
+        stay the daemon's: a loop already late when the host took its vCPU, a pause of its own
+        on another CPU, a stall long before the SYNC.
 
-        (Until this round a single stall had to begin by the time the SYNC was due, with half a
-        period's slack, or nothing was excused.  A kernel trace of a 45 ms gap that rule left
-        unexplained showed the loop thread woken on time and kept off its vCPU 4 ms by a run of
-        short host stalls, timer interrupts arriving in a batch (the canary's run_delay grew by
-        1.4 ms there, so that part was not recorded as the host's), then 33 ms of the vCPU not
-        running at all: no event of any kind on it, the armed 1 ms canary timer included.)"""
+        (Until this round a single stall had to begin by the time the SYNC was due, or nothing
+        was excused.  A kernel trace of a 45 ms gap that rule left unexplained showed the loop
+        thread woken on time, kept off its vCPU 4 ms by short host stalls (timer interrupts
+        arriving in a batch; the canary's run_delay grew by 1.4 ms there, so that part was not
+        recorded as the host's), then 33 ms of that vCPU not running at all: no event of any kind
+        on it, the armed 1 ms canary timer included.)"""
         best = 0.0
-        for intervals in self.stalls.values():
-            if not any(t_prev < b <= t and b >= t - 1.5 * period_s for a, b in intervals):
+        for cpu, intervals in self.stalls.items():
+            if cpus is not None and cpu not in cpus:
                 continue
-            best = max(best, sum(max(0.0, min(b, t) - max(a, t_prev)) for a, b in intervals))
+            inside = sorted((a, b) for a, b in intervals if b > t_prev and a < t)
+            if not inside or not inside[-1][1] >= t - 1.5 * period_s:
+                continue
+            k = len(inside) - 1
+            while k > 0 and inside[k][0] - inside[k - 1][1] < period_s:
+                k -= 1
+            best = max(best, sum(min(b, t) - max(a, t_prev) for a, b in inside[k:]))
         return best
+
+
+class LoopCpu:
+    """Where the daemon's loop thread (its SCHED_FIFO 80 thread) runs: its CPU from
+    /proc/<pid>/task/<tid>/stat (field 39), sampled every millisecond from a thread here
+    (observation only); ``seen(a, b)``: the CPUs it was on in [a, b], None when unknown."""
+
+    def __init__(self, pid: int, priority: int = 80):
+        self.path = None
+        for tid in sorted(os.listdir(f"/proc/{pid}/task"), key=int):
+            try:
+                f = open(f"/proc/{pid}/task/{tid}/stat").read().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            if int(f[38]) == os.SCHED_FIFO and int(f[37]) == priority:
+                self.path = f"/proc/{pid}/task/{tid}/stat"
+                break
+        self.samples: list[tuple[float, int]] = []
+        self._stop = threading.Event()
+        self._t = threading.Thread(target=self._run, daemon=True)
+        if self.path is not None:
+            self._t.start()
+
+    def _run(self) -> None:
+        try:
+            f = open(self.path)
+        except OSError:
+            return
+        last = None
+        while not self._stop.wait(0.001):
+            try:
+                f.seek(0)
+                cpu = int(f.read().rsplit(")", 1)[1].split()[36])
+            except (OSError, ValueError, IndexError):
+                return
+            if cpu != last:
+                self.samples.append((time.time(), cpu))
+                last = cpu
+
+    def close(self) -> None:
+        self._stop.set()
+        if self._t.is_alive():
+            self._t.join(2)
+
+    def seen(self, a: float, b: float):
+        if not self.samples:
+            return None
+        out = set()
+        for k, (t, cpu) in enumerate(self.samples):
+            end = self.samples[k + 1][0] if k + 1 < len(self.samples) else math.inf
+            if t <= b and end >= a:
+                out.add(cpu)
+        return out or None
 
 
 def _quantile(sorted_values, q: float, period_s: float):
@@ -170,7 +233,8 @@ def _quantile(sorted_values, q: float, period_s: float):
     return round(sorted_values[min(n - 1, int(q * n))] / period_s, 2) if n else None
 
 
-def analyse(frames, period_s: float, nodes=(1, 2, 3), canaries: "Canaries | None" = None) -> dict:
+def analyse(frames, period_s: float, nodes=(1, 2, 3), canaries: "Canaries | None" = None,
+            loop_cpu: "LoopCpu | None" = None) -> dict:
     """Largest SYNC gap while any drive was OPERATION ENABLED (by its last TPDO statusword)."""
     from rpmctl_hal import cia402
 
@@ -205,11 +269,15 @@ def analyse(frames, period_s: float, nodes=(1, 2, 3), canaries: "Canaries | None
            "frames": len(frames)}
     if canaries is not None and canaries.rt:
         # each gap less the one host stall that explains it (Canaries.excused): what the machine does not explain
-        rest = [(g - canaries.excused(t - g, t, period_s), g, t) for g, t in zip(gaps_raw, times)]
+        def seen(a, b):
+            return loop_cpu.seen(a - 0.001, b) if loop_cpu is not None else None
+
+        rest = [(g - canaries.excused(t - g, t, period_s, seen(t - g, t)), g, t) for g, t in zip(gaps_raw, times)]
         r, g, t = max(rest, default=(0.0, 0.0, None))
         all_stalls = [y - x for iv in canaries.stalls.values() for x, y in iv]
         adjusted = [(gg, rr) for rr, gg, tt in rest if rr < gg]
-        worst_left = worst[0] - canaries.excused(worst[1] - worst[0], worst[1], period_s) if n else 0.0
+        worst_left = (worst[0] - canaries.excused(worst[1] - worst[0], worst[1], period_s,
+                                                  seen(worst[1] - worst[0], worst[1]))) if n else 0.0
         out.update(max_unexplained_gap_periods=round(r / period_s, 2),
                    p999_unexplained_periods=_quantile(sorted(x[0] for x in rest), 0.999, period_s),
                    unexplained_worst={"raw_periods": round(g / period_s, 1), "unexplained_periods": round(r / period_s, 2),
@@ -262,6 +330,7 @@ def measure(tmp: Path, *, slow_client: bool = False, max_stall_s: float | None =
     daemon = None
     sniffer = None
     canaries = None
+    loop_cpu = None
     try:
         canaries = Canaries()
         if "ready" not in sim.stdout.readline():
@@ -287,6 +356,7 @@ def measure(tmp: Path, *, slow_client: bool = False, max_stall_s: float | None =
         daemon = subprocess.Popen(RPMCTL + ["serve", "--config", str(cfg)], cwd=ROOT, env=env,
                                   stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
         wait_ready(sock, 60.0)
+        loop_cpu = LoopCpu(daemon.pid)  # (its loop thread exists once the socket is ready)
         line = (ROOT / "profiles/trajectories/line.yaml").read_text()
         results = {}
         t0 = time.monotonic()
@@ -323,7 +393,10 @@ def measure(tmp: Path, *, slow_client: bool = False, max_stall_s: float | None =
         end(sim)
         if canaries is not None:
             canaries.close()
-    out = analyse(sniffer.frames, 1.0 / RATE_HZ, canaries=canaries)
+        if loop_cpu is not None:
+            loop_cpu.close()
+    out = analyse(sniffer.frames, 1.0 / RATE_HZ, canaries=canaries, loop_cpu=loop_cpu)
+    out["loop_cpu_changes"] = len(loop_cpu.samples) if loop_cpu is not None and loop_cpu.path else None
     out["worst_at"] = [(g, _phase_of(t, marks)) for g, t in out["worst_at"]]
     if out["unexplained_worst"] is not None and out["unexplained_worst"]["t"] is not None:
         out["unexplained_worst"]["t"] = _phase_of(out["unexplained_worst"]["t"], marks)

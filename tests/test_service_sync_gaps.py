@@ -36,44 +36,48 @@ def test_sync_never_pauses_with_torque_on_across_a_daemon_session(tmp_path):
 
 
 def test_a_gap_is_excused_only_by_the_host_stalls_that_held_the_sync_back():
-    """benchmarks.sync_gaps.analyse on made-up frames at 250 Hz with a drive enabled: the part
-    of a gap a CPU's stalls cover is taken out when one of them ended just before the SYNC came
-    (wherever the first began: a loop late when the host took its vCPU keeps that lateness);
-    a stall that ended long before the SYNC explains nothing; a gap without a stall counts whole."""
-    from benchmarks.sync_gaps import Canaries, analyse
+    """benchmarks.sync_gaps: of a gap, only the run of one CPU's stalls that ended just before
+    the SYNC came is taken out (stalls less than a period apart; the holes stay the daemon's),
+    and only on a CPU the loop thread was seen on in the gap when that is known; a stall long
+    before the SYNC, or on the other CPU while the loop paused on its own, explains nothing."""
+    from benchmarks.sync_gaps import Canaries, LoopCpu, analyse
 
     p = 0.004
-    enabled = (0x0027).to_bytes(2, "little") + bytes(6)  # statusword OPERATION ENABLED
-    t, frames = 100.0, []
-
-    def sync_at(when):
-        frames.append((when, 0x181, enabled))
-        frames.append((when + 1e-5, 0x080, b""))
-
-    for k in range(100):
-        sync_at(t + k * p)
-    t = 100.0 + 99 * p
-    gaps = {}
-    for name, length in (("stalled", 0.045), ("fragments", 0.030), ("early", 0.040), ("none", 0.032)):
-        t += length
-        sync_at(t)
-        gaps[name] = t + 1e-5
-        for k in range(1, 50):
-            sync_at(t + k * p)
-        t += 49 * p
     c = Canaries.__new__(Canaries)
     c.rt, c.procs = True, []
-    c.stalls = {
-        0: [(gaps["stalled"] - 0.036, gaps["stalled"] - 0.0035)],  # began 9 ms into the gap, ended 3.5 ms before
-        1: [(gaps["fragments"] - 0.026, gaps["fragments"] - 0.016), (gaps["fragments"] - 0.015, gaps["fragments"] - 0.002),
-            (gaps["early"] - 0.038, gaps["early"] - 0.020)],  # ended 20 ms (5 periods) before its SYNC
-    }
-    length = {"stalled": 0.045, "fragments": 0.030, "early": 0.040, "none": 0.032}
-    rest = {name: (length[name] - c.excused(end - length[name], end, p)) / p for name, end in gaps.items()}
-    assert abs(rest["stalled"] - (0.045 - 0.0325) / p) < 0.01, rest  # 9 ms before + 3.5 ms after it
-    assert abs(rest["fragments"] - (0.030 - 0.023) / p) < 0.01, rest  # both fragments of CPU 1 taken out
-    assert abs(rest["early"] - 0.040 / p) < 0.01, rest
-    assert abs(rest["none"] - 0.032 / p) < 0.01, rest
-    r = analyse(frames, p, canaries=c)
-    assert r["max_unexplained_gap_periods"] == round(0.040 / p, 2), r  # the early stall's gap, whole
-    assert r["unexplained_worst"]["raw_periods"] == 10.0 and r["max_gap_periods"] == round(0.045 / p, 2), r
+    T = 100.0  # each case: a gap (T, T + length]
+
+    def rest(length, stalls, cpus=None):
+        c.stalls = {cpu: [(T + a, T + b) for a, b in iv] for cpu, iv in stalls.items()}
+        return round((length - c.excused(T, T + length, p, cpus)) / p, 3)
+
+    # one stall that began 9 ms into a 45 ms gap and ended 3.5 ms before the SYNC: 12.5 ms left
+    assert rest(0.045, {0: [(0.009, 0.0415)]}) == 3.125
+    # a run of stalls (1 ms apart) ending 2 ms before the SYNC: both out; 7 ms left
+    assert rest(0.030, {1: [(0.004, 0.014), (0.015, 0.028)]}) == 1.75
+    # a stall right after the previous SYNC, 40 ms of running, a 3 ms stall at the end: only the last
+    assert rest(0.064, {0: [(0.0, 0.020), (0.060, 0.063)]}) == 15.25
+    # a stall that ended 20 ms (5 periods) before its SYNC: nothing
+    assert rest(0.040, {1: [(0.002, 0.020)]}) == 10.0
+    # the loop paused 56 ms on CPU 0 while CPU 1 stalled 30 ms up to 2 ms before the SYNC:
+    # with the loop seen only on CPU 0, nothing; unknown, the other CPU's stall is taken out
+    assert rest(0.056, {1: [(0.024, 0.054)]}, cpus={0}) == 14.0
+    assert rest(0.056, {1: [(0.024, 0.054)]}) == 6.5
+    assert rest(0.056, {1: [(0.024, 0.054)]}, cpus={0, 1}) == 6.5
+
+    lc = LoopCpu.__new__(LoopCpu)
+    lc.samples = [(99.0, 1), (T + 0.010, 0)]  # moved to CPU 0 10 ms into the gap
+    assert lc.seen(T, T + 0.056) == {0, 1} and lc.seen(T + 0.02, T + 0.05) == {0}
+    # analyse() on made-up frames at 250 Hz with a drive enabled: the same rule per gap
+    enabled = (0x0027).to_bytes(2, "little") + bytes(6)  # statusword OPERATION ENABLED
+    frames = []
+    for k in range(60):
+        frames += [(T - 0.2 + k * p, 0x181, enabled), (T - 0.2 + k * p + 1e-5, 0x080, b"")]
+    frames = [f for f in frames if f[0] <= T + 2e-5]
+    frames += [(T + 0.056, 0x181, enabled), (T + 0.056 + 1e-5, 0x080, b"")]
+    c.stalls = {1: [(T + 0.024, T + 0.054)]}
+    lc.samples = [(99.0, 0)]
+    r = analyse(frames, p, canaries=c, loop_cpu=lc)
+    assert r["max_gap_periods"] == 14.0 and r["max_unexplained_gap_periods"] == 14.0, r
+    lc.samples = [(99.0, 1)]
+    assert analyse(frames, p, canaries=c, loop_cpu=lc)["max_unexplained_gap_periods"] == 6.5

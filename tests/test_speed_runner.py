@@ -53,9 +53,9 @@ def test_lockstep_and_fake_clocks_publish_nothing():
 def test_pollers_wake_in_the_middle_of_a_cycle_period(monkeypatch):
     """off_cycle_delay: the first middle of a period at least the asked delay ahead, on the grid
     the running loop publishes (its next step and the period of its steps at the full rate);
-    the asked delay itself when nothing cycles in real time or the loop is at its idle rate
-    (no torque, and a long period a poll would wait out).  The loop's compute follows each
-    step's start, so a poll there keeps off its GIL."""
+    the asked delay itself when nothing cycles in real time or the step period published is 0
+    (what the runner publishes at its idle rate: no torque, and a long period a poll would wait
+    out).  The loop's compute follows each step's start, so a poll there keeps off its GIL."""
     now = [10_000_000_000]
     monkeypatch.setattr(R.time, "monotonic_ns", lambda: now[0])
     monkeypatch.setattr(R, "_QUIET_UNTIL_NS", [None])
