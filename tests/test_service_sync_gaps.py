@@ -11,15 +11,17 @@ nothing else running there; vCPUs with a task "running" 20-33 ms and no event of
 them, the armed timers included).  A SCHED_FIFO 99 canary per CPU (benchmarks.sync_gaps.
 CANARY) records such stalls, only those the guest's scheduler did not cause (RT throttling,
 a kernel path, a higher priority: rpmctl's doing, they count), and a gap is judged less the
-time one CPU's stalls cover inside it, when one of them ended just before the SYNC came.
-Over 40 sessions: 1.34-2.55 periods left in 35, 4.8-9.2 in 4, and 16.1 in one (a 64 ms gap
-with the host's stalls recorded only in its last 20 ms: not explained).  The bound stays 12
-periods, far below the old pauses.  Without SCHED_FIFO for the canaries every
-gap counts."""
+run of stalls that ended just before its SYNC, on a CPU the loop thread was seen on in the
+gap (benchmarks.sync_gaps.Canaries.excused).  Over 70 sessions of this round (60 of them
+before the loop's CPU was sampled): 1.3-2.7 periods left in 62, 4.5-9.5 in 5, 10.3-11.4 in 3;
+the largest raw gaps 11-27 periods.  The bound stays 12, which none of the 70 passed; the gaps
+left at 10-11 periods are not explained (one: the loop thread on a CPU whose canary ran on
+time for 16 ms of it: the daemon's, its other threads' or the guest kernel's).  Without
+SCHED_FIFO for the canaries every gap counts."""
 
 from benchmarks.sync_gaps import measure
 
-BOUND_PERIODS = 12  # the benchmark's target is 5; 4.8-16.1 periods were left in 5 of 40 sessions
+BOUND_PERIODS = 12  # the benchmark's target is 5; up to 11.4 periods were left in 70 sessions
 
 
 def test_sync_never_pauses_with_torque_on_across_a_daemon_session(tmp_path):
