@@ -101,13 +101,14 @@ d0 = run_delay()
 t0 = time.time()
 while not stop and os.getppid() == parent:
     ts = time.time()
-    if ts - t0 > 0.002:  # the vCPU stalled while this loop ran (from its wake-up to its sleep)
-        stalls.append((t0, ts))
     time.sleep(0.001)
     t1 = time.time()
     d1 = run_delay()
-    if t1 - ts > 0.003 and d1 - d0 < 0.0005:  # a wake-up more than 2 ms late, not kept waiting
-        stalls.append((ts + 0.001, t1))
+    if d1 - d0 < 0.0005:  # not kept waiting since the last wake-up (RT throttling would show here)
+        if ts - t0 > 0.002:  # the vCPU stalled while this loop ran (from its wake-up to its sleep)
+            stalls.append((t0, ts))
+        if t1 - ts > 0.003:  # a wake-up more than 2 ms late
+            stalls.append((ts + 0.001, t1))
     t0, d0 = t1, d1
 print(json.dumps({"rt": True, "stalls": stalls}), flush=True)
 """
@@ -175,9 +176,10 @@ class Canaries:
 
 
 class LoopCpu:
-    """Where the daemon's loop thread (its SCHED_FIFO 80 thread) runs: its CPU from
-    /proc/<pid>/task/<tid>/stat (field 39), sampled every millisecond from a thread here
-    (observation only); ``seen(a, b)``: the CPUs it was on in [a, b], None when unknown."""
+    """Where the daemon's loop thread (its SCHED_FIFO 80 thread) runs, or last ran while it
+    sleeps: its CPU from /proc/<pid>/task/<tid>/stat (field 39), sampled every millisecond
+    from a thread here (observation only); ``seen(a, b)``: the CPUs it was on in [a, b], None
+    when unknown."""
 
     def __init__(self, pid: int, priority: int = 80):
         self.path = None

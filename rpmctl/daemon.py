@@ -410,10 +410,10 @@ class Daemon:
         hook saw calibration.paths first imported by a calibrate's job thread with torque on).
         scipy.optimize is not among them: the identification and its report run in the worker
         process, which imports it (jobs._warm); this process never does."""
-        from . import blend  # noqa: F401  (a blended path's planning)
-        from .calibration import collect, params, paths, run  # noqa: F401  (paths: a grid path's planning)
         import numpy as np
 
+        from . import blend  # noqa: F401  (a blended path's planning)
+        from .calibration import collect, params, paths, run  # noqa: F401  (paths: a grid path's planning)
         from .runner import RunStats
 
         # numpy imports numpy.ma at the first percentile (12 ms here): the first status request's

@@ -96,8 +96,11 @@ def off_cycle_delay(min_s: float) -> float:
     its plan, the control socket's idle timeout, the recorder's helper): the loop steps at
     the start of each period and sleeps through most of it, so a poll there finds the GIL
     free; at any other phase a poll sometimes lands in the loop's compute, which then waits
-    for it through at least one switch interval (measured at 1 kHz: compute p99 87-172 us,
-    against a p50 of 28 us, with 200 polls a second in the cycle at random phase)."""
+    for it through at least one switch interval.  (Measured at 1 kHz by the threads' CPU
+    clocks, a job's engine polling 200 times a second at any phase: of 289 steps with a
+    compute above 100 us, 29 had another thread of the process run in them; the rest were
+    the loop thread itself running slower.  With the polls aligned the compute p99 was 71-92
+    us in seven 33-36 s runs, without 66-139 us in four: not distinguishable from the noise.)"""
     until, step = _QUIET_UNTIL_NS[0], _STEP_NS[0]
     if until is None or step <= 0:
         return min_s

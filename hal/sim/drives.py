@@ -109,8 +109,9 @@ def watch_wait(now: float, last_sync: Optional[float], period_s: float, poll_s: 
     """How long the real-time supervision thread sleeps: a poll, stretched to the middle of a
     SYNC period while SYNCs come (at most a period more).  The master's cycle follows each
     SYNC (its read, compute and write); in one process with it, this thread's turn at the GIL
-    there lands in the middle of the master's compute (measured at 1 kHz: the loop's compute
-    p99 104-165 us with a 5 ms poll at any phase, 67-80 us with the thread waking every 50 ms)."""
+    there would land in the middle of the master's compute.  (Whether it shows in the loop's
+    compute p99 at 1 kHz was not measurable here beside the machine's own noise: 117-173 us with
+    this thread waking every 50 ms instead, 87-127 us with it aligned, three runs each.)"""
     if last_sync is None or not period_s > 0:
         return poll_s
     k = math.ceil((now + poll_s - last_sync) / period_s - 0.5)
