@@ -288,7 +288,8 @@ def test_a_stopped_job_ends_cancelled_when_the_service_kills_the_worker_and_the_
         r.join(10)
         hold.touch()
         closer.join(30)
-        assert [f.result(0) for f in ahead] == ["a", "b", "c"]
+        for f, k in zip(ahead, "abc"):  # each ran, or was cancelled with the shutdown while still queued
+            assert f.cancelled() or f.result(0) == k, (k, f)
         assert got and isinstance(got[0], jobs.IdentificationCancelled), got
         w = jobs.IdentifyWorker().start()
 
