@@ -270,7 +270,7 @@ def analyse(frames, period_s: float, nodes=(1, 2, 3), canaries: "Canaries | None
            "p999_periods": pct(99.9), "gaps_over_5_periods": sum(1 for g in gaps if g > 5 * period_s),
            "frames": len(frames)}
     if canaries is not None and canaries.rt:
-        # each gap less the one host stall that explains it (Canaries.excused): what the machine does not explain
+        # each gap less the run of host stalls that held its SYNC back on the loop's CPU (Canaries.excused): what the machine does not explain
         def seen(a, b):
             return loop_cpu.seen(a - 0.001, b) if loop_cpu is not None else None
 
