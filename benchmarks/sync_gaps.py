@@ -242,7 +242,6 @@ def analyse(frames, period_s: float, nodes=(1, 2, 3), canaries: "Canaries | None
 
     state = {n: None for n in nodes}
     last_sync = None
-    gaps = []
     gaps_raw, times = [], []
     worst = (0.0, None)
     for t, cid, data in sorted(frames, key=lambda f: f[0]):
@@ -252,13 +251,12 @@ def analyse(frames, period_s: float, nodes=(1, 2, 3), canaries: "Canaries | None
             enabled = any(s is cia402.State.OPERATION_ENABLED for s in state.values())
             if last_sync is not None and enabled:
                 g = t - last_sync
-                gaps.append(g)
                 gaps_raw.append(g)
                 times.append(t)
                 if g > worst[0]:
                     worst = (g, t)
             last_sync = t
-    gaps.sort()
+    gaps = sorted(gaps_raw)
     n = len(gaps)
 
     def pct(p):
@@ -278,8 +276,7 @@ def analyse(frames, period_s: float, nodes=(1, 2, 3), canaries: "Canaries | None
         r, g, t = max(rest, default=(0.0, 0.0, None))
         all_stalls = [y - x for iv in canaries.stalls.values() for x, y in iv]
         adjusted = [(gg, rr) for rr, gg, tt in rest if rr < gg]
-        worst_left = (worst[0] - canaries.excused(worst[1] - worst[0], worst[1], period_s,
-                                                  seen(worst[1] - worst[0], worst[1]))) if n else 0.0
+        worst_left = next((rr for rr, gg, tt in rest if tt == worst[1]), 0.0)  # the largest raw gap's, already judged
         out.update(max_unexplained_gap_periods=round(r / period_s, 2),
                    p999_unexplained_periods=_quantile(sorted(x[0] for x in rest), 0.999, period_s),
                    unexplained_worst={"raw_periods": round(g / period_s, 1), "unexplained_periods": round(r / period_s, 2),

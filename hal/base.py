@@ -23,6 +23,7 @@ from __future__ import annotations
 import abc
 import importlib
 import logging
+import math
 import threading
 import time
 from typing import Any, Optional, Union
@@ -31,6 +32,16 @@ from .errors import HalConfigError, HalError, HalOperationError, HalTimeoutError
 from .types import ZERO_COMMAND, JointCommand, JointState, Lifecycle
 
 log = logging.getLogger(__name__)
+
+
+def mid_period_delay(now: float, anchor: float, period: float, at_least: float) -> float:
+    """Seconds from ``now`` to the first middle of a period of the grid ``anchor + k * period``
+    that is at least ``at_least`` ahead (so at most a period more): where a thread that polls
+    beside a cyclic one keeps out of its cycle's work (the master's loop, the simulated
+    drives' SYNC handling)."""
+    k = math.ceil((now + at_least - anchor) / period - 0.5)
+    return max(at_least, anchor + (k + 0.5) * period - now)
+
 
 # backend name -> (module, class)
 BACKENDS: dict[str, tuple[str, str]] = {

@@ -995,21 +995,8 @@ class IdentifyWorker:
         ``stop`` flag set meanwhile abandons it (IdentificationCancelled), as it does the
         identification: a stopped job writes no calibrated profile."""
         fut = self._submit(_report_in_worker, args, kwargs)
-        while True:
-            try:
-                return fut.result(timeout=0.1)
-            except cf.TimeoutError:
-                pass
-            except cf.CancelledError:  # cancelled while queued: the worker's shutdown
-                raise IdentificationCancelled("identification report abandoned before it started") from None
-            except BrokenProcessPool as err:
-                if stop is not None and stop.is_set():
-                    raise IdentificationCancelled("identification report abandoned: the job was stopped and "
-                                                  "its worker closed") from err
-                raise
-            if stop is not None and stop.is_set():
-                fut.cancel()  # (if still queued; a report that runs is short and harmless)
-                raise IdentificationCancelled("identification report abandoned: the job was stopped")
+        # (on a stop: cancelled if still queued; a report that runs is short and harmless)
+        return _wait_for(fut, "identification report", stop, on_stop=fut.cancel)
 
     def _submit(self, fn: Callable, *args) -> cf.Future:
         with self._lock:
@@ -1056,6 +1043,32 @@ class IdentifyWorker:
         self._ex.shutdown(wait=True, cancel_futures=True)
 
 
+def _wait_for(fut: cf.Future, what: str, stop=None, *, on_poll: Optional[Callable[[], None]] = None,
+              on_stop: Callable[[], None] = lambda: None):
+    """``fut``'s result from the identification worker, polled every 0.1 s (``on_poll`` after
+    each poll, the last included).  A ``stop`` flag set meanwhile abandons it (``on_stop()``,
+    then IdentificationCancelled), and so does the worker's shutdown: a cancellation while
+    queued, or the pool broken by close(kill=True) after the job's stop (the service going
+    down); a pool broken otherwise is raised as it is."""
+    while True:
+        try:
+            return fut.result(timeout=0.1)
+        except cf.TimeoutError:
+            pass
+        except cf.CancelledError:  # cancelled while queued (cancel(), or the worker's shutdown)
+            raise IdentificationCancelled(f"{what} abandoned before it started") from None
+        except BrokenProcessPool as err:  # the worker was terminated: close(kill=True)
+            if stop is not None and stop.is_set():
+                raise IdentificationCancelled(f"{what} abandoned: the job was stopped and its worker closed") from err
+            raise
+        finally:
+            if on_poll is not None:
+                on_poll()
+        if stop is not None and stop.is_set():
+            on_stop()
+            raise IdentificationCancelled(f"{what} abandoned: the job was stopped")
+
+
 class PendingIdentification:
     """An identification running in the worker (started as soon as the calibration readings
     are in, while the validation path is driven: it needs only the former)."""
@@ -1069,29 +1082,18 @@ class PendingIdentification:
     def result(self, progress: Optional[Callable] = None, stop=None):
         """(Identification, seconds) once it is done, DE progress as it goes; a ``stop`` flag
         set meanwhile (``is_set()``) abandons it: IdentificationCancelled."""
-        last = None
-        while True:
-            try:
-                ident, seconds, self.started = self._fut.result(timeout=0.1)
-                return ident, seconds
-            except cf.TimeoutError:
-                pass
-            except cf.CancelledError:  # cancelled while queued (cancel(), or the worker's shutdown)
-                raise IdentificationCancelled("identification abandoned before it started") from None
-            except BrokenProcessPool as err:  # the worker was terminated: close(kill=True)
-                if stop is not None and stop.is_set():  # by the service going down after this job's stop
-                    raise IdentificationCancelled("identification abandoned: the job was stopped and its "
-                                                  "worker closed") from err
-                raise
-            finally:
-                if progress is not None:
-                    now = self.worker.latest(self.job)
-                    if now is not None and now != last:
-                        last = now
-                        progress(*now)
-            if stop is not None and stop.is_set():
-                self.cancel(wait_s=0.0)
-                raise IdentificationCancelled("identification abandoned: the job was stopped")
+        last = [None]
+
+        def poll():
+            now = self.worker.latest(self.job)
+            if now is not None and now != last[0]:
+                last[0] = now
+                progress(*now)
+
+        ident, seconds, self.started = _wait_for(self._fut, "identification", stop,
+                                                 on_poll=poll if progress is not None else None,
+                                                 on_stop=lambda: self.cancel(wait_s=0.0))
+        return ident, seconds
 
     def cancel(self, wait_s: float = 10.0) -> None:
         """Abandon it: the worker stops at its next generation (its refinement, if running,

@@ -59,6 +59,7 @@ from dataclasses import dataclass, field
 from typing import Callable, Optional
 
 import numpy as np
+from rpmctl_hal.base import mid_period_delay
 
 from .errors import ConfigError
 
@@ -107,8 +108,7 @@ def off_cycle_delay(min_s: float) -> float:
     now = time.monotonic_ns()
     if until == 0:  # stepping now: the next step about a period after this one began
         until = now + step
-    k = math.ceil((now + min_s * 1e9 - until) / step + 0.5)
-    return max(0.0, (until + (k - 0.5) * step - now) * 1e-9)
+    return mid_period_delay(now * 1e-9, until * 1e-9, step * 1e-9, min_s)
 
 
 @dataclass

@@ -45,6 +45,7 @@ import numpy as np
 from canopen.sdo import SdoAbortedError
 
 from .. import cia402
+from ..base import mid_period_delay
 from ..canopen import pdo
 from ..canopen.commission import import_od_cached
 from ..units import JointUnits
@@ -114,8 +115,7 @@ def watch_wait(now: float, last_sync: Optional[float], period_s: float, poll_s: 
     this thread waking every 50 ms instead, 87-127 us with it aligned, three runs each.)"""
     if last_sync is None or not period_s > 0:
         return poll_s
-    k = math.ceil((now + poll_s - last_sync) / period_s - 0.5)
-    return max(last_sync + (k + 0.5) * period_s - now, 0.5 * poll_s)
+    return mid_period_delay(now, last_sync, period_s, poll_s)
 
 
 @dataclass(frozen=True)
