@@ -11,6 +11,7 @@ import can
 import pytest
 
 from rpmctl.errors import ConfigError
+from rpmctl import runner as R
 from rpmctl.loop import ControlLoop, Mode
 from rpmctl.rig import build_rig
 from rpmctl.runner import Runner
@@ -98,8 +99,12 @@ def test_an_enable_from_idle_restores_sync_supervision_first(machine, profile):
     rig, loop, runner, spy = machine
     period_us = int(round(profile.period_s * 1e6))
     st = {"t_idle": None, "t_req": None, "t_hold": None, "enabled_1006": set()}
+    # what the runner publishes for the process's pollers (runner.off_cycle_delay), as each cycle
+    # ran: the step period at the full rate, 0 at the idle rate (a poll is not stretched to it)
+    published = set()
 
     def until():
+        published.add((runner.idle, R._STEP_NS[0]))
         now = time.monotonic()
         if any(s is not S.SWITCH_ON_DISABLED for s in rig.sim.states()):
             st["enabled_1006"].add(tuple(d.sync_period_us for d in rig.sim.drives))
@@ -123,6 +128,7 @@ def test_an_enable_from_idle_restores_sync_supervision_first(machine, profile):
     t_dis = [None]
 
     def until2():
+        published.add((runner.idle, R._STEP_NS[0]))
         if t_dis[0] is None and loop.mode is Mode.HOLD and time.monotonic() - st["t_hold"] > 0.3:
             loop.request_disable(runner.now)
             t_dis[0] = time.monotonic()
@@ -130,6 +136,7 @@ def test_an_enable_from_idle_restores_sync_supervision_first(machine, profile):
 
     runner.run(until2, max_s=10.0)
     assert loop.mode is Mode.IDLE and loop.fault is None and runner.stats.idle_entries == 2
+    assert published == {(False, int(round(profile.period_s * 1e9))), (True, 0)}, published
     for d in rig.sim.drives:
         assert not d.sync_lost and not d.hb_lost
 
