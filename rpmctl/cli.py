@@ -168,6 +168,9 @@ def build_parser() -> argparse.ArgumentParser:
     _add_profile(p)
     p.add_argument("--listen", default="127.0.0.1:29536", metavar="HOST:PORT",
                    help="socketcand-protocol server address (loopback)")
+    p.add_argument("--wire", metavar="PATH",
+                   help="also serve the bus on this Unix socket, in binary frames, for python-can's interface "
+                        "rpmctl-sim (profile bus: interface rpmctl-sim, channel PATH)")
     p.add_argument("--fault", action="append", default=[], metavar="SPEC")
     p.add_argument("--rt-priority", type=_int_in(0, 98), default=70, metavar="N",
                    help="SCHED_FIFO priority of the simulator's threads when permitted (0..98, default 70; "

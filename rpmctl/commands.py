@@ -741,6 +741,12 @@ def cmd_sim(args) -> int:
         hub = SocketcandHub((host or "127.0.0.1", int(port))).start()
     except (ValueError, OSError) as err:
         raise ConfigError(f"--listen {args.listen}: {err}") from None
+    if getattr(args, "wire", None):
+        try:
+            hub.serve_wire(args.wire)
+        except OSError as err:
+            hub.stop()
+            raise ConfigError(f"--wire {args.wire}: {err.strerror or err}") from None
     try:
         script = FaultScript(FaultEvent.parse(s) for s in args.fault)
     except ValueError as err:
@@ -758,7 +764,8 @@ def cmd_sim(args) -> int:
         # a full collection (tens of ms in a large heap, every thread stopped) scans only what came later
         gc.collect()
         gc.freeze()
-        print(f"rpmctl sim: {build.name} on socketcand {hub.address[0]}:{hub.port} channel can0 "
+        wire = f" and rpmctl-sim {hub.wire_path}" if hub.wire_path else ""
+        print(f"rpmctl sim: {build.name} on socketcand {hub.address[0]}:{hub.port} channel can0{wire} "
               f"(nodes {', '.join(str(d.node_id) for d in profile.drives)}; {rt}); ready", flush=True)
         while not stop.wait(0.01):
             for i, d in enumerate(sim.drives):

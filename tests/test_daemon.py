@@ -315,8 +315,12 @@ def test_sighup_reloads_when_idle_and_refuses_in_motion(daemon, tmp_path):
     assert "stopped: drives 1: SWITCH ON DISABLED, 2: SWITCH ON DISABLED, 3: SWITCH ON DISABLED" in err, err[-2000:]
 
 
-def test_daemon_and_simulator_in_separate_processes(daemon, tmp_path):
-    sim = subprocess.Popen(RPMCTL + ["sim", "--listen", "127.0.0.1:0"], cwd=ROOT,  # 0: a free port, no clash
+@pytest.mark.parametrize("transport", ["socketcand", "rpmctl-sim"])
+def test_daemon_and_simulator_in_separate_processes(daemon, tmp_path, transport):
+    """``rpmctl sim`` in its own process, reached by python-can's socketcand interface (text
+    over TCP) or by rpmctl's own interface rpmctl-sim (binary frames over a Unix socket)."""
+    wire = str(tmp_path / "sim.sock")
+    sim = subprocess.Popen(RPMCTL + ["sim", "--listen", "127.0.0.1:0", "--wire", wire], cwd=ROOT,  # 0: a free port
                            env=dict(os.environ, PYTHONPATH=str(ROOT)), stdout=subprocess.PIPE, text=True)
     try:
         port = sim_port(sim)
@@ -324,9 +328,12 @@ def test_daemon_and_simulator_in_separate_processes(daemon, tmp_path):
         prof["drives"] = str(ROOT / "profiles/drives.yaml")
         prof["bus"]["eds"] = str((ROOT / "profiles" / prof["bus"].get("eds", "drive.eds")).resolve())
         prof["control"].update(rate_hz=250, velocity_filter_hz=60, kp_n_per_m=[10000, 10000], kv_n_s_per_m=[150, 150])
-        prof["bus"].update(interface="socketcand", channel="can0", simulate=False,
-                           options={"host": "127.0.0.1", "port": port, "tcp_tune": True},
-                           tpdo_wait_fraction=0.8, stale_cycles_fault=10)  # frames cross three processes over TCP
+        if transport == "socketcand":
+            prof["bus"].update(interface="socketcand", channel="can0", options={"host": "127.0.0.1", "port": port,
+                                                                                 "tcp_tune": True})
+        else:
+            prof["bus"].update(interface="rpmctl-sim", channel=wire, options={})
+        prof["bus"].update(simulate=False, tpdo_wait_fraction=0.8, stale_cycles_fault=10)  # frames cross processes
         pf = tmp_path / "robot.yaml"
         pf.write_text(yaml.safe_dump(prof))
         cfg = tmp_path / "rpmctl.yaml"

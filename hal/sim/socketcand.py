@@ -15,17 +15,27 @@ and their answers go straight out to the TCP clients.  Two TCP hops per exchange
 of four (the simulator as a socketcand client of its own server), and no second parser:
 measured at 1 kHz, SYNC -> three TPDOs back at the master p50 ~650 us through the client,
 which faulted ``stale_tpdo`` within a second.
+
+The same wire can also be served on a Unix socket in binary frames (``serve_wire(path)``,
+``rpmctl sim --wire PATH``) for python-can's interface ``rpmctl-sim``
+(:mod:`rpmctl_hal.sim.wire`).  What one incoming chunk or packet makes the in-process nodes
+send (a SYNC: every TPDO) leaves in one write per client.
 """
 
 from __future__ import annotations
 
+import errno
 import logging
+import os
+import select
 import socket
 import threading
 import time
 from typing import Optional
 
 import can
+
+from . import wire
 
 log = logging.getLogger(__name__)
 
@@ -39,12 +49,29 @@ class _Client:
         self.raw = False
         self.opened = False
         self.pending: list[str] = []  # frames that arrived between "rawmode" and its grace period
+        self.held: list[str] = []  # frames held for one write (SocketcandHub._relay)
         self.alive = True
+
+    binary = False  # takes socketcand's text frames
 
     def send(self, text: str) -> None:
         try:
             with self.lock:
                 self.sock.sendall(text.encode("ascii"))
+        except OSError:
+            self.alive = False
+
+    def flush(self) -> None:
+        """The held frames out in one write."""
+        with self.lock:
+            if self.held:
+                self._write_held()
+
+    def _write_held(self) -> None:  # (under the lock)
+        text = "".join(self.held)
+        self.held.clear()
+        try:
+            self.sock.sendall(text.encode("ascii"))
         except OSError:
             self.alive = False
 
@@ -60,15 +87,16 @@ class _Client:
                 if not data:
                     break
                 buf += data.decode("ascii", "replace")
-                while True:
-                    start = buf.find("<")
-                    end = buf.find(">", start + 1)
-                    if start < 0 or end < 0:
-                        if start < 0:
-                            buf = ""
-                        break
-                    self._command(buf[start + 1:end].strip())
-                    buf = buf[end + 1:]
+                with self.hub.holding():
+                    while True:
+                        start = buf.find("<")
+                        end = buf.find(">", start + 1)
+                        if start < 0 or end < 0:
+                            if start < 0:
+                                buf = ""
+                            break
+                        self._command(buf[start + 1:end].strip())
+                        buf = buf[end + 1:]
         except OSError:
             pass
         finally:
@@ -91,15 +119,16 @@ class _Client:
                     self.alive = False
             self.raw = True
 
-    def deliver(self, text: str) -> None:
-        if self.raw:
-            self.send(text)
-            return
+    def deliver(self, text: str, hold: bool = False) -> None:
+        """One frame to this client; with ``hold``, kept for the next flush().  A frame not
+        held goes out after every frame held before it (one write): the order is kept."""
         with self.lock:
             if not self.raw:
                 self.pending.append(text)
                 return
-        self.send(text)
+            self.held.append(text)
+            if not hold:
+                self._write_held()
 
     def _command(self, cmd: str) -> None:
         parts = cmd.split()
@@ -125,6 +154,85 @@ class _Client:
             self.hub._relay(self, can_id, len(parts[1]) > 3, data)
         elif word == "echo":
             self.send("< echo >")
+
+
+class _WireClient:
+    """A client of the Unix-socket wire (python-can interface ``rpmctl-sim``): binary frames,
+    one packet per write.  Writes never block: a client that does not read loses frames at
+    its own queue, as a CAN receiver does (counted in ``dropped``), and holds no one."""
+
+    binary = True
+    opened = True
+
+    def __init__(self, hub: "SocketcandHub", sock: socket.socket):
+        self.hub = hub
+        self.sock = sock
+        self.lock = threading.Lock()
+        self.held: list[bytes] = []
+        self.alive = True
+        self.dropped = 0
+
+    def deliver(self, frame: bytes, hold: bool = False) -> None:
+        with self.lock:
+            self.held.append(frame)
+            if not hold:
+                self._write_held()
+
+    def flush(self) -> None:
+        with self.lock:
+            if self.held:
+                self._write_held()
+
+    def _write_held(self) -> None:  # (under the lock)
+        held, per = self.held, wire.MAX_PACKET // wire.FRAME.size
+        for k in range(0, len(held), per):
+            try:
+                self.sock.send(b"".join(held[k:k + per]), socket.MSG_DONTWAIT)
+            except BlockingIOError:
+                self.dropped += len(held[k:k + per])
+            except OSError:
+                self.alive = False
+                break
+        held.clear()
+
+    def serve(self) -> None:
+        hub = self.hub
+        try:
+            while self.alive and not hub._stop.is_set():
+                if not select.select((self.sock,), (), (), 0.2)[0]:
+                    continue
+                packet = self.sock.recv(wire.MAX_PACKET)
+                if not packet:
+                    break
+                with hub.holding():
+                    for can_id, ext, rtr, data, n in wire.unpack(packet):
+                        hub._relay(self, can_id, ext, data, rtr, n)
+        except (OSError, ValueError, can.CanError) as err:
+            log.info("rpmctl-sim client dropped: %s", err)
+        finally:
+            self.alive = False
+            hub._drop(self)
+            try:
+                self.sock.close()
+            except OSError:
+                pass
+
+
+class _Holding:
+    """``with hub.holding():`` the frames this thread relays meanwhile are held, and leave
+    in one write per client at the end."""
+
+    def __init__(self, hub: "SocketcandHub"):
+        self.hub = hub
+
+    def __enter__(self):
+        self.hub._held_here.on = True
+
+    def __exit__(self, *exc):
+        self.hub._held_here.on = False
+        for c in self.hub._clients:
+            if c.held:
+                c.flush()
 
 
 class _ToClients(can.Listener):
@@ -154,6 +262,9 @@ class SocketcandHub:
         self.frames = 0
         self._local = None  # LoopbackHub of the in-process nodes (local_bus())
         self._bridge = None  # its bus on which the TCP clients' frames enter
+        self._held_here = threading.local()  # .on: this thread holds the frames it relays (holding())
+        self._wire: Optional[socket.socket] = None
+        self.wire_path: Optional[str] = None
 
     def local_bus(self, channel: str = "sim"):
         """A python-can bus for an in-process node on this wire (the simulator): it receives
@@ -180,6 +291,46 @@ class SocketcandHub:
         threading.Thread(target=self._accept, name="socketcand-accept", daemon=True).start()
         return self
 
+    def serve_wire(self, path: str) -> "SocketcandHub":
+        """The same wire on a Unix socket (``SOCK_SEQPACKET``) for python-can's interface
+        ``rpmctl-sim``: binary frames, one packet per write.  A stale socket file (nobody
+        accepting on it) is replaced; one with a live server behind it is an error."""
+        path = str(path)
+        if os.path.exists(path):
+            probe = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+            try:
+                probe.connect(path)
+            except OSError:
+                os.unlink(path)  # left by a server that died
+            else:
+                raise OSError(errno.EADDRINUSE, f"{path}: another simulator serves it")
+            finally:
+                probe.close()
+        srv = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+        srv.bind(path)
+        srv.listen(16)
+        srv.settimeout(0.2)
+        self._wire, self.wire_path = srv, path
+        threading.Thread(target=self._accept_wire, name="rpmctl-sim-accept", daemon=True).start()
+        return self
+
+    def _accept_wire(self) -> None:
+        while not self._stop.is_set():
+            try:
+                sock, _ = self._wire.accept()
+            except socket.timeout:
+                continue
+            except OSError:
+                break
+            sock.setblocking(True)
+            c = _WireClient(self, sock)
+            with self._lock:
+                self._clients = self._clients + [c]
+            threading.Thread(target=c.serve, name="rpmctl-sim-client", daemon=True).start()
+
+    def holding(self) -> _Holding:
+        return _Holding(self)
+
     @property
     def port(self) -> int:
         return self.address[1]
@@ -203,24 +354,40 @@ class SocketcandHub:
         with self._lock:
             self._clients = [x for x in self._clients if x is not c]
 
-    def _relay(self, sender: Optional[_Client], can_id: int, extended: bool, data: bytes) -> None:
+    def _relay(self, sender, can_id: int, extended: bool, data: bytes, remote: bool = False, dlc: int = 0) -> None:
         """A frame from ``sender`` (None: an in-process node) to every other client and, from
-        a TCP client, to the in-process nodes."""
+        a client, to the in-process nodes.  Held (see holding()) in a thread that holds."""
         self.frames += 1
-        ident = f"{can_id:08X}" if extended else f"{can_id:03X}"
-        text = f"< frame {ident} {time.time():.6f} {data.hex().upper()} >"
+        hold = getattr(self._held_here, "on", False)
+        text = frame = None
         for c in self._clients:
-            if c is not sender and c.opened and c.alive:
-                c.deliver(text)
+            if c is sender or not c.opened or not c.alive:
+                continue
+            if c.binary:
+                if frame is None:
+                    frame = wire.pack_frame(can_id, extended, remote, data, dlc)
+                c.deliver(frame, hold)
+            elif not remote:  # socketcand's rawmode frames are data frames
+                if text is None:
+                    ident = f"{can_id:08X}" if extended else f"{can_id:03X}"
+                    text = f"< frame {ident} {time.time():.6f} {data.hex().upper()} >"
+                c.deliver(text, hold)
         bridge = self._bridge
         if bridge is not None and sender is not None:
-            bridge.send(can.Message(arbitration_id=can_id, is_extended_id=extended, data=data))
+            bridge.send(can.Message(arbitration_id=can_id, is_extended_id=extended, data=data,
+                                    is_remote_frame=remote, dlc=dlc if remote else len(data)))
 
     def stop(self) -> None:
         self._stop.set()
-        if self._srv is not None:
+        for srv in (self._srv, self._wire):
+            if srv is not None:
+                try:
+                    srv.close()
+                except OSError:
+                    pass
+        if self.wire_path is not None:
             try:
-                self._srv.close()
+                os.unlink(self.wire_path)
             except OSError:
                 pass
         for c in list(self._clients):

@@ -1,0 +1,168 @@
+"""python-can's interface ``rpmctl-sim``: the simulator's bus on a Unix socket in binary frames
+(rpmctl_hal.sim.wire, SocketcandHub.serve_wire), and how it fails: as SocketCAN does."""
+
+import socket
+import threading
+import time
+
+import can
+import pytest
+
+from rpmctl_hal.sim import wire
+from rpmctl_hal.sim.socketcand import SocketcandHub
+
+
+class _Got(can.Listener):
+    def __init__(self):
+        self.msgs = []
+        self.event = threading.Event()
+
+    def on_message_received(self, msg):
+        self.msgs.append(msg)
+        self.event.set()
+
+    def wait_for(self, n, timeout=10.0):
+        deadline = time.monotonic() + timeout
+        while len(self.msgs) < n and time.monotonic() < deadline:
+            self.event.wait(0.05)
+            self.event.clear()
+        return self.msgs
+
+
+def frames(msgs):
+    return [(m.arbitration_id, m.is_extended_id, m.is_remote_frame, m.dlc, bytes(m.data)) for m in msgs]
+
+
+@pytest.fixture
+def hub(tmp_path):
+    h = SocketcandHub(("127.0.0.1", 0)).start().serve_wire(str(tmp_path / "sim.sock"))
+    yield h
+    h.stop()
+
+
+def test_frames_keep_their_identifier_kind_length_and_data():
+    msgs = [can.Message(arbitration_id=0x080, data=b"", is_extended_id=False),
+            can.Message(arbitration_id=0x7FF, data=bytes(range(8)), is_extended_id=False),
+            can.Message(arbitration_id=0x1ABCDE12, data=b"\x01\x02\x03", is_extended_id=True),
+            can.Message(arbitration_id=0x701, is_remote_frame=True, dlc=1, is_extended_id=False)]
+    packet = b"".join(wire.pack(m) for m in msgs)
+    assert len(packet) == 16 * len(msgs)  # linux/can.h struct can_frame
+    back = [(i, e, r, n, d) for i, e, r, d, n in wire.unpack(packet)]
+    assert back == frames(msgs)
+    with pytest.raises(can.CanOperationError, match="not whole 16-byte frames"):
+        list(wire.unpack(packet[:-3]))
+
+
+def test_a_local_node_and_two_clients_exchange_frames_in_order(hub):
+    local = hub.local_bus()
+    got = _Got()
+    local.attach([got])
+    a = can.Bus(interface="rpmctl-sim", channel=hub.wire_path)  # through python-can's plugin entry point
+    b = can.Bus(interface="rpmctl-sim", channel=hub.wire_path)
+    try:
+        deadline = time.monotonic() + 10
+        while len(hub._clients) < 2 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        a.send(can.Message(arbitration_id=0x080, data=b"", is_extended_id=False))
+        a.send(can.Message(arbitration_id=0x201, data=bytes([0x0F, 0, 0x10, 0]), is_extended_id=False))
+        assert frames(got.wait_for(2)) == [(0x080, False, False, 0, b""), (0x201, False, False, 4, b"\x0f\x00\x10\x00")]
+        # the other client hears a's frames too (one wire), and neither hears its own
+        rx = [b.recv(10.0), b.recv(10.0)]
+        assert frames(rx) == frames(got.msgs)
+        # what the local node sends while a client's packet is handled leaves in one packet per
+        # client, in the order it was sent (the drives' TPDOs after a SYNC)
+        def answer(msg):
+            if msg.arbitration_id == 0x080:
+                for k in (1, 2, 3):
+                    local.send(can.Message(arbitration_id=0x280 + k, data=bytes([k] * 6), is_extended_id=False))
+        local.attach([got, type("L", (can.Listener,), {"on_message_received": lambda self, m: answer(m)})()])
+        raw = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+        raw.connect(hub.wire_path)
+        raw.settimeout(10)
+        deadline = time.monotonic() + 10
+        while len(hub._clients) < 3 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        a.send(can.Message(arbitration_id=0x080, data=b"", is_extended_id=False))
+        packet = raw.recv(4096)  # a's SYNC and the three answers it caused, in one packet
+        assert [i for i, *_ in wire.unpack(packet)] == [0x080, 0x281, 0x282, 0x283]
+        rx = [a.recv(10.0) for _ in range(3)]
+        assert [m.arbitration_id for m in rx] == [0x281, 0x282, 0x283] and all(m.is_rx for m in rx)
+        raw.close()
+    finally:
+        a.shutdown()
+        b.shutdown()
+        local.shutdown()
+
+
+def test_a_client_that_does_not_read_loses_frames_and_holds_no_one(hub):
+    local = hub.local_bus()
+    idle = can.Bus(interface="rpmctl-sim", channel=hub.wire_path)  # never reads
+    live = can.Bus(interface="rpmctl-sim", channel=hub.wire_path)
+    try:
+        deadline = time.monotonic() + 10
+        while len(hub._clients) < 2 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        heard = []
+
+        def send_all():
+            for k in range(20000):  # far beyond a socket's queue
+                local.send(can.Message(arbitration_id=0x181, data=k.to_bytes(4, "little"), is_extended_id=False))
+                if k % 100 == 99:  # the live client keeps up
+                    m = live.recv(0)
+                    while m is not None:
+                        heard.append(m)
+                        m = live.recv(0)
+
+        sender = threading.Thread(target=send_all, daemon=True)
+        sender.start()
+        sender.join(60.0)
+        assert not sender.is_alive(), "the sender blocked on a client that does not read"
+        dropped = sorted(c.dropped for c in hub._clients)
+        assert dropped[0] == 0 and dropped[1] > 0, dropped  # lost at the idle client's queue only
+        while len(heard) < 20000:
+            m = live.recv(5.0)
+            assert m is not None, len(heard)
+            heard.append(m)
+        assert [int.from_bytes(m.data, "little") for m in heard] == list(range(20000))  # all, in order
+    finally:
+        idle.shutdown()
+        live.shutdown()
+        local.shutdown()
+
+
+def test_the_far_end_gone_fails_send_and_recv_as_an_interface_down(tmp_path):
+    h = SocketcandHub(("127.0.0.1", 0)).start().serve_wire(str(tmp_path / "sim.sock"))
+    bus = can.Bus(interface="rpmctl-sim", channel=h.wire_path)
+    try:
+        deadline = time.monotonic() + 10
+        while not h._clients and time.monotonic() < deadline:
+            time.sleep(0.01)
+        h.stop()
+        with pytest.raises(can.CanOperationError, match="closed the bus"):
+            bus.recv(5.0)
+        with pytest.raises(can.CanOperationError, match="send failed"):
+            for _ in range(3):  # (the first may still be queued locally)
+                bus.send(can.Message(arbitration_id=0x080, data=b"", is_extended_id=False))
+    finally:
+        bus.shutdown()
+    with pytest.raises(can.CanInitializationError, match=r"cannot connect to .*sim.sock.*rpmctl sim --wire"):
+        can.Bus(interface="rpmctl-sim", channel=str(tmp_path / "sim.sock"))
+
+
+def test_a_stale_socket_file_is_replaced_and_a_live_one_refused(tmp_path):
+    path = str(tmp_path / "sim.sock")
+    dead = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+    dead.bind(path)
+    dead.close()  # the file stays, nobody accepts: a simulator that died
+    h = SocketcandHub(("127.0.0.1", 0)).start().serve_wire(path)
+    try:
+        h2 = SocketcandHub(("127.0.0.1", 0)).start()
+        try:
+            with pytest.raises(OSError, match="another simulator serves it"):
+                h2.serve_wire(path)
+        finally:
+            h2.stop()
+        bus = can.Bus(interface="rpmctl-sim", channel=path)
+        bus.shutdown()
+    finally:
+        h.stop()
