@@ -166,10 +166,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("sim", help="serve the simulated drives on a bus that crosses processes")
     _add_profile(p)
-    p.add_argument("--listen", default="127.0.0.1:29536", metavar="HOST:PORT",
-                   help="socketcand-protocol server address (loopback)")
+    p.add_argument("--listen", metavar="HOST:PORT",
+                   help="socketcand-protocol server address (loopback; default 127.0.0.1:29536 unless --wire "
+                        "is given alone)")
     p.add_argument("--wire", metavar="PATH",
-                   help="also serve the bus on this Unix socket, in binary frames, for python-can's interface "
+                   help="serve the bus on this Unix socket, in binary frames, for python-can's interface "
                         "rpmctl-sim (profile bus: interface rpmctl-sim, channel PATH)")
     p.add_argument("--fault", action="append", default=[], metavar="SPEC")
     p.add_argument("--rt-priority", type=_int_in(0, 98), default=70, metavar="N",

@@ -719,7 +719,8 @@ def cmd_replay(args) -> int:
 
 # ------------------------------------------------------------------ sim
 def cmd_sim(args) -> int:
-    """The simulated robot in a process of its own, behind a socketcand server on loopback."""
+    """The simulated robot in a process of its own, behind a socketcand server on loopback
+    and/or a Unix socket for python-can's interface rpmctl-sim."""
     import signal
     import threading
 
@@ -736,24 +737,38 @@ def cmd_sim(args) -> int:
     if prio:  # before any thread starts: the hub's threads run the drives' SYNC handling and inherit it
         refused = set_sched_fifo(prio)
         rt = f"SCHED_FIFO {prio}" if refused is None else f"normal scheduling (SCHED_FIFO refused: {refused})"
-    host, _, port = args.listen.rpartition(":")
-    try:
-        hub = SocketcandHub((host or "127.0.0.1", int(port))).start()
-    except (ValueError, OSError) as err:
-        raise ConfigError(f"--listen {args.listen}: {err}") from None
-    if getattr(args, "wire", None):
-        try:
-            hub.serve_wire(args.wire)
-        except OSError as err:
-            hub.stop()
-            raise ConfigError(f"--wire {args.wire}: {err.strerror or err}") from None
     try:
         script = FaultScript(FaultEvent.parse(s) for s in args.fault)
     except ValueError as err:
         raise ConfigError(f"--fault: {err}") from None
+    wire_path = getattr(args, "wire", None)
+    listen = args.listen or (None if wire_path else "127.0.0.1:29536")
+    hub = None
+    try:
+        if listen:
+            host, _, port = listen.rpartition(":")
+            try:
+                hub = SocketcandHub((host or "127.0.0.1", int(port))).start()
+            except (ValueError, OSError) as err:
+                raise ConfigError(f"--listen {listen}: {err}") from None
+        else:
+            hub = SocketcandHub()
+        if wire_path:
+            try:
+                hub.serve_wire(wire_path)
+            except OSError as err:
+                raise ConfigError(f"--wire {wire_path}: {err.strerror or err}") from None
+    except BaseException:
+        if hub is not None:
+            hub.stop()
+        raise
     # the simulated drives sit on the hub itself: a TCP client's frame reaches them in the hub's
     # thread for that client, their answers go straight back (no second TCP client in here)
-    sim = build_simulator(profile, build, clock="realtime", bus_kwargs_={}, bus=hub.local_bus(), faults=script)
+    try:
+        sim = build_simulator(profile, build, clock="realtime", bus_kwargs_={}, bus=hub.local_bus(), faults=script)
+    except BaseException:
+        hub.stop()  # (and its socket file)
+        raise
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
@@ -764,8 +779,9 @@ def cmd_sim(args) -> int:
         # a full collection (tens of ms in a large heap, every thread stopped) scans only what came later
         gc.collect()
         gc.freeze()
-        wire = f" and rpmctl-sim {hub.wire_path}" if hub.wire_path else ""
-        print(f"rpmctl sim: {build.name} on socketcand {hub.address[0]}:{hub.port} channel can0{wire} "
+        where = [f"socketcand {hub.address[0]}:{hub.port} channel can0"] if listen else []
+        where += [f"rpmctl-sim {hub.wire_path}"] if hub.wire_path else []
+        print(f"rpmctl sim: {build.name} on {' and '.join(where)} "
               f"(nodes {', '.join(str(d.node_id) for d in profile.drives)}; {rt}); ready", flush=True)
         while not stop.wait(0.01):
             for i, d in enumerate(sim.drives):

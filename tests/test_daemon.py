@@ -333,7 +333,9 @@ def test_daemon_and_simulator_in_separate_processes(daemon, tmp_path, transport)
                                                                                  "tcp_tune": True})
         else:
             prof["bus"].update(interface="rpmctl-sim", channel=wire, options={})
-        prof["bus"].update(simulate=False, tpdo_wait_fraction=0.8, stale_cycles_fault=10)  # frames cross processes
+        # frames cross processes on a host whose stalls reach both: 50 cycles (200 ms) of TPDOs
+        # may be stale before the fault (the host's stalls reach tens of ms here; the test is the path)
+        prof["bus"].update(simulate=False, tpdo_wait_fraction=0.8, stale_cycles_fault=50)
         pf = tmp_path / "robot.yaml"
         pf.write_text(yaml.safe_dump(prof))
         cfg = tmp_path / "rpmctl.yaml"

@@ -1,6 +1,7 @@
 """python-can's interface ``rpmctl-sim``: the simulator's bus on a Unix socket in binary frames
 (rpmctl_hal.sim.wire, SocketcandHub.serve_wire), and how it fails: as SocketCAN does."""
 
+import errno
 import socket
 import threading
 import time
@@ -47,10 +48,18 @@ def test_frames_keep_their_identifier_kind_length_and_data():
             can.Message(arbitration_id=0x701, is_remote_frame=True, dlc=1, is_extended_id=False)]
     packet = b"".join(wire.pack(m) for m in msgs)
     assert len(packet) == 16 * len(msgs)  # linux/can.h struct can_frame
-    back = [(i, e, r, n, d) for i, e, r, d, n in wire.unpack(packet)]
+    back = [(i, e, r, n, d) for i, e, r, err, d, n in wire.unpack(packet) if not err]
     assert back == frames(msgs)
     with pytest.raises(can.CanOperationError, match="not whole 16-byte frames"):
         list(wire.unpack(packet[:-3]))
+    # a controller's error frame: CAN_ERR_FLAG, the error class in the identifier (bus off: 0x040)
+    (i, e, r, err, d, n), = wire.unpack(wire.pack_frame(0x040, False, False, bytes(8), 8, error=True))
+    assert (i, err, d) == (0x040, True, bytes(8))
+    for bad, why in ((can.Message(arbitration_id=0x040, is_error_frame=True, data=bytes(8)), "error frame cannot be sent"),
+                     (can.Message(arbitration_id=0x181, is_fd=True, data=bytes(12)), "CAN FD"),
+                     (can.Message(arbitration_id=0x181, data=bytes(9), check=False), "at most 8")):
+        with pytest.raises(can.CanOperationError, match=why):
+            wire.pack(bad)
 
 
 def test_a_local_node_and_two_clients_exchange_frames_in_order(hub):
@@ -166,3 +175,108 @@ def test_a_stale_socket_file_is_replaced_and_a_live_one_refused(tmp_path):
         bus.shutdown()
     finally:
         h.stop()
+
+
+def _connected(hub, n):
+    deadline = time.monotonic() + 10
+    while len([c for c in hub._clients if c.opened and getattr(c, "raw", True)]) < n and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert len(hub._clients) >= n
+
+
+def test_socketcand_and_rpmctl_sim_clients_share_one_wire(hub):
+    local = hub.local_bus()
+    tcp = can.Bus(interface="socketcand", channel="can0", host="127.0.0.1", port=hub.port, tcp_tune=True)
+    uds = can.Bus(interface="rpmctl-sim", channel=hub.wire_path)
+    try:
+        _connected(hub, 2)
+        uds.send(can.Message(arbitration_id=0x601, data=bytes([0x40, 0x41, 0x60, 0, 0, 0, 0, 0]), is_extended_id=False))
+        m = tcp.recv(10.0)
+        assert (m.arbitration_id, bytes(m.data)) == (0x601, bytes([0x40, 0x41, 0x60, 0, 0, 0, 0, 0]))
+        tcp.send(can.Message(arbitration_id=0x000, data=bytes([0x01, 0x00]), is_extended_id=False))
+        m = uds.recv(10.0)
+        assert (m.arbitration_id, bytes(m.data)) == (0x000, b"\x01\x00")
+        # an error frame of an in-process node (the simulator's bus_error fault) reaches the
+        # rpmctl-sim client as SocketCAN's error frame; socketcand's rawmode cannot carry it
+        local.send(can.Message(arbitration_id=0x040, is_error_frame=True, data=bytes([0, 0, 0, 0, 0, 0, 0, 0])))
+        local.send(can.Message(arbitration_id=0x701, data=b"\x05", is_extended_id=False))
+        got = [uds.recv(10.0), uds.recv(10.0)]
+        assert [(m.arbitration_id, m.is_error_frame) for m in got] == [(0x040, True), (0x701, False)]
+        m = tcp.recv(10.0)
+        assert (m.arbitration_id, m.is_error_frame) == (0x701, False)
+    finally:
+        tcp.shutdown()
+        uds.shutdown()
+        local.shutdown()
+
+
+def test_a_batch_is_split_never_reordered(hub):
+    """More than 64 frames, and a frame another thread sends while a batch is held."""
+    local = hub.local_bus()
+    raw = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+    raw.connect(hub.wire_path)
+    raw.settimeout(10)
+    try:
+        _connected(hub, 1)
+        other = threading.Thread(target=lambda: local.send(
+            can.Message(arbitration_id=0x7FF, data=b"\xff", is_extended_id=False)))
+        with hub.holding():
+            for k in range(100):
+                local.send(can.Message(arbitration_id=0x181, data=k.to_bytes(2, "little"), is_extended_id=False))
+                if k == 49:  # not held: it goes out after the 50 held before it
+                    other.start()
+                    other.join(10)
+        ids = []
+        sizes = []
+        while len(ids) < 101:
+            packet = raw.recv(65536)
+            sizes.append(len(packet) // 16)
+            ids += [(i, bytes(d)) for i, _, _, _, d, _ in wire.unpack(packet)]
+        assert ids == ([(0x181, k.to_bytes(2, "little")) for k in range(50)] + [(0x7FF, b"\xff")]
+                       + [(0x181, k.to_bytes(2, "little")) for k in range(50, 100)])
+        assert sizes == [51, 50] and max(sizes) <= 64, sizes
+        with hub.holding():
+            for k in range(100):
+                local.send(can.Message(arbitration_id=0x182, data=b"", is_extended_id=False))
+        sizes = [len(raw.recv(65536)) // 16, len(raw.recv(65536)) // 16]
+        assert sizes == [64, 36], sizes  # at most 64 frames a packet
+    finally:
+        raw.close()
+        local.shutdown()
+
+
+def test_a_full_send_queue_raises_as_enobufs_and_waits_its_timeout(tmp_path):
+    path = str(tmp_path / "deaf.sock")
+    srv = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+    srv.bind(path)
+    srv.listen(1)
+    bus = can.Bus(interface="rpmctl-sim", channel=path)
+    conn, _ = srv.accept()  # accepts, never reads
+    try:
+        msg = can.Message(arbitration_id=0x080, data=b"", is_extended_id=False)
+        with pytest.raises(can.CanOperationError, match="transmit buffer full") as exc:
+            for _ in range(100000):
+                bus.send(msg)
+        assert exc.value.error_code == errno.ENOBUFS
+        t0 = time.monotonic()
+        with pytest.raises(can.CanOperationError, match="transmit buffer full"):
+            bus.send(msg, timeout=0.2)  # waits for room that does not come
+        assert time.monotonic() - t0 >= 0.19
+        conn.recv(65536)  # room again
+        bus.send(msg, timeout=1.0)
+    finally:
+        bus.shutdown()
+        conn.close()
+        srv.close()
+
+
+def test_a_path_that_is_not_a_socket_is_left_alone(tmp_path):
+    f = tmp_path / "robot.yaml"
+    f.write_text("precious: true\n")
+    h = SocketcandHub()
+    try:
+        with pytest.raises(OSError, match="exists and is not a socket"):
+            h.serve_wire(str(f))
+    finally:
+        h.stop()
+    assert f.read_text() == "precious: true\n"

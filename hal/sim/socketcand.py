@@ -29,6 +29,7 @@ import logging
 import os
 import select
 import socket
+import stat
 import threading
 import time
 from typing import Optional
@@ -153,7 +154,10 @@ class _Client:
                 return
             self.hub._relay(self, can_id, len(parts[1]) > 3, data)
         elif word == "echo":
-            self.send("< echo >")
+            if self.raw:
+                self.deliver("< echo >")  # after the frames this chunk made before it
+            else:
+                self.send("< echo >")
 
 
 class _WireClient:
@@ -201,11 +205,11 @@ class _WireClient:
             while self.alive and not hub._stop.is_set():
                 if not select.select((self.sock,), (), (), 0.2)[0]:
                     continue
-                packet = self.sock.recv(wire.MAX_PACKET)
+                packet = self.sock.recv(wire.RECV_SIZE)
                 if not packet:
                     break
                 with hub.holding():
-                    for can_id, ext, rtr, data, n in wire.unpack(packet):
+                    for can_id, ext, rtr, _, data, n in wire.unpack(packet):  # (a client sends no error frame)
                         hub._relay(self, can_id, ext, data, rtr, n)
         except (OSError, ValueError, can.CanError) as err:
             log.info("rpmctl-sim client dropped: %s", err)
@@ -220,19 +224,23 @@ class _WireClient:
 
 class _Holding:
     """``with hub.holding():`` the frames this thread relays meanwhile are held, and leave
-    in one write per client at the end."""
+    in one write per client at the end (of the outermost holding)."""
 
     def __init__(self, hub: "SocketcandHub"):
         self.hub = hub
+        self.outer = False
 
     def __enter__(self):
-        self.hub._held_here.on = True
+        here = self.hub._held_here
+        self.outer = not getattr(here, "on", False)
+        here.on = True
 
     def __exit__(self, *exc):
-        self.hub._held_here.on = False
-        for c in self.hub._clients:
-            if c.held:
-                c.flush()
+        if self.outer:
+            self.hub._held_here.on = False
+            for c in self.hub._clients:
+                if c.held:
+                    c.flush()
 
 
 class _ToClients(can.Listener):
@@ -242,9 +250,8 @@ class _ToClients(can.Listener):
         self.hub = hub
 
     def on_message_received(self, msg: can.Message) -> None:
-        if msg.is_error_frame or msg.is_remote_frame:
-            return
-        self.hub._relay(None, msg.arbitration_id, msg.is_extended_id, bytes(msg.data))
+        self.hub._relay(None, msg.arbitration_id, msg.is_extended_id, bytes(msg.data), msg.is_remote_frame, msg.dlc,
+                        msg.is_error_frame)
 
 
 class SocketcandHub:
@@ -265,12 +272,13 @@ class SocketcandHub:
         self._held_here = threading.local()  # .on: this thread holds the frames it relays (holding())
         self._wire: Optional[socket.socket] = None
         self.wire_path: Optional[str] = None
+        self._wire_inode = None
 
     def local_bus(self, channel: str = "sim"):
         """A python-can bus for an in-process node on this wire (the simulator): it receives
         every TCP client's frames synchronously, in the hub's thread for that client, and what
-        it sends goes to every TCP client.  Error and remote frames are not carried (the
-        socketcand protocol's rawmode frames are data frames)."""
+        it sends goes to every client.  Error and remote frames reach the clients of the Unix
+        socket (rpmctl-sim), not the TCP ones (socketcand's rawmode frames are data frames)."""
         from .loopback import LoopbackHub
 
         with self._lock:
@@ -295,22 +303,36 @@ class SocketcandHub:
         """The same wire on a Unix socket (``SOCK_SEQPACKET``) for python-can's interface
         ``rpmctl-sim``: binary frames, one packet per write.  A stale socket file (nobody
         accepting on it) is replaced; one with a live server behind it is an error."""
-        path = str(path)
-        if os.path.exists(path):
+        path = os.path.abspath(str(path))
+        try:
+            st = os.stat(path)
+        except FileNotFoundError:
+            st = None
+        if st is not None:
+            if not stat.S_ISSOCK(st.st_mode):
+                raise OSError(errno.EEXIST, f"{path} exists and is not a socket (left alone)")
             probe = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+            probe.settimeout(1.0)
             try:
                 probe.connect(path)
-            except OSError:
-                os.unlink(path)  # left by a server that died
+            except ConnectionRefusedError:
+                os.unlink(path)  # a socket nobody accepts on: left by a server that died
+            except OSError as err:
+                raise OSError(err.errno, f"{path}: a socket that cannot be probed ({err.strerror or err}); left alone") from None
             else:
                 raise OSError(errno.EADDRINUSE, f"{path}: another simulator serves it")
             finally:
                 probe.close()
         srv = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
-        srv.bind(path)
-        srv.listen(16)
+        try:
+            srv.bind(path)
+            srv.listen(16)
+        except OSError:
+            srv.close()
+            raise
         srv.settimeout(0.2)
-        self._wire, self.wire_path = srv, path
+        st = os.stat(path)
+        self._wire, self.wire_path, self._wire_inode = srv, path, (st.st_dev, st.st_ino)
         threading.Thread(target=self._accept_wire, name="rpmctl-sim-accept", daemon=True).start()
         return self
 
@@ -354,7 +376,8 @@ class SocketcandHub:
         with self._lock:
             self._clients = [x for x in self._clients if x is not c]
 
-    def _relay(self, sender, can_id: int, extended: bool, data: bytes, remote: bool = False, dlc: int = 0) -> None:
+    def _relay(self, sender, can_id: int, extended: bool, data: bytes, remote: bool = False, dlc: int = 0,
+               error: bool = False) -> None:
         """A frame from ``sender`` (None: an in-process node) to every other client and, from
         a client, to the in-process nodes.  Held (see holding()) in a thread that holds."""
         self.frames += 1
@@ -365,9 +388,9 @@ class SocketcandHub:
                 continue
             if c.binary:
                 if frame is None:
-                    frame = wire.pack_frame(can_id, extended, remote, data, dlc)
+                    frame = wire.pack_frame(can_id, extended, remote, data, dlc, error)
                 c.deliver(frame, hold)
-            elif not remote:  # socketcand's rawmode frames are data frames
+            elif not (remote or error):  # socketcand's rawmode frames are data frames
                 if text is None:
                     ident = f"{can_id:08X}" if extended else f"{can_id:03X}"
                     text = f"< frame {ident} {time.time():.6f} {data.hex().upper()} >"
@@ -386,8 +409,10 @@ class SocketcandHub:
                 except OSError:
                     pass
         if self.wire_path is not None:
-            try:
-                os.unlink(self.wire_path)
+            try:  # only the socket file this hub made (another may have replaced it)
+                st = os.stat(self.wire_path)
+                if (st.st_dev, st.st_ino) == self._wire_inode:
+                    os.unlink(self.wire_path)
             except OSError:
                 pass
         for c in list(self._clients):
