@@ -378,14 +378,22 @@ def bench_realtime(seconds: float, tmp: Path):
     return s
 
 
-def bench_realtime_process(seconds: float, tmp: Path):
-    """The simulator in its own process (``rpmctl sim --listen``), the loop reaching it over socketcand."""
-    print(f"\n== real-time loop at 1 kHz for {seconds:g} s, simulator in its own process (socketcand) ==")
+TRANSPORTS = {
+    "wire": "python-can interface rpmctl-sim: binary frames over a Unix socket",
+    "socketcand": "python-can interface socketcand: text frames over TCP",
+}
+
+
+def bench_realtime_process(seconds: float, tmp: Path, transport: str = "wire"):
+    """The simulator in its own process (``rpmctl sim``), the loop reaching it through a
+    python-can interface: ``rpmctl-sim`` (``--wire``, the default) or ``socketcand`` (``--listen``)."""
+    print(f"\n== real-time loop at 1 kHz for {seconds:g} s, simulator in its own process ({TRANSPORTS[transport]}) ==")
     import yaml
 
     port = 29700 + os.getpid() % 200
-    sim = subprocess.Popen([sys.executable, "-m", "rpmctl.cli", "sim", "--listen", f"127.0.0.1:{port}"], cwd=ROOT,
-                           stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    wire = str(tmp / f"sim-{transport}.sock")
+    sim = subprocess.Popen([sys.executable, "-m", "rpmctl.cli", "sim", "--listen", f"127.0.0.1:{port}", "--wire", wire],
+                           cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
         first = _readline(sim, 30.0)
         if "ready" not in first:
@@ -394,8 +402,11 @@ def bench_realtime_process(seconds: float, tmp: Path):
         pd = yaml.safe_load(open("profiles/robot.yaml"))
         pd["drives"] = str(ROOT / "profiles" / "drives.yaml")
         pd["bus"]["eds"] = str(ROOT / "profiles" / "drive.eds")
-        pd["bus"].update(interface="socketcand", channel="can0", simulate=False,
-                         options={"host": "127.0.0.1", "port": port, "tcp_tune": True}, tpdo_wait_fraction=0.7)
+        if transport == "wire":
+            pd["bus"].update(interface="rpmctl-sim", channel=wire, simulate=False, options={}, tpdo_wait_fraction=0.7)
+        else:
+            pd["bus"].update(interface="socketcand", channel="can0", simulate=False,
+                             options={"host": "127.0.0.1", "port": port, "tcp_tune": True}, tpdo_wait_fraction=0.7)
         pp = tmp / "p.yaml"
         pp.write_text(yaml.safe_dump(pd))
         d = yaml.safe_load(open("profiles/trajectories/line.yaml"))
@@ -421,19 +432,20 @@ def bench_realtime_process(seconds: float, tmp: Path):
         report("missed cycles", f"{s['missed_cycles']} ({lp['missed_pct']} %)", "", "<= 0.5 %", lp["missed_pct"] <= 0.5)
         report("compute p50 / p99", f"{cmp_['p50']} / {cmp_['p99']}", "us", "p99 <= 100", cmp_["p99"] <= 100)
         stp = lp["step_us"]
-        report("whole step p50 / p99 incl. waiting for TPDOs over TCP", f"{stp['p50']} / {stp['p99']}", "us")
+        report("whole step p50 / p99 incl. waiting for the TPDOs from the other process", f"{stp['p50']} / {stp['p99']}", "us")
         fault = f"{s['fault']['reason']}: {s['fault']['detail']}" if s["fault"] else None
         if fault:
-            report("fault during the run", fault, "", ok=False, note="three Python processes relaying frames over TCP on 2 cores")
+            report("fault during the run", fault, "", ok=False, note=f"the simulator's process reached by {transport}")
         ok = lp["missed_pct"] <= 0.5 and fault is None and lp["sim_s"] >= seconds * 0.95
-        table_row(f"1 kHz with the simulator in its own process (rpmctl sim --listen + socketcand), {lp['sim_s']:.0f} s",
+        how = "rpmctl sim --wire + interface rpmctl-sim" if transport == "wire" else "rpmctl sim --listen + socketcand"
+        table_row(f"1 kHz with the simulator in its own process ({how}), {lp['sim_s']:.0f} s",
                   f"{lp['missed_pct']} % missed ({s['missed_cycles']}), " + (f"FAULT {fault}" if fault else "no fault"),
-                  "<= 0.5 % missed, no fault", ok, f"lateness p99 {lat['p99']} us")
+                  "<= 0.5 % missed, no fault", ok, f"lateness p99 {lat['p99']} us, step p50 / p99 {stp['p50']} / {stp['p99']} us")
         return s
     except Exception as err:  # noqa: BLE001 - report and go on: the table shows it
-        report("simulator in its own process", "failed", "", ok=False, note=f"{type(err).__name__}: {err}"[:300])
-        table_row("1 kHz with the simulator in its own process", "failed", "<= 0.5 % missed, no fault", False,
-                  note=f"{type(err).__name__}: {err}"[:200])
+        report(f"simulator in its own process ({transport})", "failed", "", ok=False, note=f"{type(err).__name__}: {err}"[:300])
+        table_row(f"1 kHz with the simulator in its own process ({transport})", "failed", "<= 0.5 % missed, no fault",
+                  False, note=f"{type(err).__name__}: {err}"[:200])
         return None
     finally:
         end(sim)
@@ -526,7 +538,8 @@ def main() -> int:
         bench_realtime(secs * 1.1, tmp)  # the issue's 33 s at the default 30
         proc = None
         if not args.skip_process:
-            proc = bench_realtime_process(secs, tmp)
+            proc = bench_realtime_process(secs, tmp, "wire")
+            bench_realtime_process(min(secs, 10.0), tmp, "socketcand")  # the text protocol over TCP, beside it
         else:
             table_row("1 kHz with the simulator in its own process", "skipped (--skip-process)",
                       "<= 0.5 % missed, no fault", None)
