@@ -333,9 +333,13 @@ def test_daemon_and_simulator_in_separate_processes(daemon, tmp_path, transport)
                                                                                  "tcp_tune": True})
         else:
             prof["bus"].update(interface="rpmctl-sim", channel=wire, options={})
-        # frames cross processes on a host whose stalls reach both: 50 cycles (200 ms) of TPDOs
-        # may be stale before the fault (the host's stalls reach tens of ms here; the test is the path)
+        # frames cross processes on a host whose stalls reach both processes and the loop (tens of
+        # ms here: 88 ms once in a CI run beside two busy loops, the stall fault; 60 ms once on an
+        # idle machine, then a following error of 13 mm): what this test checks is the path, so a
+        # host stall of up to 0.5 s is allowed before a fault (200 ms of stale TPDOs, 30 mm of error;
+        # those faults and the stall fault have their own tests on the lockstep and real-time paths)
         prof["bus"].update(simulate=False, tpdo_wait_fraction=0.8, stale_cycles_fault=50)
+        prof["limits"].update(max_stall_s=0.5, following_error_mm=30.0, missed_cycle_streak=200)
         pf = tmp_path / "robot.yaml"
         pf.write_text(yaml.safe_dump(prof))
         cfg = tmp_path / "rpmctl.yaml"

@@ -41,19 +41,46 @@ from . import wire
 log = logging.getLogger(__name__)
 
 
-class _Client:
-    def __init__(self, hub: "SocketcandHub", sock: socket.socket, addr):
+class _Peer:
+    """A client the hub relays frames to, holding them for one write (SocketcandHub.holding()):
+    a frame not held goes out after every frame held before it, so the order is kept."""
+
+    def __init__(self, hub: "SocketcandHub", sock: socket.socket):
         self.hub = hub
         self.sock = sock
-        self.addr = addr
         self.lock = threading.Lock()
+        self.held: list = []
+        self.alive = True
+
+    def deliver(self, frame, hold: bool = False) -> None:
+        with self.lock:
+            if self._set_aside(frame):
+                return
+            self.held.append(frame)
+            if not hold:
+                self._write_held()
+
+    def flush(self) -> None:
+        with self.lock:
+            if self.held:
+                self._write_held()
+
+    def _set_aside(self, frame) -> bool:  # (under the lock) True: kept back from the held frames
+        return False
+
+    def _write_held(self) -> None:  # (under the lock) the held frames out, and cleared
+        raise NotImplementedError
+
+
+class _Client(_Peer):
+    binary = False  # takes socketcand's text frames
+
+    def __init__(self, hub: "SocketcandHub", sock: socket.socket, addr):
+        super().__init__(hub, sock)
+        self.addr = addr
         self.raw = False
         self.opened = False
         self.pending: list[str] = []  # frames that arrived between "rawmode" and its grace period
-        self.held: list[str] = []  # frames held for one write (SocketcandHub._relay)
-        self.alive = True
-
-    binary = False  # takes socketcand's text frames
 
     def send(self, text: str) -> None:
         try:
@@ -62,13 +89,13 @@ class _Client:
         except OSError:
             self.alive = False
 
-    def flush(self) -> None:
-        """The held frames out in one write."""
-        with self.lock:
-            if self.held:
-                self._write_held()
+    def _set_aside(self, text: str) -> bool:
+        if not self.raw:
+            self.pending.append(text)
+            return True
+        return False
 
-    def _write_held(self) -> None:  # (under the lock)
+    def _write_held(self) -> None:
         text = "".join(self.held)
         self.held.clear()
         try:
@@ -120,17 +147,6 @@ class _Client:
                     self.alive = False
             self.raw = True
 
-    def deliver(self, text: str, hold: bool = False) -> None:
-        """One frame to this client; with ``hold``, kept for the next flush().  A frame not
-        held goes out after every frame held before it (one write): the order is kept."""
-        with self.lock:
-            if not self.raw:
-                self.pending.append(text)
-                return
-            self.held.append(text)
-            if not hold:
-                self._write_held()
-
     def _command(self, cmd: str) -> None:
         parts = cmd.split()
         if not parts:
@@ -160,7 +176,7 @@ class _Client:
                 self.send("< echo >")
 
 
-class _WireClient:
+class _WireClient(_Peer):
     """A client of the Unix-socket wire (python-can interface ``rpmctl-sim``): binary frames,
     one packet per write.  Writes never block: a client that does not read loses frames at
     its own queue, as a CAN receiver does (counted in ``dropped``), and holds no one."""
@@ -169,25 +185,10 @@ class _WireClient:
     opened = True
 
     def __init__(self, hub: "SocketcandHub", sock: socket.socket):
-        self.hub = hub
-        self.sock = sock
-        self.lock = threading.Lock()
-        self.held: list[bytes] = []
-        self.alive = True
+        super().__init__(hub, sock)
         self.dropped = 0
 
-    def deliver(self, frame: bytes, hold: bool = False) -> None:
-        with self.lock:
-            self.held.append(frame)
-            if not hold:
-                self._write_held()
-
-    def flush(self) -> None:
-        with self.lock:
-            if self.held:
-                self._write_held()
-
-    def _write_held(self) -> None:  # (under the lock)
+    def _write_held(self) -> None:
         held, per = self.held, wire.MAX_PACKET // wire.FRAME.size
         for k in range(0, len(held), per):
             try:

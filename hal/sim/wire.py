@@ -124,26 +124,29 @@ class SimWireBus(can.BusABC):
                 raise can.CanOperationError(f"rpmctl-sim: send failed: {err}") from err
         raise can.CanOperationError("rpmctl-sim: transmit buffer full", errno.ENOBUFS)
 
+    def _packet(self, timeout: Optional[float]) -> Optional[bytes]:
+        """The next packet, waiting at most ``timeout`` (None: none came)."""
+        sock = self._sock
+        try:
+            try:
+                return sock.recv(RECV_SIZE)
+            except BlockingIOError:
+                if not select.select((sock,), (), (), timeout)[0]:
+                    return None
+            try:
+                return sock.recv(RECV_SIZE)
+            except BlockingIOError:
+                return None
+        except (OSError, ValueError) as err:  # (ValueError: the socket closed by shutdown())
+            raise can.CanOperationError(f"rpmctl-sim: receive failed: {getattr(err, 'strerror', None) or err}",
+                                        getattr(err, "errno", None)) from err
+
     def _recv_internal(self, timeout: Optional[float]):
         q = self._queue
         if not q:
-            try:
-                packet = self._sock.recv(RECV_SIZE)
-            except BlockingIOError:
-                try:
-                    ready, _, _ = select.select((self._sock,), (), (), timeout)
-                except (OSError, ValueError) as err:
-                    raise can.CanOperationError(f"rpmctl-sim: receive failed: {err}") from err
-                if not ready:
-                    return None, False
-                try:
-                    packet = self._sock.recv(RECV_SIZE)
-                except BlockingIOError:
-                    return None, False
-                except OSError as err:
-                    raise can.CanOperationError(f"rpmctl-sim: receive failed: {err.strerror or err}", err.errno) from err
-            except OSError as err:
-                raise can.CanOperationError(f"rpmctl-sim: receive failed: {err.strerror or err}", err.errno) from err
+            packet = self._packet(timeout)
+            if packet is None:
+                return None, False
             if not packet:
                 raise can.CanOperationError("rpmctl-sim: the simulator closed the bus (interface down)")
             now = time.time()
