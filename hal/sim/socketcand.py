@@ -297,7 +297,8 @@ class SocketcandHub:
         srv.settimeout(0.2)
         self.address = srv.getsockname()
         self._srv = srv
-        threading.Thread(target=self._accept, name="socketcand-accept", daemon=True).start()
+        threading.Thread(target=self._accept, args=(srv, self._tcp_client), name="socketcand-accept",
+                         daemon=True).start()
         return self
 
     def serve_wire(self, path: str) -> "SocketcandHub":
@@ -334,22 +335,18 @@ class SocketcandHub:
         srv.settimeout(0.2)
         st = os.stat(path)
         self._wire, self.wire_path, self._wire_inode = srv, path, (st.st_dev, st.st_ino)
-        threading.Thread(target=self._accept_wire, name="rpmctl-sim-accept", daemon=True).start()
+        threading.Thread(target=self._accept, args=(srv, self._wire_client), name="rpmctl-sim-accept",
+                         daemon=True).start()
         return self
 
-    def _accept_wire(self) -> None:
-        while not self._stop.is_set():
-            try:
-                sock, _ = self._wire.accept()
-            except socket.timeout:
-                continue
-            except OSError:
-                break
-            sock.setblocking(True)
-            c = _WireClient(self, sock)
-            with self._lock:
-                self._clients = self._clients + [c]
-            threading.Thread(target=c.serve, name="rpmctl-sim-client", daemon=True).start()
+    def _wire_client(self, sock: socket.socket, addr) -> _WireClient:
+        sock.setblocking(True)
+        return _WireClient(self, sock)
+
+    def _tcp_client(self, sock: socket.socket, addr) -> _Client:
+        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        sock.settimeout(0.5)
+        return _Client(self, sock, addr)
 
     def holding(self) -> _Holding:
         return _Holding(self)
@@ -358,20 +355,19 @@ class SocketcandHub:
     def port(self) -> int:
         return self.address[1]
 
-    def _accept(self) -> None:
+    def _accept(self, srv: socket.socket, client) -> None:
+        """Accepts on ``srv`` until stop(); ``client(sock, addr)`` makes each client, served on a thread."""
         while not self._stop.is_set():
             try:
-                sock, addr = self._srv.accept()
+                sock, addr = srv.accept()
             except socket.timeout:
                 continue
             except OSError:
                 break
-            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-            sock.settimeout(0.5)
-            c = _Client(self, sock, addr)
+            c = client(sock, addr)
             with self._lock:
                 self._clients = self._clients + [c]
-            threading.Thread(target=c.serve, name=f"socketcand-{addr[1]}", daemon=True).start()
+            threading.Thread(target=c.serve, name=f"{srv.family.name.lower()}-client", daemon=True).start()
 
     def _drop(self, c: _Client) -> None:
         with self._lock:
