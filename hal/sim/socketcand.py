@@ -19,7 +19,8 @@ which faulted ``stale_tpdo`` within a second.
 The same wire can also be served on a Unix socket in binary frames (``serve_wire(path)``,
 ``rpmctl sim --wire PATH``) for python-can's interface ``rpmctl-sim``
 (:mod:`rpmctl_hal.sim.wire`).  What one incoming chunk or packet makes the in-process nodes
-send (a SYNC: every TPDO) leaves in one write per client.
+send (a SYNC: every TPDO) leaves in one write per client, unless a frame another thread sends
+meanwhile splits it (the order is kept either way).
 """
 
 from __future__ import annotations
