@@ -403,10 +403,11 @@ def bench_realtime_process(seconds: float, tmp: Path, transport: str = "wire"):
         pd["drives"] = str(ROOT / "profiles" / "drives.yaml")
         pd["bus"]["eds"] = str(ROOT / "profiles" / "drive.eds")
         if transport == "wire":
-            pd["bus"].update(interface="rpmctl-sim", channel=wire, simulate=False, options={}, tpdo_wait_fraction=0.7)
+            pd["bus"].update(interface="rpmctl-sim", channel=wire, options={})
         else:
-            pd["bus"].update(interface="socketcand", channel="can0", simulate=False,
-                             options={"host": "127.0.0.1", "port": port, "tcp_tune": True}, tpdo_wait_fraction=0.7)
+            pd["bus"].update(interface="socketcand", channel="can0", options={"host": "127.0.0.1", "port": port,
+                                                                               "tcp_tune": True})
+        pd["bus"].update(simulate=False, tpdo_wait_fraction=0.7)
         pp = tmp / "p.yaml"
         pp.write_text(yaml.safe_dump(pd))
         d = yaml.safe_load(open("profiles/trajectories/line.yaml"))

@@ -36,6 +36,14 @@ def frames(msgs):
     return [(m.arbitration_id, m.is_extended_id, m.is_remote_frame, m.dlc, bytes(m.data)) for m in msgs]
 
 
+def _connected(hub, n):
+    """Wait (at most 10 s) until ``n`` clients are connected and take frames."""
+    deadline = time.monotonic() + 10
+    while len([c for c in hub._clients if c.opened and getattr(c, "raw", True)]) < n and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert len(hub._clients) >= n
+
+
 @pytest.fixture
 def hub(tmp_path):
     h = SocketcandHub(("127.0.0.1", 0)).start().serve_wire(str(tmp_path / "sim.sock"))
@@ -71,9 +79,7 @@ def test_a_local_node_and_two_clients_exchange_frames_in_order(hub):
     a = can.Bus(interface="rpmctl-sim", channel=hub.wire_path)  # through python-can's plugin entry point
     b = can.Bus(interface="rpmctl-sim", channel=hub.wire_path)
     try:
-        deadline = time.monotonic() + 10
-        while len(hub._clients) < 2 and time.monotonic() < deadline:
-            time.sleep(0.01)
+        _connected(hub, 2)
         a.send(can.Message(arbitration_id=0x080, data=b"", is_extended_id=False))
         a.send(can.Message(arbitration_id=0x201, data=bytes([0x0F, 0, 0x10, 0]), is_extended_id=False))
         assert frames(got.wait_for(2)) == [(0x080, False, False, 0, b""), (0x201, False, False, 4, b"\x0f\x00\x10\x00")]
@@ -90,9 +96,7 @@ def test_a_local_node_and_two_clients_exchange_frames_in_order(hub):
         raw = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
         raw.connect(hub.wire_path)
         raw.settimeout(10)
-        deadline = time.monotonic() + 10
-        while len(hub._clients) < 3 and time.monotonic() < deadline:
-            time.sleep(0.01)
+        _connected(hub, 3)
         a.send(can.Message(arbitration_id=0x080, data=b"", is_extended_id=False))
         packet = raw.recv(4096)  # a's SYNC and the three answers it caused, in one packet
         assert [i for i, *_ in wire.unpack(packet)] == [0x080, 0x281, 0x282, 0x283]
@@ -110,9 +114,7 @@ def test_a_client_that_does_not_read_loses_frames_and_holds_no_one(hub):
     idle = can.Bus(interface="rpmctl-sim", channel=hub.wire_path)  # never reads
     live = can.Bus(interface="rpmctl-sim", channel=hub.wire_path)
     try:
-        deadline = time.monotonic() + 10
-        while len(hub._clients) < 2 and time.monotonic() < deadline:
-            time.sleep(0.01)
+        _connected(hub, 2)
         heard = []
 
         def send_all():
@@ -145,9 +147,7 @@ def test_the_far_end_gone_fails_send_and_recv_as_an_interface_down(tmp_path):
     h = SocketcandHub(("127.0.0.1", 0)).start().serve_wire(str(tmp_path / "sim.sock"))
     bus = can.Bus(interface="rpmctl-sim", channel=h.wire_path)
     try:
-        deadline = time.monotonic() + 10
-        while not h._clients and time.monotonic() < deadline:
-            time.sleep(0.01)
+        _connected(h, 1)
         h.stop()
         with pytest.raises(can.CanOperationError, match="closed the bus"):
             bus.recv(5.0)
@@ -177,13 +177,6 @@ def test_a_stale_socket_file_is_replaced_and_a_live_one_refused(tmp_path):
         bus.shutdown()
     finally:
         h.stop()
-
-
-def _connected(hub, n):
-    deadline = time.monotonic() + 10
-    while len([c for c in hub._clients if c.opened and getattr(c, "raw", True)]) < n and time.monotonic() < deadline:
-        time.sleep(0.01)
-    assert len(hub._clients) >= n
 
 
 def test_socketcand_and_rpmctl_sim_clients_share_one_wire(hub):

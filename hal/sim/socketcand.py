@@ -84,9 +84,12 @@ class _Client(_Peer):
         self.pending: list[str] = []  # frames that arrived between "rawmode" and its grace period
 
     def send(self, text: str) -> None:
+        with self.lock:
+            self._sendall(text)
+
+    def _sendall(self, text: str) -> None:  # (under the lock)
         try:
-            with self.lock:
-                self.sock.sendall(text.encode("ascii"))
+            self.sock.sendall(text.encode("ascii"))
         except OSError:
             self.alive = False
 
@@ -99,10 +102,7 @@ class _Client(_Peer):
     def _write_held(self) -> None:
         text = "".join(self.held)
         self.held.clear()
-        try:
-            self.sock.sendall(text.encode("ascii"))
-        except OSError:
-            self.alive = False
+        self._sendall(text)
 
     def serve(self) -> None:
         buf = ""
@@ -142,10 +142,7 @@ class _Client(_Peer):
         with self.lock:
             pending, self.pending = self.pending, []
             if pending:
-                try:
-                    self.sock.sendall("".join(pending).encode("ascii"))
-                except OSError:
-                    self.alive = False
+                self._sendall("".join(pending))
             self.raw = True
 
     def _command(self, cmd: str) -> None:
