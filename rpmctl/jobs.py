@@ -371,7 +371,7 @@ def open_recorder(kind: str, engine: Engine, path: Path, *, attach=(), extra_met
     from .scene import SceneTap
 
     build = engine.build if engine.rig.sim is not None else None
-    start_ns = time.time_ns() - int(engine.now * 1e9)
+    start_ns = engine.runner.epoch_wall_ns()  # loop time 0 on the wall clock: the records' stamps are when they happened
     scene = SceneTap(engine.profile.geometry.to_geometry(),
                      true_geometry=build.geometry.to_geometry() if build is not None else None, start_ns=start_ns)
     return Recorder(path, metadata=run_metadata(kind, engine.profile, build, extra_metadata),

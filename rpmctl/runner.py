@@ -419,6 +419,17 @@ class Runner:
             self._t0_ns = self._clock_ns()
             self._next_ns = self._t0_ns
 
+    def epoch_wall_ns(self) -> int:
+        """The wall time (``time.time_ns()``) at which the loop's clock reads 0: what a log
+        adds the loop's times to.  In real time the clock starts here if no run has started it
+        (a log opened before the first cycle: the pause until then is loop time, the cycles
+        after it are stamped when they happened); in lockstep the simulated clock is put at
+        the present."""
+        if self.lockstep:
+            return time.time_ns() - int(self.now * 1e9)
+        self._clock_start()
+        return time.time_ns() - (self._clock_ns() - self._t0_ns)
+
     def run(self, until: Callable[[], bool], *, max_s: float = 3600.0, progress: Optional[Callable[[float], None]] = None,
             stop: Optional[threading.Event] = None, on_stop: Optional[Callable[[float], None]] = None) -> RunStats:
         """Step until ``until()`` is true (checked after each cycle) or ``max_s`` of loop time.

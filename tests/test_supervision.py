@@ -4,6 +4,7 @@ of the cycle (issue 14, 19): deterministic, on recorded joint states and fake cl
 import json
 import math
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -175,6 +176,24 @@ def test_a_pause_between_runs_while_disabled_reanchors(profile):
     r.run(lambda: True)
     assert r.stats.missed == 0 and r.stats.idle_pause_s == pytest.approx(0.2)
     assert loop.mode is Mode.IDLE and loop.fault is None
+
+
+def test_a_log_opened_before_the_first_cycle_is_stamped_on_the_loop_clock(profile):
+    """A log takes the wall time of loop time 0 when it opens (open_recorder): in real time that
+    starts the loop's clock, so the start-up pause before the first cycle (0.47 s measured in a
+    standalone track: connecting, commissioning) is loop time and the cycles after it are
+    stamped when they happened, not that much earlier."""
+    t, clock, sleep = fake_clock()
+    loop, rec = make(at_pose(100, sw=SOD), profile)
+    r = Runner(loop, lockstep=False, realtime_setup=False, clock_ns=clock, sleep=sleep)
+    wall0 = time.time_ns()
+    epoch = r.epoch_wall_ns()
+    assert abs(epoch - wall0) < 50_000_000  # loop time 0 is now
+    t[0] += 470_000_000  # the log is open; the first run starts 0.47 s later
+    r.run(lambda: loop.cycle >= 3)
+    assert r.now == pytest.approx(0.473, abs=1e-6), r.now  # on the same clock as the log's epoch
+    assert r.stats.missed == 0 and r.stats.idle_pause_s == pytest.approx(0.47)
+    assert r.epoch_wall_ns() - epoch < 50_000_000  # asked again: the same epoch
 
 
 def test_realtime_setup_once_per_session_across_runs(profile, monkeypatch):
