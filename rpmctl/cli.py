@@ -197,11 +197,34 @@ def build_parser() -> argparse.ArgumentParser:
 CHATTY = ("canopen", "can")
 
 
+# python-can's socketcand client (4.6) warns each time one TCP read ends inside a frame, which
+# its buffer then completes: TCP's normal segmentation, many times a second at 1 kHz, no fault
+_NOT_WARNINGS = {"can.interfaces.socketcand.socketcand": ("Got incomplete message => waiting for more data",)}
+
+
+class _Demote(logging.Filter):
+    """A library's WARNING that reports normal operation: logged as DEBUG (shown with -vv)."""
+
+    def __init__(self, messages) -> None:
+        super().__init__()
+        self.messages = frozenset(messages)
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if record.levelno == logging.WARNING and record.msg in self.messages:
+            record.levelno, record.levelname = logging.DEBUG, "DEBUG"
+            return logging.getLogger(record.name).isEnabledFor(logging.DEBUG)
+        return True
+
+
 def _setup_logging(verbose: int) -> None:
     level = logging.WARNING if verbose == 0 else logging.INFO if verbose == 1 else logging.DEBUG
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
     for name in CHATTY:
         logging.getLogger(name).setLevel(logging.DEBUG if verbose >= 2 else logging.WARNING)
+    for name, messages in _NOT_WARNINGS.items():
+        logger = logging.getLogger(name)
+        if not any(isinstance(f, _Demote) for f in logger.filters):
+            logger.addFilter(_Demote(messages))
 
 
 # commands whose handlers live outside rpmctl.commands

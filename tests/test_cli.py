@@ -67,6 +67,29 @@ def test_library_chatter_stays_at_warning_unless_asked():
     _setup_logging(0)
 
 
+def test_the_socketcand_clients_partial_read_is_no_warning(caplog):
+    """python-can's socketcand client warns at every TCP read that ends inside a frame (normal
+    segmentation, completed by the next read): that one message is DEBUG, others stay."""
+    import logging
+
+    import can.interfaces.socketcand.socketcand as sc
+
+    from rpmctl.cli import _setup_logging
+
+    _setup_logging(0)
+    caplog.set_level(logging.WARNING)
+    sc.log.warning("Got incomplete message => waiting for more data")
+    sc.log.warning("Bad data: No opening < found => discarding entire buffer 'x'")
+    assert [r.getMessage() for r in caplog.records] == ["Bad data: No opening < found => discarding entire buffer 'x'"]
+    _setup_logging(2)
+    caplog.clear()
+    caplog.set_level(logging.DEBUG)
+    sc.log.warning("Got incomplete message => waiting for more data")
+    assert [(r.levelname, r.getMessage()) for r in caplog.records] == [
+        ("DEBUG", "Got incomplete message => waiting for more data")]
+    _setup_logging(0)
+
+
 def test_check_reports_every_file_and_fails_if_any_does(tmp_path, capsys):
     bad = tmp_path / "mm.yaml"
     bad.write_text("path: {kind: line, start_m: [220, 190], end_m: [0.35, 0.29]}\n"
