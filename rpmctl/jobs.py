@@ -362,6 +362,11 @@ def build_machine(profile: RobotProfile, build: Optional[SimBuildModel], *, lock
     except BaseException:
         rig.close()
         raise
+    runner.on_fault_fired = script.mark_fired  # an injected loop_stall reports its cycle as the simulator's do
+    if rig.sim is not None and not rig.lockstep:
+        # "@1.5s" on the log's clock for the simulated drives' faults too: in real time the loop's
+        # clock starts when the log opens, the simulated time at the first SYNC (0.2-0.6 s later)
+        rig.sim.fault_clock = runner.clock_s
     return rig, loop, runner
 
 
@@ -501,7 +506,7 @@ def open_standalone(kind: str, profile: RobotProfile, build: Optional[SimBuildMo
     s = Standalone(eng, rec)
     try:
         rig.hardware.configure()
-        rec.event(0.0, "info", f"hardware configured ({'lockstep simulator' if rig.lockstep else 'real time'})")
+        rec.event(eng.runner.clock_s(), "info", f"hardware configured ({'lockstep simulator' if rig.lockstep else 'real time'})")
         if isinstance(eng, ThreadedEngine):
             if profile.control.realtime:  # before the loop thread starts: it inherits this and raises itself
                 s.helper_priority(profile.control.rt_priority)
@@ -742,9 +747,7 @@ def figures(engine: Engine, plan: Plan, outcome: Outcome, cycles: int, missed: i
                                                   "cycle": loop.fault_cycle},
     }
     warnings = []
-    if cycles + missed and 100.0 * missed / (cycles + missed) > MISSED_TARGET_PCT:
-        warnings.append(f"{missed} missed cycles ({100.0 * missed / (cycles + missed):.2f} %) is above the "
-                        f"{MISSED_TARGET_PCT} % target")
+    _missed_warning(warnings, cycles, missed)
     if loop.saturated_cycles:
         warnings.append(f"torque saturated in {loop.saturated_cycles} cycles")
     out["warnings"] = warnings
@@ -754,6 +757,18 @@ def figures(engine: Engine, plan: Plan, outcome: Outcome, cycles: int, missed: i
         out["true_max_error_mm"] = [_mm(tr.true_max_ex), _mm(tr.true_max_ey)] if thave else None
         out["true_rms_error_mm"] = [_mm(trms[0]), _mm(trms[1])] if thave else None
     return out
+
+
+def _missed_warning(warnings: list, cycles: int, missed: int) -> None:
+    """The missed-cycle warning, over the same cycles as the figures printed beside it (replaces
+    one made over another window)."""
+    warnings[:] = [w for w in warnings if not w.startswith(_MISSED_WARNING_KEY)]
+    if cycles + missed and 100.0 * missed / (cycles + missed) > MISSED_TARGET_PCT:
+        warnings.insert(0, f"{_MISSED_WARNING_KEY}{missed} missed cycles ({100.0 * missed / (cycles + missed):.2f} %) "
+                           f"is above the {MISSED_TARGET_PCT} % target")
+
+
+_MISSED_WARNING_KEY = "the loop: "
 
 
 # the time a run may take beyond its plan: the enable walk before it, a stop ramp and the
@@ -780,18 +795,16 @@ def check_fault_horizon(faults, engine: Engine, plan: Plan) -> None:
 
 
 def injected_faults(specs, script: Optional[FaultScript], summary: dict) -> list[dict]:
-    """Each ``--fault`` with the simulator's cycle at which it fired; a warning (in the summary)
+    """Each ``--fault`` with the cycle at which it fired (the simulator's SYNC count for the
+    drives' faults, the loop's cycle for the host's); a warning (in the summary)
     for one that fired and tripped nothing (a completed run: the loop rode it out, which the
     user should know) and for one that never fired."""
     fired = {id(e): c for c, e in (script.fired if script is not None else ())}
     events = script.events if script is not None else ()
     out = []
     for spec, ev in zip(specs, events):
-        if ev.host_side:  # the runner and the HAL act on these; the outcome shows their effect
-            out.append({"spec": spec, "side": "host", "fired_cycle": None})
-            continue
-        cycle = fired.get(id(ev))
-        out.append({"spec": spec, "side": "simulator", "fired_cycle": cycle})
+        cycle = fired.get(id(ev))  # host-side: the runner (loop_stall) and the master's HAL (send_error) mark theirs
+        out.append({"spec": spec, "side": "host" if ev.host_side else "simulator", "fired_cycle": cycle})
         if cycle is None:
             summary["warnings"].append(f"injected fault {spec} never fired (the run ended first)")
         elif summary.get("outcome") == "completed":
@@ -818,6 +831,7 @@ def track(profile: RobotProfile, build: Optional[SimBuildModel], traj: Trajector
     stats = s.engine.runner.finish()
     summary.update(cycles=stats.cycles, missed_cycles=stats.missed, loop=stats.as_dict(),
                    recorder_dropped=s.recorder.dropped, log=str(s.recorder.path), drives_after=s.drives_after)
+    _missed_warning(summary["warnings"], stats.cycles, stats.missed)  # the whole run's, as printed
     if s.recorder.dropped:
         summary["warnings"].append(f"the recorder dropped {s.recorder.dropped} records: the log has gaps")
     rig = s.engine.rig

@@ -70,6 +70,7 @@ def canopen_config(profile: RobotProfile, *, lockstep: bool, channel: Optional[s
         tpdo_fields=tuple(b.tpdo_fields),
         tpdo_wait_fraction=b.tpdo_wait_fraction,
         send_error=faults.host_events("send_error") if faults is not None else (),
+        on_fault_fired=faults.mark_fired if faults is not None else None,
         # a bus others can reach (any real interface, socketcand to `rpmctl sim --listen` too); only the
         # built-in simulator's in-process virtual bus is a channel of this rig's own
         other_master_listen_s=0.0 if b.simulate and b.interface == "virtual" else b.other_master_listen_ms * 1e-3,

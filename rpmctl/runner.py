@@ -362,6 +362,7 @@ class Runner:
         self.stats = RunStats()
         self._t0_ns: Optional[int] = None
         self._next_ns = 0
+        self.on_fault_fired: Optional[Callable] = None  # (cycle, event) when an injected loop_stall blocks
         self._clock_ns = clock_ns
         self._sleep = sleep
         self.spin_us = spin_us
@@ -430,6 +431,13 @@ class Runner:
         self._clock_start()
         return time.time_ns() - (self._clock_ns() - self._t0_ns)
 
+    def clock_s(self) -> float:
+        """The loop's clock now (s): in real time read off the clock between cycles too (an
+        event of the start-up, stamped when it happened), in lockstep the simulated time."""
+        if self.lockstep or self._t0_ns is None:
+            return self.now
+        return (self._clock_ns() - self._t0_ns) * 1e-9
+
     def run(self, until: Callable[[], bool], *, max_s: float = 3600.0, progress: Optional[Callable[[float], None]] = None,
             stop: Optional[threading.Event] = None, on_stop: Optional[Callable[[float], None]] = None) -> RunStats:
         """Step until ``until()`` is true (checked after each cycle) or ``max_s`` of loop time.
@@ -441,9 +449,9 @@ class Runner:
         period_ns = int(round(period * 1e9))
         loop = self.loop
         end = self.now + max_s
-        wall0 = time.perf_counter()
         sim0 = self.now
-        self._rt.open()
+        self._rt.open()  # (mlockall and the rest, the first time: not loop time, nor wall time of the run)
+        wall0 = time.perf_counter()
         if not self.lockstep and self._t0_ns is not None:
             now_ns = self._clock_ns()
             if now_ns - self._next_ns > period_ns and not self._torque_possible():
@@ -453,6 +461,8 @@ class Runner:
                 skipped = (now_ns - self._next_ns) // period_ns
                 self.stats.idle_pause_s += skipped * period
                 self._next_ns += skipped * period_ns
+                sim0 += skipped * period  # no cycle ran in it: not loop time of this run (speed_x_realtime)
+                end += skipped * period  # nor of its max_s
         publish = not self.lockstep and self._clock_ns is time.monotonic_ns
         if publish:
             _QUIET_UNTIL_NS[0] = 0
@@ -500,6 +510,8 @@ class Runner:
             if (e.at_cycle is not None and cycle >= e.at_cycle) or (e.at_time_s is not None and self.now >= e.at_time_s):
                 del self._stalls[k]
                 self.stats.stalls_injected += 1
+                if self.on_fault_fired is not None:
+                    self.on_fault_fired(cycle + 1, e)  # it delays the next cycle
                 ev = getattr(self.loop, "event", None)
                 if ev is not None:
                     ev(self.now, "warning", f"injected loop_stall: the loop thread blocks for {e.value:.3f} s")

@@ -370,7 +370,7 @@ def test_host_death_the_drives_stop_by_themselves(tmp_path):
             if (len(words) > 3 and words[0].replace(".", "", 1).isdigit() and "FAULT" in line
                     and ("0x8130" in line or "0x8700" in line)):
                 faults.setdefault(words[2], float(words[0]))
-        assert len(faults) == 3, (seen[-5:], after)
+        assert len(faults) == 3, (seen[-5:], after, open(tmp_path / "ctl-stderr.txt").read()[-1500:])
         consumer = prof["bus"]["master_heartbeat_ms"] * prof["bus"]["heartbeat_timeout_factor"] / 1000
         for t in faults.values():  # a safety bound: the drives stop by themselves within their consumer time
             assert t - t_kill < consumer + 0.15, ({n: round(t - t_kill, 3) for n, t in faults.items()}, consumer)

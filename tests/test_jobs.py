@@ -106,6 +106,47 @@ def test_an_injected_fault_that_trips_nothing_is_reported(p250, tmp_path):
     assert any("fired at cycle" in w and "tripped nothing" in w for w in s["warnings"]), s["warnings"]
 
 
+def test_host_side_faults_report_their_cycle_and_the_missed_warning_counts_the_printed_cycles(p250, tmp_path):
+    """A loop_stall (the runner's) reports the cycle it delayed, as the simulator's faults do, and
+    one that tripped nothing is a warning; the missed-cycle warning is over the whole run's cycles,
+    the ones printed beside it (it was over the job's window, and stayed silent at 1.2 %)."""
+    res = jobs.track(p250, None, C.load_trajectory("line"), output=tmp_path / "st.mcap",
+                     faults=("loop_stall@2:value=0.04", "send_error@1500"))
+    s = res.summary
+    assert s["outcome"] == "completed", s
+    stall, never = s["injected_faults"]
+    assert stall == {"spec": "loop_stall@2:value=0.04", "side": "host", "fired_cycle": 3}, stall
+    assert never == {"spec": "send_error@1500", "side": "host", "fired_cycle": None}, never
+    assert any(w.startswith("injected fault loop_stall@2:value=0.04 fired at cycle 3 and tripped nothing")
+               for w in s["warnings"]), s["warnings"]
+    assert any("send_error@1500 never fired" in w for w in s["warnings"]), s["warnings"]
+    pct = 100.0 * s["missed_cycles"] / (s["cycles"] + s["missed_cycles"])
+    assert s["missed_cycles"] == 10 and pct > jobs.MISSED_TARGET_PCT, s  # 40 ms at 250 Hz
+    assert f"the loop: 10 missed cycles ({pct:.2f} %) is above the 0.5 % target" in s["warnings"], s["warnings"]
+
+
+def test_real_time_stamps_and_fault_times_share_the_logs_clock(p250, tmp_path):
+    """In real time the loop's clock starts when the log opens; the start-up before the first
+    cycle (commissioning, 0.2-0.6 s) is stamped when it happened, a drive fault "@1.0s" fires at
+    1.0 s of that clock (the simulated time starts at the first SYNC: it fired 0.55 s late on the
+    log's axis), and the speed counts only the cycles' own time (1.05 with the start-up in it)."""
+    from rpmctl.logs import open_log
+
+    res = jobs.track(p250, None, C.load_trajectory("line"), output=tmp_path / "rt.mcap", lockstep=False,
+                     faults=("drive_fault@1.0s:node=2",))
+    s = res.summary
+    assert s["outcome"] == "faulted (drive_fault)", s
+    with open_log(tmp_path / "rt.mcap") as lf:
+        start = lf.start_ns
+        ev = [((m["timestamp"]["sec"] * 1_000_000_000 + m["timestamp"]["nsec"] - start) * 1e-9, m["message"])
+              for m in lf.messages("/events")]
+    configured = next(t for t, m in ev if m.startswith("hardware configured"))
+    fault = next(t for t, m in ev if m.startswith("FAULT drive_fault"))
+    assert configured > 0.0, ev  # (it was stamped 0.000 whatever commissioning took)
+    assert 1.0 <= fault <= 1.0 + 0.2, ev  # one or two cycles after 1.0 s; a busy host may add a little
+    assert 0.9 <= s["loop"]["speed_x_realtime"] <= 1.02, s["loop"]
+
+
 def _readings(n):
     from rpmctl import kinematics as K
     from rpmctl.calibration.paths import grid_points

@@ -36,7 +36,7 @@ import struct
 import threading
 import time
 from dataclasses import dataclass, field
-from typing import Optional
+from typing import Callable, Optional
 
 import can
 import canopen
@@ -115,6 +115,7 @@ class CanopenConfig:
     stop_timeout_s: float = 2.0  # DISABLING / RESETTING may take state_timeout_s + this: the drive's own stop ramp
     fault_reset_pulse_s: float = 0.01  # fault reset: bit 7 low this long, then high this long, repeated
     send_error: tuple = ()  # FaultEvents of kind send_error (host-side injection, loop clock)
+    on_fault_fired: Optional[Callable] = None  # called (cycle, event) when a send_error takes effect
     other_master_listen_s: float = 0.0  # configure() listens this long for another master first (0: not at all)
 
 
@@ -651,6 +652,8 @@ class CanopenHardware(Hardware):
                 self._send_broken = True
                 if self.network is not None:
                     self.network.bus.send = _broken_send  # canopen's SDO/NMT go through it too
+                if self.config.on_fault_fired is not None:
+                    self.config.on_fault_fired(cyc, ev)
                 return
 
     # ================================================================ cyclic

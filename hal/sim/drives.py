@@ -254,6 +254,10 @@ class SimulatedDrives:
         self.settings = settings
         self.physics = physics
         self.faults = faults or FaultScript()
+        # the clock an event's "@1.5s" is read on: by default the simulated time (from the first
+        # SYNC); a master in the same process that stamps its log on its own loop clock sets
+        # that clock here, so "@1.5s" is the same instant for both sides (see rpmctl.jobs)
+        self.fault_clock: Optional[Callable[[], float]] = None
         self._bus_kwargs = dict(bus_kwargs or {"interface": "virtual", "channel": "rpmctl"})
         self._bus = bus
         self._default_eds = str(eds) if eds is not None else None
@@ -959,7 +963,8 @@ class SimulatedDrives:
                 now = time.monotonic()
                 dt = s.period_s if self._last_sync_wall is None else max(1e-6, min(now - self._last_sync_wall, 0.5))
                 self._last_sync_wall = now
-            for ev in self.faults.due(self.cycle, self.sim_time):
+            fc = self.fault_clock
+            for ev in self.faults.due(self.cycle, self.sim_time if fc is None else fc()):
                 self._inject(ev)
             # the interval since the last SYNC, with what the drives applied then
             self._step_physics(dt)

@@ -195,6 +195,11 @@ class FaultScript:
         self._all = self._all + (event,)
         self._pending.append(event)
 
+    def mark_fired(self, cycle: int, event: FaultEvent) -> None:
+        """A host-side event acted on by whoever injects it (the runner, the master's HAL): the
+        cycle it fired at, beside the simulator's own (one list append: any thread)."""
+        self.fired.append((cycle, event))
+
     def due(self, cycle: int, sim_time: float) -> Sequence[FaultEvent]:
         if not self._pending:
             return ()  # (asked every SYNC: no list made)
