@@ -140,8 +140,12 @@ def cmd_check(args) -> int:
             print("FAILED     " + err.replace("\n", "\n           "))
         elif f["kind"] == "trajectory":
             after = round(f["duration_s"] - f["path_start_s"] - f["path_s"], 3)
-            print(f"trajectory {f['file']} ({f['name']}) OK: planned {f['duration_s']} s from the path's start "
-                  f"(no approach: {f['path_start_s']} s settle + {f['path_s']} s path + {after} s settle), max {f['max_speed_m_s']} m/s, {f['max_accel_m_s2']} m/s^2, joints "
+            ap = f["approach_s"]
+            before = (f"from the path's start (no approach: {f['path_start_s']} s settle" if not ap else
+                      f"from ({f['from_mm'][0]:g}, {f['from_mm'][1]:g}) mm ({ap} s approach + "
+                      f"{round(f['path_start_s'] - ap, 3)} s settle")
+            print(f"trajectory {f['file']} ({f['name']}) OK: planned {f['duration_s']} s "
+                  f"{before} + {f['path_s']} s path + {after} s settle), max {f['max_speed_m_s']} m/s, {f['max_accel_m_s2']} m/s^2, joints "
                   f"{f['max_joint_speed_rad_s']} rad/s, margin {f['min_singularity_margin']}, "
                   f"~{f['estimated_max_torque_nm']} N*m" + (f", {f['samples']} samples" if f["samples"] else ""))
         else:
@@ -163,12 +167,16 @@ def _check_file(f: str, path: Path, profile, g) -> dict:
     data, _ = C._read_yaml(resolved)
     if "path" in data:
         traj = C.load_trajectory(path)
-        plan = plan_trajectory(traj, traj_start(traj), g, profile.limits)
+        start = traj_start(traj)
+        plan = plan_trajectory(traj, start, g, profile.limits)
         chk = check_plan(plan, g, profile.limits, profile.control.torque_limit_nm,
                          profile.limits.task_mass_estimate_kg, source=str(path))
         return {"file": str(path), "ok": True, "kind": "trajectory", "name": traj.name,
                 "duration_s": round(chk.duration_s, 3),
                 "path_start_s": round(plan.path_start, 3), "path_s": round(plan.path_duration, 3),
+                # the move from where the check assumes the robot is (traj_start) to the path's first point
+                "approach_s": round(sum(p.duration for p in plan.phases if p.name == "approach"), 3),
+                "from_mm": [round(start[0] * 1e3, 2), round(start[1] * 1e3, 2)],
                 "max_speed_m_s": round(chk.max_speed_m_s, 4), "max_accel_m_s2": round(chk.max_accel_m_s2, 3),
                 "max_joint_speed_rad_s": round(chk.max_joint_speed_rad_s, 3),
                 "min_singularity_margin": round(chk.min_margin, 3),
@@ -182,7 +190,8 @@ def _check_file(f: str, path: Path, profile, g) -> dict:
 
 
 def traj_start(traj) -> tuple[float, float]:
-    """Where a check assumes the robot is: the start of the path (no approach)."""
+    """Where a check assumes the robot is: the start of the path (no approach), and for a
+    calibration grid the workspace centre (the grid's first point is elsewhere: an approach)."""
     from .config import GridPath
     from .trajectory import segments_of
 

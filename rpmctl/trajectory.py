@@ -93,6 +93,12 @@ class Profile1D:
         """(s, sdot, sddot) at time t from the profile's start."""
         raise NotImplementedError
 
+    def key_times(self) -> list[float]:
+        """Times (from the profile's start) at which its speed and acceleration take their
+        extremes: the ends and middles of its phases.  The plan check samples these besides
+        its grid, so a ramp shorter than the grid's step is not stepped over."""
+        return [0.5 * self.duration]
+
 
 class Trapezoid(Profile1D):
     """Rest-to-rest trapezoidal velocity (triangular when too short to cruise)."""
@@ -110,6 +116,10 @@ class Trapezoid(Profile1D):
             self.ta = vmax / amax
             self.tc = (length - vmax * vmax / amax) / vmax
         self.duration = 2 * self.ta + self.tc
+
+    def key_times(self) -> list[float]:
+        ta, tc, T = self.ta, self.tc, self.duration
+        return [0.5 * ta, ta, ta + 0.5 * tc, ta + tc, T - 0.5 * ta]
 
     def sample(self, t):
         a, ta, tc, v = self.amax, self.ta, self.tc, self.vpeak
@@ -149,6 +159,14 @@ class RuckigProfile(Profile1D):
         if result not in (ruckig.Result.Working, ruckig.Result.Finished):
             raise PlanningError(f"ruckig could not plan a {length:.4f} m move: {result}")
         self.duration = float(self._traj.duration)
+
+    def key_times(self) -> list[float]:
+        prof = self._traj.profiles[0][0]  # the one DoF's section: a brake (none from rest), then 7 phases
+        ends = [float(prof.brake.duration)]
+        for dt in prof.t:
+            ends.append(ends[-1] + float(dt))
+        mids = [0.5 * (a + b) for a, b in zip(ends, ends[1:])]
+        return sorted(t for t in ends + mids if 0.0 < t < self.duration)
 
     def sample(self, t):
         if t <= 0:
@@ -267,7 +285,12 @@ class Plan:
         k0 = int(math.floor(origin / dt + 1e-9))
         t0 = origin - k0 * dt  # the first grid time >= 0
         n = int(math.ceil((self.duration - t0) / dt + 1e-9)) + 1
-        t = t0 + np.arange(n) * dt
+        return self.sample_times(t0 + np.arange(n) * dt)
+
+    def sample_times(self, times) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """t, position, velocity, acceleration at the given plan times."""
+        t = np.asarray(times, float)
+        n = t.size
         P = np.empty((n, 2))
         V = np.empty((n, 2))
         A = np.empty((n, 2))
@@ -411,6 +434,13 @@ def check_plan(plan: Plan, geometry, limits: LimitsModel, torque_limit_nm, task_
                             "check the motion limits (max_velocity_m_s, max_acceleration_m_s2) and repeats")
     t0 = plan.path_start
     t, P, V, A = plan.sample_array(dt, origin=t0)
+    # and where each move's speed and acceleration peak: an acceleration ramp shorter than dt
+    # (150 m/s^2 to 0.2 m/s: 1.3 ms) fell between the grid's samples and passed unseen
+    extra = sorted({ph.t0 + k for ph in plan.phases if ph.profile is not None for k in ph.profile.key_times()})
+    if extra:
+        tk, Pk, Vk, Ak = plan.sample_times(extra)
+        order = np.argsort(np.concatenate((t, tk)), kind="stable")
+        t, P, V, A = (np.concatenate(pair)[order] for pair in ((t, tk), (P, Pk), (V, Vk), (A, Ak)))
 
     def where(k):
         # one time base in every command: path time (0 = the start of the path), as the plots

@@ -4,6 +4,7 @@ import json
 
 import pytest
 
+from rpmctl import config as C
 from rpmctl.cli import main
 
 
@@ -90,13 +91,36 @@ def test_the_socketcand_clients_partial_read_is_no_warning(caplog):
     _setup_logging(0)
 
 
+def test_check_sees_a_ramp_shorter_than_its_grid_and_names_the_grids_approach(tmp_path, capsys):
+    """An acceleration of 150 m/s^2 to 0.2 m/s is a 1.3 ms ramp: between the plan check's 2 ms
+    samples it passed as "0.0 m/s^2" and track ran it (14 N*m peaks); the check samples each
+    move where its speed and acceleration peak.  A calibration grid starts with an approach
+    from the workspace centre, which the check names (it said "no approach")."""
+    import yaml
+
+    d = yaml.safe_load(open(C.resolve_named("line", "trajectories")))
+    d["motion"]["max_acceleration_m_s2"] = 150.0
+    fast = tmp_path / "fast.yaml"
+    fast.write_text(yaml.safe_dump(d))
+    assert main(["check", str(fast)]) == 2
+    out = capsys.readouterr().out
+    assert "acceleration 150.00 m/s^2 exceeds limits.max_acceleration_m_s2 = 20.0" in out, out
+    assert main(["check", "calibration_grid", "--json"]) == 0
+    (f,) = json.loads(capsys.readouterr().out)["files"]
+    assert f["approach_s"] > 1.0 and f["from_mm"] == [290.0, 250.0], f
+    assert main(["check", "calibration_grid"]) == 0
+    out = capsys.readouterr().out
+    assert (f"planned {f['duration_s']} s from (290, 250) mm ({f['approach_s']} s approach + "
+            f"{round(f['path_start_s'] - f['approach_s'], 3)} s settle + {f['path_s']} s path") in out, out
+
+
 def test_check_reports_every_file_and_fails_if_any_does(tmp_path, capsys):
     bad = tmp_path / "mm.yaml"
     bad.write_text("path: {kind: line, start_m: [220, 190], end_m: [0.35, 0.29]}\n"
                    "motion: {max_velocity_m_s: 0.2, max_acceleration_m_s2: 5}\n")
     assert main(["check", "line", str(bad), "square-blended", "lien"]) == 2
     out = capsys.readouterr().out
-    assert "trajectory line (paper-line) OK: planned 1.36 s from the path's start" in out
+    assert "trajectory line (paper-line) OK: planned 1.36 s from the path's start (no approach: 0.2 s settle" in out
     assert "0.2 s settle + 0.86 s path + 0.3 s settle" in out
     assert "trajectory square-blended" in out
     assert f"FAILED     {bad}" in out and "looks like millimetres" in out
