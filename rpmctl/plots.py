@@ -158,9 +158,9 @@ def load_run(path: Path | str, label: Optional[str] = None) -> Run:
         elif "stop" in msg and ("ramped" in msg or "requested" in msg or "signal" in msg) and not finished:
             stops.append((te, msg))
     missed = []
-    prev = 0
+    prev = None  # /loop's count is the loop's since it started: a daemon's log begins with its earlier total
     for d in lg.messages("/loop"):
-        if d["missed"] > prev:
+        if prev is not None and d["missed"] > prev:
             missed.append(d["t"])
         prev = d["missed"]
     traj = md.get("trajectory", {}).get("name") or md.get("plan", {}).get("name") or path.stem

@@ -178,7 +178,9 @@ def _run(loop: ControlLoop, states, requests, refs, *, missed_cycles, phases, co
     n = len(states)
     diverged: list[str] = []
     recorded_faults = []
-    prev_missed = 0
+    # the recorded count is the loop's since it started (a daemon's log begins with its earlier
+    # total): the first cycle's is the baseline
+    prev_missed = missed_cycles.get(states[0].t, 0) if n else 0
     for k in range(n):
         now = states[k].t
         post_fault = None

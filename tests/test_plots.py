@@ -78,3 +78,40 @@ def test_validation_figure_is_a_file_or_goes_into_a_directory(tmp_path):
     assert f == str(tmp_path / "fig3.png") and mpimg.imread(f).shape[1] > 600
     (d,) = plot_validation(q, models, tmp_path / "figs")
     assert d == str(tmp_path / "figs" / "validation_joint_errors.png") and Path(d).is_file()
+
+
+def _with_earlier_missed(src: Path, dst: Path, earlier: int) -> None:
+    """A copy of a log whose /loop counts start at ``earlier`` (a daemon's log: the loop's count
+    is since the daemon started), every other record as it was."""
+    from mcap.reader import make_reader
+    from mcap.writer import Writer
+
+    with open(src, "rb") as f, open(dst, "wb") as g:
+        r = make_reader(f)
+        w = Writer(g)
+        w.start(r.get_header().profile, r.get_header().library)
+        schemas, channels = {}, {}
+        for schema, channel, m in r.iter_messages(log_time_order=False):
+            if schema.id not in schemas:
+                schemas[schema.id] = w.register_schema(schema.name, schema.encoding, schema.data)
+            if channel.id not in channels:
+                channels[channel.id] = w.register_channel(channel.topic, channel.message_encoding,
+                                                          schemas[schema.id], channel.metadata)
+            data = m.data
+            if channel.topic == "/loop":
+                d = json.loads(data)
+                d["missed"] += earlier
+                data = json.dumps(d).encode()
+            w.add_message(channels[channel.id], m.log_time, data, m.publish_time, m.sequence)
+        for md in r.iter_metadata():
+            w.add_metadata(md.name, md.metadata)
+        w.finish()
+
+
+def test_a_daemon_logs_earlier_missed_cycles_are_no_marker(tmp_path):
+    """/loop's missed count is the loop's since it started: a daemon's log begins with the
+    total of its earlier jobs, which the plot drew as a missed cycle at the log's first record."""
+    assert load_run(DATA / "line.mcap").missed == []
+    shifted = tmp_path / "daemon.mcap"
+    _with_earlier_missed(DATA / "line.mcap", shifted, 5)
+    assert load_run(shifted).missed == []
