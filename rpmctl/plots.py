@@ -93,7 +93,19 @@ def _csv_floats(text: str) -> list[float]:
 
 
 def load_run(path: Path | str, label: Optional[str] = None) -> Run:
-    """Read one track (or calibrate) log; a log without motion is an error naming the file."""
+    """Read one track log (of a calibrate log, its calibration path); a log without motion is an
+    error naming the file."""
+    return load_runs(path, label)[0]
+
+
+# a log's plans in the order they ran, by their metadata names: a calibrate log holds two
+PLAN_KEYS = (("plan", None), ("plan_validation", "validation"))
+
+
+def load_runs(path: Path | str, label: Optional[str] = None) -> list[Run]:
+    """The runs of one log, one per plan it tracked: a track log's one; a calibrate log's
+    calibration path and its validation circle, each with its own phases and path time (the
+    circle was drawn as the grid's final settle, its cycles counted as the grid's path)."""
     path = Path(path)
     lg = LogFile(path, need=("/reference",),
                  topics=("/reference", "/command", "/sim/truth", "/loop", "/events"))
@@ -126,24 +138,6 @@ def load_run(path: Path | str, label: Optional[str] = None) -> Run:
         true_t = true_ex = true_ey = np.zeros(0)
 
     md = lg.metadata
-    plan = md.get("plan", {})
-    if plan.get("phases"):
-        phases = [p.strip() for p in plan["phases"].split(",")]
-        starts = _csv_floats(plan.get("phase_starts_s", ""))
-        path_phases = {int(v) for v in _csv_floats(plan.get("path_phases", ""))}
-    else:  # logs written before the plan was recorded: approach (if any) and settle come first
-        n = int(rphase.max()) + 1 if rphase.size else 0
-        phases = [f"phase {k}" for k in range(n)]
-        starts = []
-        path_phases = set(range(2, max(n - 1, 3))) if n >= 4 else set(range(n))
-    first_track = np.flatnonzero(rmode == MODE_TRACK)
-    plan_t0 = float(rt[first_track[0]]) if first_track.size else None
-    if plan_t0 is not None and not starts:  # phase starts from the reference itself
-        starts = []
-        for k in range(len(phases)):
-            hit = np.flatnonzero((rmode == MODE_TRACK) & (rphase == k))
-            starts.append(float(rt[hit[0]]) - plan_t0 if hit.size else None)  # never reached
-
     start_ns = lg.start_ns
     faults, stops = [], []
     finished = False  # the ramped stop that disables the drives after a finished plan is no interruption
@@ -165,8 +159,51 @@ def load_run(path: Path | str, label: Optional[str] = None) -> Run:
         prev = d["missed"]
     traj = md.get("trajectory", {}).get("name") or md.get("plan", {}).get("name") or path.stem
     prof = md.get("profile", {}).get("name", "?")
-    return Run(path, label or f"{prof} ({path.name})", traj, prof, t, ex, ey, phase, tracking, true_t, true_ex,
-               true_ey, phases, starts, path_phases, plan_t0, faults, stops, missed)
+    plans = [(md[k], suffix) for k, suffix in PLAN_KEYS if md.get(k, {}).get("phases")] or [(md.get("plan", {}), None)]
+    # where each plan's TRACK stretch begins (a stretch: TRACK after anything else)
+    track = rmode == MODE_TRACK
+    begins = np.flatnonzero(track & ~np.concatenate(([False], track[:-1])))
+    cuts = [float(rt[b]) for b in begins[1:len(plans)]]  # the later plans' first TRACK cycles
+    plans = plans[:len(cuts) + 1]
+    edges = [-math.inf] + cuts + [math.inf]
+    runs = []
+    for k, (plan, suffix) in enumerate(plans):
+        lo, hi = edges[k], edges[k + 1]
+        name = plan.get("name") if suffix else traj
+        lab = label or f"{prof} ({path.name})"
+        if len(plans) > 1:
+            lab = f"{lab}, {'calibration path' if suffix is None else suffix} {plan.get('name', '')}".rstrip()
+        sel = (t >= lo) & (t < hi)
+        rsel = (rt >= lo) & (rt < hi)
+        tsel = (true_t >= lo) & (true_t < hi)
+        runs.append(_one_run(path, lab, name or traj, prof, plan, t[sel], ex[sel], ey[sel], phase[sel],
+                             tracking[sel], true_t[tsel], true_ex[tsel], true_ey[tsel], rt[rsel], rmode[rsel],
+                             rphase[rsel], [f for f in faults if lo <= f[0] < hi], [s for s in stops if lo <= s[0] < hi],
+                             [m for m in missed if lo <= m < hi]))
+    return runs
+
+
+def _one_run(path, label, traj, prof, plan, t, ex, ey, phase, tracking, true_t, true_ex, true_ey, rt, rmode, rphase,
+             faults, stops, missed) -> Run:
+    if plan.get("phases"):
+        phases = [p.strip() for p in plan["phases"].split(",")]
+        starts = _csv_floats(plan.get("phase_starts_s", ""))
+        path_phases = {int(v) for v in _csv_floats(plan.get("path_phases", ""))}
+    else:  # logs written before the plan was recorded: approach (if any) and settle come first
+        n = int(rphase.max()) + 1 if rphase.size else 0
+        phases = [f"phase {k}" for k in range(n)]
+        starts = []
+        path_phases = set(range(2, max(n - 1, 3))) if n >= 4 else set(range(n))
+    first_track = np.flatnonzero(rmode == MODE_TRACK)
+    plan_t0 = float(rt[first_track[0]]) if first_track.size else None
+    if plan_t0 is not None and not starts:  # phase starts from the reference itself
+        starts = []
+        for k in range(len(phases)):
+            hit = np.flatnonzero((rmode == MODE_TRACK) & (rphase == k))
+            starts.append(float(rt[hit[0]]) - plan_t0 if hit.size else None)  # never reached
+
+    return Run(path, label, traj, prof, t, ex, ey, phase, tracking, true_t, true_ex, true_ey, phases, starts,
+               path_phases, plan_t0, faults, stops, missed)
 
 
 def _fmt(stats: Optional[dict], axis: int) -> str:
@@ -186,8 +223,8 @@ def track_figure(logs: Sequence[Path | str | Run], out: Path | str, *, labels: S
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    runs = [r if isinstance(r, Run) else load_run(r, labels[i] if i < len(labels) else None)
-            for i, r in enumerate(logs)]
+    runs = [x for i, r in enumerate(logs)
+            for x in ([r] if isinstance(r, Run) else load_runs(r, labels[i] if i < len(labels) else None))]
     if not runs:
         raise ValueError("track_figure needs at least one log")
     fig, axes = plt.subplots(2, 1, figsize=(9, 6.5), sharex=True)
@@ -223,6 +260,7 @@ def track_figure(logs: Sequence[Path | str | Run], out: Path | str, *, labels: S
     if base.plan_t0 is not None:
         z = base.path_start
         known = [(k, base.plan_t0 + s - z) for k, s in enumerate(base.phase_starts) if s is not None]
+        span = (t_hi - t_lo) if math.isfinite(t_hi - t_lo) else 1.0
         ends = [b for _, b in known[1:]] + [t_hi if math.isfinite(t_hi) else known[-1][1] + 1.0] if known else []
         for (k, a), b in zip(known, ends):
             name = base.phases[k] if k < len(base.phases) else f"phase {k}"
@@ -230,7 +268,7 @@ def track_figure(logs: Sequence[Path | str | Run], out: Path | str, *, labels: S
             colour = PHASE_COLOURS.get(kind, "#f4f4f4")
             for ax in axes:
                 ax.axvspan(a, b, color=colour, alpha=0.8, lw=0, zorder=0)
-            if b > a:
+            if b - a > 0.04 * span:  # (a calibration path's 200 short phases: shaded, not each named)
                 axes[0].text(0.5 * (a + b), 1.0, name, transform=axes[0].get_xaxis_transform(), ha="center",
                              va="bottom", fontsize=7, color="dimgray")
     if not any(r.path_mask().any() for r in runs):

@@ -115,3 +115,23 @@ def test_a_daemon_logs_earlier_missed_cycles_are_no_marker(tmp_path):
     shifted = tmp_path / "daemon.mcap"
     _with_earlier_missed(DATA / "line.mcap", shifted, 5)
     assert load_run(shifted).missed == []
+
+
+def test_a_calibrate_log_is_two_runs_each_on_its_own_plan(tmp_path):
+    """A calibrate log tracks two plans: the calibration path and the validation circle. Each is
+    a run with its own phases and path time (the circle was drawn as the path's final settle,
+    its cycles counted among the path's)."""
+    from rpmctl.logs import LogFile
+    from rpmctl.plots import load_runs
+
+    grid, circle = load_runs(DATA / "calibration.mcap")
+    md = LogFile(DATA / "calibration.mcap", need=("/reference",), topics=("/reference",)).metadata
+    assert grid.phases == md["plan"]["phases"].split(",") and circle.phases == md["plan_validation"]["phases"].split(",")
+    assert grid.label.endswith("calibration path calibration-mini") and circle.label.endswith("validation validation-mini")
+    assert grid.t[-1] < circle.t[0] and circle.plan_t0 == circle.t[0]
+    assert grid.stats()["path_cycles"] > 0 and circle.stats()["path_cycles"] > 0
+    # the circle's path starts where its own plan says, after its approach and settle
+    starts = [float(v) for v in md["plan_validation"]["phase_starts_s"].split(",")]
+    assert circle.path_start == pytest.approx(circle.plan_t0 + starts[2])
+    out, info = track_figure([DATA / "calibration.mcap"], tmp_path / "cal.png")
+    assert [r["label"] for r in info["runs"]] == [grid.label, circle.label]
