@@ -201,19 +201,34 @@ def traj_start(traj) -> tuple[float, float]:
 
 
 # ------------------------------------------------------------------ track
-def _progress_bar(total_s: float, enabled: bool, desc: str):
+class _PlanProgress:
+    """A terminal bar over each plan a job follows: ``jobs.follow`` calls ``begin_plan`` with the
+    plan's name, duration and start (loop time), then the bar is called with the loop's time.
+    (It was made with a total of 1 s and stood at 100 % after the first second of every job.)"""
+
+    def __init__(self, bar, desc: str) -> None:
+        self.bar, self.desc, self.t0 = bar, desc, None
+
+    def begin_plan(self, name: str, duration_s: float, t0: float) -> None:
+        self.t0 = t0
+        self.bar.reset(total=max(round(duration_s, 2), 0.01))
+        self.bar.set_description_str(f"{self.desc} {name}", refresh=False)
+
+    def __call__(self, now: float) -> None:
+        if self.t0 is None:  # (enabling, before the plan)
+            return
+        self.bar.n = min(max(round(now - self.t0, 2), 0.0), self.bar.total)
+        self.bar.refresh()
+
+
+def _progress_bar(enabled: bool, desc: str):
     if not enabled or not sys.stderr.isatty():
         return None, lambda: None
     from tqdm import tqdm
 
-    bar = tqdm(total=round(total_s, 2), unit="s", desc=desc, leave=False, file=sys.stderr,
+    bar = tqdm(total=1.0, unit="s", desc=desc, leave=False, file=sys.stderr,
                bar_format="{desc}: {percentage:3.0f}%|{bar}| {n:.1f}/{total:.1f} s [{elapsed}<{remaining}]")
-
-    def update(now):
-        bar.n = min(round(now, 2), bar.total)
-        bar.refresh()
-
-    return update, bar.close
+    return _PlanProgress(bar, desc), bar.close
 
 
 def _pair(v, unit="mm") -> str:
@@ -328,7 +343,7 @@ def cmd_track(args) -> int:
     if handled is not None:
         return handled
     live = _open_live(args.live) if args.live else None
-    update, close = _progress_bar(1.0, not args.no_progress and not args.json, "track")
+    update, close = _progress_bar(not args.no_progress and not args.json, "track")
     stop = _signal_stop()
     try:
         res = jobs.track(profile, build, traj, output=args.output, lockstep=None if not args.realtime else False,
@@ -571,7 +586,7 @@ def _calibrate_standalone(args, profile, build, traj, validation, settings, outp
     from . import jobs
     from .calibration import run as R
 
-    update, close = _progress_bar(1.0, not args.no_progress and not args.json, "calibrate")
+    update, close = _progress_bar(not args.no_progress and not args.json, "calibrate")
     stop = _signal_stop()
     try:
         s = jobs.open_standalone("calibrate", profile, build, output=args.log,

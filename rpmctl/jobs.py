@@ -595,6 +595,9 @@ def follow(engine: Engine, plan: Plan, *, progress=None, stop: Optional[StopFlag
         engine.call(lambda lp, now: lp.listeners.append(listener))
     try:
         ticket = loop.submit(plan)
+        begin = getattr(progress, "begin_plan", None)  # a terminal bar: this plan's length and start
+        if begin is not None:
+            begin(plan.name, plan.duration, engine.now)
         fault_at = [None]
 
         inline = isinstance(engine, InlineEngine)

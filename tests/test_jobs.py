@@ -147,6 +147,27 @@ def test_real_time_stamps_and_fault_times_share_the_logs_clock(p250, tmp_path):
     assert 0.9 <= s["loop"]["speed_x_realtime"] <= 1.02, s["loop"]
 
 
+def test_the_terminal_bar_spans_each_plan_it_follows(p250, tmp_path):
+    """The track bar was made with a total of 1 s (100 % after the first second); it now takes
+    each plan's length and start from jobs.follow and ends near its end."""
+    import io
+
+    from tqdm import tqdm
+
+    from rpmctl.commands import _PlanProgress
+
+    bar = tqdm(total=1.0, file=io.StringIO())
+    seen = []
+    prog = _PlanProgress(bar, "track")
+    begin = prog.begin_plan
+    prog.begin_plan = lambda name, d, t0: (seen.append((name, d, t0)), begin(name, d, t0))
+    res = jobs.track(p250, None, C.load_trajectory("line"), output=tmp_path / "bar.mcap", progress=prog)
+    assert res.summary["outcome"] == "completed"
+    ((name, duration, t0),) = seen
+    assert name == "paper-line" and duration == pytest.approx(res.summary["duration_s"], abs=1e-3) and t0 > 0
+    assert bar.total == pytest.approx(duration, abs=0.01) and bar.n > 0.8 * duration, (bar.n, bar.total)
+
+
 def _readings(n):
     from rpmctl import kinematics as K
     from rpmctl.calibration.paths import grid_points
