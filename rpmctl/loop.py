@@ -942,7 +942,8 @@ class ControlLoop:
     def _record(self, recorder, now, js, est, out, phase, truth, lateness, compute):
         q, c, tq, sw, f, qd = js.position, js.counts, js.torque, js.statusword, js.fresh, est.qd
         joint = ("/joint_state", (q[0], q[1], q[2], qd[0], qd[1], qd[2], c[0], c[1], c[2],
-                                  tq[0], tq[1], tq[2], sw[0], sw[1], sw[2], f[0] | f[1] << 1 | f[2] << 2))
+                                  tq[0], tq[1], tq[2], sw[0], sw[1], sw[2], f[0] | f[1] << 1 | f[2] << 2,
+                                  js.sample_time))
         task = ("/task_state", (est.x, est.y, est.vx, est.vy, est.margin))
         # (the drop count as before this cycle's records: the same unless the queue overflows now)
         loop = ("/loop", (self.cycle, lateness * 1e6, compute * 1e6, self.missed, recorder.dropped))

@@ -99,7 +99,9 @@ TOPICS: dict[str, Topic] = {t.name: t for t in (
         ("counts1", "counts"), ("counts2", "counts"), ("counts3", "counts"),
         ("torque_actual1", "N*m"), ("torque_actual2", "N*m"), ("torque_actual3", "N*m"),
         ("statusword1", "CiA 402"), ("statusword2", "CiA 402"), ("statusword3", "CiA 402"),
-        ("fresh", "bit i set: TPDO of drive i+1 arrived this cycle")],
+        ("fresh", "bit i set: TPDO of drive i+1 arrived this cycle"),
+        ("sample_time", "s: when this cycle's SYNC went out (the encoders' sampling instant) on the HAL's "
+                        "clock, monotonic in real time, t in lockstep; the estimator differences it")],
         "encoder readings and drive feedback, as the HAL delivered them",
         ints=("counts1", "counts2", "counts3", "statusword1", "statusword2", "statusword3", "fresh")),
     _topic("/task_state", "rpmctl.TaskState", [

@@ -7,11 +7,14 @@ replayed from the recorded events at the cycles they were taken (``enabling the 
 ``ramped stop: why`` -> ``request_stop`` or ``request_disable``, ``fault reset`` ->
 ``request_reset``; a recorded fault the loop does not raise by itself from the recorded
 readings is applied after its cycle).  The recomputed torques are compared with the
-recorded /command.  With the profile attached to the log (the default), the same rpmctl
-version and a log recorded in lockstep they are identical to the bit; with another profile
-or other gains the difference is what that controller would have done.  (A real-time log
-differs slightly: the loop differentiates over the SYNC's sample time, which /joint_state
-does not record.)
+recorded /command.  With the profile attached to the log (the default) and the same rpmctl
+version they are identical to the bit, in lockstep and in real time (/joint_state records
+the SYNC's sample time the estimator differences; logs from before it replay real-time runs
+only approximately); with another profile or other gains the difference is what that
+controller would have done.  A job of the service begins its log with the loop already
+holding (the drives were enabled before): replay brings the loop to HOLD there on cycles
+before the log's first (``_resume``), so the filter state the live loop carried in is all
+that differs (measured: 0 and 3e-314 N*m).
 """
 
 from __future__ import annotations
@@ -65,10 +68,11 @@ def _states(lg: LogFile) -> list[JointState]:
     try:
         for d in lg.decoded("/joint_state"):
             t, q1, q2, q3, t1, t2, t3, c1, c2, c3, s1, s2, s3, f = fields(d)  # one C call for the 14 keys
+            st = d.get("sample_time")  # the estimator's clock (logs before it was recorded: the cycle's t)
             append(JointState(
                 t, (q1, q2, q3), no,
                 no if t1 is None else (t1, NAN if t2 is None else t2, NAN if t3 is None else t3),
-                (c1, c2, c3), (s1, s2, s3), _FRESH[f & 7], (), t))  # sample_time: /joint_state does not record it
+                (c1, c2, c3), (s1, s2, s3), _FRESH[f & 7], (), t if st is None else st))
     except (KeyError, TypeError) as err:
         raise LogError(f"{lg.path}: a /joint_state message lacks a field ({err})") from None
     return out
@@ -91,9 +95,18 @@ class RecordedDrives(ReplayHardware):
     """The replay backend whose transitions complete when the recorded statuswords confirm
     them, at the cycle the live HAL saw them (not at once)."""
 
+    primed: Optional[JointState] = None  # while set, every read returns it (see _prime): no recorded state used
+
+    def _read(self, now: float) -> JointState:
+        js = self.primed
+        if js is None:
+            return super()._read(now)
+        return js._replace(t=now, sample_time=js.sample_time + (now - js.t))
+
     def _transition_check(self, state: Lifecycle):
         target = _TARGET.get(state)
-        sw = self._states[self._i - 1].statusword  # the state read last
+        # the state read last
+        sw = (self.primed if self.primed is not None else self._states[self._i - 1]).statusword
         dec = cia402.state_of
         return True if target is None or (dec(sw[0]) is target and dec(sw[1]) is target and dec(sw[2]) is target) \
             else None
@@ -172,6 +185,44 @@ def _requests(lg: LogFile, index: dict[int, int]) -> dict[int, list[tuple[str, s
     return out
 
 
+# cycles before a service job's log, on its first reading: a pose and a warm filter (as the
+# live enable waits for), the enable, then HOLD
+_RESUME_CYCLES = 40
+
+
+def _resume(loop: ControlLoop, hw: "RecordedDrives", js0: JointState, ref0: dict) -> Optional[str]:
+    """A log that begins with the loop holding (a job of the service: the drives were enabled
+    before its log opened).  The loop is brought to HOLD on cycles before the log's first, each
+    reading its first recorded state, and holds where the live loop held; then the recorded
+    cycles follow.  None when it holds, else why not (the replay then starts from IDLE)."""
+    p = loop.period
+    hw.primed = js0
+    try:
+        k = 0
+
+        def step():
+            nonlocal k
+            loop.step(js0.t - (_RESUME_CYCLES - k) * p, 0.0, 0)
+            k += 1
+
+        while k < 5:
+            step()
+        try:
+            loop.request_enable(js0.t - (_RESUME_CYCLES - k) * p)
+        except SafetyFault as err:
+            return f"resume refused: {err}"
+        while k < _RESUME_CYCLES and loop.mode is not Mode.HOLD:
+            step()
+        if loop.mode is not Mode.HOLD:
+            return f"the drives did not enable within {_RESUME_CYCLES} cycles ({loop.mode.name})"
+        loop.hold = (ref0["x"], ref0["y"])
+        while k < _RESUME_CYCLES:  # the rest of the cycles: holding there, the filter settled
+            step()
+        return None
+    finally:
+        hw.primed = None
+
+
 def _run(loop: ControlLoop, states, requests, refs, *, missed_cycles, phases, commands):
     """Cycle the loop over the recorded states, making the live run's requests at their cycles;
     ``commands`` gets each cycle's ControlOutput by the cycle's time."""
@@ -245,9 +296,14 @@ def replay(path, profile: Optional[C.RobotProfile] = None) -> ReplayResult:
     loop_log = logging.getLogger("rpmctl.loop")
     level = loop_log.level
     loop_log.setLevel(logging.CRITICAL)  # the replayed faults are in the summary, not the journal
+    first = refs.get(states[0].t) if states else None
+    began_holding = first is not None and first["mode"] == Mode.HOLD
     try:
+        why = _resume(loop, hw, states[0], first) if began_holding else None
         diverged, recorded_faults = _run(loop, states, requests, refs, missed_cycles=missed_cum, phases=phases,
                                          commands=cap.commands)
+        if why is not None:
+            diverged.insert(0, f"the log begins with the loop holding, and replay could not hold first: {why}")
     finally:
         loop_log.setLevel(level)
     wall = time.perf_counter() - t_start  # everything: reading, decoding, recomputing
@@ -290,6 +346,9 @@ def replay(path, profile: Optional[C.RobotProfile] = None) -> ReplayResult:
         "replayed_faults": [m for _, m in cap.events if m.startswith("FAULT")],
         "final_mode": loop.mode.name,
         "diverged": diverged,
+        # a job of the service: the drives were enabled before the log opened; replay brought the
+        # loop to HOLD there on cycles before the log's first (_resume)
+        "began_holding": began_holding,
         "truncated": lg.truncated,
     }
     return ReplayResult(summary, T, rec, rep, err)

@@ -195,6 +195,14 @@ def test_jobs_over_the_control_socket(daemon, tmp_path):
     assert [d["state"] for d in done["drives_after"]] == ["OPERATION ENABLED"] * 3
     with open(tmp_path / "j.mcap", "rb") as f:
         assert make_reader(f).get_summary() is not None
+    # the job's log begins with the loop holding (enabled before it opened): replay holds there
+    # first, then recomputes every command; what differs is the joint-rate filter's state from
+    # before the log, decayed to nothing (it refused the plan: "a plan starts only in HOLD")
+    from rpmctl.replay import replay
+
+    s = replay(tmp_path / "j.mcap").summary
+    assert s["began_holding"] and s["diverged"] == [] and s["faults"] == [], s
+    assert s["commands_compared"] == s["cycles"] and max(s["max_abs_diff_nm"]) < 1e-9, s
     ok(ask(sock, {"cmd": "status"}), state="holding")  # enabled and idle: holds position
     ok(c.request({"cmd": "disable"}), state="inactive")
     c.close()

@@ -145,6 +145,12 @@ def test_real_time_stamps_and_fault_times_share_the_logs_clock(p250, tmp_path):
     assert configured > 0.0, ev  # (it was stamped 0.000 whatever commissioning took)
     assert 1.0 <= fault <= 1.0 + 0.2, ev  # one or two cycles after 1.0 s; a busy host may add a little
     assert 0.9 <= s["loop"]["speed_x_realtime"] <= 1.02, s["loop"]
+    # /joint_state records the SYNC's sample time the estimator differences: a real-time log
+    # replays to the bit (it differed by up to 0.97 N*m)
+    from rpmctl.replay import replay
+
+    r = replay(tmp_path / "rt.mcap").summary
+    assert r["identical"] and r["commands_compared"] > 50 and not r["began_holding"], r
 
 
 def test_the_terminal_bar_spans_each_plan_it_follows(p250, tmp_path):
