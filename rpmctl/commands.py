@@ -263,12 +263,13 @@ def print_track_summary(s: dict) -> None:
         stp = lp["step_us"]
         print(f"                compute p50 {cmp_['p50']} us, p99 {cmp_['p99']} us (step with the HAL's I/O: p50 "
               f"{stp['p50']} us, p99 {stp['p99']} us)")
-        print(f"                missed {s['missed_cycles']} ({lp['missed_pct']} %); {lp['speed_x_realtime']}x real time")
+        speed = f"; {lp['speed_x_realtime']}x real time" if lp.get("speed_x_realtime") is not None else ""
+        print(f"                missed {s['missed_cycles']} ({lp['missed_pct']} %){speed}")
         if lp.get("realtime") and "sched_fifo" in lp["realtime"]:
             print(f"real time       {', '.join(f'{k} {v}' for k, v in lp['realtime'].items())}")
     for f in s.get("injected_faults") or []:
-        when = "host side" if f["side"] == "host" else (
-            "never fired" if f["fired_cycle"] is None else f"fired at cycle {f['fired_cycle']}")
+        when = ("never fired" if f["fired_cycle"] is None else f"fired at cycle {f['fired_cycle']}") + (
+            " (host side)" if f["side"] == "host" else "")
         print(f"injected        {f['spec']}: {when}")
     if "recorder_dropped" in s:
         print(f"recorder        {s['recorder_dropped']} records dropped")

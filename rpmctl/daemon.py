@@ -812,10 +812,12 @@ class Daemon:
                                     "log": job.log})
         self.notify.send(f"STATUS=tracking {traj.name} (job {job.id})")
         result: dict = {}
+        mark = eng.runner.mark()
         try:
             outcome, result = jobs.track_job(eng, plan, chk, rec, progress=self._progress(job, eng.now, plan.duration),
                                              stop=job.stop, trace=False, since_cycle=since)
             result["ok"] = outcome.kind == "completed"
+            result["loop"] = eng.runner.stats_since(mark)  # this job's cycles (the loop runs on between jobs)
         finally:
             self._close_log(rec, result)
         result.update(log=job.log, drives_after=jobs.drives_report(eng.rig.hardware))

@@ -705,6 +705,27 @@ class Runner:
         idx = (np.arange(i - k, i) % self._cap)
         return float(np.percentile(self._lat[idx], 99))
 
+    def mark(self) -> tuple[int, int]:
+        """Where the full-rate cycles' figures stand now: for :meth:`stats_since` (any thread)."""
+        return self._n, self.stats.missed
+
+    def stats_since(self, mark: tuple[int, int]) -> dict:
+        """The loop's figures over the full-rate cycles since ``mark`` (a daemon's job: the
+        runner cycles on across jobs), in the shape of ``RunStats.as_dict``'s; the ring holds
+        the last ``capacity`` cycles."""
+        n0, missed0 = mark
+        n1, missed = self._n, self.stats.missed - missed0
+        k = min(n1 - n0, self._cap)
+        idx = np.arange(n1 - k, n1) % self._cap
+        st = RunStats()
+        cycles = n1 - n0
+        out = {"cycles": cycles, "missed_cycles": missed,
+               "missed_pct": round(100.0 * missed / max(cycles + missed, 1), 3),
+               "lateness_us": st.percentiles(self._lat[idx] if not self.lockstep else np.zeros(0)),
+               "compute_us": st.percentiles(self._cmp[idx], (50, 99)),
+               "step_us": st.percentiles(self._stp[idx], (50, 99))}
+        return out
+
     def finish(self) -> RunStats:
         self.close()
         n = min(self._n, self._cap)

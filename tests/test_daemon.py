@@ -192,6 +192,9 @@ def test_jobs_over_the_control_socket(daemon, tmp_path):
     done = ok(got[-1], event="done", outcome="completed", fault=None)
     assert any(r.get("event") == "progress" for r in got), got
     assert max(done["max_error_mm"]) < 3.0 and done["path_cycles"] > 100
+    lp = done["loop"]  # this job's cycles, as a standalone track reports its run's
+    assert lp["cycles"] >= done["cycles"] > 0 and lp["lateness_us"]["p99"] is not None, lp
+    assert lp["missed_cycles"] == done["missed_cycles"] and lp["compute_us"]["p50"] > 0, (lp, done)
     assert [d["state"] for d in done["drives_after"]] == ["OPERATION ENABLED"] * 3
     with open(tmp_path / "j.mcap", "rb") as f:
         assert make_reader(f).get_summary() is not None

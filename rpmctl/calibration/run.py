@@ -349,7 +349,7 @@ def print_report(r: dict) -> None:
         unit = UNITS[n]
         fmt = (lambda v: f"{v:12.4f}") if unit == "mm" else (lambda v: f"{v:12.4e}")
         sd = r["std"].get(key)
-        sd_s = "-" if sd is None else (f"{sd:10.4f}" if unit == "mm" else f"{sd:10.2e}")
+        sd_s = "-" if sd is None else f"{sd:10.2e}"  # (a 1e-5 mm std printed as 0.0000)
         line = f"{key:12} {fmt(r['nominal_parameters'][key])} {fmt(r['parameters'][key])} {sd_s:>10}"
         if err:
             line += f" {err[key]:15.4g}"
