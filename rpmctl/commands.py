@@ -886,7 +886,7 @@ def status_lines(r: dict) -> list[str]:
                 else f"{lp.get('rate_hz', '?'):g} Hz")
         out.append(f"  loop      {rate}, {r['cycles']} cycles, {r['missed_cycles']} missed"
                    + (f" ({lp['missed_pct']} %)" if lp.get("missed_pct") is not None else "")
-                   + (f", lateness p99 {lat:.0f} us (last 1000 cycles)" if lat is not None else ""))
+                   + (f", lateness p99 {lat:.0f} us (the last 1000 full-rate cycles)" if lat is not None else ""))
     job = r.get("job")
     if job:
         out.append(f"  job       #{job['id']} {job['kind']}" + (f", log {job['log']}" if job.get("log") else ""))

@@ -923,7 +923,7 @@ class Daemon:
                       heartbeat_age_ms=hb() if callable(hb) else None,
                       loop={"rate_hz": self.profile.control.rate_hz, "mode": snap.get("mode"),
                             "idle_rate_hz": eng.runner.idle_rate_hz if eng.runner.idle else None,  # cycling slowly now
-                            "idle_s": round(eng.runner.stats.idle_s, 1),
+                            "idle_s": round(eng.runner.idle_seconds(), 1),
                             "missed_pct": round(100.0 * loop.missed / total, 3) if total else None,
                             "lateness_p99_us": _round(eng.runner.recent_lateness_us()),
                             "closure_mm": _round(snap.get("closure_mm"))})

@@ -653,6 +653,11 @@ class Runner:
         self.loop.event(self.now, "info", f"idle rate {self.idle_rate_hz:g} Hz: every drive disabled, nothing asked "
                                           "(SYNC supervision off, heartbeat on)")
 
+    def idle_seconds(self) -> float:
+        """Loop time at the idle rate so far, the stretch going on now included (any thread)."""
+        t0 = self._idle_t0 if self.idle else None
+        return self.stats.idle_s + (max(0.0, self.now - t0) if t0 is not None else 0.0)
+
     def _leave_idle(self, why: str) -> None:
         """Back to the full rate; the hardware restores the drives' SYNC supervision first (each
         time it is called while the hardware is at the idle rate, whatever ``self.idle`` says).

@@ -76,6 +76,7 @@ def test_a_long_idle_at_the_low_rate_keeps_the_drives_healthy(machine, profile):
             seen.setdefault("missed_at_entry", runner.stats.missed)
             seen["missed_idle"] = runner.stats.missed - seen["missed_at_entry"]
             seen["idle_1006"].add(tuple(d.sync_period_us for d in rig.sim.drives))
+            seen["idle_s_meanwhile"] = runner.idle_seconds()  # (the status's idle_s: the stretch going on counts)
         return seen["t_idle"] is not None and time.monotonic() - seen["t_idle"] > 1.5
 
     runner.run(until, max_s=10.0)
@@ -83,6 +84,7 @@ def test_a_long_idle_at_the_low_rate_keeps_the_drives_healthy(machine, profile):
     assert runner.stats.idle_entries == 1 and loop.mode is Mode.IDLE and loop.fault is None
     assert seen["idle_1006"] == {(0, 0, 0)}  # no drive watched SYNC while it came at 50 Hz
     assert 30 <= runner.stats.idle_cycles <= 80  # 1.5 s at 50 Hz
+    assert seen["idle_s_meanwhile"] > 1.0 and runner.idle_seconds() == runner.stats.idle_s > 1.0, seen
     assert seen["missed_idle"] == 0  # a 20 ms cycle is not 19 missed ones (a late wake at idle neither)
     sync = spy.gaps(pdo.SYNC_COB_ID, t_idle + 0.1, t_end - 0.05)
     assert sorted(sync)[len(sync) // 2] > 0.015  # SYNC really came at 50 Hz: a 1 ms watch would have fired
