@@ -357,13 +357,14 @@ def replay(path, profile: Optional[C.RobotProfile] = None) -> ReplayResult:
 def plot_replay(res: ReplayResult, path: str, title: str = "") -> None:
     """Recorded against replayed torques (one colour per joint in every panel: solid recorded,
     dashed replayed), their difference, and the tracking errors the replay computed; the
-    figures in the legends.  Time: seconds since the first replayed cycle."""
+    figures in the legends.  Time: the log's own t (seconds since the start of the run), as
+    every other figure and Foxglove show it."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    t = res.t - res.t[0] if len(res.t) else res.t
+    t = res.t  # (it was shifted to the first recomputed command and labelled the first replayed cycle)
     colours = ("#1f77b4", "#ff7f0e", "#2ca02c")
     fig, axes = plt.subplots(3, 1, figsize=(8, 7.5), sharex=True)
     diff = res.tau_replayed - res.tau_recorded
@@ -384,7 +385,7 @@ def plot_replay(res: ReplayResult, path: str, title: str = "") -> None:
     axes[2].set_ylabel("tracking error (mm)\nreference - measured")
     axes[2].set_title("(the summary counts the path phases only)", fontsize=8)
     axes[2].legend(fontsize=8, loc="best")
-    axes[2].set_xlabel("time since the first replayed cycle (s)")
+    axes[2].set_xlabel("t (s since the start of the run, as in the log)")
     for a in axes:
         a.grid(True, alpha=0.3)
     fig.suptitle(title or "replay: the recorded joint states through the live ControlLoop")
