@@ -374,6 +374,27 @@ def test_nmt_leaving_operational_while_enabled_is_an_abort_connection(profile, b
     assert rig.sim.drives[1].error_code == 0x8100
 
 
+def test_an_nmt_reset_while_enabled_is_no_way_around_the_drives_reaction(profile, build, rigs):
+    """Reset communication leaves OPERATIONAL too (the drive kept its last torque, enabled, with
+    its heartbeat consumer gone); reset node restarts the application with its power stage off."""
+    rig = make_rig(rigs, profile, build)
+    hw = rig.hardware
+    hw.configure()
+    hw.activate()
+    k = 0
+    while hw.state is not Lifecycle.ACTIVE and k < 50:
+        k += 1
+        cycle(hw, k)
+    assert rig.sim.states() == (S.OPERATION_ENABLED,) * 3
+    hw.nodes[1].nmt.send_command(0x82)  # reset communication (the master configured 0x6007 = fault)
+    assert rig.sim.drives[1].state in (S.FAULT_REACTION_ACTIVE, S.FAULT)
+    assert rig.sim.drives[1].error_code == 0x8100
+    hw.nodes[2].nmt.send_command(0x81)  # reset node
+    d = rig.sim.drives[2]
+    assert d.state is S.SWITCH_ON_DISABLED and d.target_permille == 0 and d.nmt_state == "PRE-OPERATIONAL"
+    assert rig.sim.drives[0].state is S.OPERATION_ENABLED  # (the others are not addressed)
+
+
 # ------------------------------------------------------------------ host-side failures
 def test_send_error_raises_and_the_drives_stop_by_themselves(profile, build, rigs):
     rig = make_rig(rigs, profile, build, events=[FaultEvent("send_error", at_cycle=20)])

@@ -904,6 +904,18 @@ class SimulatedDrives:
         self._timers = busy
 
     # ------------------------------------------------------------- bus callbacks
+    def _connection_aborted(self, d: _Drive) -> None:
+        """Leaving OPERATIONAL while enabled: the drive reacts as its abort connection option
+        (0x6007) says (0: it goes on with its last torque)."""
+        if d.state is State.OPERATION_ENABLED:
+            opt = d.option(0x6007, 1)
+            if opt == 1:
+                self.fault(d, EMCY_COMMUNICATION, COMM_ERROR_REGISTER)
+            elif opt == 2:
+                self._set_state(d, State.SWITCH_ON_DISABLED)
+            elif opt == 3:
+                self._quick_stop(d)
+
     def _on_nmt(self, can_id, data, timestamp):
         cmd, node_id = data[0], data[1]
         announce = []
@@ -913,6 +925,19 @@ class SimulatedDrives:
             with self._lock:
                 prev = d.nmt_prev
                 if cmd in (129, 130):
+                    d.rx_latched = []
+                    if cmd == 129:
+                        # reset node: the application restarts, its power stage off (the motor
+                        # coasts) and its state machine from the start: SWITCH ON DISABLED
+                        d.target_permille = 0
+                        d.controlword = 0
+                        d.brake_until = d.after_brake = None
+                        if d.state is not State.SWITCH_ON_DISABLED:
+                            self._set_state(d, State.SWITCH_ON_DISABLED)
+                    elif prev == NMT_OPERATIONAL:
+                        # reset communication leaves OPERATIONAL like any NMT change: enabled,
+                        # the abort connection option (0x6007, application data: it survives)
+                        self._connection_aborted(d)
                     d.node.nmt.stop_heartbeat()
                     self._factory_defaults(d, communication_only=(cmd == 130))
                     self._boot(d)
@@ -927,15 +952,7 @@ class SimulatedDrives:
                         self.fault(d, EMCY_PDO_LENGTH)
                 elif prev == NMT_OPERATIONAL and now_state != NMT_OPERATIONAL:
                     d.rx_latched = []
-                    # leaving OPERATIONAL while enabled: the abort connection option (0x6007)
-                    if d.state is State.OPERATION_ENABLED:
-                        opt = d.option(0x6007, 1)
-                        if opt == 1:
-                            self.fault(d, EMCY_COMMUNICATION, COMM_ERROR_REGISTER)
-                        elif opt == 2:
-                            self._set_state(d, State.SWITCH_ON_DISABLED)
-                        elif opt == 3:
-                            self._quick_stop(d)
+                    self._connection_aborted(d)
                 if self.lockstep and d.hb_period_s > 0:
                     announce.append(d)
         # in lockstep heartbeats follow the simulated clock; a state change is announced at once
