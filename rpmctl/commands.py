@@ -96,6 +96,15 @@ def cmd_check(args) -> int:
     report["drives"] = [d.model_dump() for d in profile.drives]
     report["bus"] = bus_summary(profile)
     report["centre_margin"] = float(c.margin)
+    failed = 0
+    try:
+        from .jobs import check_bus_budget
+
+        check_bus_budget(profile)
+    except ConfigError as err:  # the profile itself cannot run: no track or calibrate would start
+        failed += 1
+        report["files"].append({"file": str(profile.source), "ok": False, "error": str(err),
+                                "kind": "configuration", "field": err.field})
     if report["bus"]["load"] > BUS_LOAD_WARNING:
         report["warnings"].append(
             f"CAN bus load {report['bus']['load'] * 100:.1f}% at {profile.control.rate_hz:g} Hz and "
@@ -105,7 +114,6 @@ def cmd_check(args) -> int:
     if prov.get("trusted") is False:
         report["warnings"].append(f"{profile.source}: a calibrated profile marked NOT TRUSTED (provenance.trusted: "
                                   "false): its identification was badly conditioned or at a search bound")
-    failed = 0
     for f in args.files:  # every file is checked and reported, the bad ones with their error
         path = Path(f)
         try:
@@ -153,7 +161,7 @@ def cmd_check(args) -> int:
     for w in report["warnings"]:
         print(f"WARNING: {w}")
     if failed:
-        print(f"{failed} of {len(args.files)} files failed")
+        print(f"{failed} of {len(report['files'])} files failed")  # (the profile counts when it fails itself)
     return 0 if failed == 0 else 2
 
 

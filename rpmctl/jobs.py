@@ -341,9 +341,31 @@ class ThreadedEngine(Engine):
 
 
 # ------------------------------------------------------------------ building the pieces
+def check_bus_budget(profile: RobotProfile) -> float:
+    """The planned CAN load at the loop's rate (worst-case stuffing, heartbeats included); a
+    cycle whose frames do not fit on the bus is a configuration error, before any drive is
+    touched (it ran, the drives' TPDOs late by design)."""
+    from rpmctl_hal.canopen import pdo
+
+    b = profile.bus
+    report = pdo.planned_report([d.node_id for d in profile.drives], tuple(b.tpdo_fields))
+    kw = dict(heartbeat_hz=1000.0 / b.drive_heartbeat_ms, master_heartbeat_hz=1000.0 / b.master_heartbeat_ms)
+    load = pdo.bus_load_from_report(report, profile.control.rate_hz, b.bitrate, **kw)
+    if load > 1.0:
+        bits = pdo.cycle_bits_from_report(report)
+        top = b.bitrate * (1.0 - pdo.bus_load_from_report(report, 0.0, b.bitrate, **kw)) / bits
+        raise ConfigError(f"{profile.source}: bus.bitrate = {b.bitrate} bit/s with control.rate_hz = "
+                          f"{profile.control.rate_hz:g}: the cycle's {bits} bits (worst-case stuffing) take "
+                          f"{load * 100:.0f} % of the bus; allowed: control.rate_hz <= {top:.0f} Hz at this bitrate, "
+                          f"or a bitrate of at least {int(b.bitrate * load) + 1} bit/s, or fewer bus.tpdo_fields",
+                          field="bus.bitrate")
+    return load
+
+
 def build_machine(profile: RobotProfile, build: Optional[SimBuildModel], *, lockstep: Optional[bool] = None,
                   faults: tuple[str, ...] = (), trace_capacity: int = 0):
     """Rig, loop and runner from profiles (the hardware configured)."""
+    check_bus_budget(profile)
     try:
         events = [FaultEvent.parse(s, nodes=tuple(d.node_id for d in profile.drives)) for s in faults]
     except ValueError as err:

@@ -114,6 +114,28 @@ def test_check_sees_a_ramp_shorter_than_its_grid_and_names_the_grids_approach(tm
             f"{round(f['path_start_s'] - f['approach_s'], 3)} s settle + {f['path_s']} s path") in out, out
 
 
+def test_a_cycle_that_does_not_fit_on_the_bus_is_refused_before_anything_moves(tmp_path, capsys):
+    """550 % of a 125 kbit/s bus at 1 kHz: check fails the profile (it only warned) and track
+    refuses before any drive is touched (it enabled them and completed without a word)."""
+    import yaml
+
+    from rpmctl_profiles import PROFILES_DIR
+
+    d = yaml.safe_load((PROFILES_DIR / "robot.yaml").read_text())
+    d["drives"] = str(PROFILES_DIR / "drives.yaml")
+    d["bus"]["eds"] = str(PROFILES_DIR / "drive.eds")
+    d["bus"]["bitrate"] = 125000
+    prof = tmp_path / "slow-bus.yaml"
+    prof.write_text(yaml.safe_dump(d))
+    assert main(["check", "--profile", str(prof), "--json"]) == 2
+    (f,) = json.loads(capsys.readouterr().out)["files"]
+    assert f["field"] == "bus.bitrate" and "allowed: control.rate_hz <= 179 Hz" in f["error"], f
+    assert main(["track", "line", "--profile", str(prof), "--json", "--output", str(tmp_path / "x.mcap")]) == 2
+    err = json.loads(capsys.readouterr().out)
+    assert err["field"] == "bus.bitrate" and "550 % of the bus" in err["error"], err
+    assert not (tmp_path / "x.mcap").exists()  # refused before the machine (and its log) was built
+
+
 def test_check_reports_every_file_and_fails_if_any_does(tmp_path, capsys):
     bad = tmp_path / "mm.yaml"
     bad.write_text("path: {kind: line, start_m: [220, 190], end_m: [0.35, 0.29]}\n"
