@@ -9,6 +9,7 @@ SI once (``Geometry``).
 from __future__ import annotations
 
 import hashlib
+import math
 import os
 from pathlib import Path
 from typing import Annotated, Any, Literal, Optional, Union
@@ -318,17 +319,37 @@ Metre = Annotated[float, AfterValidator(_metres)]
 Point = tuple[Metre, Metre]
 
 
+MIN_PATH_M = 1e-4  # a path shorter than 0.1 mm is no motion (a copy-paste of one point)
+
+
 class LinePath(BaseModel):
     model_config = _frozen()
     kind: Literal["line"]
     start_m: Point
     end_m: Point
 
+    @model_validator(mode="after")
+    def _length(self):
+        n = math.hypot(self.end_m[0] - self.start_m[0], self.end_m[1] - self.start_m[1])
+        if not n > MIN_PATH_M:
+            raise ValueError(f"end_m {list(self.end_m)} is {n * 1e3:.4g} mm from start_m {list(self.start_m)}: "
+                             f"allowed a line longer than {MIN_PATH_M * 1e3:g} mm")
+        return self
+
 
 class PolylinePath(BaseModel):
     model_config = _frozen()
     kind: Literal["polyline"]
     points_m: tuple[Point, ...] = Field(min_length=2, max_length=10000)
+
+    @model_validator(mode="after")
+    def _length(self):
+        p = self.points_m
+        n = sum(math.hypot(b[0] - a[0], b[1] - a[1]) for a, b in zip(p[:-1], p[1:]))
+        if not n > MIN_PATH_M:
+            raise ValueError(f"points_m: the polyline is {n * 1e3:.4g} mm long (its points coincide): "
+                             f"allowed a length over {MIN_PATH_M * 1e3:g} mm")
+        return self
 
 
 class CirclePath(BaseModel):
@@ -345,6 +366,14 @@ class CirclePath(BaseModel):
         if abs(v) < 1e-6:
             raise ValueError("must not be 0")
         return v
+
+    @model_validator(mode="after")
+    def _length(self):
+        n = abs(math.radians(self.sweep_deg)) * self.radius_m
+        if not n > MIN_PATH_M:
+            raise ValueError(f"sweep_deg = {self.sweep_deg:g} at radius_m = {self.radius_m:g} is an arc of "
+                             f"{n * 1e3:.4g} mm: allowed an arc longer than {MIN_PATH_M * 1e3:g} mm")
+        return self
 
 
 class GridPath(BaseModel):

@@ -103,6 +103,20 @@ def test_trajectory_errors(tmp_path):
         C.load_trajectory(write(tmp_path, "t.yaml", bad))
 
 
+@pytest.mark.parametrize("path,needle", [
+    ({"kind": "line", "start_m": [0.25, 0.25], "end_m": [0.25, 0.25]}, "allowed a line longer than 0.1 mm"),
+    ({"kind": "polyline", "points_m": [[0.25, 0.25]] * 3}, "its points coincide): allowed a length over 0.1 mm"),
+    ({"kind": "circle", "center_m": [0.25, 0.25], "radius_m": 0.07, "sweep_deg": 2e-6},
+     "allowed an arc longer than 0.1 mm"),
+])
+def test_a_path_without_length_is_refused_naming_it(tmp_path, path, needle):
+    """A zero-length line ran to 'completed' with a 0 s path and null errors; a polyline of one
+    point crashed check; a 2e-6 degree arc drove a calibration to a condition number of 1e53."""
+    good = yaml.safe_load(open("profiles/trajectories/line.yaml"))
+    with pytest.raises(ConfigError, match=needle.replace("(", r"\(").replace(")", r"\)")):
+        C.load_trajectory(write(tmp_path, "t.yaml", dict(good, path=path)))
+
+
 def test_check_command_prints_bus_load(capsys):
     assert main(["check", "profiles/trajectories/line.yaml"]) == 0
     out = capsys.readouterr().out
