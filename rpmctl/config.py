@@ -208,6 +208,20 @@ class RobotProfile(BaseModel):
         return self
 
     @model_validator(mode="after")
+    def _torque_limit_within_the_drives(self):
+        """The controller's torque limit (it scales the command to it) is what a drive can give:
+        above the drive's 0x6072 the drive clips one joint alone, the torque vector loses its
+        direction and the run reports the command, not what was applied."""
+        for i, (lim, d) in enumerate(zip(self.control.torque_limit_nm, self.drives)):
+            top = d.max_torque_permille * d.motor_rated_torque_mnm * 1e-3 * d.gear_ratio * 1e-3
+            if lim > top * (1 + 1e-9):
+                raise ValueError(f"control.torque_limit_nm[{i}] = {lim:g} N*m exceeds what drive {d.name} (node "
+                                 f"{d.node_id}) gives at the joint: max_torque_permille {d.max_torque_permille} of "
+                                 f"motor_rated_torque_mnm {d.motor_rated_torque_mnm:g} x gear_ratio {d.gear_ratio:g} = "
+                                 f"{top:.4g} N*m; allowed (0, {top:.4g}] N*m, or a higher drives[{i}].max_torque_permille")
+        return self
+
+    @model_validator(mode="after")
     def _workspace_reachable(self):
         """The workspace box must lie where the geometry reaches: inside the box around the
         three chains' outer reach, and holding points that every chain reaches."""

@@ -117,6 +117,20 @@ def test_a_path_without_length_is_refused_naming_it(tmp_path, path, needle):
         C.load_trajectory(write(tmp_path, "t.yaml", dict(good, path=path)))
 
 
+def test_a_torque_limit_the_drives_cannot_give_is_refused(tmp_path):
+    """40 N*m in control.torque_limit_nm against drives capped at 100 per mille (3.2 N*m at the
+    joint): the controller believed in torque it never got (6.9 mm errors, 40 N*m reported)."""
+    d = robot_dict()
+    for x in d["drives"]:
+        x["max_torque_permille"] = 100
+    d["bus"]["eds"] = "profiles/drive.eds"
+    with pytest.raises(ConfigError, match=r"control.torque_limit_nm\[0\] = 40 N\*m exceeds .* = 3.2 N\*m; "
+                                          r"allowed \(0, 3.2\] N\*m"):
+        C.load_profile(write(tmp_path, "p.yaml", d))
+    d["control"]["torque_limit_nm"] = [3.2, 3.2, 3.2]
+    assert C.load_profile(write(tmp_path, "p.yaml", d)).control.torque_limit_nm == (3.2, 3.2, 3.2)
+
+
 def test_check_command_prints_bus_load(capsys):
     assert main(["check", "profiles/trajectories/line.yaml"]) == 0
     out = capsys.readouterr().out

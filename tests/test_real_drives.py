@@ -101,6 +101,26 @@ def test_default_pdo_set_is_on_at_boot_and_one_tpdo_per_sync_after_commissioning
             assert struct.unpack("<I", d.node.get_data(0x1400 + k, 1))[0] & pdo.PDO_DISABLED
 
 
+def test_an_interpolation_period_0x60c2_cannot_express_is_the_nearest_and_said_so(tmp_path, build, rigs):
+    """At 300 Hz (3.333 ms) 0x60C2 holds 33 x 10^-4 s: it was labelled "= the loop period"."""
+    def edit(d):
+        d["control"]["rate_hz"] = 300
+        for x in d["drives"]:
+            x["sync_supervision"] = False  # (0x1006 = 3333 us is a separate matter: the drive's base cycle)
+    rig = make_rig(rigs, profile_with(tmp_path, edit), build)
+    rig.hardware.configure()
+    seen = 0
+    for rep in rig.hardware.commissioning_report():
+        w = {(x["object"], x["sub"]): x for x in rep["written"]}
+        if ("0x60C2", 1) not in w:
+            continue
+        seen += 1
+        assert w[("0x60C2", 1)]["written"] == 33 and w[("0x60C2", 2)]["written"] == -4, w[("0x60C2", 1)]
+        assert "the nearest 0x60C2 can express to the loop period 3.33333 ms (1 % off)" in w[("0x60C2", 1)]["why"]
+        assert any("0x60C2 interpolation period 33 x 10^-4 s is 1 % off" in m for m in rep["warnings"]), rep["warnings"]
+    assert seen or build.name.endswith("-b"), "no drive of this build has 0x60C2"  # (drive model B has none)
+
+
 def test_master_probes_pdos_the_eds_does_not_list(profile, rigs):
     """drive-b has 8 TPDOs (TPDO5 valid at boot); the master's EDS lists 4: probing finds it."""
     rig = make_rig(rigs, profile, C.load_sim_build("table1-b"))

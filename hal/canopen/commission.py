@@ -110,12 +110,21 @@ def load_od(eds: str, node_id: int):
 
 
 def interpolation_period(period_s: float) -> tuple[int, int]:
-    """0x60C2 (value, index) with value * 10**index = period, value an UNSIGNED8."""
+    """0x60C2 (value, index) with value * 10**index = period, value an UNSIGNED8; a period it
+    cannot express exactly (1/300 s) gets the nearest pair (33 x 10^-4 s): see
+    :func:`interpolation_period_error`."""
     for exp in (-3, -4, -5, -6):
         v = period_s / 10.0**exp
         if abs(v - round(v)) < 1e-6 and 1 <= round(v) <= 255:
             return int(round(v)), exp
-    return max(1, min(255, int(round(period_s / 1e-4)))), -4
+    pairs = [(max(1, min(255, int(round(period_s / 10.0**e)))), e) for e in (-2, -3, -4, -5, -6)]
+    return min(pairs, key=lambda p: abs(p[0] * 10.0**p[1] - period_s))
+
+
+def interpolation_period_error(period_s: float) -> float:
+    """How far (relative) the 0x60C2 pair is from the period: 0 when it is exact."""
+    v, e = interpolation_period(period_s)
+    return abs(v * 10.0**e - period_s) / period_s
 
 
 class _Commissioner:
@@ -368,7 +377,19 @@ class _Commissioner:
             # index first: value and index only mean the period together, and a drive may
             # check the pair at each write (1 x 10^-4 would be an out-of-range 100 us on the way)
             self.write(0x60C2, 2, "<b", e, "interpolation time index")
-            self.write(0x60C2, 1, "<B", v, "interpolation time period value", why=f"{v} x 10^{e} s = the loop period")
+            err = interpolation_period_error(cfg.period_s)
+            if err < 1e-6:
+                why = f"{v} x 10^{e} s = the loop period"
+            else:  # a rate whose period 0x60C2 cannot express: the nearest, and said so
+                why = (f"{v} x 10^{e} s, the nearest 0x60C2 can express to the loop period "
+                       f"{cfg.period_s * 1e3:.6g} ms ({err * 100:.2g} % off)")
+                msg = (f"node {self.node.id} ({self.spec.name}): 0x60C2 interpolation period {v} x 10^{e} s is "
+                       f"{err * 100:.2g} % off the loop period {cfg.period_s * 1e3:.6g} ms (an UNSIGNED8 value "
+                       "cannot express it): a drive that interpolates over it or checks SYNC against it is off "
+                       "by as much; a control.rate_hz whose period is a whole number of 10 us avoids it")
+                self.rep["warnings"].append(msg)
+                log.warning("%s", msg)
+            self.write(0x60C2, 1, "<B", v, "interpolation time period value", why=why)
         else:
             self.missing(0x60C2, 0, "interpolation time period", "info", "the drive assumes its own cycle time")
 
