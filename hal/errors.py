@@ -32,6 +32,17 @@ class ProfileMismatch(HalInitError, HalConfigError):
     the profile is wrong, so it is a configuration error too (exit 2), naming the joint."""
 
 
+class DriveRefusedValue(HalInitError, HalConfigError):
+    """A drive refused a value the configuration asked for with a value-range SDO abort
+    (0x0609003x): the configuration is wrong for this drive (exit 2), not the bus.  Carries the
+    object, the value and the drive's range where its EDS gives one; ``field`` is filled in by
+    whoever knows which setting produced the value."""
+
+    def __init__(self, message: str, node: int, step: str, index: int, sub: int, value, field: Optional[str] = None):
+        self.index, self.sub, self.value, self.field = index, sub, value, field
+        super().__init__(message, node, step)
+
+
 class HalOperationError(HalError):
     """A failure while running (bus error, call in the wrong lifecycle state)."""
 

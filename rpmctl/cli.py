@@ -302,7 +302,7 @@ def main(argv: Optional[list[str]] = None) -> int:
         from rpmctl_hal.errors import HalConfigError, HalError
 
         if isinstance(err, HalConfigError):
-            _report_error(cmd, "configuration", str(err), as_json, None, "configuration error:\n")
+            _report_error(cmd, "configuration", str(err), as_json, getattr(err, "field", None), "configuration error:\n")
             return EXIT_USAGE
         if isinstance(err, HalError):
             _report_error(cmd, "hardware", str(err), as_json, None, "hardware: ")

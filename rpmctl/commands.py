@@ -428,6 +428,7 @@ def _restore_signals():
 # ------------------------------------------------------------------ drives
 def cmd_drives(args) -> int:
     from . import jobs
+    from .rig import configure
 
     profile = load_profile_arg(args)
     build = load_build_arg(args, profile)
@@ -435,7 +436,7 @@ def cmd_drives(args) -> int:
     report = {"bus": bus_summary(profile), "mode": "simulator" if rig.sim else "hardware", "drives": []}
     try:
         hw = rig.hardware
-        hw.configure()
+        configure(rig, profile)
         report["drives"] = hw.describe()
         commissioning = hw.commissioning_report()
         report["commissioning"] = commissioning

@@ -43,6 +43,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from . import config as C
 from . import jobs
+from .rig import configure
 from .runner import inversion_possible, off_cycle_delay, raise_python_threads, set_sched_fifo
 from .client import (DEFAULT_SOCKET, PROTOCOL_VERSION, CalibrateRequest, ProtocolError, TrackRequest,
                      parse_request)
@@ -428,7 +429,7 @@ class Daemon:
             self.worker = jobs.IdentifyWorker().start()
         rig, loop, runner = jobs.build_machine(self.profile, self.build, lockstep=False)
         try:
-            rig.hardware.configure()
+            configure(rig, self.profile)
         except BaseException:
             rig.close()
             raise

@@ -46,7 +46,7 @@ from .config import RobotProfile, SimBuildModel, Trajectory
 from .errors import ConfigError, RpmctlError, SafetyFault
 from .loop import ControlLoop, Mode, TrackingStats
 from .recorder import Recorder
-from .rig import Rig, build_rig
+from .rig import Rig, build_rig, configure
 from .runner import Runner, off_cycle_delay
 from .trajectory import Plan, check_plan, plan_trajectory
 
@@ -527,7 +527,7 @@ def open_standalone(kind: str, profile: RobotProfile, build: Optional[SimBuildMo
     loop.recorder = rec
     s = Standalone(eng, rec)
     try:
-        rig.hardware.configure()
+        configure(rig, profile)
         rec.event(eng.runner.clock_s(), "info", f"hardware configured ({'lockstep simulator' if rig.lockstep else 'real time'})")
         if isinstance(eng, ThreadedEngine):
             if profile.control.realtime:  # before the loop thread starts: it inherits this and raises itself

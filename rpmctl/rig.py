@@ -216,3 +216,27 @@ def build_rig(profile: RobotProfile, build: Optional[SimBuildModel] = None, *, l
             sim.stop()
         raise
     return Rig(hw, sim, bool(lockstep))
+
+
+# the profile setting each commissioned object's value comes from (a drive that refuses the
+# value: DriveRefusedValue names it; "{i}" is the drive's index in the profile)
+_FIELD_OF = {0x1006: "control.rate_hz", 0x60C2: "control.rate_hz", 0x6072: "drives[{i}].max_torque_permille",
+             0x1017: "bus.drive_heartbeat_ms", 0x1016: "bus.master_heartbeat_ms",
+             0x605A: "drives[{i}].reactions.quick_stop_option", 0x605E: "drives[{i}].reactions.fault_reaction_option",
+             0x6007: "drives[{i}].reactions.abort_connection_option"}
+
+
+def configure(rig, profile) -> None:
+    """``rig.hardware.configure()``, with a value a drive refuses named by the profile setting
+    that produced it (a configuration error, exit 2: nothing was enabled)."""
+    from rpmctl_hal.errors import DriveRefusedValue
+
+    try:
+        rig.hardware.configure()
+    except DriveRefusedValue as err:
+        i = next((k for k, d in enumerate(profile.drives) if d.node_id == err.node), 0)
+        name = _FIELD_OF.get(err.index)
+        if name is not None:
+            err.field = name.format(i=i)
+            err.args = (f"{err.args[0]} (from {err.field} in {profile.source})",)
+        raise

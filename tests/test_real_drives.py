@@ -2,6 +2,7 @@
 both simulated drive models; the HAL side of supervision (issue 13).  Lockstep loopback
 unless the test says otherwise: deterministic and fast."""
 
+import json
 import struct
 from pathlib import Path
 
@@ -119,6 +120,33 @@ def test_an_interpolation_period_0x60c2_cannot_express_is_the_nearest_and_said_s
         assert "the nearest 0x60C2 can express to the loop period 3.33333 ms (1 % off)" in w[("0x60C2", 1)]["why"]
         assert any("0x60C2 interpolation period 33 x 10^-4 s is 1 % off" in m for m in rep["warnings"]), rep["warnings"]
     assert seen or build.name.endswith("-b"), "no drive of this build has 0x60C2"  # (drive model B has none)
+
+
+def test_a_value_the_drive_refuses_is_a_configuration_error_naming_the_profile_setting(tmp_path, capsys):
+    """0x6072 = 32767 (the EDS allows up to 5000) and 0x1006 = 3333 us (300 Hz: not a step of the
+    drive's base cycle) were 'hardware' errors, exit 1, naming no setting; now exit 2 with the
+    field, before anything is enabled."""
+    from rpmctl.cli import main
+
+    def torque(d):
+        for x in d["drives"]:
+            x["max_torque_permille"] = 32767
+
+    def rate(d):
+        d["control"]["rate_hz"] = 300
+
+    for edit, field, needle in ((torque, "drives[0].max_torque_permille", "its EDS allows [0, 5000]"),
+                                (rate, "control.rate_hz", "steps of their own base cycle")):
+        d = tmp_path / field.replace("[", "").replace("]", "")
+        d.mkdir()
+        prof = profile_with(d, edit)
+        assert main(["track", "line", "--profile", str(prof.source), "--json", "--output", str(d / "x.mcap")]) == 2
+        err = json.loads(capsys.readouterr().out)
+        assert err["kind"] == "configuration" and err["field"] == field and needle in err["error"], err
+        from rpmctl.logs import open_log
+
+        with open_log(d / "x.mcap") as lf:
+            assert not any("enabl" in m["message"] for m in lf.messages("/events"))
 
 
 def test_master_probes_pdos_the_eds_does_not_list(profile, rigs):

@@ -39,7 +39,7 @@ from pathlib import Path
 import canopen
 from canopen.sdo import SdoAbortedError, SdoCommunicationError
 
-from ..errors import HalConfigError, HalInitError, ProfileMismatch
+from ..errors import DriveRefusedValue, HalConfigError, HalInitError, ProfileMismatch
 from . import pdo
 
 log = logging.getLogger(__name__)
@@ -109,6 +109,14 @@ def load_od(eds: str, node_id: int):
     return od
 
 
+_RANGE_ABORTS = {0x06090030: "value range exceeded", 0x06090031: "value too high", 0x06090032: "value too low",
+                 0x06090036: "maximum below minimum"}
+
+
+_RANGE_HINTS = {0x1006: "; drives take the cycle period in steps of their own base cycle (often 125 or 250 us): "
+                         "a loop period that is such a multiple (1 kHz, 500 Hz, 250 Hz) is accepted"}
+
+
 def interpolation_period(period_s: float) -> tuple[int, int]:
     """0x60C2 (value, index) with value * 10**index = period, value an UNSIGNED8; a period it
     cannot express exactly (1/300 s) gets the nearest pair (33 x 10^-4 s): see
@@ -160,7 +168,16 @@ class _Commissioner:
     def write(self, index: int, sub: int, fmt: str, value: int, name: str, why: str = "", hex_: bool = False) -> int:
         """``hex_``: identifiers (COB-IDs) are shown in hex whatever their size."""
         step = self.step(index, sub, name)
-        self.hw._down(self.node, index, sub, fmt, value, step)
+        try:
+            self.hw._down(self.node, index, sub, fmt, value, step)
+        except HalInitError as err:
+            code = getattr(err.__cause__, "code", None)
+            if code is not None and code & 0xFFFFFFF0 == 0x06090030:  # value range exceeded / too high / too low
+                raise DriveRefusedValue(f"{name} = {_show(value, hex_)}: the drive refuses it (SDO abort 0x{code:08X}: "
+                                        f"{_RANGE_ABORTS.get(code, 'value range')}){self._range_text(index, sub)}"
+                                        f"{_RANGE_HINTS.get(index, '')}",
+                                        self.node.id, step, index, sub, value) from err
+            raise
         back = self.hw._up(self.node, index, sub, fmt, step + " read back")
         self.rep["written"].append({"object": f"0x{index:04X}", "sub": sub, "name": name, "written": _show(value, hex_),
                                     "read_back": _show(back, hex_), "ok": back == value,
@@ -168,6 +185,18 @@ class _Commissioner:
         if back != value:
             raise HalInitError(f"wrote {_show(value, hex_)}, read back {_show(back, hex_)}", self.node.id, step)
         return back
+
+    def _range_text(self, index: int, sub: int) -> str:
+        """'; its EDS allows [lo, hi]' when the drive's EDS (as loaded for this node) says."""
+        try:
+            obj = self.node.object_dictionary[index]
+            var = obj if sub == 0 and not hasattr(obj, "subindices") else obj[sub]
+        except (KeyError, TypeError):
+            return ""
+        lo, hi = getattr(var, "min", None), getattr(var, "max", None)
+        if lo is None and hi is None:
+            return ""
+        return f"; its EDS allows [{'' if lo is None else lo}, {'' if hi is None else hi}]"
 
     def missing(self, index: int, sub: int, name: str, severity: str, consequence: str) -> None:
         self.rep["missing"].append({"object": f"0x{index:04X}", "sub": sub, "name": name, "severity": severity,
