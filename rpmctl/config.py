@@ -27,13 +27,56 @@ def _frozen() -> ConfigDict:
     return ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
 
+def _takes(annotation, types) -> bool:
+    import typing
+
+    if annotation in types:
+        return True
+    return any(_takes(a, types) for a in typing.get_args(annotation))
+
+
+class _Model(BaseModel):
+    """A profile or trajectory block.  YAML's true/false are not numbers here: pydantic's lax
+    mode took ``repeats: true`` as 1 and ``max_acceleration_m_s2: true`` as 1.0 (and ran it)."""
+
+    @model_validator(mode="before")
+    @classmethod
+    def _no_bool_numbers(cls, data):
+        if isinstance(data, dict):
+            for name, f in cls.model_fields.items():
+                v = data.get(name, data.get(f.alias) if f.alias else None)
+                if _takes(f.annotation, (bool,)) or not _takes(f.annotation, (int, float)):
+                    continue
+                if isinstance(v, bool) or (isinstance(v, (list, tuple)) and any(isinstance(x, bool) for x in v)):
+                    raise ValueError(f"{name} = {str(v).lower() if isinstance(v, bool) else v}: a boolean where "
+                                     f"a number is expected (allowed: {_allowed_of(f) or 'a number'})")
+        return data
+
+
+def _allowed_of(f) -> str:
+    """The bounds a field declares, as an error message shows them."""
+    lo = hi = None
+    for m in f.metadata:
+        for key in ("gt", "ge"):
+            if getattr(m, key, None) is not None:
+                lo = (key, getattr(m, key))
+        for key in ("lt", "le"):
+            if getattr(m, key, None) is not None:
+                hi = (key, getattr(m, key))
+    if lo is None and hi is None:
+        return ""
+    left = "" if lo is None else ("(" if lo[0] == "gt" else "[") + f"{lo[1]:g}"
+    right = "" if hi is None else f"{hi[1]:g}" + (")" if hi[0] == "lt" else "]")
+    return f"{left or '(-inf'}, {right or 'inf)'}"
+
+
 Pos = Annotated[float, Field(gt=0)]
 Mm = Annotated[float, Field(ge=-2000, le=2000)]
 Vec2Mm = tuple[Mm, Mm]
 Mode = Literal[1, -1]
 
 
-class GeometryModel(BaseModel):
+class GeometryModel(_Model):
     """The geometry block, the same shape in every file."""
 
     model_config = _frozen()
@@ -47,7 +90,7 @@ class GeometryModel(BaseModel):
         return Geometry.from_mm(self.base_mm, self.active_link_mm, self.passive_link_mm, self.encoder_bias_rad, self.working_mode)
 
 
-class ReactionsModel(BaseModel):
+class ReactionsModel(_Model):
     """The drive's own reactions, written at commissioning and read back.  The defaults
     are the safe ones: a lost master (heartbeat, SYNC, bus off, NMT leaving OPERATIONAL)
     faults the drive, which then stops on its quick-stop ramp; never "keep the last torque"."""
@@ -63,7 +106,7 @@ class ReactionsModel(BaseModel):
     communication_error: int = Field(0, ge=0, le=2, description="0x1029 sub1: 0 PRE-OPERATIONAL, 1 no change, 2 STOPPED")
 
 
-class DriveModel(BaseModel):
+class DriveModel(_Model):
     model_config = _frozen()
     name: str = Field(min_length=1, max_length=32)
     node_id: int = Field(ge=1, le=127)
@@ -82,7 +125,7 @@ class DriveModel(BaseModel):
                                    "cycle gaps exceed the drive's window)")
 
 
-class BusModel(BaseModel):
+class BusModel(_Model):
     """Where the drives are.  ``interface: null`` defers to python-can's own
     configuration file and environment variables (CAN_INTERFACE, CAN_CHANNEL, ...)."""
 
@@ -133,7 +176,7 @@ class BusModel(BaseModel):
         return v
 
 
-class ControlModel(BaseModel):
+class ControlModel(_Model):
     model_config = _frozen()
     rate_hz: float = Field(1000, ge=100, le=1000, description="the control loop's rate; the CAN budget tops out "
                            "near 1 kHz")
@@ -150,7 +193,7 @@ class ControlModel(BaseModel):
     idle_after_s: float = Field(1.0, ge=0, le=3600, description="quiescent this long before the idle rate")
 
 
-class LimitsModel(BaseModel):
+class LimitsModel(_Model):
     """Limits checked before motion and watched during it (the group fault reaction)."""
 
     model_config = _frozen()
@@ -184,7 +227,7 @@ class LimitsModel(BaseModel):
         return v
 
 
-class RobotProfile(BaseModel):
+class RobotProfile(_Model):
     model_config = _frozen()
     name: str = "robot"
     geometry: GeometryModel
@@ -250,13 +293,13 @@ class RobotProfile(BaseModel):
         return 1.0 / self.control.rate_hz
 
 
-class EncoderSimModel(BaseModel):
+class EncoderSimModel(_Model):
     model_config = _frozen()
     noise_rad: float = Field(0.0, ge=0, le=0.01)
     seed: int = Field(1, ge=0, le=2**32 - 1)
 
 
-class DynamicsModel(BaseModel):
+class DynamicsModel(_Model):
     """Physical values of the simulated build (reasoning in profiles/sim/table1.yaml)."""
 
     model_config = _frozen()
@@ -269,7 +312,7 @@ class DynamicsModel(BaseModel):
     coulomb_smoothing_rad_s: float = Field(0.02, ge=0.005, le=1, description="tanh smoothing of Coulomb friction")
 
 
-class SimDriveModel(BaseModel):
+class SimDriveModel(_Model):
     """One simulated drive as built: its own units and parameters, never the master's.
 
     The drive model (which objects exist, the default PDO set, the option codes' factory
@@ -300,7 +343,7 @@ class SimDriveModel(BaseModel):
 _NOMINAL_SIM_DRIVES = (SimDriveModel(node_id=1), SimDriveModel(node_id=2), SimDriveModel(node_id=3))
 
 
-class SimBuildModel(BaseModel):
+class SimBuildModel(_Model):
     model_config = _frozen()
     name: str = "sim"
     geometry: GeometryModel
@@ -336,7 +379,7 @@ Point = tuple[Metre, Metre]
 MIN_PATH_M = 1e-4  # a path shorter than 0.1 mm is no motion (a copy-paste of one point)
 
 
-class LinePath(BaseModel):
+class LinePath(_Model):
     model_config = _frozen()
     kind: Literal["line"]
     start_m: Point
@@ -351,7 +394,7 @@ class LinePath(BaseModel):
         return self
 
 
-class PolylinePath(BaseModel):
+class PolylinePath(_Model):
     model_config = _frozen()
     kind: Literal["polyline"]
     points_m: tuple[Point, ...] = Field(min_length=2, max_length=10000)
@@ -366,7 +409,7 @@ class PolylinePath(BaseModel):
         return self
 
 
-class CirclePath(BaseModel):
+class CirclePath(_Model):
     model_config = _frozen()
     kind: Literal["circle", "arc"]
     center_m: Point
@@ -390,7 +433,7 @@ class CirclePath(BaseModel):
         return self
 
 
-class GridPath(BaseModel):
+class GridPath(_Model):
     """Computed from the profile's geometry: ~count points over the workspace that is
     reachable with at least ``min_singularity_margin`` (rpmctl.calibration.paths)."""
 
@@ -400,7 +443,7 @@ class GridPath(BaseModel):
     min_singularity_margin: float = Field(0.3, ge=0.05, le=0.95)
 
 
-class MotionModel(BaseModel):
+class MotionModel(_Model):
     model_config = _frozen()
     kind: Literal["trapezoidal", "ruckig"] = "trapezoidal"
     max_velocity_m_s: float = Field(gt=0, le=5)
@@ -417,14 +460,14 @@ class MotionModel(BaseModel):
         return self
 
 
-class ApproachModel(BaseModel):
+class ApproachModel(_Model):
     model_config = _frozen()
     max_velocity_m_s: float = Field(0.05, gt=0, le=1)
     max_acceleration_m_s2: float = Field(0.5, gt=0, le=20)
     settle_s: float = Field(0.2, ge=0, le=10)
 
 
-class SampleModel(BaseModel):
+class SampleModel(_Model):
     """Calibration trajectories: stop at ``count`` points, settle, average a window."""
 
     model_config = _frozen()
@@ -433,7 +476,7 @@ class SampleModel(BaseModel):
     average_s: float = Field(0.05, ge=0.001, le=10)
 
 
-class Trajectory(BaseModel):
+class Trajectory(_Model):
     model_config = _frozen()
     name: str = "trajectory"
     path: Union[LinePath, PolylinePath, CirclePath, GridPath] = Field(discriminator="kind")

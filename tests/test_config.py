@@ -131,6 +131,21 @@ def test_a_torque_limit_the_drives_cannot_give_is_refused(tmp_path):
     assert C.load_profile(write(tmp_path, "p.yaml", d)).control.torque_limit_nm == (3.2, 3.2, 3.2)
 
 
+def test_a_boolean_is_no_number(tmp_path):
+    """YAML's true was taken as 1 by pydantic's lax mode: repeats: true ran once, and
+    max_acceleration_m_s2: true ran at 1 m/s^2."""
+    good = yaml.safe_load(open("profiles/trajectories/line.yaml"))
+    with pytest.raises(ConfigError, match=r"repeats = true: a boolean where a number is expected \(allowed: \[1, 1000\]\)"):
+        C.load_trajectory(write(tmp_path, "t.yaml", dict(good, repeats=True)))
+    bad = dict(good, motion=dict(good["motion"], max_acceleration_m_s2=True))
+    with pytest.raises(ConfigError, match=r"max_acceleration_m_s2 = true: a boolean .* \(allowed: \(0, 200\]\)"):
+        C.load_trajectory(write(tmp_path, "t.yaml", bad))
+    d = robot_dict()
+    d["control"]["torque_limit_nm"] = [True, 40, 40]
+    with pytest.raises(ConfigError, match="torque_limit_nm = \\[True, 40, 40\\]: a boolean"):
+        C.load_profile(write(tmp_path, "p.yaml", d))
+
+
 def test_check_command_prints_bus_load(capsys):
     assert main(["check", "profiles/trajectories/line.yaml"]) == 0
     out = capsys.readouterr().out

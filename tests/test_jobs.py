@@ -150,7 +150,7 @@ def test_real_time_stamps_and_fault_times_share_the_logs_clock(p250, tmp_path):
     from rpmctl.replay import replay
 
     r = replay(tmp_path / "rt.mcap").summary
-    assert r["identical"] and r["commands_compared"] > 50 and not r["began_holding"], r
+    assert r["identical"] and r["commands_compared"] > 10 and not r["began_holding"], r  # (enabled 0.2-0.8 s before the fault)
 
 
 def test_the_terminal_bar_spans_each_plan_it_follows(p250, tmp_path):
