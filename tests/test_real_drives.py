@@ -211,6 +211,13 @@ def test_a_remap_out_of_order_is_refused_with_the_real_abort_codes(profile, rigs
     assert abort(0x1A00, 0, bytes([4])) == 0x06040042  # 96 bits > 64
     assert abort(0x1800, 1, u32(0x00000181)) == 0x06090030  # no RTR on this model
     assert abort(0x1800, 2, bytes([245])) == 0x06090030  # reserved transmission type
+    # TPDO2's factory mapping has two entries: after sub0 = 0 and one entry written, a count of 2
+    # would take the factory's second entry along; it counts only what was written (0x06040043)
+    sdo.download(0x1801, 1, u32(0xC0000281))
+    sdo.download(0x1A01, 0, bytes([0]))
+    sdo.download(0x1A01, 1, u32(0x60770010))
+    assert abort(0x1A01, 0, bytes([2])) == 0x06040043
+    sdo.download(0x1A01, 0, bytes([1]))  # the one written: accepted
 
 
 def test_drive_b_accepts_rtr(profile, rigs):

@@ -182,6 +182,9 @@ class _Drive:
     rpdos: dict = field(default_factory=dict)  # cob -> _Pdo
     tpdos: list = field(default_factory=list)
     rx_latched: list = field(default_factory=list)  # synchronous RPDO data for the next SYNC
+    # per mapping object: the entries written since its sub0 was last set to 0 (CiA 301: sub0
+    # may then count only those); absent: no remap since boot (the factory entries stand)
+    map_written: dict = field(default_factory=dict)
     nmt_prev: str = "INITIALISING"
     consumer_node: int = 0
     consumer_time_s: float = 0.0
@@ -356,6 +359,7 @@ class SimulatedDrives:
 
     def _factory_defaults(self, d: _Drive, communication_only: bool = False) -> None:
         node, s, spec = d.node, self.settings, d.spec
+        d.map_written = {}  # the PDO mappings are the factory's again
         if communication_only:  # NMT reset communication: 0x1000-0x1FFF only
             for i in [i for i in node.data_store if 0x1000 <= i < 0x2000 and i != 0x1018]:
                 del node.data_store[i]
@@ -591,11 +595,16 @@ class SimulatedDrives:
                     raise SdoAbortedError(ABORT_UNSUPPORTED)  # mapping of a valid PDO
                 if n > 8:
                     raise SdoAbortedError(ABORT_PDO_LENGTH)
+                if n == 0:
+                    d.map_written[mapping] = set()
+                    return
+                written = d.map_written.get(mapping)
                 bits = 0
                 for k in range(1, n + 1):
                     e = self._u32(d, mapping, k)
-                    if e == 0:
-                        raise SdoAbortedError(ABORT_PARAM_INCOMPATIBLE)  # sub0 beyond the entries written
+                    if e == 0 or (written is not None and k not in written):
+                        # sub0 beyond the entries written since it was 0 (a factory entry left over counts not)
+                        raise SdoAbortedError(ABORT_PARAM_INCOMPATIBLE)
                     bits += e & 0xFF
                 if bits > 64:
                     raise SdoAbortedError(ABORT_PDO_LENGTH)
@@ -604,6 +613,7 @@ class SimulatedDrives:
                 raise SdoAbortedError(ABORT_UNSUPPORTED)  # entries only while invalid and sub0 = 0
             e = struct.unpack("<I", data)[0]
             if e == 0:
+                d.map_written.setdefault(mapping, set()).discard(sub)
                 return
             oi, os_, ob = e >> 16, (e >> 8) & 0xFF, e & 0xFF
             od = d.node.object_dictionary
@@ -622,6 +632,7 @@ class SimulatedDrives:
                 raise SdoAbortedError(ABORT_NOT_MAPPABLE)
             if e not in pdo.BY_MAPPING:  # the simulator packs only the table's objects
                 raise SdoAbortedError(ABORT_NOT_MAPPABLE)
+            d.map_written.setdefault(mapping, set()).add(sub)
             return
         # communication parameter
         if sub == 1:
