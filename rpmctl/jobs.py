@@ -43,7 +43,7 @@ from rpmctl_hal.types import Lifecycle
 
 from . import __version__
 from .config import RobotProfile, SimBuildModel, Trajectory
-from .errors import ConfigError, RpmctlError, SafetyFault
+from .errors import ConfigError, PlanningError, RpmctlError, SafetyFault
 from .loop import ControlLoop, Mode, TrackingStats
 from .recorder import Recorder
 from .rig import Rig, build_rig, configure
@@ -1175,6 +1175,35 @@ class CalibrationCollected:
     outcome: Outcome
 
 
+# a calibration path whose stations cannot identify the 12 parameters is refused before motion
+# (a 2e-6 degree circle: 1e53 after the fact); the paper's own circle is 7.8e5, the grid 160
+REFUSED_CONDITION = 1e7
+
+
+def check_identifiable(engine: Engine, recorder: Optional[Recorder], traj: Trajectory, plan: Plan) -> float:
+    """The identification's condition number for the path's stations, at the nominal geometry
+    (default datum), before any motion: over ``REFUSED_CONDITION`` a planning error; over the
+    report's trusted bound a warning in the log (the result will be marked not trusted)."""
+    import numpy as np
+
+    from .calibration.identify import MAX_PLANNED_CONDITION, planned_conditioning
+    from .calibration.params import parse_datum
+
+    g = engine.profile.geometry.to_geometry()
+    targets = np.array([w.target for w in plan.windows], float).reshape(-1, 2)
+    cond = planned_conditioning(targets, g, parse_datum("mean_length", g))
+    if not cond <= REFUSED_CONDITION:
+        raise PlanningError(f"calibration path {traj.name}: its {len(targets)} stations cannot identify the 12 "
+                            f"parameters (condition number {cond:.3g} at the nominal geometry; allowed <= "
+                            f"{REFUSED_CONDITION:g}): spread the stations over the workspace (the grid path: ~160)")
+    if cond > MAX_PLANNED_CONDITION and recorder is not None:
+        msg = (f"calibration path {traj.name}: condition number {cond:.3g} at the nominal geometry (trusted <= "
+               f"{MAX_PLANNED_CONDITION:g}): the result will be marked not trusted; the grid path gives ~160")
+        log.warning("%s", msg)
+        recorder.event(engine.now, "warning", msg)
+    return cond
+
+
 def calibrate_collect_job(engine: Engine, traj: Trajectory, validation: Trajectory, recorder: Recorder, *,
                           progress=None, stop: Optional[StopFlag] = None,
                           on_calibration_readings: Optional[Callable[[tuple], None]] = None) -> CalibrationCollected:
@@ -1188,6 +1217,7 @@ def calibrate_collect_job(engine: Engine, traj: Trajectory, validation: Trajecto
     since = loop.cycle
     plan1, _ = plan_for(engine, traj)
     plan2, _ = plan_for(engine, validation, start=plan1.end)
+    check_identifiable(engine, recorder, traj, plan1)
     readings = []
     for set_id, plan in ((0, plan1), (1, plan2)):
         col = Collector(plan, set_id, recorder)

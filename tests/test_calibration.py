@@ -370,3 +370,25 @@ def test_a_calibration_failing_after_its_paths_keeps_no_line_check(tmp_path, mon
               "--log", str(log)])
     assert log.exists()
     assert sorted(x.name for x in tmp_path.iterdir() if "line" in x.name) == []
+
+
+def test_a_path_that_cannot_identify_the_parameters_is_refused_before_motion(tmp_path, capsys):
+    """A 1 degree arc of 20 stations: condition number 1.4e8 at the nominal geometry (a 2e-6
+    degree one drove to 1e53 and wrote its profile); refused before any drive is enabled."""
+    import json
+
+    from rpmctl.cli import main
+    from rpmctl.logs import open_log
+
+    path = tmp_path / "tiny.yaml"
+    path.write_text("name: tiny-circle\n"
+                    "path: {kind: circle, center_m: [0.2165, 0.25], radius_m: 0.07, sweep_deg: 1}\n"
+                    "motion: {kind: trapezoidal, max_velocity_m_s: 0.1, max_acceleration_m_s2: 1.0}\n"
+                    "samples: {count: 20, settle_s: 0.1, average_s: 0.02}\n")
+    rc = main(["calibrate", "--path", str(path), "--json", "--no-line-check", "--log", str(tmp_path / "c.mcap"),
+               "--output", str(tmp_path / "cal.yaml")])
+    err = json.loads(capsys.readouterr().out)
+    assert rc == 2 and err["kind"] == "planning" and "cannot identify the 12 parameters" in err["error"], err
+    assert not (tmp_path / "cal.yaml").exists()
+    with open_log(tmp_path / "c.mcap") as lf:
+        assert not any("enabl" in m["message"] for m in lf.messages("/events"))

@@ -131,6 +131,28 @@ def _fd_jacobian(fun: Callable[[np.ndarray], np.ndarray], x: np.ndarray, steps: 
     return np.stack(cols, axis=-1)
 
 
+MAX_PLANNED_CONDITION = 1e4  # the report's "trusted" bound on the identification's conditioning
+
+
+def planned_conditioning(targets_m: np.ndarray, nominal: Geometry, datum: Datum) -> float:
+    """The identification's condition number for stations at ``targets_m`` (K, 2), read with
+    the nominal geometry: what the collected readings will allow, known before any motion (the
+    same column-normalised Jacobian the report gives after the fact)."""
+    from ..kinematics import inverse
+
+    q = inverse(nominal, np.asarray(targets_m, float), check=False)
+    if q.shape[0] < 12 or not np.all(np.isfinite(q)):
+        return math.inf
+    space = SearchSpace(nominal, datum)
+    z0 = space.from_physical(space.p0)
+    steps = 1e-7 * np.maximum(np.abs(space.upper - space.lower), 1e-6)
+    Jz = _fd_jacobian(lambda zz: residuals(space.to_physical(zz), q, nominal).ravel(), z0, steps)
+    norms = np.linalg.norm(Jz, axis=0)
+    norms[norms == 0] = 1.0
+    sv = np.linalg.svd(Jz / norms, compute_uv=False)
+    return float(sv[0] / sv[-1]) if sv[-1] > 0 else math.inf
+
+
 def identify(q: np.ndarray, nominal: Geometry, datum: Datum, settings: DESettings = DESettings(), *,
              progress: Optional[Callable[[int, float], None]] = None, refine: bool = True) -> Identification:
     """Identify the 12 parameters from encoder readings ``q`` (M, 3) in rad."""
