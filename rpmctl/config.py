@@ -557,6 +557,14 @@ def _field_at(model, loc):
             cls = ann if isinstance(ann, type) and issubclass(ann, BaseModel) else None
             continue
         if cls is None:
+            # a tagged union of models (path: line | polyline | circle | grid): pydantic puts the
+            # tag in the location; the member whose kind it names
+            members = [a for a in typing.get_args(ann) if isinstance(a, type) and issubclass(a, BaseModel)]
+            hit = [m for m in members if "kind" in m.model_fields
+                   and part in typing.get_args(m.model_fields["kind"].annotation)]
+            if len(hit) == 1:
+                cls = hit[0]
+                continue
             return None
         f = cls.model_fields.get(part)
         if f is None:
@@ -627,12 +635,15 @@ def _format_errors(source: str, err: ValidationError, model=None) -> tuple[str, 
             if not loc:  # a check across keys: the message names them
                 shown = None
         elif e["type"] in _BOUND_TYPES and model is not None:
-            found = _field_at(model, [p for p in loc if not (isinstance(p, str) and p in PATH_KINDS)])
+            found = _field_at(model, raw)  # (the union's tag, kept in raw, picks its member)
             if found is not None:
                 name, meta, desc = found
                 rng = _range_text(meta, _unit_of(name))
                 if rng:
                     msg = rng + (f" ({desc})" if desc else "")
+                    if (name.endswith("_m") and isinstance(value, (int, float)) and not isinstance(value, bool)
+                            and 10 <= abs(value) <= 2000):
+                        msg += f"; {value:g} looks like millimetres: write {value / 1000:g}"
         head = f"{source}: {key}" + (f" = {shown}" if shown is not None else "") if loc else f"{source}"
         lines.append(f"{head}: {msg}")
     return "\n".join(lines), first

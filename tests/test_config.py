@@ -146,6 +146,19 @@ def test_a_boolean_is_no_number(tmp_path):
         C.load_profile(write(tmp_path, "p.yaml", d))
 
 
+def test_a_path_keys_range_error_names_its_range_and_unit(tmp_path):
+    """Inside the path union the errors were pydantic's own ("Input should be less than or equal
+    to 1"), without the unit or the millimetre hint the other keys give."""
+    good = yaml.safe_load(open("profiles/trajectories/validation_circle.yaml"))
+    bad = dict(good, path=dict(good["path"], radius_m=40))
+    with pytest.raises(ConfigError, match=r"path.radius_m = 40: allowed > 0.0001 and <= 1 m; 40 looks like "
+                                          r"millimetres: write 0.04"):
+        C.load_trajectory(write(tmp_path, "t.yaml", bad))
+    grid = yaml.safe_load(open("profiles/trajectories/calibration_grid.yaml"))
+    with pytest.raises(ConfigError, match=r"path.count = 3: allowed 12..2000"):
+        C.load_trajectory(write(tmp_path, "g.yaml", dict(grid, path=dict(grid["path"], count=3))))
+
+
 def test_check_command_prints_bus_load(capsys):
     assert main(["check", "profiles/trajectories/line.yaml"]) == 0
     out = capsys.readouterr().out
