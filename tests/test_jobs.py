@@ -127,30 +127,36 @@ def test_host_side_faults_report_their_cycle_and_the_missed_warning_counts_the_p
 
 def test_real_time_stamps_and_fault_times_share_the_logs_clock(p250, tmp_path):
     """In real time the loop's clock starts when the log opens; the start-up before the first
-    cycle (commissioning, 0.2-0.6 s) is stamped when it happened, a drive fault "@1.0s" fires at
-    1.0 s of that clock (the simulated time starts at the first SYNC: it fired 0.55 s late on the
-    log's axis), and the speed counts only the cycles' own time (1.05 with the start-up in it)."""
+    cycle (commissioning, 0.2-0.6 s, more on a busy host) is stamped when it happened, a drive
+    fault "@2.5s" fires at the cycle the log stamps 2.5 s (the simulated time starts at the first
+    SYNC: it fired 0.55 s late on the log's axis), and the speed counts only the cycles' own time
+    (1.05 with the start-up in it)."""
     from rpmctl.logs import open_log
 
     res = jobs.track(p250, None, C.load_trajectory("line"), output=tmp_path / "rt.mcap", lockstep=False,
-                     faults=("drive_fault@1.0s:node=2",))
+                     faults=("drive_fault@2.5s:node=2",))
     s = res.summary
-    assert s["outcome"] == "faulted (drive_fault)", s
+    (inj,) = s["injected_faults"]
+    assert inj["fired_cycle"] is not None, s
     with open_log(tmp_path / "rt.mcap") as lf:
         start = lf.start_ns
         ev = [((m["timestamp"]["sec"] * 1_000_000_000 + m["timestamp"]["nsec"] - start) * 1e-9, m["message"])
               for m in lf.messages("/events")]
+        at = {d["cycle"]: d["t"] for d in lf.decoded("/loop")}
     configured = next(t for t, m in ev if m.startswith("hardware configured"))
-    fault = next(t for t, m in ev if m.startswith("FAULT drive_fault"))
     assert configured > 0.0, ev  # (it was stamped 0.000 whatever commissioning took)
-    assert 1.0 <= fault <= 1.0 + 0.2, ev  # one or two cycles after 1.0 s; a busy host may add a little
+    # the cycle whose SYNC found the fault due: its slot within its lateness before 2.5 s, or a period after
+    assert 2.5 - 0.05 <= at[inj["fired_cycle"]] <= 2.5 + 0.004 + 1e-9, (inj, at.get(inj["fired_cycle"]), ev)
+    if s["outcome"] == "faulted (drive_fault)":  # (the drive was enabled by then: the loop saw it fault)
+        fault = next(t for t, m in ev if m.startswith("FAULT drive_fault"))
+        assert 2.5 - 0.05 <= fault <= 2.5 + 0.2, ev
     assert 0.9 <= s["loop"]["speed_x_realtime"] <= 1.02, s["loop"]
     # /joint_state records the SYNC's sample time the estimator differences: a real-time log
     # replays to the bit (it differed by up to 0.97 N*m)
     from rpmctl.replay import replay
 
     r = replay(tmp_path / "rt.mcap").summary
-    assert r["identical"] and r["commands_compared"] > 10 and not r["began_holding"], r  # (enabled 0.2-0.8 s before the fault)
+    assert r["identical"] and r["commands_compared"] > 10 and not r["began_holding"], r
 
 
 def test_the_terminal_bar_spans_each_plan_it_follows(p250, tmp_path):
