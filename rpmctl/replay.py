@@ -95,7 +95,7 @@ class RecordedDrives(ReplayHardware):
     """The replay backend whose transitions complete when the recorded statuswords confirm
     them, at the cycle the live HAL saw them (not at once)."""
 
-    primed: Optional[JointState] = None  # while set, every read returns it (see _prime): no recorded state used
+    primed: Optional[JointState] = None  # while set, every read returns it (see _resume): no recorded state used
 
     def _read(self, now: float) -> JointState:
         js = self.primed
