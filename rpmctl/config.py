@@ -65,8 +65,8 @@ def _allowed_of(f) -> str:
                 hi = (key, getattr(m, key))
     if lo is None and hi is None:
         return ""
-    left = "" if lo is None else ("(" if lo[0] == "gt" else "[") + f"{lo[1]:g}"
-    right = "" if hi is None else f"{hi[1]:g}" + (")" if hi[0] == "lt" else "]")
+    left = "" if lo is None else ("(" if lo[0] == "gt" else "[") + _num(lo[1])
+    right = "" if hi is None else _num(hi[1]) + (")" if hi[0] == "lt" else "]")
     return f"{left or '(-inf'}, {right or 'inf)'}"
 
 
@@ -576,6 +576,13 @@ def _field_at(model, loc):
     return name, meta, desc
 
 
+def _num(v) -> str:
+    """A bound as written: whole numbers in full (2**24 is 16777216, not 1.67772e+07)."""
+    if isinstance(v, int) or (isinstance(v, float) and v.is_integer() and abs(v) < 1e15):
+        return str(int(v))
+    return f"{v:g}"
+
+
 def _range_text(meta, unit: str) -> str:
     lo = hi = None
     lo_open = hi_open = False
@@ -590,12 +597,12 @@ def _range_text(meta, unit: str) -> str:
     u = f" {unit}" if unit else ""
     if lo is not None and hi is not None:
         if not lo_open and not hi_open:
-            return f"allowed {lo:g}..{hi:g}{u}"
-        return f"allowed {'>' if lo_open else '>='} {lo:g} and {'<' if hi_open else '<='} {hi:g}{u}"
+            return f"allowed {_num(lo)}..{_num(hi)}{u}"
+        return f"allowed {'>' if lo_open else '>='} {_num(lo)} and {'<' if hi_open else '<='} {_num(hi)}{u}"
     if lo is not None:
-        return f"allowed {'>' if lo_open else '>='} {lo:g}{u}"
+        return f"allowed {'>' if lo_open else '>='} {_num(lo)}{u}"
     if hi is not None:
-        return f"allowed {'<' if hi_open else '<='} {hi:g}{u}"
+        return f"allowed {'<' if hi_open else '<='} {_num(hi)}{u}"
     return ""
 
 

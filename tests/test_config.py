@@ -37,7 +37,8 @@ def test_profiles_load_and_are_frozen(profile, build):
     (("control", "rate_hz"), 10, "control.rate_hz = 10: allowed 100..1000 Hz"),
     (("geometry", "working_mode"), [1, 0, 1], "geometry.working_mode[1] = 0"),
     (("geometry", "active_link_mm"), [244, -1, 244], "geometry.active_link_mm[1] = -1: allowed > 10 and <= 2000 mm"),
-    (("bus", "bitrate"), 5, "bus.bitrate = 5: allowed 10000..1e+06"),
+    (("bus", "bitrate"), 5, "bus.bitrate = 5: allowed 10000..1000000"),  # (whole bounds in full, not 1e+06)
+    (("drives", 0, "counts_per_rev"), 2**25, "drives[0].counts_per_rev = 33554432: allowed 16..16777216"),
     (("limits", "workspace_x_mm"), [1e12, 500], "limits.workspace_x_mm[0] = 1000000000000.0: allowed -2000..2000 mm"),
     (("limits", "workspace_x_mm"), [40, -1e9], "limits.workspace_x_mm[1] = -1000000000.0: allowed -2000..2000 mm"),
     (("limits", "workspace_x_mm"), [500, 40], "limits.workspace_x_mm = [500, 40]: must be [low, high] with low < high"),
