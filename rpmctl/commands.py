@@ -59,13 +59,11 @@ def bus_summary(profile: C.RobotProfile, commissioning: list | None = None) -> d
     report with ``commissioning``, else the plan for the profile's PDO layout), plus heartbeats."""
     layout = pdo.PdoLayout(tuple(profile.bus.tpdo_fields))
     report = commissioning or pdo.planned_report([d.node_id for d in profile.drives], tuple(profile.bus.tpdo_fields))
-    hb_hz = 1000.0 / profile.bus.drive_heartbeat_ms
-    mhb_hz = 1000.0 / profile.bus.master_heartbeat_ms
-    loads = {
-        int(rate): pdo.bus_load_from_report(report, rate, profile.bus.bitrate, heartbeat_hz=hb_hz,
-                                            master_heartbeat_hz=mhb_hz)
-        for rate in sorted({250.0, 500.0, 1000.0, float(profile.control.rate_hz)})
-    }
+    from .jobs import heartbeat_rates
+
+    hb = heartbeat_rates(profile)
+    loads = {int(rate): pdo.bus_load_from_report(report, rate, profile.bus.bitrate, **hb)
+             for rate in sorted({250.0, 500.0, 1000.0, float(profile.control.rate_hz)})}
     return {
         "counted_from": "the drives' commissioning report" if commissioning else "the profile's PDO layout (planned)",
         "frames_per_sync": pdo.frames_per_sync(report),

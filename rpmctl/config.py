@@ -54,20 +54,13 @@ class _Model(BaseModel):
 
 
 def _allowed_of(f) -> str:
-    """The bounds a field declares, as an error message shows them."""
-    lo = hi = None
-    for m in f.metadata:
-        for key in ("gt", "ge"):
-            if getattr(m, key, None) is not None:
-                lo = (key, getattr(m, key))
-        for key in ("lt", "le"):
-            if getattr(m, key, None) is not None:
-                hi = (key, getattr(m, key))
+    """The bounds a field declares, in interval notation ("[1, 1000]", "(0, 200]")."""
+    lo, lo_open, hi, hi_open = _bounds(f.metadata)
     if lo is None and hi is None:
         return ""
-    left = "" if lo is None else ("(" if lo[0] == "gt" else "[") + _num(lo[1])
-    right = "" if hi is None else _num(hi[1]) + (")" if hi[0] == "lt" else "]")
-    return f"{left or '(-inf'}, {right or 'inf)'}"
+    left = "(-inf" if lo is None else ("(" if lo_open else "[") + _num(lo)
+    right = "inf)" if hi is None else _num(hi) + (")" if hi_open else "]")
+    return f"{left}, {right}"
 
 
 Pos = Annotated[float, Field(gt=0)]
@@ -583,7 +576,8 @@ def _num(v) -> str:
     return f"{v:g}"
 
 
-def _range_text(meta, unit: str) -> str:
+def _bounds(meta) -> tuple:
+    """(lo, lo_open, hi, hi_open) of a field's ge/gt/le/lt metadata (None where unbounded)."""
     lo = hi = None
     lo_open = hi_open = False
     for m in meta:
@@ -594,6 +588,11 @@ def _range_text(meta, unit: str) -> str:
                     lo, lo_open = v, is_open
                 else:
                     hi, hi_open = v, is_open
+    return lo, lo_open, hi, hi_open
+
+
+def _range_text(meta, unit: str) -> str:
+    lo, lo_open, hi, hi_open = _bounds(meta)
     u = f" {unit}" if unit else ""
     if lo is not None and hi is not None:
         if not lo_open and not hi_open:

@@ -341,6 +341,12 @@ class ThreadedEngine(Engine):
 
 
 # ------------------------------------------------------------------ building the pieces
+def heartbeat_rates(profile: RobotProfile) -> dict:
+    """The heartbeats' frame rates a bus load counts (``pdo.bus_load_from_report``'s keywords)."""
+    b = profile.bus
+    return {"heartbeat_hz": 1000.0 / b.drive_heartbeat_ms, "master_heartbeat_hz": 1000.0 / b.master_heartbeat_ms}
+
+
 def check_bus_budget(profile: RobotProfile) -> float:
     """The planned CAN load at the loop's rate (worst-case stuffing, heartbeats included); a
     cycle whose frames do not fit on the bus is a configuration error, before any drive is
@@ -349,7 +355,7 @@ def check_bus_budget(profile: RobotProfile) -> float:
 
     b = profile.bus
     report = pdo.planned_report([d.node_id for d in profile.drives], tuple(b.tpdo_fields))
-    kw = dict(heartbeat_hz=1000.0 / b.drive_heartbeat_ms, master_heartbeat_hz=1000.0 / b.master_heartbeat_ms)
+    kw = heartbeat_rates(profile)
     load = pdo.bus_load_from_report(report, profile.control.rate_hz, b.bitrate, **kw)
     if load > 1.0:
         bits = pdo.cycle_bits_from_report(report)

@@ -705,10 +705,13 @@ class Runner:
         for status displays from other threads (a copy of a ring slice; no lock needed)."""
         if self.lockstep or self._n == 0:
             return None
-        k = min(self._n, self._cap, n)
-        i = self._n % self._cap
-        idx = (np.arange(i - k, i) % self._cap)
-        return float(np.percentile(self._lat[idx], 99))
+        return float(np.percentile(self._lat[self._ring(self._n, n)], 99))
+
+    def _ring(self, end: int, n: int) -> np.ndarray:
+        """Indices into the per-cycle buffers of the last ``n`` cycles pushed before count ``end``
+        (as many as the ring still holds)."""
+        k = min(n, end, self._cap)
+        return np.arange(end - k, end) % self._cap
 
     def mark(self) -> tuple[int, int]:
         """Where the full-rate cycles' figures stand now: for :meth:`stats_since` (any thread)."""
@@ -720,10 +723,9 @@ class Runner:
         the last ``capacity`` cycles."""
         n0, missed0 = mark
         n1, missed = self._n, self.stats.missed - missed0
-        k = min(n1 - n0, self._cap)
-        idx = np.arange(n1 - k, n1) % self._cap
-        st = RunStats()
         cycles = n1 - n0
+        idx = self._ring(n1, cycles)
+        st = RunStats()
         out = {"cycles": cycles, "missed_cycles": missed,
                "missed_pct": round(100.0 * missed / max(cycles + missed, 1), 3),
                "lateness_us": st.percentiles(self._lat[idx] if not self.lockstep else np.zeros(0)),

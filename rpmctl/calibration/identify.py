@@ -144,13 +144,18 @@ def planned_conditioning(targets_m: np.ndarray, nominal: Geometry, datum: Datum)
     if q.shape[0] < 12 or not np.all(np.isfinite(q)):
         return math.inf
     space = SearchSpace(nominal, datum)
-    z0 = space.from_physical(space.p0)
+    return _conditioning(space, q, nominal, space.from_physical(space.p0))[1]
+
+
+def _conditioning(space: SearchSpace, q: np.ndarray, nominal: Geometry, z: np.ndarray):
+    """(singular values, condition number, Jz, steps): the column-normalised Jacobian of the
+    residuals in the search coordinates z, at ``z``."""
     steps = 1e-7 * np.maximum(np.abs(space.upper - space.lower), 1e-6)
-    Jz = _fd_jacobian(lambda zz: residuals(space.to_physical(zz), q, nominal).ravel(), z0, steps)
+    Jz = _fd_jacobian(lambda zz: residuals(space.to_physical(zz), q, nominal).ravel(), z, steps)
     norms = np.linalg.norm(Jz, axis=0)
     norms[norms == 0] = 1.0
     sv = np.linalg.svd(Jz / norms, compute_uv=False)
-    return float(sv[0] / sv[-1]) if sv[-1] > 0 else math.inf
+    return sv, (float(sv[0] / sv[-1]) if sv[-1] > 0 else math.inf), Jz, steps
 
 
 def identify(q: np.ndarray, nominal: Geometry, datum: Datum, settings: DESettings = DESettings(), *,
@@ -206,12 +211,7 @@ def identify(q: np.ndarray, nominal: Geometry, datum: Datum, settings: DESetting
         refined = de
 
     # identifiability at the optimum: column-normalised Jacobian of E in z
-    steps = 1e-7 * np.maximum(np.abs(space.upper - space.lower), 1e-6)
-    Jz = _fd_jacobian(lambda zz: residuals(space.to_physical(zz), q, nominal).ravel(), z, steps)
-    norms = np.linalg.norm(Jz, axis=0)
-    norms[norms == 0] = 1.0
-    sv = np.linalg.svd(Jz / norms, compute_uv=False)
-    cond = float(sv[0] / sv[-1]) if sv[-1] > 0 else math.inf
+    sv, cond, Jz, steps = _conditioning(space, q, nominal, z)
     # the same without a datum (all 12 physical parameters free): shows the invisible direction
     p_opt = space.to_physical(z)
     Jp = _fd_jacobian(lambda pp: residuals(pp, q, nominal).ravel(), p_opt,
