@@ -327,6 +327,7 @@ def measure(tmp: Path, *, slow_client: bool = False, max_stall_s: float | None =
     sim = subprocess.Popen(RPMCTL + ["sim", "--listen", f"127.0.0.1:{port}"], cwd=ROOT, env=env,
                            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
     daemon = None
+    journal = None
     sniffer = None
     canaries = None
     loop_cpu = None
@@ -352,12 +353,15 @@ def measure(tmp: Path, *, slow_client: bool = False, max_stall_s: float | None =
         sock = str(tmp / "gaps.sock")
         cfg = tmp / "svc.yaml"
         cfg.write_text(yaml.safe_dump({"profile": str(pf), "socket": sock, "log_dir": str(tmp)}))
+        # the daemon's journal to a file: a pipe no one reads would block its logging once full
+        journal = open(tmp / "daemon.log", "w")
         daemon = subprocess.Popen(RPMCTL + ["serve", "--config", str(cfg)], cwd=ROOT, env=env,
-                                  stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+                                  stdout=subprocess.DEVNULL, stderr=journal, text=True)
         wait_ready(sock, 60.0)
         loop_cpu = LoopCpu(daemon.pid)  # (its loop thread exists once the socket is ready)
         line = (ROOT / "profiles/trajectories/line.yaml").read_text()
         results = {}
+        details = {}  # each job's fault (reason, detail), None when it had none
         t0 = time.monotonic()
         marks = {"enable": time.time()}
         results["enable"] = _ask(sock, {"cmd": "enable"})
@@ -371,11 +375,13 @@ def measure(tmp: Path, *, slow_client: bool = False, max_stall_s: float | None =
             r = _job(sock, {"cmd": "track", "name": "line.yaml", "trajectory": line,
                             "output": str(tmp / f"track{k}.mcap")})
             results[f"track{k}"] = r.get("outcome") or r.get("error")
+            details[f"track{k}"] = r.get("fault")
         marks["calibrate"] = time.time()
         r = _job(sock, {"cmd": "calibrate", "path": (ROOT / "tests/data/calibration_mini.yaml").read_text(),
                         "validation": (ROOT / "tests/data/validation_mini.yaml").read_text(),
                         "output": str(tmp / "cal.yaml"), "log": str(tmp / "cal.mcap")})
         results["calibrate"] = r.get("outcome") or r.get("error")
+        details["calibrate"] = r.get("fault")
         marks["disable"] = time.time()
         results["disable"] = _ask(sock, {"cmd": "disable"})
         marks["end"] = time.time()
@@ -389,6 +395,8 @@ def measure(tmp: Path, *, slow_client: bool = False, max_stall_s: float | None =
             sniffer.close()
         if daemon is not None:
             end(daemon, 20)
+        if journal is not None:
+            journal.close()
         end(sim)
         if canaries is not None:
             canaries.close()
@@ -399,7 +407,10 @@ def measure(tmp: Path, *, slow_client: bool = False, max_stall_s: float | None =
     out["worst_at"] = [(g, _phase_of(t, marks)) for g, t in out["worst_at"]]
     if out["unexplained_worst"] is not None and out["unexplained_worst"]["t"] is not None:
         out["unexplained_worst"]["t"] = _phase_of(out["unexplained_worst"]["t"], marks)
-    out.update(session_s=round(wall, 1), jobs=results, daemon_missed_cycles=status.get("missed_cycles"),
+    faulted = [k for k, v in details.items() if v]
+    warnings = [ln for ln in (tmp / "daemon.log").read_text().splitlines() if ln.startswith(("WARNING", "ERROR", "CRITICAL"))]
+    out.update(session_s=round(wall, 1), jobs=results, job_faults=details,
+               daemon_journal_warnings=warnings[-20:] if faulted else len(warnings), daemon_missed_cycles=status.get("missed_cycles"),
                daemon_fault=status.get("fault"))
     return out
 

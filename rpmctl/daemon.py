@@ -335,6 +335,18 @@ class ControlServer:
 
 
 # ------------------------------------------------------------------ the service
+def _job_label(req) -> str:
+    """What the journal calls a job: the trajectory's file name, a built-in path's name, or
+    the ``name:`` of a trajectory given inline (never the whole YAML text)."""
+    text = getattr(req, "name", None) or getattr(req, "path", None) or req.cmd
+    if "\n" not in text and ":" not in text:
+        return text
+    for line in text.splitlines():
+        if line.startswith("name:") and line[5:].strip():
+            return f"{line[5:].strip()} (given inline)"
+    return "a trajectory given inline"
+
+
 @dataclass
 class JobState:
     id: int
@@ -739,8 +751,7 @@ class Daemon:
             self._job_ids += 1
             job = JobState(self._job_ids, req.cmd, conn)
             self.job = job
-        log.info("job %d (%s) started: %s", job.id, job.kind, getattr(req, "name", None) or getattr(req, "path", None)
-                 or req.cmd)
+        log.info("job %d (%s) started: %s", job.id, job.kind, _job_label(req))
         conn.pending += 1
         target = self._track_job if isinstance(req, TrackRequest) else self._calibrate_job
         self._job_thread = threading.Thread(target=self._job_main, args=(job, target, req),

@@ -404,6 +404,9 @@ def test_calibrate_through_the_daemon(daemon, tmp_path):
     assert set(done["parameters"]) >= {"l_a1_mm", "dq_a3_rad"} and (tmp_path / "cal.yaml").exists()
     assert done["aj_rmse_rad"]["identified"] < done["aj_rmse_rad"]["nominal"]
     assert ask(sock, {"cmd": "status"})["state"] == "inactive"  # no torque after a calibration
+    # the journal names the job by the path's name:, not by its whole YAML text
+    assert p.err.wait_for("job 1 (calibrate) started: calibration-mini (given inline)"), p.err.text()[-2000:]
+    assert "kind: grid" not in p.err.text(), p.err.text()[-2000:]
 
 
 def test_a_stop_during_the_identification_ends_the_job_stopped_and_frees_the_worker(daemon, tmp_path):

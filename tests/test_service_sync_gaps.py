@@ -27,7 +27,7 @@ BOUND_PERIODS = 12  # the benchmark's target is 5; up to 11.4 periods were left 
 def test_sync_never_pauses_with_torque_on_across_a_daemon_session(tmp_path):
     r = measure(tmp_path, slow_client=True, max_stall_s=0.2)
     assert r["jobs"]["enable"]["ok"] and r["jobs"]["enable"]["hold_mm"] == r["jobs"]["enable"]["position_mm"], r
-    assert (r["jobs"]["track1"], r["jobs"]["track2"], r["jobs"]["calibrate"]) == ("completed",) * 3, r["jobs"]
+    assert (r["jobs"]["track1"], r["jobs"]["track2"], r["jobs"]["calibrate"]) == ("completed",) * 3, (r["jobs"], r["job_faults"])
     assert r["jobs"]["disable"]["state"] == "inactive" and r["daemon_fault"] is None, r
     assert r["sync_gaps_with_torque"] > 1000, r
     why = (f"largest gap unexplained by the host's vCPU stalls {r['max_unexplained_gap_periods']} periods "
