@@ -348,6 +348,8 @@ def measure(tmp: Path, *, slow_client: bool = False, max_stall_s: float | None =
         prof["bus"].update(interface="socketcand", channel="can0", simulate=False,
                            options={"host": "127.0.0.1", "port": port, "tcp_tune": True},
                            tpdo_wait_fraction=0.8, stale_cycles_fault=10 if max_stall_s is None else 50)
+        if max_stall_s is not None:  # as tests/data/profile-service.yaml: 500 ms, the heartbeat thread
+            prof["bus"]["heartbeat_timeout_factor"] = 5.0  # delayed on a loaded machine (CI: 250 ms passed once)
         pf = tmp / "robot-socketcand.yaml"
         pf.write_text(yaml.safe_dump(prof))
         sock = str(tmp / "gaps.sock")
