@@ -56,8 +56,11 @@ def test_identify_on_the_golden_calibration_log_gives_the_recorded_parameters(ca
     assert main(["identify", str(DATA / "calibration.mcap"), "--profile", str(DATA / "profile-250hz.yaml"),
                  "--json", "--no-progress"]) == 0
     r = json.loads(capsys.readouterr().out)
+    # to the optimiser's own precision, not to the bit: OpenBLAS chooses its kernels by CPU
+    # (DYNAMIC_ARCH), and the least-squares refinement's last digits follow (8e-9 apart on an
+    # AMD EPYC host against the machine that recorded it; the identification itself is good to ~1e-3 mm)
     for k, v in r["parameters"].items():
-        assert float(recorded[k]) == pytest.approx(v, abs=1e-9)
+        assert float(recorded[k]) == pytest.approx(v, abs=1e-7), k
 
 
 def test_cli_replay_json(capsys, tmp_path):
