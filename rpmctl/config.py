@@ -330,6 +330,10 @@ class SimDriveModel(_Model):
                                      "controlword bit 7 stays high this long (its controlword task is slower than SYNC)")
     feed_constant: Optional[tuple[int, int]] = Field(None, description="0x6092 (feed, shaft revolutions) as the "
                                                      "installer set it; null: one 0x6064 unit = one encoder increment")
+    torque_offset_permille: int = Field(0, ge=-32768, le=32767, description="0x60B2 as stored (a vendor tool's "
+                                        "gravity compensation, say): added to 0x6071 until the master clears it")
+    emcy_cob_id: Optional[int] = Field(None, ge=0, le=2**32 - 1, description="0x1014 as stored; null: 0x80 + node "
+                                       "id; bit 31 set: the drive sends no EMCY until the master validates it")
     eds_file: Optional[str] = Field(None, exclude=True)
 
 

@@ -785,3 +785,148 @@ def test_object_dictionary_cache_gives_each_caller_its_own_copy_of_the_parse(tmp
     os.utime(eds, ns=(st.st_atime_ns, st.st_mtime_ns))
     assert eds.stat().st_size == st.st_size and eds.stat().st_mtime_ns == st.st_mtime_ns
     assert import_od_cached(str(eds), 2).device_information.product_name == name[::-1]
+
+
+# ------------------------------------------------------------------ torque offset and EMCY identifier
+def _build_with(tmp_path, eds: str, edit) -> C.SimBuildModel:
+    data = yaml.safe_load((PROFILES_DIR / "sim" / "table1.yaml").read_text())
+    for k in range(3):
+        data["drives"][k]["eds"] = str(PROFILES_DIR / "sim" / eds)
+    edit(data["drives"])
+    (tmp_path / "build.yaml").write_text(yaml.safe_dump(data))
+    return C.load_sim_build(tmp_path / "build.yaml")
+
+
+def test_a_torque_offset_stored_in_the_drive_is_added_to_the_target_until_the_master_clears_it(profile, tmp_path, rigs):
+    """CiA 402: in the torque modes the demand is 0x6071 + 0x60B2.  A drive that arrives with an
+    offset stored (a vendor tool's gravity compensation) applies it; commissioning clears it,
+    reads it back and says what it was."""
+    build = _build_with(tmp_path, "drive-a.eds", lambda d: d[1].update(torque_offset_permille=200))
+    rig = make_rig(rigs, profile, build)
+    hw = rig.hardware
+    hw.configure()
+    rep = hw.commissioning[1]
+    assert [w for w in rep["written"] if w["object"] == "0x60B2"] == [
+        {"object": "0x60B2", "sub": 0, "name": "torque offset", "written": 0, "read_back": 0, "ok": True,
+         "why": "rpmctl's 0x6071 is the whole torque demand (it was 200 per mille)"}], rep["written"]
+    assert any("0x60B2 torque offset was 200 per mille (0.128 N*m at the motor)" in w for w in rep["warnings"]), rep
+    assert not any("0x60B2" in w for w in hw.commissioning[0]["warnings"])
+    hw.activate()
+    for k in range(3):
+        cycle(hw, 100 + k)
+    assert [d.torque_permille for d in rig.sim.drives] == [0, 0, 0]
+    # the simulated drive does add it: the same offset written again shows in the applied torque
+    hw.nodes[1].sdo.download(0x60B2, 0, struct.pack("<h", 150))
+    for k in range(3):
+        cycle(hw, 103 + k, (0.0, 0.0, 0.0))
+    assert [d.torque_permille for d in rig.sim.drives] == [0, 150, 0]
+    for k in range(3):
+        cycle(hw, 106 + k, (0.0, 1.6, 0.0))  # 1.6 N*m at the joint = 50 per mille through the 50:1 gear
+    assert rig.sim.drives[1].torque_permille == 200
+
+
+def test_drive_b_without_a_torque_offset_object_is_reported_as_such(profile, rigs):
+    rig = make_rig(rigs, profile, C.load_sim_build("table1-b"))
+    rig.hardware.configure()
+    miss = [m for m in rig.hardware.commissioning[0]["missing"] if m["object"] == "0x60B2"]
+    assert miss and miss[0]["severity"] == "info", rig.hardware.commissioning[0]["missing"]
+
+
+def _fault_events(hw, k0):
+    got = []
+    for k in range(20):
+        got += [e for e in cycle(hw, k0 + k).events if e.kind is HalEventKind.DRIVE_FAULT]
+    return got
+
+
+def test_an_emcy_on_another_identifier_or_invalid_is_set_to_the_default_and_fault_codes_arrive(profile, tmp_path, rigs):
+    """0x1014 as an installer left it: node 1 with its EMCY invalid (bit 31), node 2 on 0x0F2.
+    Commissioning makes both 0x80 + node id and valid (the identifier changes only while
+    invalid: CiA 301), and a drive fault's EMCY code reaches the master's fault event."""
+    build = _build_with(tmp_path, "drive-a.eds",
+                        lambda d: (d[0].update(emcy_cob_id=0x80000081), d[1].update(emcy_cob_id=0x0F2)))
+    rig = make_rig(rigs, profile, build)
+    # the simulated drive refuses a new identifier while its EMCY is valid
+    rig.hardware.configure()
+    with pytest.raises(SdoAbortedError) as e:
+        rig.hardware.nodes[1].sdo.download(0x1014, 0, struct.pack("<I", 0x0F2))
+    assert e.value.code == 0x06090030
+    writes = [(w["written"], w["read_back"]) for w in rig.hardware.commissioning[1]["written"] if w["object"] == "0x1014"]
+    assert writes == [("0x800000F2", "0x800000F2"), ("0x00000082", "0x00000082")], writes
+    writes = [w["written"] for w in rig.hardware.commissioning[0]["written"] if w["object"] == "0x1014"]
+    assert writes == ["0x00000081"]
+    assert [(d.node.emcy.cob_id, d.emcy_on) for d in rig.sim.drives] == [(0x81, True), (0x82, True), (0x83, True)]
+    hw = rig.hardware
+    hw.activate()
+    for k in range(3):
+        cycle(hw, 100 + k)
+    rig.sim.fault(rig.sim.drives[1], 0x2310)
+    ev = _fault_events(hw, 103)
+    assert [(e.node, e.code) for e in ev][:1] == [(2, 0x2310)], ev
+
+
+def test_a_read_only_emcy_identifier_of_its_own_is_listened_to_and_an_invalid_one_is_said(profile, tmp_path, rigs):
+    """Drive B's 0x1014 is read-only: node 2's EMCY on 0x0F2 is subscribed to (the fault names its
+    code); node 3's, invalid, leaves its faults without a code, and the report says so before any
+    torque."""
+    build = _build_with(tmp_path, "drive-b.eds",
+                        lambda d: (d[1].update(emcy_cob_id=0x0F2), d[2].update(emcy_cob_id=0x80000083)))
+    rig = make_rig(rigs, profile, build)
+    hw = rig.hardware
+    hw.configure()
+    assert hw.commissioning[1]["emcy_cob_id"] == "0x0F2" and hw.commissioning[2]["emcy_cob_id"] is None
+    assert any("EMCY on 0x0F2, not 0x082 (0x1014 read-only here): listened to there" in w
+               for w in hw.commissioning[1]["warnings"]), hw.commissioning[1]["warnings"]
+    assert any("its EMCY is invalid (0x1014 = 0x80000083)" in w and "without its error code" in w
+               for w in hw.commissioning[2]["warnings"]), hw.commissioning[2]["warnings"]
+    hw.activate()
+    for k in range(3):
+        cycle(hw, 100 + k)
+    rig.sim.fault(rig.sim.drives[1], 0x2310)
+    rig.sim.fault(rig.sim.drives[2], 0x2310)
+    ev = _fault_events(hw, 103)
+    by_node = {e.node: e for e in ev}
+    assert by_node[2].code == 0x2310, ev
+    assert by_node[3].code == 0 and "no EMCY received" in by_node[3].message, ev
+
+
+def test_an_emcy_identifier_that_rpmctl_uses_is_refused_before_torque(profile, tmp_path, rigs):
+    build = _build_with(tmp_path, "drive-b.eds", lambda d: d[0].update(emcy_cob_id=0x183))
+    rig = make_rig(rigs, profile, build)
+    with pytest.raises(HalInitError, match=r"node 1: COB-ID EMCY \(0x1014\).*EMCY is on 0x183.*TPDO1 of node 3"):
+        rig.hardware.configure()
+
+
+def test_a_rated_torque_off_by_less_than_one_percent_is_still_a_wrong_torque_unit(profile, tmp_path, rigs):
+    """0x6076 holds whole mN*m: anything beyond that rounding scales every torque (645 against
+    640 is 0.8 % on every command); the profile must say what the drive has."""
+    build = _build_with(tmp_path, "drive-a.eds", lambda d: d[2].update(motor_rated_torque_mnm=645))
+    rig = make_rig(rigs, profile, build)
+    with pytest.raises(HalInitError, match=r"node 3: motor rated torque \(0x6076\): .*645 mN\*m but the profile says 640"):
+        rig.hardware.configure()
+
+
+def test_an_rpdo_of_the_wrong_length_is_an_emcy_once_and_only_a_short_one_is_dropped(profile, build, rigs):
+    """CiA 301: an RPDO shorter than its mapping is not processed (EMCY 0x8210); a longer one
+    has its mapped bytes taken (EMCY 0x8220).  One EMCY when the error begins, not one per frame."""
+    rig = make_rig(rigs, profile, build)
+    hw = rig.hardware
+    hw.configure()
+    hw.activate()
+    for k in range(3):
+        cycle(hw, 100 + k)
+    sim, d = rig.sim, rig.sim.drives[0]
+    cob = pdo.RPDO1_BASE + d.spec.node_id
+    sent = len(d.emcy_sent)
+    for _ in range(3):
+        sim._on_rpdo(d, cob, struct.pack("<Hh", 0x000F, 77) + b"\x00\x00")
+    hw.read(0.104)  # the SYNC that applies it (before the master's own RPDO of this cycle)
+    assert d.target_permille == 77 and d.emcy_sent[sent:] == [0x8220], d.emcy_sent
+    for _ in range(3):
+        sim._on_rpdo(d, cob, struct.pack("<Hh", 0x000F, 55)[:3])
+    hw.read(0.105)
+    assert d.target_permille == 77 and d.emcy_sent[sent:] == [0x8220, 0x8210], d.emcy_sent
+    sim._on_rpdo(d, cob, struct.pack("<Hh", 0x000F, 33))
+    sim._on_rpdo(d, cob, struct.pack("<Hh", 0x000F, 33)[:3])
+    hw.read(0.106)
+    assert d.target_permille == 33 and d.emcy_sent[sent:] == [0x8220, 0x8210, 0x8210], d.emcy_sent

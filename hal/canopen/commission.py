@@ -11,13 +11,15 @@ The order, and why:
 3. every RPDO/TPDO communication object the drive has (the EDS's, and probed by SDO until
    the first that does not exist) other than RPDO1/TPDO1 is disabled (COB-ID bit 31);
 4. RPDO1 and TPDO1 remapped in the CiA 301 order (invalid, sub0 = 0, entries, sub0 = n,
-   transmission type 1, valid; TPDO COB-IDs with bit 30 = 1: no RTR);
+   transmission type 1, valid; TPDO COB-IDs with bit 30 = 1: no RTR); the EMCY (0x1014) on
+   0x80 + node id and valid, or listened to where the drive keeps its own;
 5. the drive's own reactions: 0x6007 abort connection, 0x605A quick stop, 0x605B/0x605C
    shutdown/disable operation, 0x605E fault reaction, 0x1029 error behaviour;
 6. SYNC timing where the drive has it: 0x1006 communication cycle period, 0x60C2
    interpolation time period;
 7. 0x6072 max torque, heartbeats (0x1017 producer, 0x1016 consumer of the master),
-   target torque 0, mode 10 (CST) confirmed on 0x6061.
+   target torque 0, torque offset 0x60B2 = 0 (CiA 402 adds it to 0x6071), mode 10 (CST)
+   confirmed on 0x6061.
 
 A missing object is reported in ``missing`` with its severity; where safety depends on it
 (0x1016, 0x6007, the PDO objects) it is an error (HalInitError).  The report is plain dicts:
@@ -136,8 +138,8 @@ def interpolation_period_error(period_s: float) -> float:
 
 
 class _Commissioner:
-    def __init__(self, hw, spec, node):
-        self.hw, self.spec, self.node = hw, spec, node
+    def __init__(self, hw, spec, node, i: int = 0):
+        self.hw, self.spec, self.node, self.i = hw, spec, node, i
         self.rep: dict = {"node_id": spec.node_id, "name": spec.name, "written": [], "read": [], "missing": [],
                           "warnings": [], "pdos_disabled": [], "tpdos_per_sync": [], "rpdos_per_sync": []}
 
@@ -232,7 +234,7 @@ class _Commissioner:
         u = spec.units
         rated = self.read(0x6076, 0, "<I", "motor rated torque")
         want = u.motor_rated_torque_mnm
-        if abs(rated - want) > 0.01 * want:
+        if abs(rated - want) > 0.5:  # the drive holds whole mN*m: only that rounding is the same torque unit
             raise ProfileMismatch(
                 f"0x6076 motor rated torque is {rated} mN*m but the profile says {want:g} mN*m: torque units "
                 f"would be wrong; fix drives.motor_rated_torque_mnm of {spec.name}", node.id,
@@ -361,6 +363,62 @@ class _Commissioner:
                                        "bytes": rpdo_layout.size, "fields": list(rpdo_layout.fields),
                                        "transmission_type": 1}]
 
+    def emcy(self) -> None:
+        """0x1014: the EMCY is how a fault's cause reaches the master.  CiA 301's default is
+        0x80 + node id, valid; a drive with another identifier, or with its EMCY invalid (bit 31),
+        is set to that (the identifier changes only while bit 31 = 1).  A drive that refuses
+        (0x1014 read-only): a valid identifier of its own is listened to, unless rpmctl's frames
+        use it; an invalid one leaves the faults without their codes, and the report says so."""
+        node = self.node
+        want = pdo.EMCY_BASE + node.id
+        self.rep["emcy_cob_id"] = f"0x{want:03X}"
+        if not self.exists(0x1014, 0):
+            self.missing(0x1014, 0, "COB-ID EMCY", "info", f"the drive's EMCYs are taken on 0x{want:03X} (CiA 301)")
+            self.hw._listen_emcy(self.i, want)
+            return
+        cob = self.read(0x1014, 0, "<I", "COB-ID EMCY", hex_=True)
+        if cob == want:
+            self.hw._listen_emcy(self.i, want)
+            return
+        invalid = bool(cob & pdo.PDO_DISABLED)
+        try:
+            if not invalid:  # step 1: invalid, the identifier as it is (a valid one cannot change)
+                self.write(0x1014, 0, "<I", cob | pdo.PDO_DISABLED, "COB-ID EMCY", why="to change its identifier: "
+                           "invalid first (CiA 301)", hex_=True)
+            self.write(0x1014, 0, "<I", want, "COB-ID EMCY",
+                       why=f"was 0x{cob:08X}: EMCY on 0x{want:03X} (CiA 301 default), valid", hex_=True)
+            self.hw._listen_emcy(self.i, want)
+            return
+        except HalInitError as err:
+            refused = err
+        # the drive keeps its own: as it was, or as step 1 left it
+        now = self.up(0x1014, 0, "<I", "COB-ID EMCY")
+        if now != cob:
+            try:
+                self.write(0x1014, 0, "<I", cob, "COB-ID EMCY", why="refused the default: back as it was", hex_=True)
+            except HalInitError:
+                pass
+            now = self.up(0x1014, 0, "<I", "COB-ID EMCY")
+        ident = now & 0x7FF
+        if now & pdo.PDO_DISABLED:
+            self.rep["emcy_cob_id"] = None
+            msg = (f"node {node.id} ({self.spec.name}): its EMCY is invalid (0x1014 = 0x{now:08X}) and the drive refused "
+                   f"0x{want:08X} ({refused}): a fault shows in its statusword without its error code (0x603F)")
+            self.rep["warnings"].append(msg)
+            log.warning("%s", msg)
+            return
+        taken = self.hw._cob_ids_in_use(node.id)
+        if ident in taken:
+            raise HalInitError(f"its EMCY is on 0x{ident:03X} (0x1014 = 0x{now:08X}, refused 0x{want:08X}: {refused}), "
+                               f"which rpmctl's {taken[ident]} uses: set 0x1014 to 0x{want:03X} with the vendor's tool",
+                               node.id, "COB-ID EMCY (0x1014)")
+        self.rep["emcy_cob_id"] = f"0x{ident:03X}"
+        self.hw._listen_emcy(self.i, ident)
+        msg = (f"node {node.id} ({self.spec.name}): EMCY on 0x{ident:03X}, not 0x{want:03X} (0x1014 read-only here): "
+               "listened to there")
+        self.rep["warnings"].append(msg)
+        log.warning("%s", msg)
+
     def reactions(self) -> None:
         r = self.spec.reactions
         for index, sub, fmt, name, attr, severity in REACTIONS:
@@ -436,6 +494,18 @@ class _Commissioner:
     def mode(self) -> None:
         cfg, node = self.hw.config, self.node
         self.write(0x6071, 0, "<h", 0, "target torque")
+        if self.exists(0x60B2, 0):  # CiA 402: the torque demand is 0x6071 + 0x60B2 in the torque modes
+            was = self.read(0x60B2, 0, "<h", "torque offset")
+            self.write(0x60B2, 0, "<h", 0, "torque offset",
+                       why="rpmctl's 0x6071 is the whole torque demand" + (f" (it was {was} per mille)" if was else ""))
+            if was:
+                msg = (f"node {node.id} ({self.spec.name}): 0x60B2 torque offset was {was} per mille "
+                       f"({was * self.spec.units.motor_rated_torque_mnm / 1e6:.3g} N*m at the motor), stored in the drive: "
+                       "cleared (it would have been added to every torque rpmctl commands)")
+                self.rep["warnings"].append(msg)
+                log.warning("%s", msg)
+        else:
+            self.missing(0x60B2, 0, "torque offset", "info", "no offset: 0x6071 is the whole torque demand")
         self.hw._down(node, 0x6060, 0, "<b", CST_MODE, "mode of operation (0x6060)")
         deadline = time.monotonic() + cfg.state_timeout_s
         while True:
@@ -457,10 +527,11 @@ def _show(v, hex_: bool = False):
 
 
 def commission_drive(hw, i: int, spec, node) -> dict:
-    c = _Commissioner(hw, spec, node)
+    c = _Commissioner(hw, spec, node, i)
     c.identity()
     c.units()
     c.pdos()
+    c.emcy()
     c.reactions()
     c.sync_timing()
     c.drive_limits_and_heartbeat()

@@ -214,6 +214,7 @@ class CanopenHardware(Hardware):
         self._emcy_pending: collections.deque = collections.deque(maxlen=256)  # (drive index, code, register)
         self._emcy_deferred: list = []  # EMCYs of a cycle without that drive's TPDO: decided at the next
         self._emcy_last = [0] * n  # the last EMCY code of each drive (named in its fault event)
+        self._emcy_extra: dict[int, int] = {}  # drive index -> its EMCY identifier, where not 0x80 + node id
         self.error_frame_counts: dict[str, int] = {}
         self.emcy_log: list[list[int]] = [[] for _ in range(n)]
         self.identity: list[dict] = [{} for _ in range(n)]
@@ -287,6 +288,7 @@ class CanopenHardware(Hardware):
                     log.debug("disconnect: %s", err)
                 raise
         self.network = net
+        self._emcy_extra = {}  # (subscriptions of an earlier network are gone with it)
         for i, spec in enumerate(cfg.drives):
             node = canopen.RemoteNode(spec.node_id, ods[i])
             net.add_node(node)
@@ -612,6 +614,31 @@ class CanopenHardware(Hardware):
                 cond.notify_all()
 
         return cb
+
+    def _listen_emcy(self, i: int, cob: int) -> None:
+        """Drive ``i``'s EMCYs arrive on ``cob``: canopen's node listens on 0x80 + node id; any
+        other identifier (a drive whose 0x1014 is its own) is subscribed here as well."""
+        node = self.nodes[i]
+        old = self._emcy_extra.pop(i, None)
+        if old is not None:
+            self.network.unsubscribe(old, node.emcy.on_emcy)
+        if cob != pdo.EMCY_BASE + node.id:
+            self.network.subscribe(cob, node.emcy.on_emcy)
+            self._emcy_extra[i] = cob
+
+    def _cob_ids_in_use(self, node_id: int) -> dict:
+        """The identifiers of rpmctl's own frames, and of the other drives' EMCYs: {cob: what}."""
+        cfg = self.config
+        used = {pdo.NMT_COB_ID: "NMT", pdo.SYNC_COB_ID: "SYNC",
+                pdo.HEARTBEAT_BASE + cfg.master_node_id: "master heartbeat"}
+        for k, d in enumerate(cfg.drives):
+            n = d.node_id
+            used.update({pdo.TPDO1_BASE + n: f"TPDO1 of node {n}", pdo.RPDO1_BASE + n: f"RPDO1 of node {n}",
+                         0x580 + n: f"SDO of node {n}", 0x600 + n: f"SDO of node {n}",
+                         pdo.HEARTBEAT_BASE + n: f"heartbeat of node {n}"})
+            if n != node_id:
+                used[self._emcy_extra.get(k, pdo.EMCY_BASE + n)] = f"EMCY of node {n}"
+        return used
 
     def _make_emcy_cb(self, i: int, node_id: int):
         """An EMCY is not a fault by itself (drives send them for warnings: temperature,

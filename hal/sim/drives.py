@@ -72,7 +72,8 @@ ABORT_NO_SUBINDEX = 0x06090011
 ABORT_DEVICE_STATE = 0x08000022
 EMCY_HEARTBEAT = 0x8130
 EMCY_SYNC = 0x8700  # vendor-specific "sync controller" communication error
-EMCY_PDO_LENGTH = 0x8210
+EMCY_PDO_LENGTH = 0x8210  # PDO not processed due to length error (shorter than its mapping)
+EMCY_PDO_LENGTH_EXCEEDED = 0x8220  # PDO length exceeded (longer: the mapped bytes are used)
 EMCY_COMMUNICATION = 0x8100  # NMT left OPERATIONAL while enabled
 COMM_ERROR_REGISTER = 0x11  # generic + communication
 
@@ -104,6 +105,10 @@ class SimDriveSpec:
     rtr_supported: Optional[bool] = None  # None: from the EDS (defaults without bit 30 mean RTR allowed)
     knows_gear: bool = True  # 0x6091 shows the mechanical gear (else 1:1)
     polarity: int = 0  # 0x607E as stored at power-on
+    # 0x60B2 as stored at power-on (a vendor tool's gravity compensation, say): CiA 402 adds it to
+    # 0x6071 in the torque modes, so a master that leaves it has a torque it never asked for
+    torque_offset_permille: int = 0
+    emcy_cob_id: Optional[int] = None  # 0x1014 as stored (None: 0x80 + node id; bit 31 set: no EMCY sent)
 
 
 def watch_wait(now: float, last_sync: Optional[float], period_s: float, poll_s: float) -> float:
@@ -173,6 +178,7 @@ class _Drive:
     controlword: int = 0
     mode: int = 0
     target_permille: int = 0
+    offset_permille: int = 0  # 0x60B2 torque offset: added to the target torque
     max_permille: int = 3000
     error_code: int = 0
     counts: int = 0
@@ -205,6 +211,8 @@ class _Drive:
     emcy_sent: list = field(default_factory=list)  # codes, for tests
     sync_period_us: int = 0  # 0x1006 as written (0: SYNC not supervised)
     warning: bool = False  # statusword bit 7 (a warning EMCY was sent)
+    rpdo_length_error: int = 0  # the EMCY code of an RPDO length error going on (0: none)
+    emcy_on: bool = True  # 0x1014 bit 31 clear: the drive sends its EMCYs (on node.emcy.cob_id)
     sync_window_us: int = 0  # 0x1007 (real time only: lockstep has no time between SYNC and RPDO)
     rpdos_dropped: int = 0
     reset_high_since: Optional[float] = None
@@ -363,6 +371,7 @@ class SimulatedDrives:
         if communication_only:  # NMT reset communication: 0x1000-0x1FFF only
             for i in [i for i in node.data_store if 0x1000 <= i < 0x2000 and i != 0x1018]:
                 del node.data_store[i]
+            self._stored_emcy_cob(d)
         else:
             keep = {i: node.data_store[i] for i in DEVICE_OBJECTS if i in node.data_store}
             node.data_store.clear()
@@ -397,6 +406,10 @@ class SimulatedDrives:
             if 0x607E in od and 0x607E not in keep:
                 node.data_store.setdefault(0x607E, {})[0] = bytes([spec.polarity & 0xFF])
             node.data_store.setdefault(0x6072, {})[0] = struct.pack("<H", spec.max_torque_permille)  # as built
+            d.offset_permille = spec.torque_offset_permille if 0x60B2 in od else 0
+            if 0x60B2 in od:
+                node.data_store.setdefault(0x60B2, {})[0] = struct.pack("<h", d.offset_permille)
+            self._stored_emcy_cob(d)
             d.state = State.SWITCH_ON_DISABLED
             d.controlword = 0
             d.mode = 0
@@ -473,6 +486,15 @@ class SimulatedDrives:
             if us and (us % base or not base <= us <= 100_000):
                 raise SdoAbortedError(ABORT_VALUE_RANGE)  # the drive's cycle times: multiples of its base cycle
 
+    @staticmethod
+    def _stored_emcy_cob(d: _Drive) -> None:
+        """0x1014 as stored (what a reset brings back), and the EMCY producer on it."""
+        cob = d.spec.emcy_cob_id if d.spec.emcy_cob_id is not None else 0x80 + d.spec.node_id
+        if 0x1014 in d.node.object_dictionary:
+            d.node.data_store.setdefault(0x1014, {})[0] = struct.pack("<I", cob)
+        d.node.emcy.cob_id = cob & 0x7FF
+        d.emcy_on = not cob & pdo.PDO_DISABLED
+
     def _make_read_cb(self, d: _Drive):
         def cb(index, subindex, od):
             self._check_sub(d, index, subindex)
@@ -533,6 +555,17 @@ class SimulatedDrives:
                     d.target_permille = struct.unpack("<h", data)[0]
                 elif index == 0x6072:
                     d.max_permille = struct.unpack("<H", data)[0]
+                elif index == 0x60B2:
+                    d.offset_permille = struct.unpack("<h", data)[0]
+                elif index == 0x1014:
+                    new, old = struct.unpack("<I", data)[0], self._u32(d, 0x1014, 0)
+                    if new & (1 << 29) or new & 0x1FFFF800:
+                        raise SdoAbortedError(ABORT_VALUE_RANGE)  # 29-bit identifiers not supported
+                    if not old & pdo.PDO_DISABLED and (new & ~pdo.PDO_DISABLED) != (old & ~pdo.PDO_DISABLED):
+                        # CiA 301: bits 0-29 only change while the EMCY is invalid (bit 31 = 1)
+                        raise SdoAbortedError(ABORT_VALUE_RANGE)
+                    d.node.emcy.cob_id = new & 0x7FF
+                    d.emcy_on = not new & pdo.PDO_DISABLED
                 elif index == 0x607E:
                     d.polarity = data[0]
                 elif index in (0x608F, 0x6091, 0x6092):
@@ -710,9 +743,20 @@ class SimulatedDrives:
         try:
             values = p.unpack(data)
         except struct.error:
+            # CiA 301: shorter than mapped, not processed; longer, the mapped bytes are taken.
+            # One EMCY when the error begins (not one per frame), as drives report an error state
+            short = len(data) < p.struct.size
+            code = EMCY_PDO_LENGTH if short else EMCY_PDO_LENGTH_EXCEEDED
             with self._lock:
-                self._emcy(d, EMCY_PDO_LENGTH, 0x11)
-            return
+                if d.rpdo_length_error != code:
+                    d.rpdo_length_error = code
+                    self._emcy(d, code, 0x11)  # error register: generic + communication
+            if short:
+                return
+            values = p.unpack(bytes(data[:p.struct.size]))
+        else:
+            if d.rpdo_length_error:
+                d.rpdo_length_error = 0  # a frame of the right length again: the next error is new
         with self._lock:
             if p.transmission <= 240:
                 win = d.sync_window_us
@@ -791,7 +835,7 @@ class SimulatedDrives:
                     return
                 d.error_code = 0
                 d.fault_causes = set()
-                if self.network is not None:
+                if self.network is not None and d.emcy_on:
                     d.node.emcy.reset()
                 self._set_state(d, State.SWITCH_ON_DISABLED)
             return
@@ -829,7 +873,7 @@ class SimulatedDrives:
 
     def _emcy(self, d: _Drive, code: int, register: int) -> None:
         d.emcy_sent.append(code)
-        if self.network is not None:
+        if self.network is not None and d.emcy_on:
             d.node.emcy.send(code, register)
 
     def fault(self, d: _Drive, code: int, register: int = 0x01, cause: Optional[str] = None) -> None:
@@ -894,7 +938,7 @@ class SimulatedDrives:
             return tau, u.nm_to_permille(tau)
         if d.state is State.OPERATION_ENABLED and d.mode == CST_MODE:
             cap = d.max_permille if d.torque_cap_permille is None else min(d.max_permille, d.torque_cap_permille)
-            p = max(-cap, min(cap, d.target_permille))
+            p = max(-cap, min(cap, d.target_permille + d.offset_permille))  # CiA 402: target + 0x60B2
             return u.permille_to_nm(p), p
         return 0.0, 0
 
@@ -1040,7 +1084,7 @@ class SimulatedDrives:
             if d.state is oe and d.brake_until is None and d.mode == CST_MODE and d.torque_cap_permille is None:
                 # _applied_torque's cyclic case (torque mode, not braking, no injected cap; the cap >= 0)
                 cap = d.max_permille
-                p = d.target_permille
+                p = d.target_permille + d.offset_permille
                 p = cap if p > cap else -cap if p < -cap else p
                 taus[d.index] = d.direction * p * d.nm_per_permille  # JointUnits.permille_to_nm
                 d.torque_permille = p

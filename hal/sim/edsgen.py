@@ -72,6 +72,8 @@ class DriveModelEds:
     has_6092: bool = True  # feed constant: with it the drive scales 0x6064 (CiA 402 factor group)
     sync_window_us: Optional[int] = None  # 0x1007 synchronous window length (default); None: no 0x1007
     has_607e: bool = True
+    has_60b2: bool = True  # torque offset, added to 0x6071 in CST
+    emcy_cob_rw: bool = True  # 0x1014 writable (bits 0-10 only while bit 31 = 1, CiA 301)
     description: str = ""
 
 
@@ -89,8 +91,8 @@ MODEL_A = DriveModelEds(
     tpdos=[Pdo(0x180, (SW,), 255), Pdo(0x280, (SW, POS), 1), Pdo(0x380, (VEL, TQA), 1), Pdo(0x480, (POS, VEL), 1)],
     options={0x6007: 1, 0x605A: 2, 0x605B: 0, 0x605C: 1, 0x605E: 2},
     error_behaviour=0,
-    description="4 RPDO + 4 TPDO valid at boot; 0x6007 = 1 (fault); 0x1006, 0x60C2, 0x608F, 0x6091, 0x607E present; "
-                "TPDO COB-IDs must have bit 30 set (no RTR)",
+    description="4 RPDO + 4 TPDO valid at boot; 0x6007 = 1 (fault); 0x1006, 0x60C2, 0x608F, 0x6091, 0x607E, "
+                "0x60B2 present; 0x1014 writable; TPDO COB-IDs must have bit 30 set (no RTR)",
 )
 MODEL_B = DriveModelEds(
     product="rpmctl sim servo B (CiA 402, CST; 8 TPDOs, no SYNC supervision)",
@@ -105,10 +107,10 @@ MODEL_B = DriveModelEds(
     options={0x6007: 0, 0x605A: 6, 0x605C: 1, 0x605E: 0},
     error_behaviour=0,
     has_1006=False, has_60c2=False, has_608f=False, has_6091=False, has_6092=False, has_607e=True,
-    sync_window_us=400,
+    has_60b2=False, emcy_cob_rw=False, sync_window_us=400,
     description="RPDO1-2 and TPDO1-3 + TPDO5 valid at boot; 0x6007 = 0 (keeps the last torque!), 0x605A = 6 "
                 "(stays in QUICK STOP ACTIVE), 0x605E = 0; no 0x1006, 0x60C2, 0x608F, 0x6091, 0x605B; accepts RTR; "
-                "0x1007 = 400 us (drops synchronous RPDOs that arrive later after the SYNC)",
+                "0x1007 = 400 us (drops synchronous RPDOs that arrive later after the SYNC); no 0x60B2; 0x1014 read-only",
 )
 # the generic EDS the master ships: every object rpmctl knows, 4 + 4 PDOs
 MASTER_GENERIC = DriveModelEds(
@@ -156,7 +158,7 @@ def render(model: DriveModelEds, file_name: str) -> str:
         w.obj(0x1006, "Communication cycle period", U32, "rw", 0)
     if model.sync_window_us is not None:
         w.obj(0x1007, "Synchronous window length", U32, "rw", model.sync_window_us)
-    w.obj(0x1014, "COB-ID EMCY", U32, "ro", "$NODEID+0x80")
+    w.obj(0x1014, "COB-ID EMCY", U32, "rw" if model.emcy_cob_rw else "ro", "$NODEID+0x80")
     w.record(0x1016, "Consumer heartbeat time", [(0, ("Number of entries", U8, "ro", 1)),
                                                   (1, ("Consumer heartbeat time 1", U32, "rw", 0))], kind=0x8)
     w.obj(0x1017, "Producer heartbeat time", U16, "rw", 0)
@@ -191,6 +193,8 @@ def render(model: DriveModelEds, file_name: str) -> str:
         w.obj(index, name, dtype, access, 0, mappable)
     if model.has_607e:
         w.obj(0x607E, "Polarity", U8, "rw", 0)
+    if model.has_60b2:
+        w.obj(0x60B2, "Torque offset", I16, "rw", 0, True)
     if model.has_608f:
         w.record(0x608F, "Position encoder resolution", [(0, ("Highest sub-index supported", U8, "ro", 2)),
                                                           (1, ("Encoder increments", U32, "ro", 0)),
