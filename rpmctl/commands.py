@@ -111,7 +111,8 @@ def cmd_check(args) -> int:
     prov = profile.provenance or {}
     if prov.get("trusted") is False:
         report["warnings"].append(f"{profile.source}: a calibrated profile marked NOT TRUSTED (provenance.trusted: "
-                                  "false): its identification was badly conditioned or at a search bound")
+                                  "false): its identification was badly conditioned or at a search bound; track, "
+                                  "calibrate and the service refuse it")
     for f in args.files:  # every file is checked and reported, the bad ones with their error
         path = Path(f)
         try:
@@ -340,6 +341,7 @@ def cmd_track(args) -> int:
     from . import jobs
 
     profile = load_profile_arg(args)
+    C.refuse_untrusted(profile)
     build = load_build_arg(args, profile)
     traj = C.load_trajectory(args.file)
     req = _job_request(args, "track", profile)
@@ -551,6 +553,7 @@ def cmd_calibrate(args) -> int:
     from .calibration.params import parse_datum
 
     profile = load_profile_arg(args)
+    C.refuse_untrusted(profile)
     build = load_build_arg(args, profile)
     traj = R.resolve_path(args.path)
     validation = R.resolve_path(args.validation)

@@ -389,6 +389,7 @@ class Daemon:
     # ------------------------------------------------------------ configuration
     def _load_profiles(self) -> None:
         self.profile = C.load_profile(self.cfg.profile)
+        C.refuse_untrusted(self.profile)  # (a reload with one keeps the running configuration: see reload())
         self.build = C.load_sim_build(self.cfg.sim_build) if self.profile.bus.simulate else None
 
     def reload(self) -> str:

@@ -201,3 +201,32 @@ def test_check_and_track_place_a_violation_on_one_time_base(tmp_path):
     path_t = [t.split("path time ")[1].split(" s")[0] for t in texts]
     assert path_t[0] == path_t[1], texts
     assert "plan time" in texts[1] and "outside the workspace" in texts[1]
+
+
+def test_a_calibrated_profile_marked_not_trusted_moves_nothing(tmp_path, capsys):
+    """calibrate writes its result even when badly conditioned (marked provenance.trusted: false,
+    to be looked at); check names it, and track, calibrate and the service refuse it before any
+    drive is touched, saying why and how to accept it."""
+    import yaml
+
+    from rpmctl_profiles import PROFILES_DIR
+
+    d = yaml.safe_load((PROFILES_DIR / "robot.yaml").read_text())
+    d["drives"] = str(PROFILES_DIR / "drives.yaml")
+    d["bus"]["eds"] = str(PROFILES_DIR / "drive.eds")
+    d["provenance"] = {"trusted": False, "condition_number": 7.8e5}
+    prof = tmp_path / "cal.yaml"
+    prof.write_text(yaml.safe_dump(d))
+    assert main(["check", "--profile", str(prof), "--json"]) == 0
+    assert any("NOT TRUSTED" in w and "refuse it" in w for w in json.loads(capsys.readouterr().out)["warnings"])
+    for argv in (["track", "line", "--standalone", "--output", str(tmp_path / "x.mcap")],
+                 ["calibrate", "--standalone", "--output", str(tmp_path / "again.yaml"), "--log", str(tmp_path / "c.mcap")]):
+        assert main(argv + ["--profile", str(prof), "--json"]) == 2, argv
+        err = json.loads(capsys.readouterr().out)
+        assert err["field"] == "provenance.trusted" and "condition number 7.8e+05" in err["error"], err
+        assert "set provenance.trusted: true once you have checked it by hand" in err["error"], err
+    assert not (tmp_path / "x.mcap").exists() and not (tmp_path / "c.mcap").exists()
+    d["provenance"]["trusted"] = True  # checked by hand: accepted
+    prof.write_text(yaml.safe_dump(d))
+    assert main(["track", "line", "--standalone", "--profile", str(prof), "--output", str(tmp_path / "x.mcap")]) == 0
+    capsys.readouterr()
