@@ -112,7 +112,7 @@ def cmd_check(args) -> int:
     if prov.get("trusted") is False:
         report["warnings"].append(f"{profile.source}: a calibrated profile marked NOT TRUSTED (provenance.trusted: "
                                   "false): its identification was badly conditioned or at a search bound; track, "
-                                  "calibrate and the service refuse it")
+                                  "calibrate, drives --enable-test and the service refuse it")
     for f in args.files:  # every file is checked and reported, the bad ones with their error
         path = Path(f)
         try:
@@ -431,6 +431,8 @@ def cmd_drives(args) -> int:
     from .rig import configure
 
     profile = load_profile_arg(args)
+    if args.enable_test:  # HOLD runs the estimator, the closure check and the controller on its geometry
+        C.refuse_untrusted(profile)
     build = load_build_arg(args, profile)
     rig, loop, runner = jobs.build_machine(profile, build)
     report = {"bus": bus_summary(profile), "mode": "simulator" if rig.sim else "hardware", "drives": []}

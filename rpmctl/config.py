@@ -798,16 +798,19 @@ def load_profile(path: Union[str, Path, None] = None) -> RobotProfile:
 def refuse_untrusted(profile: RobotProfile) -> None:
     """A calibrated profile whose identification was marked not trusted (badly conditioned, or
     at a search bound) moves no robot: its geometry may be millimetres off.  ``rpmctl check``
-    names it; track, calibrate and the service refuse it until someone who has checked it by
+    names it; track, calibrate, drives --enable-test and the service refuse it until someone who has checked it by
     hand sets ``provenance.trusted: true``."""
     prov = profile.provenance or {}
     if prov.get("trusted") is False:
         cond = prov.get("condition_number")
         why = f"condition number {cond:.3g}" if isinstance(cond, (int, float)) else "see its provenance block"
+        source = prov.get("calibrated_from")
+        again = f"calibrate again from {source} (the grid path, the default)" if source else \
+            "calibrate again from the nominal profile (the grid path, the default)"
         raise ConfigError(
             f"{profile.source or profile.name}: provenance.trusted: false: its identification was badly conditioned "
-            f"or at a search bound ({why}), so its geometry may be millimetres off. Calibrate again (the grid path, "
-            "the default), or set provenance.trusted: true once you have checked it by hand", field="provenance.trusted")
+            f"or at a search bound ({why}), so its geometry may be millimetres off: {again}, or set "
+            "provenance.trusted: true once you have checked it by hand", field="provenance.trusted")
 
 
 def load_sim_build(path: Union[str, Path, None] = None, profile: Optional[RobotProfile] = None) -> SimBuildModel:

@@ -214,16 +214,18 @@ def test_a_calibrated_profile_marked_not_trusted_moves_nothing(tmp_path, capsys)
     d = yaml.safe_load((PROFILES_DIR / "robot.yaml").read_text())
     d["drives"] = str(PROFILES_DIR / "drives.yaml")
     d["bus"]["eds"] = str(PROFILES_DIR / "drive.eds")
-    d["provenance"] = {"trusted": False, "condition_number": 7.8e5}
+    d["provenance"] = {"trusted": False, "condition_number": 7.8e5, "calibrated_from": "/etc/rpmctl/robot.yaml"}
     prof = tmp_path / "cal.yaml"
     prof.write_text(yaml.safe_dump(d))
     assert main(["check", "--profile", str(prof), "--json"]) == 0
     assert any("NOT TRUSTED" in w and "refuse it" in w for w in json.loads(capsys.readouterr().out)["warnings"])
     for argv in (["track", "line", "--standalone", "--output", str(tmp_path / "x.mcap")],
-                 ["calibrate", "--standalone", "--output", str(tmp_path / "again.yaml"), "--log", str(tmp_path / "c.mcap")]):
+                 ["calibrate", "--standalone", "--output", str(tmp_path / "again.yaml"), "--log", str(tmp_path / "c.mcap")],
+                 ["drives", "--enable-test"]):
         assert main(argv + ["--profile", str(prof), "--json"]) == 2, argv
         err = json.loads(capsys.readouterr().out)
         assert err["field"] == "provenance.trusted" and "condition number 7.8e+05" in err["error"], err
+        assert "calibrate again from /etc/rpmctl/robot.yaml" in err["error"], err
         assert "set provenance.trusted: true once you have checked it by hand" in err["error"], err
     assert not (tmp_path / "x.mcap").exists() and not (tmp_path / "c.mcap").exists()
     d["provenance"]["trusted"] = True  # checked by hand: accepted

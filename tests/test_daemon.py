@@ -862,6 +862,29 @@ def test_helpers_at_or_above_the_loops_priority_are_refused_at_start(tmp_path):
     assert not (tmp_path / "c.sock").exists()
 
 
+def test_a_profile_marked_not_trusted_keeps_the_service_from_starting(tmp_path):
+    """The service refuses a calibrated profile marked provenance.trusted: false with exit 2 (the
+    unit's RestartPreventExitStatus: no restart loop), naming the field; no socket, no torque."""
+    d = yaml.safe_load((ROOT / "tests/data/profile-service.yaml").read_text())
+    d["provenance"] = {"trusted": False, "condition_number": 7.8e5}
+    for key in ("drives",):
+        if isinstance(d.get(key), str):
+            d[key] = str((ROOT / "tests/data" / d[key]).resolve())
+    if isinstance(d.get("bus", {}).get("eds"), str):
+        d["bus"]["eds"] = str((ROOT / "tests/data" / d["bus"]["eds"]).resolve())
+    prof = tmp_path / "cal.yaml"
+    prof.write_text(yaml.safe_dump(d))
+    cfg = tmp_path / "svc.yaml"
+    cfg.write_text(yaml.safe_dump({"profile": str(prof), "socket": str(tmp_path / "c.sock"), "log_dir": str(tmp_path)}))
+    r = subprocess.run(RPMCTL + ["serve", "--config", str(cfg)], cwd=ROOT, env=dict(os.environ, PYTHONPATH=str(ROOT)),
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2, r.stderr[-2000:]
+    assert "provenance.trusted: false" in r.stderr and "condition number 7.8e+05" in r.stderr, r.stderr[-2000:]
+    assert not (tmp_path / "c.sock").exists()
+    unit = (ROOT / "systemd/rpmctl.service").read_text()
+    assert "\nRestartPreventExitStatus=2\n" in unit
+
+
 WARM_CHECK = r"""
 import json, sys, types
 import numpy as np

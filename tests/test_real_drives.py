@@ -811,6 +811,7 @@ def test_a_torque_offset_stored_in_the_drive_is_added_to_the_target_until_the_ma
          "why": "rpmctl's 0x6071 is the whole torque demand (it was 200 per mille)"}], rep["written"]
     assert any("0x60B2 torque offset was 200 per mille (0.128 N*m at the motor)" in w for w in rep["warnings"]), rep
     assert not any("0x60B2" in w for w in hw.commissioning[0]["warnings"])
+    assert not any(w["object"] == "0x60B2" for w in hw.commissioning[0]["written"])  # 0 already: read, not written
     hw.activate()
     for k in range(3):
         cycle(hw, 100 + k)
@@ -823,6 +824,25 @@ def test_a_torque_offset_stored_in_the_drive_is_added_to_the_target_until_the_ma
     for k in range(3):
         cycle(hw, 106 + k, (0.0, 1.6, 0.0))  # 1.6 N*m at the joint = 50 per mille through the 50:1 gear
     assert rig.sim.drives[1].torque_permille == 200
+
+
+def test_a_torque_offset_the_drive_will_not_clear_by_sdo_is_refused_before_torque(profile, tmp_path, rigs):
+    """A drive whose 0x60B2 SDO cannot write (a PDO-only input on some drives): at 0 it is only
+    read; a stored offset it will not clear stops commissioning, naming it."""
+    import dataclasses
+
+    from rpmctl_hal.sim import edsgen
+
+    eds = edsgen.write_eds(dataclasses.replace(edsgen.MODEL_A, torque_offset_rw=False), tmp_path / "drive-ro.eds")
+    (tmp_path / "a").mkdir()
+    rig = make_rig(rigs, profile, _build_with(tmp_path / "a", str(eds), lambda d: None))
+    rig.hardware.configure()  # nothing stored: nothing to write
+    assert not any(w["object"] == "0x60B2" for w in rig.hardware.commissioning[0]["written"])
+    (tmp_path / "b").mkdir()
+    rig = make_rig(rigs, profile, _build_with(tmp_path / "b", str(eds), lambda d: d[2].update(torque_offset_permille=-80)))
+    with pytest.raises(HalInitError, match=r"node 3: torque offset \(0x60B2\): 0x60B2 torque offset is -80 per mille "
+                                           r"\(-0.0512 N\*m at the motor\) and the drive refuses to clear it.*0x06010002"):
+        rig.hardware.configure()
 
 
 def test_drive_b_without_a_torque_offset_object_is_reported_as_such(profile, rigs):
@@ -875,7 +895,8 @@ def test_a_read_only_emcy_identifier_of_its_own_is_listened_to_and_an_invalid_on
     hw = rig.hardware
     hw.configure()
     assert hw.commissioning[1]["emcy_cob_id"] == "0x0F2" and hw.commissioning[2]["emcy_cob_id"] is None
-    assert any("EMCY on 0x0F2, not 0x082 (0x1014 read-only here): listened to there" in w
+    assert any("EMCY on 0x0F2, not 0x082 (the drive refused 0x00000082: " in w and "SDO abort 0x06010002" in w
+               and w.endswith("listened to there")
                for w in hw.commissioning[1]["warnings"]), hw.commissioning[1]["warnings"]
     assert any("its EMCY is invalid (0x1014 = 0x80000083)" in w and "without its error code" in w
                for w in hw.commissioning[2]["warnings"]), hw.commissioning[2]["warnings"]
@@ -895,6 +916,14 @@ def test_an_emcy_identifier_that_rpmctl_uses_is_refused_before_torque(profile, t
     rig = make_rig(rigs, profile, build)
     with pytest.raises(HalInitError, match=r"node 1: COB-ID EMCY \(0x1014\).*EMCY is on 0x183.*TPDO1 of node 3"):
         rig.hardware.configure()
+    # another drive's default EMCY identifier, even where that drive itself sends elsewhere: the
+    # master hears 0x80 + n as node n's whatever, so node 3's faults would be filed under node 2
+    (tmp_path / "b").mkdir()
+    build = _build_with(tmp_path / "b", "drive-b.eds",
+                        lambda d: (d[1].update(emcy_cob_id=0x0F2), d[2].update(emcy_cob_id=0x082)))
+    rig = make_rig(rigs, profile, build)
+    with pytest.raises(HalInitError, match=r"node 3: COB-ID EMCY \(0x1014\).*EMCY is on 0x082.*EMCY of node 2"):
+        rig.hardware.configure()
 
 
 def test_a_rated_torque_off_by_less_than_one_percent_is_still_a_wrong_torque_unit(profile, tmp_path, rigs):
@@ -908,25 +937,30 @@ def test_a_rated_torque_off_by_less_than_one_percent_is_still_a_wrong_torque_uni
 
 def test_an_rpdo_of_the_wrong_length_is_an_emcy_once_and_only_a_short_one_is_dropped(profile, build, rigs):
     """CiA 301: an RPDO shorter than its mapping is not processed (EMCY 0x8210); a longer one
-    has its mapped bytes taken (EMCY 0x8220).  One EMCY when the error begins, not one per frame."""
+    has its mapped bytes taken (EMCY 0x8220).  As CANopenNode's error status bit: one EMCY when
+    the error begins, not one per frame, and the error-reset EMCY at the next frame of the right
+    length.  The frames go over the bus; the EMCYs are counted as the master receives them."""
     rig = make_rig(rigs, profile, build)
     hw = rig.hardware
     hw.configure()
     hw.activate()
     for k in range(3):
         cycle(hw, 100 + k)
-    sim, d = rig.sim, rig.sim.drives[0]
+    d = rig.sim.drives[0]
     cob = pdo.RPDO1_BASE + d.spec.node_id
-    sent = len(d.emcy_sent)
+    heard = []
+    hw.network.subscribe(pdo.EMCY_BASE + d.spec.node_id, lambda can_id, data, ts: heard.append(
+        struct.unpack_from("<H", bytes(data))[0]))
     for _ in range(3):
-        sim._on_rpdo(d, cob, struct.pack("<Hh", 0x000F, 77) + b"\x00\x00")
+        hw.network.send_message(cob, struct.pack("<Hh", 0x000F, 77) + b"\x00\x00")
     hw.read(0.104)  # the SYNC that applies it (before the master's own RPDO of this cycle)
-    assert d.target_permille == 77 and d.emcy_sent[sent:] == [0x8220], d.emcy_sent
+    assert d.target_permille == 77 and heard == [0x8220], heard
     for _ in range(3):
-        sim._on_rpdo(d, cob, struct.pack("<Hh", 0x000F, 55)[:3])
+        hw.network.send_message(cob, struct.pack("<Hh", 0x000F, 55)[:3])
     hw.read(0.105)
-    assert d.target_permille == 77 and d.emcy_sent[sent:] == [0x8220, 0x8210], d.emcy_sent
-    sim._on_rpdo(d, cob, struct.pack("<Hh", 0x000F, 33))
-    sim._on_rpdo(d, cob, struct.pack("<Hh", 0x000F, 33)[:3])
+    assert d.target_permille == 77 and heard == [0x8220], heard  # dropped; the error goes on: no new EMCY
+    hw.network.send_message(cob, struct.pack("<Hh", 0x000F, 33))
+    hw.network.send_message(cob, struct.pack("<Hh", 0x000F, 33)[:3])
     hw.read(0.106)
-    assert d.target_permille == 33 and d.emcy_sent[sent:] == [0x8220, 0x8210, 0x8210], d.emcy_sent
+    assert d.target_permille == 33 and heard == [0x8220, 0x0000, 0x8210], heard
+    assert 0x8220 in hw.emcy_log[0] and 0x8210 in hw.emcy_log[0]

@@ -38,6 +38,7 @@ import threading
 import time
 from pathlib import Path
 
+import can
 import canopen
 from canopen.sdo import SdoAbortedError, SdoCommunicationError
 
@@ -185,7 +186,7 @@ class _Commissioner:
                                     "read_back": _show(back, hex_), "ok": back == value,
                                     **({"why": why} if why else {})})
         if back != value:
-            raise HalInitError(f"wrote {_show(value, hex_)}, read back {_show(back, hex_)}", self.node.id, step)
+            raise ReadBackMismatch(f"wrote {_show(value, hex_)}, read back {_show(back, hex_)}", self.node.id, step)
         return back
 
     def _range_text(self, index: int, sub: int) -> str:
@@ -381,23 +382,29 @@ class _Commissioner:
             self.hw._listen_emcy(self.i, want)
             return
         invalid = bool(cob & pdo.PDO_DISABLED)
+        invalidated = False
         try:
             if not invalid:  # step 1: invalid, the identifier as it is (a valid one cannot change)
                 self.write(0x1014, 0, "<I", cob | pdo.PDO_DISABLED, "COB-ID EMCY", why="to change its identifier: "
                            "invalid first (CiA 301)", hex_=True)
+                invalidated = True
             self.write(0x1014, 0, "<I", want, "COB-ID EMCY",
                        why=f"was 0x{cob:08X}: EMCY on 0x{want:03X} (CiA 301 default), valid", hex_=True)
             self.hw._listen_emcy(self.i, want)
             return
         except HalInitError as err:
+            if not _refusal(err):  # the bus or the drive failed: not an answer about 0x1014
+                raise
             refused = err
-        # the drive keeps its own: as it was, or as step 1 left it
+        # the drive keeps its own: as it was (put back if step 1 went through)
         now = self.up(0x1014, 0, "<I", "COB-ID EMCY")
-        if now != cob:
+        if invalidated and now != cob:
             try:
                 self.write(0x1014, 0, "<I", cob, "COB-ID EMCY", why="refused the default: back as it was", hex_=True)
-            except HalInitError:
-                pass
+            except HalInitError as err:
+                raise HalInitError(f"it took 0x{cob | pdo.PDO_DISABLED:08X} (EMCY invalid) and then refused both "
+                                   f"0x{want:08X} ({refused}) and its own 0x{cob:08X} ({err}): rpmctl left its EMCY "
+                                   "off; set 0x1014 with the vendor's tool", node.id, "COB-ID EMCY (0x1014)") from err
             now = self.up(0x1014, 0, "<I", "COB-ID EMCY")
         ident = now & 0x7FF
         if now & pdo.PDO_DISABLED:
@@ -414,8 +421,8 @@ class _Commissioner:
                                node.id, "COB-ID EMCY (0x1014)")
         self.rep["emcy_cob_id"] = f"0x{ident:03X}"
         self.hw._listen_emcy(self.i, ident)
-        msg = (f"node {node.id} ({self.spec.name}): EMCY on 0x{ident:03X}, not 0x{want:03X} (0x1014 read-only here): "
-               "listened to there")
+        msg = (f"node {node.id} ({self.spec.name}): EMCY on 0x{ident:03X}, not 0x{want:03X} (the drive refused "
+               f"0x{want:08X}: {refused}): listened to there")
         self.rep["warnings"].append(msg)
         log.warning("%s", msg)
 
@@ -495,13 +502,22 @@ class _Commissioner:
         cfg, node = self.hw.config, self.node
         self.write(0x6071, 0, "<h", 0, "target torque")
         if self.exists(0x60B2, 0):  # CiA 402: the torque demand is 0x6071 + 0x60B2 in the torque modes
+            # read, and written only when not 0 (on some drives 0x60B2 is a PDO input that SDO cannot write)
             was = self.read(0x60B2, 0, "<h", "torque offset")
-            self.write(0x60B2, 0, "<h", 0, "torque offset",
-                       why="rpmctl's 0x6071 is the whole torque demand" + (f" (it was {was} per mille)" if was else ""))
             if was:
+                nm = was * self.spec.units.motor_rated_torque_mnm / 1e6
+                try:
+                    self.write(0x60B2, 0, "<h", 0, "torque offset",
+                               why=f"rpmctl's 0x6071 is the whole torque demand (it was {was} per mille)")
+                except HalInitError as err:
+                    if not _refusal(err):
+                        raise
+                    raise HalInitError(f"0x60B2 torque offset is {was} per mille ({nm:.3g} N*m at the motor) and the "
+                                       f"drive refuses to clear it ({err}): it would be added to every torque rpmctl "
+                                       "commands; clear it with the vendor's tool", node.id, "torque offset (0x60B2)") from err
                 msg = (f"node {node.id} ({self.spec.name}): 0x60B2 torque offset was {was} per mille "
-                       f"({was * self.spec.units.motor_rated_torque_mnm / 1e6:.3g} N*m at the motor), stored in the drive: "
-                       "cleared (it would have been added to every torque rpmctl commands)")
+                       f"({nm:.3g} N*m at the motor), stored in the drive: cleared (it would have been added to every "
+                       "torque rpmctl commands)")
                 self.rep["warnings"].append(msg)
                 log.warning("%s", msg)
         else:
@@ -520,6 +536,24 @@ class _Commissioner:
                                     "read_back": shown, "ok": True, "why": "cyclic synchronous torque (0x6061 confirms)"})
         self.rep["position_counts"] = self.up(0x6064, 0, "<i", "position actual")
         self.rep["statusword"] = self.up(0x6041, 0, "<H", "statusword")
+
+
+class ReadBackMismatch(HalInitError):
+    """A write the drive took without an abort, and reads back otherwise."""
+
+
+_REFUSALS = (0x06010000, 0x06010002, 0x06090030, 0x08000020, 0x08000021, 0x08000022)  # access, range, state
+
+
+def _refusal(err: HalInitError) -> bool:
+    """The drive answered a write with no: an SDO abort for access, range or state, or a value
+    read back other than written.  An SDO timeout or a bus error is not an answer."""
+    if isinstance(err, ReadBackMismatch):
+        return True
+    cause = err.__cause__
+    while cause is not None and not isinstance(cause, (SdoAbortedError, SdoCommunicationError, OSError, can.CanError)):
+        cause = cause.__cause__
+    return isinstance(cause, SdoAbortedError) and cause.code in _REFUSALS
 
 
 def _show(v, hex_: bool = False):

@@ -636,8 +636,10 @@ class CanopenHardware(Hardware):
             used.update({pdo.TPDO1_BASE + n: f"TPDO1 of node {n}", pdo.RPDO1_BASE + n: f"RPDO1 of node {n}",
                          0x580 + n: f"SDO of node {n}", 0x600 + n: f"SDO of node {n}",
                          pdo.HEARTBEAT_BASE + n: f"heartbeat of node {n}"})
-            if n != node_id:
-                used[self._emcy_extra.get(k, pdo.EMCY_BASE + n)] = f"EMCY of node {n}"
+            if n != node_id:  # canopen's node listens on 0x80 + n whatever its drive uses
+                used[pdo.EMCY_BASE + n] = f"EMCY of node {n}"
+                if k in self._emcy_extra:
+                    used[self._emcy_extra[k]] = f"EMCY of node {n}"
         return used
 
     def _make_emcy_cb(self, i: int, node_id: int):

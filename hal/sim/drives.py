@@ -743,20 +743,24 @@ class SimulatedDrives:
         try:
             values = p.unpack(data)
         except struct.error:
-            # CiA 301: shorter than mapped, not processed; longer, the mapped bytes are taken.
-            # One EMCY when the error begins (not one per frame), as drives report an error state
+            # CiA 301: shorter than mapped, not processed; longer, the mapped bytes are taken.  As
+            # CANopenNode's error status bit: one EMCY when the error begins (short or long, not one
+            # per frame), the error-reset EMCY (0x0000) at the next RPDO of the right length
             short = len(data) < p.struct.size
-            code = EMCY_PDO_LENGTH if short else EMCY_PDO_LENGTH_EXCEEDED
             with self._lock:
-                if d.rpdo_length_error != code:
-                    d.rpdo_length_error = code
+                if not d.rpdo_length_error:
+                    d.rpdo_length_error = code = EMCY_PDO_LENGTH if short else EMCY_PDO_LENGTH_EXCEEDED
                     self._emcy(d, code, 0x11)  # error register: generic + communication
             if short:
                 return
             values = p.unpack(bytes(data[:p.struct.size]))
         else:
             if d.rpdo_length_error:
-                d.rpdo_length_error = 0  # a frame of the right length again: the next error is new
+                with self._lock:
+                    d.rpdo_length_error = 0
+                    d.emcy_sent.append(0)
+                    if self.network is not None and d.emcy_on:
+                        d.node.emcy.reset()
         with self._lock:
             if p.transmission <= 240:
                 win = d.sync_window_us

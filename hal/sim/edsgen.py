@@ -73,6 +73,7 @@ class DriveModelEds:
     sync_window_us: Optional[int] = None  # 0x1007 synchronous window length (default); None: no 0x1007
     has_607e: bool = True
     has_60b2: bool = True  # torque offset, added to 0x6071 in CST
+    torque_offset_rw: bool = True  # False: 0x60B2 not writable by SDO (a PDO-only input on some drives)
     emcy_cob_rw: bool = True  # 0x1014 writable (bits 0-10 only while bit 31 = 1, CiA 301)
     description: str = ""
 
@@ -194,7 +195,7 @@ def render(model: DriveModelEds, file_name: str) -> str:
     if model.has_607e:
         w.obj(0x607E, "Polarity", U8, "rw", 0)
     if model.has_60b2:
-        w.obj(0x60B2, "Torque offset", I16, "rw", 0, True)
+        w.obj(0x60B2, "Torque offset", I16, "rw" if model.torque_offset_rw else "ro", 0, True)
     if model.has_608f:
         w.record(0x608F, "Position encoder resolution", [(0, ("Highest sub-index supported", U8, "ro", 2)),
                                                           (1, ("Encoder increments", U32, "ro", 0)),
