@@ -334,6 +334,8 @@ class SimDriveModel(_Model):
                                         "gravity compensation, say): added to 0x6071 until the master clears it")
     emcy_cob_id: Optional[int] = Field(None, ge=0, le=2**32 - 1, description="0x1014 as stored; null: 0x80 + node "
                                        "id; bit 31 set: the drive sends no EMCY until the master validates it")
+    sync_cob_id: int = Field(0x80, ge=1, le=0x7FF, description="0x1005 as stored: the SYNC identifier the drive "
+                             "consumes (its synchronous PDOs follow only that)")
     eds_file: Optional[str] = Field(None, exclude=True)
 
 

@@ -117,6 +117,7 @@ def build_simulator(profile: RobotProfile, build: SimBuildModel, *, clock: str, 
                                quick_stop_time_s=d.quick_stop_time_s, quick_stop_damping_nm_s=d.quick_stop_damping_nm_s,
                                sync_loss_periods=d.sync_loss_periods, polarity=d.polarity,
                                torque_offset_permille=d.torque_offset_permille, emcy_cob_id=d.emcy_cob_id,
+                               sync_cob_id=d.sync_cob_id,
                                **_optional(d, feed_constant="feed_constant", fault_reset_min_s="fault_reset_min_s"))
                   for d, u in zip(build.drives, units))
     missing = [d.node_id for d in build.drives if not d.eds_file]

@@ -964,3 +964,42 @@ def test_an_rpdo_of_the_wrong_length_is_an_emcy_once_and_only_a_short_one_is_dro
     hw.read(0.106)
     assert d.target_permille == 33 and heard == [0x8220, 0x0000, 0x8210], heard
     assert 0x8220 in hw.emcy_log[0] and 0x8210 in hw.emcy_log[0]
+
+
+def test_a_drive_that_consumes_sync_elsewhere_is_set_to_the_masters_sync(profile, build, tmp_path, rigs, monkeypatch):
+    """0x1005 as an installer stored it (0x0A0): the drive follows only that SYNC, so its
+    synchronous TPDOs never come on the master's 0x080.  Commissioning reads 0x1005 and
+    writes 0x080; without that write no TPDO of the drive arrives."""
+    eds = "drive-a.eds" if build.name == "table1" else "drive-b.eds"
+    b = _build_with(tmp_path, eds, lambda d: d[1].update(sync_cob_id=0x0A0))
+    rig = make_rig(rigs, profile, b)
+    hw = rig.hardware
+    hw.configure()
+    w = [x for x in hw.commissioning[1]["written"] if x["object"] == "0x1005"]
+    assert [(x["written"], x["read_back"]) for x in w] == [("0x00000080", "0x00000080")], hw.commissioning[1]["written"]
+    assert not any(x["object"] == "0x1005" for x in hw.commissioning[0]["written"])
+    hw.activate()
+    for k in range(5):
+        js = cycle(hw, 100 + k)
+    assert all(js.fresh), js.fresh
+    # the same drive left on 0x0A0 (the master's write skipped): it sends nothing on the master's SYNC
+    from rpmctl_hal.canopen import commission
+
+    real = commission._Commissioner.sync_timing
+
+    def no_1005(self):
+        orig = self.exists
+        self.exists = lambda index, sub=0: False if index == 0x1005 else orig(index, sub)
+        try:
+            real(self)
+        finally:
+            self.exists = orig
+
+    monkeypatch.setattr(commission._Commissioner, "sync_timing", no_1005)
+    (tmp_path / "b").mkdir()
+    rig = make_rig(rigs, profile, _build_with(tmp_path / "b", eds, lambda d: d[1].update(sync_cob_id=0x0A0)))
+    rig.hardware.configure()
+    for k in range(5):
+        js = cycle(rig.hardware, 100 + k)
+    assert js.fresh == (True, False, True), js.fresh
+    assert rig.sim.frames_after_sync == [1, 0, 1]

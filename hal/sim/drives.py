@@ -109,6 +109,7 @@ class SimDriveSpec:
     # 0x6071 in the torque modes, so a master that leaves it has a torque it never asked for
     torque_offset_permille: int = 0
     emcy_cob_id: Optional[int] = None  # 0x1014 as stored (None: 0x80 + node id; bit 31 set: no EMCY sent)
+    sync_cob_id: int = 0x80  # 0x1005 as stored: the SYNC the drive consumes
 
 
 def watch_wait(now: float, last_sync: Optional[float], period_s: float, poll_s: float) -> float:
@@ -211,6 +212,7 @@ class _Drive:
     emcy_sent: list = field(default_factory=list)  # codes, for tests
     sync_period_us: int = 0  # 0x1006 as written (0: SYNC not supervised)
     warning: bool = False  # statusword bit 7 (a warning EMCY was sent)
+    sync_deaf: bool = False  # its 0x1005 names an identifier other than the master's SYNC (0x080)
     rpdo_length_error: int = 0  # the EMCY code of an RPDO length error going on (0: none)
     emcy_on: bool = True  # 0x1014 bit 31 clear: the drive sends its EMCYs (on node.emcy.cob_id)
     sync_window_us: int = 0  # 0x1007 (real time only: lockstep has no time between SYNC and RPDO)
@@ -372,6 +374,7 @@ class SimulatedDrives:
             for i in [i for i in node.data_store if 0x1000 <= i < 0x2000 and i != 0x1018]:
                 del node.data_store[i]
             self._stored_emcy_cob(d)
+            self._stored_sync_cob(d)
         else:
             keep = {i: node.data_store[i] for i in DEVICE_OBJECTS if i in node.data_store}
             node.data_store.clear()
@@ -410,6 +413,7 @@ class SimulatedDrives:
             if 0x60B2 in od:
                 node.data_store.setdefault(0x60B2, {})[0] = struct.pack("<h", d.offset_permille)
             self._stored_emcy_cob(d)
+            self._stored_sync_cob(d)
             d.state = State.SWITCH_ON_DISABLED
             d.controlword = 0
             d.mode = 0
@@ -487,6 +491,13 @@ class SimulatedDrives:
                 raise SdoAbortedError(ABORT_VALUE_RANGE)  # the drive's cycle times: multiples of its base cycle
 
     @staticmethod
+    def _stored_sync_cob(d: _Drive) -> None:
+        """0x1005 as stored (what a reset brings back): a drive consumes SYNC on that identifier."""
+        if 0x1005 in d.node.object_dictionary:
+            d.node.data_store.setdefault(0x1005, {})[0] = struct.pack("<I", d.spec.sync_cob_id)
+        d.sync_deaf = (d.spec.sync_cob_id & 0x7FF) != pdo.SYNC_COB_ID
+
+    @staticmethod
     def _stored_emcy_cob(d: _Drive) -> None:
         """0x1014 as stored (what a reset brings back), and the EMCY producer on it."""
         cob = d.spec.emcy_cob_id if d.spec.emcy_cob_id is not None else 0x80 + d.spec.node_id
@@ -557,6 +568,11 @@ class SimulatedDrives:
                     d.max_permille = struct.unpack("<H", data)[0]
                 elif index == 0x60B2:
                     d.offset_permille = struct.unpack("<h", data)[0]
+                elif index == 0x1005:
+                    v = struct.unpack("<I", data)[0]
+                    if v & ((1 << 30) | (1 << 29)) or v & 0x1FFFF800:
+                        raise SdoAbortedError(ABORT_VALUE_RANGE)  # a servo drive produces no SYNC; 11-bit only
+                    d.sync_deaf = (v & 0x7FF) != pdo.SYNC_COB_ID
                 elif index == 0x1014:
                     new, old = struct.unpack("<I", data)[0], self._u32(d, 0x1014, 0)
                     if new & (1 << 29) or new & 0x1FFFF800:
@@ -1048,8 +1064,9 @@ class SimulatedDrives:
             self._sample_encoders()
             clock = self.sim_time if lockstep else time.monotonic()  # self._clock()
             for d in self.drives:
-                d.last_sync = clock
-                d.sync_lost = False
+                if not d.sync_deaf:  # (a drive whose 0x1005 names another identifier never hears it)
+                    d.last_sync = clock
+                    d.sync_lost = False
             if lockstep:
                 self._supervise(clock, sync_seen=True)
                 frames = self._heartbeats()
@@ -1061,7 +1078,7 @@ class SimulatedDrives:
             # shows in the TPDO of the next SYNC
             oe = State.OPERATION_ENABLED
             for d in self.drives:
-                if d.rx_latched:
+                if d.rx_latched and not d.sync_deaf:
                     latched, d.rx_latched = d.rx_latched, []
                     for p, values in latched:
                         if p.cw_torque:  # _apply_rpdo inline, with _controlword's first test
@@ -1140,6 +1157,7 @@ class SimulatedDrives:
         for d in self.drives:
             n = 0
             if d.nmt._state == NMT_OPERATIONAL_CODE and d.tpdos:
+                heard = sync and not d.sync_deaf  # the SYNC on the drive's own 0x1005 identifier
                 # the one computed value (p.get reads the rest off the drive); inline for the cyclic case
                 st = d.state
                 d.sw = d.sw_base if st is d.sw_state and st is oe and not d.warning else self._statusword(d)
@@ -1147,14 +1165,14 @@ class SimulatedDrives:
                     t = p.transmission
                     data = p.pack(*p.get(d))
                     if 1 <= t <= 240:
-                        if not sync:
+                        if not heard:
                             continue
                         p.counter += 1
                         if p.counter < t:
                             continue
                         p.counter = 0
                     elif t == 0:
-                        if not sync or data == p.last:
+                        if not heard or data == p.last:
                             continue
                     else:  # 254/255: on change of the data
                         if data == p.last:
