@@ -28,8 +28,10 @@ class HalInitError(HalError):
 
 
 class ProfileMismatch(HalInitError, HalConfigError):
-    """The drive contradicts the profile (rated torque, encoder resolution, gear, polarity):
-    the profile is wrong, so it is a configuration error too (exit 2), naming the joint."""
+    """The drive contradicts the profile (rated torque, encoder resolution, gear, polarity), or
+    holds a setting rpmctl cannot run with and will not change (a stored torque offset it refuses
+    to clear, an EMCY identifier rpmctl's frames use): a configuration error too (exit 2: no
+    restart fixes it), naming the joint."""
 
 
 class DriveRefusedValue(HalInitError, HalConfigError):

@@ -243,15 +243,19 @@ def _wants_json(argv: Optional[list[str]]) -> bool:
 
 
 def _report_error(command: str, kind: str, message: str, as_json: bool, field: Optional[str] = None,
-                  heading: str = "") -> None:
+                  heading: str = "", log_path: Optional[str] = None) -> None:
     """An error as the user asked for output: JSON on stdout with ``--json`` (the same exit
-    code), else text on stderr."""
+    code), else text on stderr; ``log_path``: the log that was opened and records the error."""
     if as_json:
         import json
 
-        print(json.dumps({"ok": False, "command": command, "error": message, "kind": kind, "field": field}, indent=2))
+        out = {"ok": False, "command": command, "error": message, "kind": kind, "field": field}
+        if log_path:
+            out["log"] = log_path
+        print(json.dumps(out, indent=2))
     else:
-        print(f"rpmctl {command}: {heading}{message}", file=sys.stderr)
+        print(f"rpmctl {command}: {heading}{message}" + (f"\n(recorded in {log_path})" if log_path else ""),
+              file=sys.stderr)
 
 
 def _option_of(message: str) -> Optional[str]:
@@ -284,7 +288,8 @@ def main(argv: Optional[list[str]] = None) -> int:
     try:
         return int(handler(args) or 0)
     except ConfigError as err:
-        _report_error(cmd, "configuration", str(err), as_json, err.field, "configuration error:\n")
+        _report_error(cmd, "configuration", str(err), as_json, err.field, "configuration error:\n",
+                      getattr(err, "log", None))
         return EXIT_USAGE
     except PlanningError as err:
         _report_error(cmd, "planning", str(err), as_json, None, "trajectory rejected before any motion:\n")
@@ -302,10 +307,11 @@ def main(argv: Optional[list[str]] = None) -> int:
         from rpmctl_hal.errors import HalConfigError, HalError
 
         if isinstance(err, HalConfigError):
-            _report_error(cmd, "configuration", str(err), as_json, getattr(err, "field", None), "configuration error:\n")
+            _report_error(cmd, "configuration", str(err), as_json, getattr(err, "field", None), "configuration error:\n",
+                          getattr(err, "log", None))
             return EXIT_USAGE
         if isinstance(err, HalError):
-            _report_error(cmd, "hardware", str(err), as_json, None, "hardware: ")
+            _report_error(cmd, "hardware", str(err), as_json, None, "hardware: ", getattr(err, "log", None))
             return EXIT_FAILURE
         raise
 

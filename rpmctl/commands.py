@@ -188,6 +188,10 @@ def _check_file(f: str, path: Path, profile, g) -> dict:
                 "max_joint_speed_rad_s": round(chk.max_joint_speed_rad_s, 3),
                 "min_singularity_margin": round(chk.min_margin, 3),
                 "estimated_max_torque_nm": round(chk.max_torque_nm, 2), "samples": len(plan.windows)}
+    # a simulated build has drives: too (the drives as built): told apart by what only it has
+    build_keys, profile_keys = {"dynamics", "encoder", "initial_position_mm"}, {"control", "limits", "bus"}
+    if "geometry" in data and (build_keys & data.keys() or ("drives" not in data and not profile_keys & data.keys())):
+        return {"file": str(path), "ok": True, "kind": "sim-build", "name": C.load_sim_build(path).name}
     if "drives" in data:
         return {"file": str(path), "ok": True, "kind": "profile", "name": C.load_profile(path).name}
     if "geometry" in data:
@@ -651,6 +655,8 @@ def _calibrate_standalone(args, profile, build, traj, validation, settings, outp
     loop = s.engine.loop
     report["fault"] = None if loop.fault is None else {"reason": loop.fault.reason, "detail": loop.fault.detail}
     report["drives_after"] = s.drives_after
+    if s.commissioning_warnings:
+        report["warnings"] = [f"commissioning: {w}" for w in s.commissioning_warnings] + list(report.get("warnings") or [])
     report["path"] = traj.name
     report["log"] = str(s.recorder.path)
     geometry = report.pop("_identified_geometry", None)

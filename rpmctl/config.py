@@ -234,6 +234,19 @@ class RobotProfile(_Model):
     eds_file: Optional[str] = Field(None, exclude=True, description="bus.eds resolved (absolute)")
     sim_build_file: Optional[str] = Field(None, exclude=True, description="bus.sim_build resolved (absolute)")
 
+    @field_validator("provenance")
+    @classmethod
+    def _trusted_is_a_boolean(cls, v):
+        """What refuse_untrusted() reads must mean what it says: a quoted 'false', 0 or null would
+        pass for trusted; a calibrated profile (calibrated_from) must say which it is."""
+        if v is None:
+            return v
+        if "trusted" in v and not isinstance(v["trusted"], bool):
+            raise ValueError(f"trusted = {v['trusted']!r}: allowed true or false (a YAML boolean, unquoted)")
+        if "calibrated_from" in v and "trusted" not in v:
+            raise ValueError("trusted: required in a calibrated profile's provenance (true or false)")
+        return v
+
     @model_validator(mode="after")
     def _unique_nodes(self):
         ids = [d.node_id for d in self.drives]
@@ -337,6 +350,14 @@ class SimDriveModel(_Model):
     sync_cob_id: int = Field(0x80, ge=1, le=0x7FF, description="0x1005 as stored: the SYNC identifier the drive "
                              "consumes (its synchronous PDOs follow only that)")
     eds_file: Optional[str] = Field(None, exclude=True)
+
+    @field_validator("emcy_cob_id")
+    @classmethod
+    def _eleven_bit_identifier(cls, v):
+        if v is not None and (v & 0x7FFFF800 or not v & 0x7FF):
+            raise ValueError(f"0x{v:X}: allowed an 11-bit identifier 0x001..0x7FF, with bit 31 (0x80000000) set "
+                             "for an EMCY the drive does not send")
+        return v
 
 
 _NOMINAL_SIM_DRIVES = (SimDriveModel(node_id=1), SimDriveModel(node_id=2), SimDriveModel(node_id=3))
@@ -797,6 +818,9 @@ def load_profile(path: Union[str, Path, None] = None) -> RobotProfile:
                                    "eds_file": str(eds), "sim_build_file": str(sim_build) if sim_build else None})
 
 
+TRUSTED_CONDITION = 1e4  # an identification's condition number below this is trusted (calibration.run)
+
+
 def refuse_untrusted(profile: RobotProfile) -> None:
     """A calibrated profile whose identification was marked not trusted (badly conditioned, or
     at a search bound) moves no robot: its geometry may be millimetres off.  ``rpmctl check``
@@ -805,14 +829,21 @@ def refuse_untrusted(profile: RobotProfile) -> None:
     prov = profile.provenance or {}
     if prov.get("trusted") is False:
         cond = prov.get("condition_number")
-        why = f"condition number {cond:.3g}" if isinstance(cond, (int, float)) else "see its provenance block"
+        why = []
+        if prov.get("at_bounds"):
+            why.append(f"parameters at a search bound ({', '.join(map(str, prov['at_bounds']))})"
+                       if isinstance(prov["at_bounds"], list) else "parameters at a search bound")
+        if isinstance(cond, (int, float)) and cond >= TRUSTED_CONDITION:
+            why.append(f"badly conditioned: condition number {cond:.3g}, trusted below {TRUSTED_CONDITION:g}")
+        if not why:  # marked by hand, or by an rpmctl that did not record its reasons
+            why.append("marked so" + (f"; condition number {cond:.3g}" if isinstance(cond, (int, float)) else ""))
         source = prov.get("calibrated_from")
         again = f"calibrate again from {source} (the grid path, the default)" if source else \
             "calibrate again from the nominal profile (the grid path, the default)"
         raise ConfigError(
-            f"{profile.source or profile.name}: provenance.trusted: false: its identification was badly conditioned "
-            f"or at a search bound ({why}), so its geometry may be millimetres off: {again}, or set "
-            "provenance.trusted: true once you have checked it by hand", field="provenance.trusted")
+            f"{profile.source or profile.name}: provenance.trusted: false ({'; '.join(why)}): its geometry may be "
+            f"millimetres off: {again}, or set provenance.trusted: true once you have checked it by hand",
+            field="provenance.trusted")
 
 
 def load_sim_build(path: Union[str, Path, None] = None, profile: Optional[RobotProfile] = None) -> SimBuildModel:
@@ -836,9 +867,25 @@ def load_sim_build(path: Union[str, Path, None] = None, profile: Optional[RobotP
         if not eds.is_file() and "drives" not in data:
             eds = PROFILES_DIR / "sim" / d.eds  # a build without a drives block: the built-in model
         check_eds(eds.resolve() if eds.exists() else eds, f"{path}: drives[{k}].eds")
+        _stored_objects_exist(d, eds.resolve(), f"{path}: drives[{k}]", f"drives[{k}]")
         drives.append(d.model_copy(update={"eds_file": str(eds.resolve())}))
     return b.model_copy(update={"source": str(path), "sha256": hashlib.sha256(raw).hexdigest(),
                                 "drives": tuple(drives)})
+
+
+def _stored_objects_exist(d: SimDriveModel, eds: Path, where: str, field: str) -> None:
+    """A stored value the drive model has no object for would do nothing: refused, naming it."""
+    from rpmctl_hal.canopen.commission import load_od
+
+    od = load_od(str(eds), d.node_id)
+    for attr, index, default in (("torque_offset_permille", 0x60B2, 0), ("emcy_cob_id", 0x1014, None),
+                                 ("sync_cob_id", 0x1005, 0x80)):
+        v = getattr(d, attr)
+        if v != default and index not in od:
+            shown = f"0x{v:X}" if attr != "torque_offset_permille" else str(v)
+            raise ConfigError(f"{where}.{attr} = {shown}: the drive model {eds.name} has no 0x{index:04X}, so it would "
+                              "do nothing; remove it, or give this drive a model that has the object",
+                              field=f"{field}.{attr}")
 
 
 def _unknown_name(what: str, name: str, folder: str, option: str) -> ConfigError:

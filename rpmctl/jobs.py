@@ -423,6 +423,7 @@ class Standalone:
     engine: Engine
     recorder: Recorder
     drives_after: Optional[list] = None
+    commissioning_warnings: list = field(default_factory=list)  # what commissioning found (a cleared offset...)
     helpers_policy: Optional[tuple] = None  # the calling thread's scheduling before helper_priority()
     helpers_raised: list = field(default_factory=list)  # (thread, its scheduling before) of the others raised
 
@@ -533,8 +534,16 @@ def open_standalone(kind: str, profile: RobotProfile, build: Optional[SimBuildMo
     loop.recorder = rec
     s = Standalone(eng, rec)
     try:
-        configure(rig, profile)
+        try:
+            configure(rig, profile)
+        except Exception as err:  # the log records why nothing moved, and the error names the log
+            rec.event(eng.runner.clock_s(), "error", f"commissioning failed, nothing was enabled: {err}")
+            err.log = str(rec.path)
+            raise
         rec.event(eng.runner.clock_s(), "info", f"hardware configured ({'lockstep simulator' if rig.lockstep else 'real time'})")
+        s.commissioning_warnings = commissioning_warnings(rig.hardware)
+        for w in s.commissioning_warnings:
+            rec.event(eng.runner.clock_s(), "warning", f"commissioning: {w}")
         if isinstance(eng, ThreadedEngine):
             if profile.control.realtime:  # before the loop thread starts: it inherits this and raises itself
                 s.helper_priority(profile.control.rt_priority)
@@ -545,6 +554,13 @@ def open_standalone(kind: str, profile: RobotProfile, build: Optional[SimBuildMo
         s.close()
         raise
     return s
+
+
+def commissioning_warnings(hw) -> list[str]:
+    """Every drive's commissioning warnings (a torque offset cleared, an EMCY identifier of its
+    own, a drive found in FAULT at start ...), in node order."""
+    report = getattr(hw, "commissioning_report", None)
+    return [w for rep in (report() if report is not None else []) for w in rep.get("warnings") or []]
 
 
 # ------------------------------------------------------------------ outcomes
@@ -862,6 +878,7 @@ def track(profile: RobotProfile, build: Optional[SimBuildModel], traj: Trajector
     stats = s.engine.runner.finish()
     summary.update(cycles=stats.cycles, missed_cycles=stats.missed, loop=stats.as_dict(),
                    recorder_dropped=s.recorder.dropped, log=str(s.recorder.path), drives_after=s.drives_after)
+    summary["warnings"][:0] = [f"commissioning: {w}" for w in s.commissioning_warnings]
     _missed_warning(summary["warnings"], stats.cycles, stats.missed)  # the whole run's, as printed
     if s.recorder.dropped:
         summary["warnings"].append(f"the recorder dropped {s.recorder.dropped} records: the log has gaps")

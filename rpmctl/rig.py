@@ -228,13 +228,29 @@ _FIELD_OF = {0x1006: "control.rate_hz", 0x60C2: "control.rate_hz", 0x6072: "driv
              0x6007: "drives[{i}].reactions.abort_connection_option"}
 
 
+# the profile setting a drive's own value is checked against (ProfileMismatch names it)
+_CHECKED_AGAINST = {0x6076: "drives[{i}].motor_rated_torque_mnm", 0x608F: "drives[{i}].counts_per_rev",
+                    0x6092: "drives[{i}].counts_per_rev", 0x6091: "drives[{i}].gear_ratio",
+                    0x607E: "drives[{i}].polarity"}
+
+
 def configure(rig, profile) -> None:
     """``rig.hardware.configure()``, with a value a drive refuses named by the profile setting
-    that produced it (a configuration error, exit 2: nothing was enabled)."""
-    from rpmctl_hal.errors import DriveRefusedValue
+    that produced it, and a drive that contradicts the profile named by the setting it
+    contradicts (configuration errors, exit 2: nothing was enabled)."""
+    import re
+
+    from rpmctl_hal.errors import DriveRefusedValue, ProfileMismatch
 
     try:
         rig.hardware.configure()
+    except ProfileMismatch as err:
+        i = next((k for k, d in enumerate(profile.drives) if d.node_id == err.node), 0)
+        m = re.search(r"\(0x([0-9A-Fa-f]{4})", err.step or "")
+        name = _CHECKED_AGAINST.get(int(m.group(1), 16)) if m else None
+        if name is not None:
+            err.field = name.format(i=i)
+        raise
     except DriveRefusedValue as err:
         i = next((k for k, d in enumerate(profile.drives) if d.node_id == err.node), 0)
         name = _FIELD_OF.get(err.index)

@@ -6,6 +6,7 @@ import pytest
 
 from rpmctl import config as C
 from rpmctl.cli import main
+from rpmctl.logs import LogFile
 
 
 def _json_out(capsys):
@@ -224,11 +225,107 @@ def test_a_calibrated_profile_marked_not_trusted_moves_nothing(tmp_path, capsys)
                  ["drives", "--enable-test"]):
         assert main(argv + ["--profile", str(prof), "--json"]) == 2, argv
         err = json.loads(capsys.readouterr().out)
-        assert err["field"] == "provenance.trusted" and "condition number 7.8e+05" in err["error"], err
+        assert err["field"] == "provenance.trusted" and "badly conditioned: condition number 7.8e+05" in err["error"], err
         assert "calibrate again from /etc/rpmctl/robot.yaml" in err["error"], err
         assert "set provenance.trusted: true once you have checked it by hand" in err["error"], err
     assert not (tmp_path / "x.mcap").exists() and not (tmp_path / "c.mcap").exists()
+    # what the gate reads must be a boolean: a quoted 'false', 0 or null is refused at load, naming it
+    for bad in ("false", 0, None):
+        d["provenance"]["trusted"] = bad
+        prof.write_text(yaml.safe_dump(d))
+        assert main(["drives", "--enable-test", "--profile", str(prof), "--json"]) == 2, bad
+        err = json.loads(capsys.readouterr().out)
+        assert err["field"].startswith("provenance") and "allowed true or false" in err["error"], err
+    del d["provenance"]["trusted"]
+    prof.write_text(yaml.safe_dump(d))
+    assert main(["check", "--profile", str(prof), "--json"]) == 2
+    assert "trusted: required in a calibrated profile's provenance" in capsys.readouterr().out
     d["provenance"]["trusted"] = True  # checked by hand: accepted
     prof.write_text(yaml.safe_dump(d))
     assert main(["track", "line", "--standalone", "--profile", str(prof), "--output", str(tmp_path / "x.mcap")]) == 0
     capsys.readouterr()
+
+
+def test_check_validates_the_shipped_simulated_builds_and_names_a_bad_key_in_one(tmp_path, capsys):
+    """A build has a drives: section of its own (the drives as built): check takes it as a build,
+    not as a profile with unknown keys."""
+    import yaml
+
+    from rpmctl_profiles import PROFILES_DIR
+
+    builds = sorted((PROFILES_DIR / "sim").glob("*.yaml"))
+    assert main(["check", *map(str, builds), "--json"]) == 0
+    files = json.loads(capsys.readouterr().out)["files"]
+    assert [f["kind"] for f in files] == ["sim-build"] * len(builds), files
+    d = yaml.safe_load((PROFILES_DIR / "sim" / "table1.yaml").read_text())
+    for k in range(3):
+        d["drives"][k]["eds"] = str(PROFILES_DIR / "sim" / d["drives"][k].get("eds", "drive-a.eds"))
+    d["drives"][1]["torque_offset_permille"] = 40000
+    bad = tmp_path / "b.yaml"
+    bad.write_text(yaml.safe_dump(d))
+    assert main(["check", str(bad), "--json"]) == 2
+    (f,) = json.loads(capsys.readouterr().out)["files"]
+    assert f["field"] == "drives[1].torque_offset_permille" and "32767" in f["error"], f
+
+
+def test_a_drive_that_contradicts_the_profile_or_holds_what_rpmctl_cannot_run_with_is_exit_2_naming_it(tmp_path, capsys):
+    """Not fixed by a restart (the unit's RestartPreventExitStatus=2): a rated torque the profile
+    does not say (field: the profile setting), a torque offset the drive will not clear, an EMCY
+    identifier rpmctl's own frames use.  Nothing is enabled, no log is written."""
+    import dataclasses
+
+    import yaml
+
+    from rpmctl_hal.sim import edsgen
+    from rpmctl_profiles import PROFILES_DIR
+
+    ro = edsgen.write_eds(dataclasses.replace(edsgen.MODEL_A, torque_offset_rw=False), tmp_path / "drive-ro.eds")
+
+    def build(edit, eds="drive-a.eds"):
+        d = yaml.safe_load((PROFILES_DIR / "sim" / "table1.yaml").read_text())
+        for k in range(3):
+            d["drives"][k]["eds"] = str(PROFILES_DIR / "sim" / eds)
+        edit(d["drives"])
+        p = tmp_path / f"b{len(list(tmp_path.glob('b*.yaml')))}.yaml"
+        p.write_text(yaml.safe_dump(d))
+        return str(p)
+
+    cases = [(build(lambda d: d[2].update(motor_rated_torque_mnm=645)), "drives[2].motor_rated_torque_mnm", "645 mN*m"),
+             (build(lambda d: d[1].update(torque_offset_permille=150), str(ro)), None, "refuses to clear it"),
+             (build(lambda d: d[1].update(emcy_cob_id=0x83), "drive-b.eds"), None, "EMCY of node 3")]
+    for b, field, text in cases:
+        out = tmp_path / "x.mcap"
+        assert main(["track", "line", "--standalone", "--sim-build", b, "--json", "--output", str(out)]) == 2, b
+        err = json.loads(capsys.readouterr().out)
+        assert err["kind"] == "configuration" and err["field"] == field and text in err["error"], err
+        # the log the job opened records why nothing moved, and the error names it
+        assert err["log"] == str(out) and out.exists(), err
+        events = [e for e in LogFile(out).messages("/events") if e["level"] == 4]  # foxglove.Log ERROR
+        assert any("commissioning failed, nothing was enabled" in e["message"] and text in e["message"]
+                   for e in events), events
+        out.unlink()
+    # a stored value the drive model has no object for is refused when the build loads
+    assert main(["check", build(lambda d: d[0].update(torque_offset_permille=10), "drive-b.eds"), "--json"]) == 2
+    (f,) = json.loads(capsys.readouterr().out)["files"]
+    assert f["field"] == "drives[0].torque_offset_permille" and "has no 0x60B2" in f["error"], f
+
+
+def test_what_commissioning_found_is_in_the_jobs_warnings_and_its_log(tmp_path, capsys):
+    """A stored torque offset the master cleared is no stderr line only: track's JSON warnings
+    and the log's /events carry it."""
+    import yaml
+
+    from rpmctl_profiles import PROFILES_DIR
+
+    d = yaml.safe_load((PROFILES_DIR / "sim" / "table1.yaml").read_text())
+    for k in range(3):
+        d["drives"][k]["eds"] = str(PROFILES_DIR / "sim" / "drive-a.eds")
+    d["drives"][1]["torque_offset_permille"] = 200
+    b = tmp_path / "b.yaml"
+    b.write_text(yaml.safe_dump(d))
+    out = tmp_path / "x.mcap"
+    assert main(["track", "line", "--standalone", "--sim-build", str(b), "--json", "--output", str(out)]) == 0
+    r = json.loads(capsys.readouterr().out)
+    want = "commissioning: node 2 (joint2): 0x60B2 torque offset was 200 per mille"
+    assert any(w.startswith(want) for w in r["warnings"]), r["warnings"]
+    assert any(e["level"] == 3 and e["message"].startswith(want) for e in LogFile(out).messages("/events"))

@@ -895,7 +895,7 @@ def test_a_read_only_emcy_identifier_of_its_own_is_listened_to_and_an_invalid_on
     hw = rig.hardware
     hw.configure()
     assert hw.commissioning[1]["emcy_cob_id"] == "0x0F2" and hw.commissioning[2]["emcy_cob_id"] is None
-    assert any("EMCY on 0x0F2, not 0x082 (the drive refused 0x00000082: " in w and "SDO abort 0x06010002" in w
+    assert any("EMCY on 0x0F2, not 0x082 (the drive refused 0x800000F2: " in w and "SDO abort 0x06010002" in w
                and w.endswith("listened to there")
                for w in hw.commissioning[1]["warnings"]), hw.commissioning[1]["warnings"]
     assert any("its EMCY is invalid (0x1014 = 0x80000083)" in w and "without its error code" in w

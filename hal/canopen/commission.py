@@ -383,11 +383,13 @@ class _Commissioner:
             return
         invalid = bool(cob & pdo.PDO_DISABLED)
         invalidated = False
+        attempt = cob | pdo.PDO_DISABLED
         try:
             if not invalid:  # step 1: invalid, the identifier as it is (a valid one cannot change)
-                self.write(0x1014, 0, "<I", cob | pdo.PDO_DISABLED, "COB-ID EMCY", why="to change its identifier: "
+                self.write(0x1014, 0, "<I", attempt, "COB-ID EMCY", why="to change its identifier: "
                            "invalid first (CiA 301)", hex_=True)
                 invalidated = True
+            attempt = want
             self.write(0x1014, 0, "<I", want, "COB-ID EMCY",
                        why=f"was 0x{cob:08X}: EMCY on 0x{want:03X} (CiA 301 default), valid", hex_=True)
             self.hw._listen_emcy(self.i, want)
@@ -395,7 +397,7 @@ class _Commissioner:
         except HalInitError as err:
             if not _refusal(err):  # the bus or the drive failed: not an answer about 0x1014
                 raise
-            refused = err
+            refused = f"0x{attempt:08X}: {err}"
         # the drive keeps its own: as it was (put back if step 1 went through)
         now = self.up(0x1014, 0, "<I", "COB-ID EMCY")
         if invalidated and now != cob:
@@ -403,26 +405,30 @@ class _Commissioner:
                 self.write(0x1014, 0, "<I", cob, "COB-ID EMCY", why="refused the default: back as it was", hex_=True)
             except HalInitError as err:
                 raise HalInitError(f"it took 0x{cob | pdo.PDO_DISABLED:08X} (EMCY invalid) and then refused both "
-                                   f"0x{want:08X} ({refused}) and its own 0x{cob:08X} ({err}): rpmctl left its EMCY "
+                                   f"{refused} and its own 0x{cob:08X} ({err}): rpmctl left its EMCY "
                                    "off; set 0x1014 with the vendor's tool", node.id, "COB-ID EMCY (0x1014)") from err
             now = self.up(0x1014, 0, "<I", "COB-ID EMCY")
         ident = now & 0x7FF
         if now & pdo.PDO_DISABLED:
             self.rep["emcy_cob_id"] = None
             msg = (f"node {node.id} ({self.spec.name}): its EMCY is invalid (0x1014 = 0x{now:08X}) and the drive refused "
-                   f"0x{want:08X} ({refused}): a fault shows in its statusword without its error code (0x603F)")
+                   f"{refused}: a fault shows in its statusword without its error code (0x603F)")
             self.rep["warnings"].append(msg)
             log.warning("%s", msg)
             return
+        if now & 0x3FFFF800:  # a 29-bit identifier (bit 29) or bits 11-28: not an 11-bit CAN identifier
+            raise ProfileMismatch(f"its EMCY is on 0x{now & 0x1FFFFFFF:X} (0x1014 = 0x{now:08X}: not an 11-bit identifier) "
+                                  f"and it refused {refused}: rpmctl's bus is 11-bit; set 0x1014 to 0x{want:03X} with "
+                                  "the vendor's tool", node.id, "COB-ID EMCY (0x1014)")
         taken = self.hw._cob_ids_in_use(node.id)
         if ident in taken:
-            raise HalInitError(f"its EMCY is on 0x{ident:03X} (0x1014 = 0x{now:08X}, refused 0x{want:08X}: {refused}), "
+            raise ProfileMismatch(f"its EMCY is on 0x{ident:03X} (0x1014 = 0x{now:08X}, refused {refused}), "
                                f"which rpmctl's {taken[ident]} uses: set 0x1014 to 0x{want:03X} with the vendor's tool",
                                node.id, "COB-ID EMCY (0x1014)")
         self.rep["emcy_cob_id"] = f"0x{ident:03X}"
         self.hw._listen_emcy(self.i, ident)
         msg = (f"node {node.id} ({self.spec.name}): EMCY on 0x{ident:03X}, not 0x{want:03X} (the drive refused "
-               f"0x{want:08X}: {refused}): listened to there")
+               f"{refused}): listened to there")
         self.rep["warnings"].append(msg)
         log.warning("%s", msg)
 
@@ -512,7 +518,7 @@ class _Commissioner:
                 except HalInitError as err:
                     if not _refusal(err):
                         raise
-                    raise HalInitError(f"0x60B2 torque offset is {was} per mille ({nm:.3g} N*m at the motor) and the "
+                    raise ProfileMismatch(f"0x60B2 torque offset is {was} per mille ({nm:.3g} N*m at the motor) and the "
                                        f"drive refuses to clear it ({err}): it would be added to every torque rpmctl "
                                        "commands; clear it with the vendor's tool", node.id, "torque offset (0x60B2)") from err
                 msg = (f"node {node.id} ({self.spec.name}): 0x60B2 torque offset was {was} per mille "

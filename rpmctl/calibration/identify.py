@@ -22,6 +22,7 @@ from typing import Callable, Optional
 
 import numpy as np
 
+from ..config import TRUSTED_CONDITION
 from ..kinematics import Geometry
 from .params import Datum, SearchSpace, from_vector, keyed
 
@@ -131,7 +132,7 @@ def _fd_jacobian(fun: Callable[[np.ndarray], np.ndarray], x: np.ndarray, steps: 
     return np.stack(cols, axis=-1)
 
 
-MAX_PLANNED_CONDITION = 1e4  # the report's "trusted" bound on the identification's conditioning
+MAX_PLANNED_CONDITION = TRUSTED_CONDITION  # the report's "trusted" bound on the identification's conditioning
 
 
 def planned_conditioning(targets_m: np.ndarray, nominal: Geometry, datum: Datum) -> float:
@@ -240,7 +241,7 @@ def identify(q: np.ndarray, nominal: Geometry, datum: Datum, settings: DESetting
     if at_bounds:
         warnings.append(f"parameters at their search bounds: {', '.join(at_bounds)}: the bounds decided them; "
                         "do not trust this result (widen the bounds, check the data and the working modes)")
-    if cond > 1e4:
+    if cond >= TRUSTED_CONDITION:
         warnings.append(f"the identification is badly conditioned (condition number {cond:.3g}): the path does not "
                         "excite every parameter; use the recommended grid path")
     return Identification(de, refined, space, datum, sv, cond, cond12, std, math.sqrt(sigma2), at_bounds,

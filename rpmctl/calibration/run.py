@@ -106,7 +106,7 @@ def build_report(ident: Identification, profile: C.RobotProfile, q_val: Optional
         "samples": ident.samples,
         "at_bounds": ident.at_bounds,
         "warnings": list(ident.warnings),
-        "trusted": not ident.at_bounds and ident.condition_number < 1e4,
+        "trusted": not ident.at_bounds and ident.condition_number < C.TRUSTED_CONDITION,
         "data": {"source": data_source, "sha256": data_sha},
         "time_s": round(t_total, 3),
     }
@@ -160,6 +160,7 @@ def calibrated_profile(profile: C.RobotProfile, ident: Identification, report: d
         "datum": report["datum"]["description"],
         "objective_m4": report["objective"]["refined"],
         "condition_number": report["condition_number"],
+        "at_bounds": report["at_bounds"],
         "aj_rmse_rad": report.get("aj_rmse_rad"),
         "samples": report["samples"],
         "trusted": report["trusted"],
