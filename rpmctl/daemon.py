@@ -336,15 +336,20 @@ class ControlServer:
 
 # ------------------------------------------------------------------ the service
 def _job_label(req) -> str:
-    """What the journal calls a job: the trajectory's file name, a built-in path's name, or
-    the ``name:`` of a trajectory given inline (never the whole YAML text)."""
-    text = getattr(req, "name", None) or getattr(req, "path", None) or req.cmd
-    if "\n" not in text and ":" not in text:
+    """What the journal calls a job: a track's trajectory name; a calibrate's built-in path name,
+    or the ``name:`` of the path YAML the client sent (never the whole text)."""
+    name = getattr(req, "name", None)
+    if name:
+        return name
+    text = getattr(req, "path", None)
+    if not text:
+        return req.cmd
+    if "\n" not in text:  # a built-in name (grid, paper ...)
         return text
     for line in text.splitlines():
         if line.startswith("name:") and line[5:].strip():
-            return f"{line[5:].strip()} (given inline)"
-    return "a trajectory given inline"
+            return f"{line[5:].strip()} (path sent by the client)"
+    return "a path sent by the client"
 
 
 @dataclass

@@ -239,6 +239,9 @@ def track_figure(logs: Sequence[Path | str | Run], out: Path | str, *, labels: S
         info["runs"].append({"log": str(run.path), "label": run.label, **st})
         if run.t.size:
             t_lo, t_hi = min(t_lo, run.t[0] - z), max(t_hi, run.t[-1] - z)
+        for tm, _ in run.faults + run.stops:  # a marker after the last sample (the fault's own cycle) stays in view
+            t_lo, t_hi = min(t_lo, tm - z), max(t_hi, tm - z)
+
         def both(stats):
             return f"X {_fmt(stats, 0)}; Y {_fmt(stats, 1)}"
 
@@ -281,7 +284,8 @@ def track_figure(logs: Sequence[Path | str | Run], out: Path | str, *, labels: S
         ax.axhline(0.0, color="black", lw=0.5)
     axes[1].set_xlabel("path time (s): 0 = start of the path; the approach and settle come before")
     if math.isfinite(t_lo):
-        axes[1].set_xlim(t_lo, t_hi)
+        pad = 0.01 * (t_hi - t_lo)  # a marker on either end is drawn, not on the frame
+        axes[1].set_xlim(t_lo - pad, t_hi + pad)
     fig.suptitle(title or f"{base.trajectory}: tracking error, reference - measured (the paper's Fig. 4)")
     handles, texts = [], []
     for ax in axes:
@@ -295,6 +299,7 @@ def track_figure(logs: Sequence[Path | str | Run], out: Path | str, *, labels: S
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=120)
     info["figure"] = {"path": str(out), "ylabels": [a.get_ylabel() for a in axes], "xlabel": axes[1].get_xlabel(),
+                      "xlim": [float(v) for v in axes[1].get_xlim()],
                       "legend": texts, "title": fig._suptitle.get_text() if fig._suptitle else ""}
     plt.close(fig)
     return out, info

@@ -20,6 +20,7 @@ that differs (measured: 0 and 3e-314 N*m).
 from __future__ import annotations
 
 import logging
+import math
 import operator
 import time
 from dataclasses import dataclass
@@ -127,7 +128,11 @@ class RecordedPlan:
         self.phases = phases
         self.windows: list = []
         self._by_t = {t - t_first: r for t, r in rows}
-        self.duration = rows[-1][0] - t_first
+        self._last = rows[-1][0] - t_first
+        # the plan ended where its last row is no longer TRACK (HOLD at its end); a stretch that
+        # ends in TRACK was cut off (a fault, the log's end): its last row is a path cycle like
+        # the others, not the plan's end (the loop would hold there and not count it)
+        self.duration = self._last if rows[-1][1]["mode"] != Mode.TRACK else math.inf
 
     def sample(self, t: float) -> Reference:
         r = self._by_t.get(t)
@@ -137,7 +142,7 @@ class RecordedPlan:
 
     @property
     def end(self):
-        r = self.sample(self.duration)
+        r = self.sample(self._last)
         return r.x, r.y
 
 

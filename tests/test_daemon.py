@@ -405,7 +405,7 @@ def test_calibrate_through_the_daemon(daemon, tmp_path):
     assert done["aj_rmse_rad"]["identified"] < done["aj_rmse_rad"]["nominal"]
     assert ask(sock, {"cmd": "status"})["state"] == "inactive"  # no torque after a calibration
     # the journal names the job by the path's name:, not by its whole YAML text
-    assert p.err.wait_for("job 1 (calibrate) started: calibration-mini (given inline)"), p.err.text()[-2000:]
+    assert p.err.wait_for("job 1 (calibrate) started: calibration-mini (path sent by the client)"), p.err.text()[-2000:]
     assert "kind: grid" not in p.err.text(), p.err.text()[-2000:]
 
 

@@ -34,6 +34,11 @@ def test_overlay_marks_the_fault_and_keeps_both_runs(tmp_path):
     assert any(t.startswith("faulted run, encoders") for t in legend)
     assert any(t.startswith("clean run, encoders") for t in legend)
     assert len(info["runs"]) == 2
+    # the fault's marker is inside the axis even where it comes after the run's last sample
+    run = load_run(DATA / "fault.mcap")
+    out, info = track_figure([DATA / "fault.mcap"], tmp_path / "fault.png")
+    lo, hi = info["figure"]["xlim"]
+    assert all(lo < tf - run.path_start < hi for tf, _ in run.faults), (info["figure"]["xlim"], run.faults)
 
 
 def test_fault_run_alignment_is_at_the_path_start():

@@ -140,3 +140,18 @@ def test_replay_runs_the_real_loop_with_its_modes_and_checks(tmp_path):
     s = replay(DATA / "line.mcap", C.load_profile(p)).summary
     assert any("following_error" in f for f in s["replayed_faults"]), s["replayed_faults"]
     assert s["final_mode"] == "FAULT"
+
+
+def test_replay_of_a_faulted_run_counts_the_path_cycles_track_counted(tmp_path):
+    """The recorded plan of a run a fault cut off does not end at its last recorded cycle: that
+    cycle is a path cycle in both (it was not counted in replay: 375 against 376)."""
+    from rpmctl import jobs
+
+    prof = C.load_profile()
+    res = jobs.track(prof, C.load_sim_build(None, prof), C.load_trajectory("line"), output=tmp_path / "f.mcap",
+                     faults=("drive_fault@2.5s:node=2",))
+    assert res.outcome.kind == "faulted", res.outcome
+    s = replay(tmp_path / "f.mcap").summary
+    assert s["identical"], s["max_abs_diff_nm"]
+    assert s["tracking_cycles"] == res.summary["path_cycles"] > 300, (s["tracking_cycles"], res.summary["path_cycles"])
+    assert [round(v, 6) for v in s["rms_error_mm"]] == res.summary["rms_error_mm"], (s["rms_error_mm"], res.summary)
