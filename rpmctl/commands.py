@@ -915,6 +915,8 @@ def status_lines(r: dict) -> list[str]:
     f = r.get("fault")
     if f:
         out.append(f"  FAULT     {f['reason']}: {f['detail']}  (rpmctl reset clears it once the cause is gone)")
+    for w in r.get("commissioning_warnings") or []:  # what commissioning at the service's start found
+        out.append(f"  WARNING   commissioning: {w}")
     cl = r.get("clients")
     if cl:
         out.append(f"  clients   {cl['connected']} of {cl['limit']}"

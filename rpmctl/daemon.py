@@ -939,6 +939,7 @@ class Daemon:
                       fault=None if loop.fault is None else {"reason": loop.fault.reason, "detail": loop.fault.detail},
                       drives=list(snap.get("drives") or ()) or None,
                       heartbeat_age_ms=hb() if callable(hb) else None,
+                      commissioning_warnings=jobs.commissioning_warnings(eng.rig.hardware),
                       loop={"rate_hz": self.profile.control.rate_hz, "mode": snap.get("mode"),
                             "idle_rate_hz": eng.runner.idle_rate_hz if eng.runner.idle else None,  # cycling slowly now
                             "idle_s": round(eng.runner.idle_seconds(), 1),

@@ -537,7 +537,7 @@ def open_standalone(kind: str, profile: RobotProfile, build: Optional[SimBuildMo
         try:
             configure(rig, profile)
         except Exception as err:  # the log records why nothing moved, and the error names the log
-            rec.event(eng.runner.clock_s(), "error", f"commissioning failed, nothing was enabled: {err}")
+            rec.event(eng.runner.clock_s(), "error", f"commissioning failed, no drive was switched on: {err}")
             err.log = str(rec.path)
             raise
         rec.event(eng.runner.clock_s(), "info", f"hardware configured ({'lockstep simulator' if rig.lockstep else 'real time'})")

@@ -301,7 +301,7 @@ def test_a_drive_that_contradicts_the_profile_or_holds_what_rpmctl_cannot_run_wi
         # the log the job opened records why nothing moved, and the error names it
         assert err["log"] == str(out) and out.exists(), err
         events = [e for e in LogFile(out).messages("/events") if e["level"] == 4]  # foxglove.Log ERROR
-        assert any("commissioning failed, nothing was enabled" in e["message"] and text in e["message"]
+        assert any("commissioning failed, no drive was switched on" in e["message"] and text in e["message"]
                    for e in events), events
         out.unlink()
     # a stored value the drive model has no object for is refused when the build loads

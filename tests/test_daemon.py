@@ -183,6 +183,24 @@ def test_ready_watchdog_status_and_inactive_start(daemon):
     assert oct(os.stat(sock).st_mode & 0o777) == "0o660"
 
 
+def test_status_carries_what_commissioning_found_at_the_start(daemon, tmp_path):
+    """A service user sees a stored torque offset the master cleared in status, not only in the journal."""
+    from rpmctl_profiles import PROFILES_DIR
+
+    d = yaml.safe_load((PROFILES_DIR / "sim" / "table1.yaml").read_text())
+    for k in range(3):
+        d["drives"][k]["eds"] = str(PROFILES_DIR / "sim" / "drive-a.eds")
+    d["drives"][1]["torque_offset_permille"] = 200
+    (tmp_path / "b.yaml").write_text(yaml.safe_dump(d))
+    p, notify, sock = daemon(service={"sim_build": str(tmp_path / "b.yaml")})
+    st = ask(sock, {"cmd": "status"})
+    assert any(w.startswith("node 2 (joint2): 0x60B2 torque offset was 200 per mille")
+               for w in st["commissioning_warnings"]), st
+    from rpmctl.commands import status_lines
+
+    assert any("WARNING   commissioning: node 2 (joint2): 0x60B2" in ln for ln in status_lines(st))
+
+
 def test_jobs_over_the_control_socket(daemon, tmp_path):
     p, notify, sock = daemon()
     c = DaemonClient(sock, timeout=60)
