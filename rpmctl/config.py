@@ -824,8 +824,8 @@ TRUSTED_CONDITION = 1e4  # an identification's condition number below this is tr
 def refuse_untrusted(profile: RobotProfile) -> None:
     """A calibrated profile whose identification was marked not trusted (badly conditioned, or
     at a search bound) moves no robot: its geometry may be millimetres off.  ``rpmctl check``
-    names it; track, calibrate, drives --enable-test and the service refuse it until someone who has checked it by
-    hand sets ``provenance.trusted: true``."""
+    names it; track, calibrate, drives --enable-test and the service refuse it until someone
+    who has checked it by hand sets ``provenance.trusted: true``."""
     prov = profile.provenance or {}
     if prov.get("trusted") is False:
         cond = prov.get("condition_number")

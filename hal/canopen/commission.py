@@ -423,8 +423,8 @@ class _Commissioner:
         taken = self.hw._cob_ids_in_use(node.id)
         if ident in taken:
             raise ProfileMismatch(f"its EMCY is on 0x{ident:03X} (0x1014 = 0x{now:08X}, refused {refused}), "
-                               f"which rpmctl's {taken[ident]} uses: set 0x1014 to 0x{want:03X} with the vendor's tool",
-                               node.id, "COB-ID EMCY (0x1014)")
+                                  f"which rpmctl's {taken[ident]} uses: set 0x1014 to 0x{want:03X} with the vendor's "
+                                  "tool", node.id, "COB-ID EMCY (0x1014)")
         self.rep["emcy_cob_id"] = f"0x{ident:03X}"
         self.hw._listen_emcy(self.i, ident)
         msg = (f"node {node.id} ({self.spec.name}): EMCY on 0x{ident:03X}, not 0x{want:03X} (the drive refused "
@@ -519,8 +519,9 @@ class _Commissioner:
                     if not _refusal(err):
                         raise
                     raise ProfileMismatch(f"0x60B2 torque offset is {was} per mille ({nm:.3g} N*m at the motor) and the "
-                                       f"drive refuses to clear it ({err}): it would be added to every torque rpmctl "
-                                       "commands; clear it with the vendor's tool", node.id, "torque offset (0x60B2)") from err
+                                          f"drive refuses to clear it ({err}): it would be added to every torque "
+                                          "rpmctl commands; clear it with the vendor's tool", node.id,
+                                          "torque offset (0x60B2)") from err
                 msg = (f"node {node.id} ({self.spec.name}): 0x60B2 torque offset was {was} per mille "
                        f"({nm:.3g} N*m at the motor), stored in the drive: cleared (it would have been added to every "
                        "torque rpmctl commands)")
@@ -548,7 +549,9 @@ class ReadBackMismatch(HalInitError):
     """A write the drive took without an abort, and reads back otherwise."""
 
 
-_REFUSALS = (0x06010000, 0x06010002, 0x06090030, 0x08000020, 0x08000021, 0x08000022)  # access, range, state
+_REFUSALS = (0x06010000, 0x06010002,  # unsupported access, read only
+             0x06090030, 0x06090031, 0x06090032, 0x06090036,  # value range (exceeded, too high, too low, max < min)
+             0x08000020, 0x08000021, 0x08000022)  # cannot be stored: in general, local control, device state
 
 
 def _refusal(err: HalInitError) -> bool:

@@ -427,6 +427,7 @@ class SimulatedDrives:
             d.warning = False
             self._update_factor(d)
         d.rpdos, d.tpdos, d.rx_latched = {}, [], []
+        d.rpdo_length_error = 0  # (the error status goes with the communication reset)
         d.consumer_node = 0
         d.consumer_time_s = 0.0
         d.last_master_hb = None
