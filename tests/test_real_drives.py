@@ -63,6 +63,16 @@ def cycle(hw, k, torque=(0.0, 0.0, 0.0), period=1e-3):
     return js
 
 
+def enabled_rig(rigs, profile, build, cycles=3):
+    """A rig commissioned and enabled, ``cycles`` cycles run at zero torque (cycles 100, 101 ...)."""
+    rig = make_rig(rigs, profile, build)
+    rig.hardware.configure()
+    rig.hardware.activate()
+    for k in range(cycles):
+        cycle(rig.hardware, 100 + k)
+    return rig
+
+
 # ------------------------------------------------------------------ boot and PDOs
 def test_default_pdo_set_is_on_at_boot_and_one_tpdo_per_sync_after_commissioning(profile, build, rigs):
     """Before the master configures them, the drives boot with their default PDOs valid
@@ -368,12 +378,7 @@ def test_without_the_masters_configuration_drive_b_keeps_its_torque(profile, rig
 
 def test_sync_loss_is_watched_only_where_0x1006_exists(profile, build, rigs):
     build = build.model_copy(update={"drives": tuple(d.model_copy(update={"sync_loss_periods": 20}) for d in build.drives)})
-    rig = make_rig(rigs, profile, build)
-    hw = rig.hardware
-    hw.configure()
-    hw.activate()
-    for k in range(5):
-        cycle(hw, 100 + k)
+    rig = enabled_rig(rigs, profile, build, cycles=5)
     rig.sim.advance(0.05)  # 50 periods without SYNC, well inside the heartbeat consumer time
     has_1006 = 0x1006 in rig.sim.drives[0].node.object_dictionary
     assert all((0x8700 in d.emcy_sent) == has_1006 for d in rig.sim.drives)
@@ -940,12 +945,8 @@ def test_an_rpdo_of_the_wrong_length_is_an_emcy_once_and_only_a_short_one_is_dro
     has its mapped bytes taken (EMCY 0x8220).  As CANopenNode's error status bit: one EMCY when
     the error begins, not one per frame, and the error-reset EMCY at the next frame of the right
     length.  The frames go over the bus; the EMCYs are counted as the master receives them."""
-    rig = make_rig(rigs, profile, build)
+    rig = enabled_rig(rigs, profile, build)
     hw = rig.hardware
-    hw.configure()
-    hw.activate()
-    for k in range(3):
-        cycle(hw, 100 + k)
     d = rig.sim.drives[0]
     cob = pdo.RPDO1_BASE + d.spec.node_id
     heard = []
