@@ -77,6 +77,7 @@ EMCY_MEANINGS = {
     0x8130: "life guard or heartbeat error",
     0x8140: "recovered from bus off",
     0x8210: "PDO not processed due to length error",
+    0x8220: "PDO length exceeded",
     0x8700: "sync controller: SYNC lost (0x1006 supervision)",
     0x8611: "following error",
     0x8612: "reference limit",

@@ -188,9 +188,12 @@ def _check_file(f: str, path: Path, profile, g) -> dict:
                 "max_joint_speed_rad_s": round(chk.max_joint_speed_rad_s, 3),
                 "min_singularity_margin": round(chk.min_margin, 3),
                 "estimated_max_torque_nm": round(chk.max_torque_nm, 2), "samples": len(plan.windows)}
-    # a simulated build has drives: too (the drives as built): told apart by what only it has
-    build_keys, profile_keys = {"dynamics", "encoder", "initial_position_mm"}, {"control", "limits", "bus"}
-    if "geometry" in data and (build_keys & data.keys() or ("drives" not in data and not profile_keys & data.keys())):
+    # a simulated build has drives: too (the drives as built): told apart by what only it has, at
+    # the top or in its drive entries (a profile's drives each have a name; a build's have none)
+    build_keys = {"dynamics", "encoder", "initial_position_mm", "vendor_id", "product_code"}
+    drives = data.get("drives")
+    unnamed = isinstance(drives, list) and drives and all(isinstance(d, dict) and "name" not in d for d in drives)
+    if "geometry" in data and (build_keys & data.keys() or unnamed or "drives" not in data):
         return {"file": str(path), "ok": True, "kind": "sim-build", "name": C.load_sim_build(path).name}
     if "drives" in data:
         return {"file": str(path), "ok": True, "kind": "profile", "name": C.load_profile(path).name}

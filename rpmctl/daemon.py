@@ -344,12 +344,15 @@ def _job_label(req) -> str:
     text = getattr(req, "path", None)
     if not text:
         return req.cmd
-    if "\n" not in text:  # a built-in name (grid, paper ...)
+    if "\n" not in text and ":" not in text:  # a built-in name (grid, paper ...), as _trajectory_arg tells
         return text
-    for line in text.splitlines():
-        if line.startswith("name:") and line[5:].strip():
-            return f"{line[5:].strip()} (path sent by the client)"
-    return "a path sent by the client"
+    import yaml
+
+    try:
+        name = yaml.safe_load(text).get("name")
+    except (yaml.YAMLError, AttributeError):
+        name = None
+    return f"{name} (path sent by the client)" if isinstance(name, str) and name else "a path sent by the client"
 
 
 @dataclass

@@ -239,8 +239,9 @@ def track_figure(logs: Sequence[Path | str | Run], out: Path | str, *, labels: S
         info["runs"].append({"log": str(run.path), "label": run.label, **st})
         if run.t.size:
             t_lo, t_hi = min(t_lo, run.t[0] - z), max(t_hi, run.t[-1] - z)
-        for tm, _ in run.faults + run.stops:  # a marker after the last sample (the fault's own cycle) stays in view
-            t_lo, t_hi = min(t_lo, tm - z), max(t_hi, tm - z)
+        for marks in (run.faults, run.stops):  # the first marker stays in view when after the last sample (the
+            if marks and run.t.size:           # fault's own cycle); later ones (errors while releasing) do not stretch it
+                t_hi = max(t_hi, marks[0][0] - z)
 
         def both(stats):
             return f"X {_fmt(stats, 0)}; Y {_fmt(stats, 1)}"

@@ -269,6 +269,12 @@ def _run(loop: ControlLoop, states, requests, refs, *, missed_cycles, phases, co
                     post_fault = arg
             except SafetyFault as err:
                 diverged.append(f"t = {now:.6f} s: {kind} refused: {err}")
+        if post_fault is not None and loop.mode is Mode.TRACK and now not in refs:
+            # the live loop faulted in this cycle's control check (following error, saturation):
+            # it recorded no reference here, so replay cannot recompute the check; it takes the
+            # recorded fault at the same cycle, before the step (no command, no path cycle), as live
+            reason, _, detail = post_fault.partition(": ")
+            loop.external_fault(now, reason, f"replayed from the log: {detail}")
         m = missed_cycles.get(now, prev_missed)
         loop.step(now, 0.0, max(0, m - prev_missed))
         prev_missed = m

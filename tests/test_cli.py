@@ -271,7 +271,7 @@ def test_check_validates_the_shipped_simulated_builds_and_names_a_bad_key_in_one
 def test_a_drive_that_contradicts_the_profile_or_holds_what_rpmctl_cannot_run_with_is_exit_2_naming_it(tmp_path, capsys):
     """Not fixed by a restart (the unit's RestartPreventExitStatus=2): a rated torque the profile
     does not say (field: the profile setting), a torque offset the drive will not clear, an EMCY
-    identifier rpmctl's own frames use.  Nothing is enabled, no log is written."""
+    identifier rpmctl's own frames use.  Nothing is enabled; the log the job opened records why."""
     import dataclasses
 
     import yaml
@@ -329,3 +329,31 @@ def test_what_commissioning_found_is_in_the_jobs_warnings_and_its_log(tmp_path, 
     want = "commissioning: node 2 (joint2): 0x60B2 torque offset was 200 per mille"
     assert any(w.startswith(want) for w in r["warnings"]), r["warnings"]
     assert any(e["level"] == 3 and e["message"].startswith(want) for e in LogFile(out).messages("/events"))
+
+
+def test_check_takes_a_minimal_build_for_a_build(tmp_path, capsys):
+    """A build with only name, geometry and drives (the rest at defaults): its drive entries have
+    no name, which a profile's always have."""
+    import yaml
+
+    from rpmctl_profiles import PROFILES_DIR
+
+    d = yaml.safe_load((PROFILES_DIR / "sim" / "table1.yaml").read_text())
+    minimal = {"name": "m", "geometry": d["geometry"],
+               "drives": [{"node_id": k + 1, "eds": str(PROFILES_DIR / "sim" / "drive-a.eds")} for k in range(3)]}
+    (tmp_path / "m.yaml").write_text(yaml.safe_dump(minimal))
+    assert main(["check", str(tmp_path / "m.yaml"), "--json"]) == 0
+    (f,) = json.loads(capsys.readouterr().out)["files"]
+    assert f["kind"] == "sim-build" and f["name"] == "m", f
+
+
+def test_the_journal_names_a_job_by_its_name_never_by_its_text():
+    from types import SimpleNamespace as N
+
+    from rpmctl.daemon import _job_label
+
+    assert _job_label(N(cmd="track", name="line: v2", path=None)) == "line: v2"
+    assert _job_label(N(cmd="calibrate", path="grid")) == "grid"
+    assert _job_label(N(cmd="calibrate", path="name: g\npath: {kind: grid}\n")) == "g (path sent by the client)"
+    assert _job_label(N(cmd="calibrate", path="{name: flow, path: {kind: grid}}")) == "flow (path sent by the client)"
+    assert _job_label(N(cmd="calibrate", path="{path: {kind: grid, count: 9}}")) == "a path sent by the client"

@@ -1004,3 +1004,51 @@ def test_a_drive_that_consumes_sync_elsewhere_is_set_to_the_masters_sync(profile
         js = cycle(rig.hardware, 100 + k)
     assert js.fresh == (True, False, True), js.fresh
     assert rig.sim.frames_after_sync == [1, 0, 1]
+
+
+def test_a_refusal_is_a_lasting_no_and_a_state_or_a_timeout_is_not():
+    """What commissioning takes as the drive refusing a write (its own EMCY identifier, a torque
+    offset it keeps: exit 2, no restart) against what a retry may get through (exit 1)."""
+    from canopen.sdo import SdoCommunicationError
+
+    from rpmctl_hal.canopen import commission as K
+
+    def failed(cause):
+        try:
+            try:
+                raise cause
+            except Exception as c:
+                raise HalInitError("SDO failed", 1, "x") from c
+        except HalInitError as err:
+            return err
+
+    for code in (0x06010002, 0x06010000, 0x06040043, 0x06090030, 0x06090031, 0x06090032, 0x08000000, 0x08000020):
+        assert K._refusal(failed(SdoAbortedError(code))), hex(code)
+    for code in (0x08000021, 0x08000022, 0x05040000):
+        assert not K._refusal(failed(SdoAbortedError(code))), hex(code)
+    assert not K._refusal(failed(SdoCommunicationError("no answer")))
+    assert not K._refusal(failed(can.CanOperationError("bus off")))
+    assert K._refusal(K.ReadBackMismatch("wrote 1, read back 2", 1, "x"))
+
+
+def test_an_object_that_exists_but_will_not_be_read_is_a_warning_not_a_failed_commissioning(profile, rigs, monkeypatch):
+    """exists() is True for any abort but "absent": a drive whose 0x60B2 or 0x1014 answers a read
+    with an abort (write-only, say) still commissions, saying what was not checked."""
+    from rpmctl_hal.canopen import commission as K
+
+    real_up = K._Commissioner.up
+
+    def up(self, index, sub, fmt, name):
+        if index in (0x60B2, 0x1014):
+            try:
+                raise SdoAbortedError(0x06010001)  # attempt to read a write-only object
+            except SdoAbortedError as e:
+                raise HalInitError(f"SDO abort 0x{e.code:08X} ({e})", self.node.id, name) from e
+        return real_up(self, index, sub, fmt, name)
+
+    monkeypatch.setattr(K._Commissioner, "up", up)  # (exists() probes by upload itself: both objects exist)
+    rig = make_rig(rigs, profile, C.load_sim_build("table1"))
+    rig.hardware.configure()
+    w = rig.hardware.commissioning[0]["warnings"]
+    assert any("torque offset (0x60B2) exists but cannot be read" in x and "not checked" in x for x in w), w
+    assert any("COB-ID EMCY (0x1014) exists but cannot be read" in x for x in w), w

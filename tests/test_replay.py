@@ -155,3 +155,19 @@ def test_replay_of_a_faulted_run_counts_the_path_cycles_track_counted(tmp_path):
     assert s["identical"], s["max_abs_diff_nm"]
     assert s["tracking_cycles"] == res.summary["path_cycles"] > 300, (s["tracking_cycles"], res.summary["path_cycles"])
     assert [round(v, 6) for v in s["rms_error_mm"]] == res.summary["rms_error_mm"], (s["rms_error_mm"], res.summary)
+
+
+def test_replay_of_a_run_its_control_check_faulted_ends_in_that_fault(tmp_path):
+    """A following-error fault: the live loop recorded no reference at the fault's cycle, so the
+    check cannot be recomputed there; replay takes the recorded fault at that cycle (it made up
+    an internal_error: no recorded reference), and counts the path cycles track counted."""
+    from rpmctl import jobs
+
+    prof = C.load_profile()
+    res = jobs.track(prof, C.load_sim_build(None, prof), C.load_trajectory("line"), output=tmp_path / "fe.mcap",
+                     faults=("torque_limit@2.3s:node=1,value=0", "torque_limit@2.3s:node=2,value=0"))
+    assert res.outcome.kind == "faulted" and res.fault.reason == "following_error", res.outcome
+    s = replay(tmp_path / "fe.mcap").summary
+    assert s["identical"] and not s["diverged"], s
+    assert [f.split(":")[0] for f in s["replayed_faults"]] == ["FAULT following_error"], s["replayed_faults"]
+    assert s["tracking_cycles"] == res.summary["path_cycles"] > 200, (s["tracking_cycles"], res.summary["path_cycles"])

@@ -364,6 +364,20 @@ class _Commissioner:
                                        "bytes": rpdo_layout.size, "fields": list(rpdo_layout.fields),
                                        "transmission_type": 1}]
 
+    def _read_or_none(self, index: int, fmt: str, name: str, consequence: str):
+        """An object that exists (exists() is True for any abort but "absent") and refuses to be
+        read: None, with a warning saying what is not checked; a bus failure is raised."""
+        try:
+            return self.read(index, 0, fmt, name, hex_=fmt == "<I")
+        except HalInitError as err:
+            if not isinstance(_abort_of(err), SdoAbortedError):
+                raise
+            msg = f"node {self.node.id} ({self.spec.name}): {name} (0x{index:04X}) exists but cannot be read ({err}): " \
+                  f"{consequence}"
+            self.rep["warnings"].append(msg)
+            log.warning("%s", msg)
+            return None
+
     def emcy(self) -> None:
         """0x1014: the EMCY is how a fault's cause reaches the master.  CiA 301's default is
         0x80 + node id, valid; a drive with another identifier, or with its EMCY invalid (bit 31),
@@ -377,7 +391,10 @@ class _Commissioner:
             self.missing(0x1014, 0, "COB-ID EMCY", "info", f"the drive's EMCYs are taken on 0x{want:03X} (CiA 301)")
             self.hw._listen_emcy(self.i, want)
             return
-        cob = self.read(0x1014, 0, "<I", "COB-ID EMCY", hex_=True)
+        cob = self._read_or_none(0x1014, "<I", "COB-ID EMCY", f"the drive's EMCYs are taken on 0x{want:03X} (CiA 301)")
+        if cob is None:
+            self.hw._listen_emcy(self.i, want)
+            return
         if cob == want:
             self.hw._listen_emcy(self.i, want)
             return
@@ -509,7 +526,7 @@ class _Commissioner:
         self.write(0x6071, 0, "<h", 0, "target torque")
         if self.exists(0x60B2, 0):  # CiA 402: the torque demand is 0x6071 + 0x60B2 in the torque modes
             # read, and written only when not 0 (on some drives 0x60B2 is a PDO input that SDO cannot write)
-            was = self.read(0x60B2, 0, "<h", "torque offset")
+            was = self._read_or_none(0x60B2, "<h", "torque offset", "the torque offset is not checked")
             if was:
                 nm = was * self.spec.units.motor_rated_torque_mnm / 1e6
                 try:
@@ -549,9 +566,12 @@ class ReadBackMismatch(HalInitError):
     """A write the drive took without an abort, and reads back otherwise."""
 
 
+# a lasting no (not a state that passes: 0x08000021 local control, 0x08000022 device state are
+# not here; a retry, exit 1, may get through)
 _REFUSALS = (0x06010000, 0x06010002,  # unsupported access, read only
+             0x06040043, 0x06040047,  # general parameter / internal incompatibility
              0x06090030, 0x06090031, 0x06090032, 0x06090036,  # value range (exceeded, too high, too low, max < min)
-             0x08000020, 0x08000021, 0x08000022)  # cannot be stored: in general, local control, device state
+             0x08000000, 0x08000020)  # general error; cannot be stored or transferred
 
 
 def _refusal(err: HalInitError) -> bool:
@@ -559,10 +579,16 @@ def _refusal(err: HalInitError) -> bool:
     read back other than written.  An SDO timeout or a bus error is not an answer."""
     if isinstance(err, ReadBackMismatch):
         return True
+    cause = _abort_of(err)
+    return isinstance(cause, SdoAbortedError) and cause.code in _REFUSALS
+
+
+def _abort_of(err: BaseException):
+    """The SDO abort (or the communication failure) behind a HalInitError, else None."""
     cause = err.__cause__
     while cause is not None and not isinstance(cause, (SdoAbortedError, SdoCommunicationError, OSError, can.CanError)):
         cause = cause.__cause__
-    return isinstance(cause, SdoAbortedError) and cause.code in _REFUSALS
+    return cause
 
 
 def _show(v, hex_: bool = False):

@@ -775,9 +775,10 @@ class SimulatedDrives:
             if d.rpdo_length_error:
                 with self._lock:
                     d.rpdo_length_error = 0
-                    d.emcy_sent.append(0)
-                    if self.network is not None and d.emcy_on:
-                        d.node.emcy.reset()
+                    if not d.error_code and not d.warning:  # the error reset only when no other error is left
+                        d.emcy_sent.append(0)
+                        if self.network is not None and d.emcy_on:
+                            d.node.emcy.reset()
         with self._lock:
             if p.transmission <= 240:
                 win = d.sync_window_us
