@@ -64,6 +64,11 @@ def _state_name(sw: int) -> str:
     return name
 
 
+# the faults _check_control raises (on the computed command, after the reference is sampled):
+# a live cycle that faulted so records no reference, which replay needs to recompute the check
+CONTROL_CHECK_FAULTS = ("following_error", "torque_saturation")
+
+
 class Mode(enum.IntEnum):
     # the first five values are recorded in logs (/reference.mode): never renumber them
     IDLE = 0

@@ -37,7 +37,7 @@ from rpmctl_hal.types import JointState, Lifecycle
 from . import config as C
 from .errors import LogError, SafetyFault
 from .logs import LogFile
-from .loop import ControlLoop, Mode
+from .loop import CONTROL_CHECK_FAULTS, ControlLoop, Mode
 from .trajectory import Reference
 
 NAN = float("nan")
@@ -269,10 +269,12 @@ def _run(loop: ControlLoop, states, requests, refs, *, missed_cycles, phases, co
                     post_fault = arg
             except SafetyFault as err:
                 diverged.append(f"t = {now:.6f} s: {kind} refused: {err}")
-        if post_fault is not None and loop.mode is Mode.TRACK and now not in refs:
+        if (post_fault is not None and loop.mode is Mode.TRACK and now not in refs
+                and post_fault.partition(": ")[0] in CONTROL_CHECK_FAULTS):
             # the live loop faulted in this cycle's control check (following error, saturation):
             # it recorded no reference here, so replay cannot recompute the check; it takes the
-            # recorded fault at the same cycle, before the step (no command, no path cycle), as live
+            # recorded fault at the same cycle, before the step (no command, no path cycle), as
+            # live.  (A fault from the readings, a drive's statusword say, the loop finds itself.)
             reason, _, detail = post_fault.partition(": ")
             loop.external_fault(now, reason, f"replayed from the log: {detail}")
         m = missed_cycles.get(now, prev_missed)
