@@ -31,7 +31,13 @@ class ProfileMismatch(HalInitError, HalConfigError):
     """The drive contradicts the profile (rated torque, encoder resolution, gear, polarity), or
     holds a setting rpmctl cannot run with and will not change (a stored torque offset it refuses
     to clear, an EMCY identifier rpmctl's frames use): a configuration error too (exit 2: no
-    restart fixes it), naming the joint."""
+    restart fixes it), naming the joint; ``index``: the object, for the profile setting it
+    is checked against (``field``, filled in by rpmctl.rig.configure)."""
+
+    def __init__(self, message: str, node: Optional[int] = None, step: Optional[str] = None,
+                 index: Optional[int] = None):
+        super().__init__(message, node, step)
+        self.index, self.field = index, None
 
 
 class DriveRefusedValue(HalInitError, HalConfigError):

@@ -238,16 +238,13 @@ def configure(rig, profile) -> None:
     """``rig.hardware.configure()``, with a value a drive refuses named by the profile setting
     that produced it, and a drive that contradicts the profile named by the setting it
     contradicts (configuration errors, exit 2: nothing was enabled)."""
-    import re
-
     from rpmctl_hal.errors import DriveRefusedValue, ProfileMismatch
 
     try:
         rig.hardware.configure()
     except ProfileMismatch as err:
         i = next((k for k, d in enumerate(profile.drives) if d.node_id == err.node), 0)
-        m = re.search(r"\(0x([0-9A-Fa-f]{4})", err.step or "")
-        name = _CHECKED_AGAINST.get(int(m.group(1), 16)) if m else None
+        name = _CHECKED_AGAINST.get(err.index)
         if name is not None:
             err.field = name.format(i=i)
         raise

@@ -239,7 +239,7 @@ class _Commissioner:
             raise ProfileMismatch(
                 f"0x6076 motor rated torque is {rated} mN*m but the profile says {want:g} mN*m: torque units "
                 f"would be wrong; fix drives.motor_rated_torque_mnm of {spec.name}", node.id,
-                "motor rated torque (0x6076)")
+                "motor rated torque (0x6076)", index=0x6076)
         # what one unit of 0x6064 is (CiA 402 factor group): a drive with a feed constant
         # (0x6092) scales its internal increments: position units per shaft revolution =
         # 0x6092 feed / shaft revolutions, and a shaft revolution is 0x6091 motor revolutions
@@ -253,7 +253,7 @@ class _Commissioner:
             if abs(inc_per_rev - u.counts_per_rev) > 1e-6 * u.counts_per_rev:
                 raise ProfileMismatch(
                     f"joint {joint}: 0x608F says {inc}/{revs} = {inc_per_rev:g} encoder increments per motor revolution, "
-                    f"drives.yaml counts_per_rev = {u.counts_per_rev}", node.id, "position encoder resolution (0x608F)")
+                    f"drives.yaml counts_per_rev = {u.counts_per_rev}", node.id, "position encoder resolution (0x608F)", index=0x608F)
         else:
             self.missing(0x608F, 0, "position encoder resolution", "info",
                          "counts_per_rev cannot be checked against the drive (the closure check still applies)")
@@ -267,7 +267,7 @@ class _Commissioner:
             if not (abs(g - 1.0) < 1e-9 or abs(g - u.gear_ratio) <= 1e-6 * u.gear_ratio):
                 raise ProfileMismatch(
                     f"joint {joint}: 0x6091 says a gear of {m}:{sh} = {g:g}, drives.yaml gear_ratio = {u.gear_ratio:g}",
-                    node.id, "gear ratio (0x6091)")
+                    node.id, "gear ratio (0x6091)", index=0x6091)
             if abs(g - 1.0) < 1e-9 and abs(u.gear_ratio - 1.0) > 1e-9:
                 self.rep["warnings"].append(f"node {node.id}: 0x6091 is 1:1 (the drive does not know the gear); "
                                             "gear_ratio is checked by the closure check only")
@@ -290,7 +290,8 @@ class _Commissioner:
             obj = "feed constant (0x6092)" if "0x6092" in source else "position encoder resolution (0x608F)"
             raise ProfileMismatch(
                 f"joint {joint}: one 0x6064 position unit is 1/{units_per_motor_rev:g} motor revolution ({source}) "
-                f"but drives.yaml counts_per_rev = {u.counts_per_rev}: positions would be scaled wrong", node.id, obj)
+                f"but drives.yaml counts_per_rev = {u.counts_per_rev}: positions would be scaled wrong", node.id, obj,
+                index=0x6092 if "0x6092" in source else 0x608F)
         if self.exists(0x607E, 0):
             pol = self.read(0x607E, 0, "<B", "polarity")
             want_pol = getattr(spec, "polarity", 0)
@@ -298,7 +299,7 @@ class _Commissioner:
                 raise ProfileMismatch(
                     f"joint {joint}: 0x607E polarity is 0x{pol:02X} (position {'inverted' if pol & 0x80 else 'normal'}, "
                     f"velocity {'inverted' if pol & 0x40 else 'normal'}) but drives.yaml expects 0x{want_pol:02X}: "
-                    "the sign of 0x6064 against 0x6071 would not be the profile's direction", node.id, "polarity (0x607E)")
+                    "the sign of 0x6064 against 0x6071 would not be the profile's direction", node.id, "polarity (0x607E)", index=0x607E)
 
     def pdos(self) -> None:
         hw, node = self.hw, self.node
@@ -423,7 +424,7 @@ class _Commissioner:
             except HalInitError as err:
                 raise HalInitError(f"it took 0x{cob | pdo.PDO_DISABLED:08X} (EMCY invalid) and then refused both "
                                    f"{refused} and its own 0x{cob:08X} ({err}): rpmctl left its EMCY "
-                                   "off; set 0x1014 with the vendor's tool", node.id, "COB-ID EMCY (0x1014)") from err
+                                   "off; set 0x1014 with the vendor's tool", node.id, "COB-ID EMCY (0x1014)", index=0x1014) from err
             now = self.up(0x1014, 0, "<I", "COB-ID EMCY")
         ident = now & 0x7FF
         if now & pdo.PDO_DISABLED:
@@ -436,12 +437,12 @@ class _Commissioner:
         if now & 0x3FFFF800:  # a 29-bit identifier (bit 29) or bits 11-28: not an 11-bit CAN identifier
             raise ProfileMismatch(f"its EMCY is on 0x{now & 0x1FFFFFFF:X} (0x1014 = 0x{now:08X}: not an 11-bit identifier) "
                                   f"and it refused {refused}: rpmctl's bus is 11-bit; set 0x1014 to 0x{want:03X} with "
-                                  "the vendor's tool", node.id, "COB-ID EMCY (0x1014)")
+                                  "the vendor's tool", node.id, "COB-ID EMCY (0x1014)", index=0x1014)
         taken = self.hw._cob_ids_in_use(node.id)
         if ident in taken:
             raise ProfileMismatch(f"its EMCY is on 0x{ident:03X} (0x1014 = 0x{now:08X}, refused {refused}), "
                                   f"which rpmctl's {taken[ident]} uses: set 0x1014 to 0x{want:03X} with the vendor's "
-                                  "tool", node.id, "COB-ID EMCY (0x1014)")
+                                  "tool", node.id, "COB-ID EMCY (0x1014)", index=0x1014)
         self.rep["emcy_cob_id"] = f"0x{ident:03X}"
         self.hw._listen_emcy(self.i, ident)
         msg = (f"node {node.id} ({self.spec.name}): EMCY on 0x{ident:03X}, not 0x{want:03X} (the drive refused "
@@ -538,7 +539,7 @@ class _Commissioner:
                     raise ProfileMismatch(f"0x60B2 torque offset is {was} per mille ({nm:.3g} N*m at the motor) and the "
                                           f"drive refuses to clear it ({err}): it would be added to every torque "
                                           "rpmctl commands; clear it with the vendor's tool", node.id,
-                                          "torque offset (0x60B2)") from err
+                                          "torque offset (0x60B2)", index=0x60B2) from err
                 msg = (f"node {node.id} ({self.spec.name}): 0x60B2 torque offset was {was} per mille "
                        f"({nm:.3g} N*m at the motor), stored in the drive: cleared (it would have been added to every "
                        "torque rpmctl commands)")
