@@ -1,12 +1,20 @@
-"""The one compiled part: the simulator's physics step (hal/sim/_physics.c).
+"""The two compiled parts: the simulator's physics step (hal/sim/_physics.c) and the
+controller's per-cycle numerics (rpmctl/_cycle.c: forward kinematics, Jacobian, closure,
+estimator, task-space PD).
 
-Everything else is in pyproject.toml.  The extension is optional: without a C compiler (or
-Python's headers) the install still succeeds and the simulator runs the same model in
-Python (hal/sim/physics.py), about 20 us slower per cycle.  -ffp-contract=off keeps the
-compiled arithmetic bit for bit that of the Python code (no fused multiply-add).
+Everything else is in pyproject.toml.  Both extensions are optional: without a C compiler (or
+Python's headers) the install still succeeds and the same arithmetic runs in Python
+(hal/sim/physics.py, rpmctl/control.py and rpmctl/kinematics.py), about 20 and 8 us slower per
+cycle.  -ffp-contract=off keeps the compiled arithmetic bit for bit that of the Python code (no
+fused multiply-add); -fno-builtin-sin/-cos keeps cos and sin two libm calls, as Python makes
+them (no merging into sincos()).
 """
 
 from setuptools import Extension, setup
 
+FLAGS = ["-O2", "-ffp-contract=off", "-fno-fast-math"]
+
 setup(ext_modules=[Extension("rpmctl_hal.sim._physics", ["hal/sim/_physics.c"], optional=True,
-                             extra_compile_args=["-O2", "-ffp-contract=off", "-fno-fast-math"])])
+                             extra_compile_args=FLAGS),
+                   Extension("rpmctl._cycle", ["rpmctl/_cycle.c"], optional=True,
+                             extra_compile_args=FLAGS + ["-fno-builtin-sin", "-fno-builtin-cos"])])

@@ -198,9 +198,9 @@ def blend_polyline(points: Sequence, *, tolerance_m: float, vmax: float, amax: f
     pts = [tuple(map(float, p)) for p in points]
     pts = [p for k, p in enumerate(pts) if k == 0 or math.dist(p, pts[k - 1]) > 1e-9]
     if len(pts) < 2:
-        raise PlanningError(f"{source}: a polyline needs two distinct points")
+        raise PlanningError(f"{source}: a polyline needs two distinct points", "path.points_m")
     if tolerance_m <= 0:
-        raise PlanningError(f"{source}: motion.blend_tolerance_mm must be > 0")
+        raise PlanningError(f"{source}: motion.blend_tolerance_mm must be > 0", "motion.blend_tolerance_mm")
     n = len(pts)
     lengths = [math.dist(pts[k], pts[k + 1]) for k in range(n - 1)]
     dirs = [_unit((pts[k + 1][0] - pts[k][0], pts[k + 1][1] - pts[k][1])) for k in range(n - 1)]
@@ -213,7 +213,8 @@ def blend_polyline(points: Sequence, *, tolerance_m: float, vmax: float, amax: f
             continue  # collinear: no corner
         if cos_t < -1 + 1e-6:
             raise PlanningError(f"{source}: the path reverses at point {k} ({pts[k][0]:.4f}, {pts[k][1]:.4f}) m: "
-                                "a blend cannot turn back; stop there (stop_at_corners: true) or split the path")
+                                "a blend cannot turn back; stop there (stop_at_corners: true) or split the path",
+                                f"path.points_m[{k}]")
         lam, dev1 = _shape(math.acos(cos_t), u_in, u_out)
         share_in = lengths[k - 1] * (0.5 if k - 1 > 0 else 0.9)
         share_out = lengths[k] * (0.5 if k < n - 2 else 0.9)
@@ -283,7 +284,7 @@ def _profile(path: CompositePath, caps: list[float], vmax, amax, jmax, source) -
                 elif bi > 0:
                     caps[bi - 1] *= 0.85
                 else:
-                    raise PlanningError(f"{source}: no jerk-limited profile for a {seg.length * 1e3:.3f} mm piece")
+                    raise PlanningError(f"{source}: no jerk-limited profile for a {seg.length * 1e3:.3f} mm piece", "motion")
                 ok = False
                 break
             pieces.append(Piece(t, s, float(tr.duration), traj=tr))
@@ -291,4 +292,4 @@ def _profile(path: CompositePath, caps: list[float], vmax, amax, jmax, source) -
             k += 1
         if ok:
             return PiecewiseProfile(pieces, path.length)
-    raise PlanningError(f"{source}: the blended path's speed caps did not converge")
+    raise PlanningError(f"{source}: the blended path's speed caps did not converge", "motion")

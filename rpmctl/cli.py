@@ -292,7 +292,7 @@ def main(argv: Optional[list[str]] = None) -> int:
                       getattr(err, "log", None))
         return EXIT_USAGE
     except PlanningError as err:
-        _report_error(cmd, "planning", str(err), as_json, None, "trajectory rejected before any motion:\n")
+        _report_error(cmd, "planning", str(err), as_json, err.field, "trajectory rejected before any motion:\n")
         return EXIT_USAGE
     except LogError as err:
         _report_error(cmd, "input", str(err), as_json, None, "input file not usable:\n")

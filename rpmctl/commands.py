@@ -758,6 +758,12 @@ def cmd_replay(args) -> int:
             print(f"replayed fault  {f}  (the loop's own check, from the recorded readings)")
         for d in s.get("diverged") or []:
             print(f"WARNING: the replay diverged: {d}")
+        if s.get("gaps"):
+            g = s["gaps"]
+            print(f"WARNING: the log lacks {s['cycles_lost']} cycles in {len(g)} gaps (the recorder dropped them), the "
+                  f"first {g[0]['cycles_lost']} before t = {g[0]['t']:.3f} s: replay steps over them, makes their "
+                  "requests at the next cycle and takes the estimator up from its recorded rates (commands are "
+                  "compared on the recorded cycles only)")
         if s["truncated"]:
             print(f"WARNING: {s['truncated']}")
     return 0

@@ -18,6 +18,20 @@ from typing import NamedTuple
 from .kinematics import CycleKinematics, Geometry
 
 TWO_PI = 2.0 * math.pi
+PROTOCOL = 1  # the compiled module's calling convention this file speaks
+
+try:  # the same arithmetic compiled (rpmctl/_cycle.c); optional: this module is the model
+    from . import _cycle as _compiled
+except ImportError:  # not built (no C compiler at install): the Python code below runs
+    _compiled = None
+if _compiled is not None and getattr(_compiled, "PROTOCOL", None) != PROTOCOL:
+    # an in-place build older than this file (an editable install after a pull): not used
+    import logging
+
+    logging.getLogger(__name__).warning("%s speaks protocol %s, not %d: the Python estimator and controller run "
+                                        "(rebuild: pip install -e .)", _compiled.__file__,
+                                        getattr(_compiled, "PROTOCOL", None), PROTOCOL)
+    _compiled = None
 
 
 class Estimate(NamedTuple):  # immutable; a named tuple is built 3x faster than a frozen dataclass
@@ -31,20 +45,52 @@ class Estimate(NamedTuple):  # immutable; a named tuple is built 3x faster than 
 
 
 class Estimator:
-    def __init__(self, geometry: Geometry, period_s: float, filter_hz: float):
-        self.kin = CycleKinematics(geometry)
+    """``kin``: the forward kinematics and closure of the last reading (the loop's closure check
+    reuses the elbow points of the reading update() just took)."""
+
+    def __init__(self, geometry: Geometry, period_s: float, filter_hz: float, compiled: bool = True):
+        self.geometry = geometry
         self.period = period_s
         self.tau = 0.0 if filter_hz <= 0 else 1.0 / (TWO_PI * filter_hz)
         self.alpha = period_s / (period_s + self.tau)  # at the nominal period
         self._prev = None
         self._w = (0.0, 0.0, 0.0)  # the filtered joint rates (rad/s), replaced whole each update
+        self.use_compiled(compiled)
+
+    @property
+    def compiled(self) -> bool:
+        return self._c_update is not None
+
+    def use_compiled(self, flag: bool) -> None:
+        """Run rpmctl/_cycle.c (when built) or this module's Python code: the same doubles."""
+        py = CycleKinematics(self.geometry)
+        if flag and _compiled is not None:
+            self.kin = _compiled.Kin(py.ax, py.ay, py.la, py.lb2, py.bias, Estimate)
+            self._c_update = self.kin.update
+        else:
+            self.kin = py
+            self._c_update = None
 
     def reset(self) -> None:
         self._prev = None
         self._w = (0.0, 0.0, 0.0)
 
+    def resume(self, qd) -> None:
+        """Take up at a reading whose predecessor is unknown, with the rates ``qd`` the estimator
+        had after it (replay across cycles a log lacks): the next update() returns those rates
+        for that reading, as the live estimator did, and filters on from there."""
+        self._prev = None
+        self._w = (float(qd[0]), float(qd[1]), float(qd[2]))
+
     def update(self, q, dt: float | None = None) -> Estimate:
-        """``dt``: the time since the previous reading was sampled (default: the period)."""
+        """``dt``: the time since the previous reading was sampled (default: the period).
+        A reading that raises (a division by zero, a NaN angle's turn) changes no state."""
+        c = self._c_update
+        if c is not None:
+            e = c(q, self._prev, self._w, dt, self.period, self.alpha, self.tau)
+            self._w = e[6]
+            self._prev = q
+            return e
         q0, q1, q2 = q
         x, y, S, margin = self.kin.forward_jacobian(q0, q1, q2)
         w0, w1, w2 = self._w
@@ -66,10 +112,9 @@ class Estimator:
             w0 += a * (d0 * inv_h - w0)
             w1 += a * (d1 * inv_h - w1)
             w2 += a * (d2 * inv_h - w2)
-            self._w = qd = (w0, w1, w2)
+            qd = (w0, w1, w2)
         else:
             qd = self._w
-        self._prev = q
         # CycleKinematics.velocity written out (the same operations): S^+ thdot, 2x2 normal equations
         s00, s01, s10, s11, s20, s21 = S
         m00 = s00 * s00 + s10 * s10 + s20 * s20
@@ -78,6 +123,8 @@ class Estimator:
         b0 = s00 * w0 + s10 * w1 + s20 * w2
         b1 = s01 * w0 + s11 * w1 + s21 * w2
         idet = 1.0 / (m00 * m11 - m01 * m01)
+        self._w = qd
+        self._prev = q
         return Estimate(x, y, (m11 * b0 - m01 * b1) * idet, (m00 * b1 - m01 * b0) * idet, S, margin, qd)
 
 
@@ -92,12 +139,25 @@ class ControlOutput(NamedTuple):
 
 
 class TaskPD:
-    def __init__(self, kp, kv, torque_limit):
+    def __init__(self, kp, kv, torque_limit, compiled: bool = True):
         self.kpx, self.kpy = float(kp[0]), float(kp[1])
         self.kvx, self.kvy = float(kv[0]), float(kv[1])
         self.limit = tuple(float(v) for v in torque_limit)
+        self._gains = (self.kpx, self.kpy, self.kvx, self.kvy) + self.limit
+        self.use_compiled(compiled)
+
+    @property
+    def compiled(self) -> bool:
+        return self._c_pd is not None
+
+    def use_compiled(self, flag: bool) -> None:
+        """Run rpmctl/_cycle.c (when built) or this module's Python code: the same doubles."""
+        self._c_pd = _compiled.pd if flag and _compiled is not None else None
 
     def compute(self, est: Estimate, rx, ry, rvx, rvy) -> ControlOutput:
+        c = self._c_pd
+        if c is not None:
+            return c(est, rx, ry, rvx, rvy, self._gains, ControlOutput)
         ex, ey = rx - est.x, ry - est.y
         fx = self.kpx * ex + self.kvx * (rvx - est.vx)
         fy = self.kpy * ey + self.kvy * (rvy - est.vy)

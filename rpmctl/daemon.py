@@ -773,7 +773,7 @@ class Daemon:
         try:
             result = target(job, req)
         except (ConfigError, PlanningError) as err:
-            result = {"ok": False, "event": "rejected", "error": f"{job.kind}: {err}"}
+            result = {"ok": False, "event": "rejected", "error": f"{job.kind}: {err}", "field": err.field}
         except Exception as err:
             log.exception("job %d (%s) failed", job.id, job.kind)
             result = {"ok": False, "event": "done", "error": f"{job.kind}: {err}", "outcome": f"faulted ({err})"}

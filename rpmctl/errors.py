@@ -19,7 +19,14 @@ class ConfigError(RpmctlError):
 
 
 class PlanningError(RpmctlError):
-    """A trajectory that fails the checks before motion (reach, singularity, limits)."""
+    """A trajectory that fails the checks before motion (reach, singularity, limits).
+
+    ``field``: the key that bounds what failed, the profile's limit (``limits.max_velocity_m_s``)
+    or the trajectory's own key (``path``, ``motion.max_jerk_m_s3``): ``--json`` errors carry it."""
+
+    def __init__(self, message: str, field: str | None = None):
+        self.field = field
+        super().__init__(message)
 
 
 class SafetyFault(RpmctlError):

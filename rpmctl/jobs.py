@@ -1218,7 +1218,7 @@ def check_identifiable(engine: Engine, recorder: Optional[Recorder], traj: Traje
     if not cond <= REFUSED_CONDITION:
         raise PlanningError(f"calibration path {traj.name}: its {len(targets)} stations cannot identify the 12 "
                             f"parameters (condition number {cond:.3g} at the nominal geometry; allowed <= "
-                            f"{REFUSED_CONDITION:g}): spread the stations over the workspace (the grid path: ~160)")
+                            f"{REFUSED_CONDITION:g}): spread the stations over the workspace (the grid path: ~160)", "path")
     if cond > MAX_PLANNED_CONDITION and recorder is not None:
         msg = (f"calibration path {traj.name}: condition number {cond:.3g} at the nominal geometry (trusted <= "
                f"{MAX_PLANNED_CONDITION:g}): the result will be marked not trusted; the grid path gives ~160")

@@ -61,13 +61,13 @@ _JS_FIELDS = operator.itemgetter("t", "q1", "q2", "q3", "torque_actual1", "torqu
 _FRESH = tuple((bool(f & 1), bool(f & 2), bool(f & 4)) for f in range(8))
 
 
-def _states(lg: LogFile) -> list[JointState]:
+def _states(rows: list[dict], path) -> list[JointState]:
     out = []
     append = out.append
     no = (NAN, NAN, NAN)
     fields = _JS_FIELDS
     try:
-        for d in lg.decoded("/joint_state"):
+        for d in rows:
             t, q1, q2, q3, t1, t2, t3, c1, c2, c3, s1, s2, s3, f = fields(d)  # one C call for the 14 keys
             st = d.get("sample_time")  # the estimator's clock (logs before it was recorded: the cycle's t)
             append(JointState(
@@ -75,7 +75,21 @@ def _states(lg: LogFile) -> list[JointState]:
                 no if t1 is None else (t1, NAN if t2 is None else t2, NAN if t3 is None else t3),
                 (c1, c2, c3), (s1, s2, s3), _FRESH[f & 7], (), t if st is None else st))
     except (KeyError, TypeError) as err:
-        raise LogError(f"{lg.path}: a /joint_state message lacks a field ({err})") from None
+        raise LogError(f"{path}: a /joint_state message lacks a field ({err})") from None
+    return out
+
+
+def _gaps(states: list[JointState], cycle_at: dict[float, int]) -> dict[int, int]:
+    """State index -> how many cycles the log lacks just before it: the loop's own cycle
+    count (/loop) jumps by more than one there, the recorder having dropped whole cycles (a
+    late cycle of the live loop is one cycle late, not a jump of the count)."""
+    out = {}
+    prev = None
+    for k, s in enumerate(states):
+        c = cycle_at.get(s.t)
+        if c is not None and prev is not None and c - prev > 1:
+            out[k] = c - prev - 1
+        prev = c
     return out
 
 
@@ -173,15 +187,20 @@ def _phases_from(lg: LogFile, n: int) -> list[_Phase]:
     return out or [_Phase("phase0", False)]
 
 
-def _requests(lg: LogFile, index: dict[int, int]) -> dict[int, list[tuple[str, str]]]:
-    """Cycle index -> the requests the live run made at that cycle (from its events)."""
+def _requests(lg: LogFile, index: dict[int, int], lost: Optional[list[tuple[int, int, int]]] = None
+              ) -> dict[int, list[tuple[str, str]]]:
+    """Cycle index -> the requests the live run made at that cycle (from its events).  An
+    event of a cycle the log lacks (``lost``: (from ns, to ns, the next cycle's index) of each
+    gap) is made at the first cycle after the gap."""
     start = lg.start_ns
     out: dict[int, list] = {}
     for m in lg.messages("/events"):
         ns = m["timestamp"]["sec"] * 1_000_000_000 + m["timestamp"]["nsec"] - start
         k = index.get(ns)
         if k is None:
-            continue
+            k = next((nxt for a, b, nxt in lost or () if a < ns < b), None)
+            if k is None:
+                continue
         msg = m["message"]
         for prefix, kind in (("enabling the drives", "enable"), ("tracking ", "track"), ("ramped stop: ", "stop"),
                              ("fault reset", "reset"), ("FAULT ", "fault")):
@@ -228,9 +247,12 @@ def _resume(loop: ControlLoop, hw: "RecordedDrives", js0: JointState, ref0: dict
         hw.primed = None
 
 
-def _run(loop: ControlLoop, states, requests, refs, *, missed_cycles, phases, commands):
+def _run(loop: ControlLoop, states, requests, refs, *, missed_cycles, phases, commands, resume=None):
     """Cycle the loop over the recorded states, making the live run's requests at their cycles;
-    ``commands`` gets each cycle's ControlOutput by the cycle's time."""
+    ``commands`` gets each cycle's ControlOutput by the cycle's time.  ``resume``: state index
+    -> the estimator's recorded joint rates there, for the first cycle after a gap in the log
+    (the estimator takes up there as the live one was, rather than filter across the gap)."""
+    resume = resume or {}
     n = len(states)
     diverged: list[str] = []
     recorded_faults = []
@@ -277,6 +299,8 @@ def _run(loop: ControlLoop, states, requests, refs, *, missed_cycles, phases, co
             # live.  (A fault from the readings, a drive's statusword say, the loop finds itself.)
             reason, _, detail = post_fault.partition(": ")
             loop.external_fault(now, reason, f"replayed from the log: {detail}")
+        if k in resume:
+            loop.est.resume(resume[k])
         m = missed_cycles.get(now, prev_missed)
         loop.step(now, 0.0, max(0, m - prev_missed))
         prev_missed = m
@@ -292,13 +316,19 @@ def replay(path, profile: Optional[C.RobotProfile] = None) -> ReplayResult:
     t_start = time.perf_counter()
     lg = LogFile(Path(path), need=NEED, topics=NEED + ("/loop",))
     prof = profile or profile_from_log(lg)
-    states = _states(lg)
+    js_rows = lg.decoded("/joint_state")
+    states = _states(js_rows, lg.path)
     n = len(states)
     refs = {d["t"]: d for d in lg.decoded("/reference")}
     cmds = {d["t"]: d for d in lg.decoded("/command")}
-    missed_cum = {d["t"]: d["missed"] for d in lg.decoded("/loop")}
+    loop_rows = lg.decoded("/loop")
+    missed_cum = {d["t"]: d["missed"] for d in loop_rows}
+    gaps = _gaps(states, {d["t"]: d["cycle"] for d in loop_rows if "cycle" in d})
+    resume = {k: (js_rows[k].get("qd1"), js_rows[k].get("qd2"), js_rows[k].get("qd3")) for k in gaps}
+    resume = {k: qd for k, qd in resume.items() if None not in qd}
     index = {round(s.t * 1e9): k for k, s in enumerate(states)}
-    requests = _requests(lg, index)
+    lost = [(round(states[k - 1].t * 1e9), round(states[k].t * 1e9), k) for k in gaps]
+    requests = _requests(lg, index, lost)
     n_phases = 1 + max((int(r["phase"]) for r in refs.values()), default=0)
     phases = _phases_from(lg, n_phases)
     hw = RecordedDrives(states)
@@ -314,7 +344,7 @@ def replay(path, profile: Optional[C.RobotProfile] = None) -> ReplayResult:
     try:
         why = _resume(loop, hw, states[0], first) if began_holding else None
         diverged, recorded_faults = _run(loop, states, requests, refs, missed_cycles=missed_cum, phases=phases,
-                                         commands=cap.commands)
+                                         commands=cap.commands, resume=resume)
         if why is not None:
             diverged.insert(0, f"the log begins with the loop holding, and replay could not hold first: {why}")
     finally:
@@ -336,6 +366,9 @@ def replay(path, profile: Optional[C.RobotProfile] = None) -> ReplayResult:
     missing = sorted(set(cmds) - set(cap.commands))
     if missing:
         diverged.append(f"{len(missing)} recorded commands not recomputed (first at t = {missing[0]:.6f} s)")
+    if diverged and gaps:
+        diverged.append(f"the log lacks {sum(gaps.values())} cycles in {len(gaps)} gaps: what the live loop did in "
+                        "them (an enable or a stop completing) is not in the log, and replay cannot follow it there")
     tr = loop.tracking
     duration = (states[-1].t - states[0].t) if n > 1 else 0.0
     md = lg.metadata.get("profile", {})
@@ -362,6 +395,10 @@ def replay(path, profile: Optional[C.RobotProfile] = None) -> ReplayResult:
         # a job of the service: the drives were enabled before the log opened; replay brought the
         # loop to HOLD there on cycles before the log's first (_resume)
         "began_holding": began_holding,
+        # cycles the recorder dropped (the loop's cycle count jumps): replay steps over them and
+        # takes the estimator up after each gap from its recorded rates
+        "gaps": [{"t": round(states[k].t - states[0].t, 6), "cycles_lost": c} for k, c in sorted(gaps.items())],
+        "cycles_lost": sum(gaps.values()),
         "truncated": lg.truncated,
     }
     return ReplayResult(summary, T, rec, rep, err)

@@ -155,9 +155,9 @@ class RuckigProfile(Profile1D):
         try:
             result = otg.calculate(inp, self._traj)
         except RuntimeError as err:
-            raise PlanningError(f"ruckig rejected the profile: {str(err).strip()}") from err
+            raise PlanningError(f"ruckig rejected the profile: {str(err).strip()}", "motion") from err
         if result not in (ruckig.Result.Working, ruckig.Result.Finished):
-            raise PlanningError(f"ruckig could not plan a {length:.4f} m move: {result}")
+            raise PlanningError(f"ruckig could not plan a {length:.4f} m move: {result}", "motion")
         self.duration = float(self._traj.duration)
 
     def key_times(self) -> list[float]:
@@ -316,7 +316,7 @@ def plan_trajectory(traj: Trajectory, start, geometry=None, limits: Optional[Lim
     A ``grid`` path is computed from ``geometry`` and the workspace ``limits``."""
     if isinstance(traj.path, GridPath):
         if geometry is None or limits is None or traj.samples is None:
-            raise PlanningError(f"{traj.source or traj.name}: a grid path needs the profile's geometry and a samples block")
+            raise PlanningError(f"{traj.source or traj.name}: a grid path needs the profile's geometry and a samples block", "samples")
         from .calibration.paths import grid_points
 
         pts = grid_points(geometry, tuple(v * 1e-3 for v in limits.workspace_x_mm),
@@ -324,11 +324,11 @@ def plan_trajectory(traj: Trajectory, start, geometry=None, limits: Optional[Lim
                           traj.path.min_singularity_margin)
         if len(pts) < 12:
             raise PlanningError(f"{traj.source or traj.name}: only {len(pts)} grid points have a singularity margin "
-                                f">= {traj.path.min_singularity_margin}")
+                                f">= {traj.path.min_singularity_margin}", "path.min_singularity_margin")
         return plan_points(pts, traj, start, name=traj.name)
     segs = segments_of(traj.path)
     if not segs:
-        raise PlanningError(f"{traj.source or traj.name}: path has zero length")
+        raise PlanningError(f"{traj.source or traj.name}: path has zero length", "path")
     m = traj.motion
     plan = Plan(name=traj.name)
     first = segs[0].at(0.0)[0]
@@ -431,7 +431,7 @@ def check_plan(plan: Plan, geometry, limits: LimitsModel, torque_limit_nm, task_
 
     if not plan.duration <= MAX_PLAN_S:
         raise PlanningError(f"{source}: the motion would take {plan.duration:.4g} s, longer than {MAX_PLAN_S:g} s: "
-                            "check the motion limits (max_velocity_m_s, max_acceleration_m_s2) and repeats")
+                            "check the motion limits (max_velocity_m_s, max_acceleration_m_s2) and repeats", "repeats")
     t0 = plan.path_start
     t, P, V, A = plan.sample_array(dt, origin=t0)
     # and where each move's speed and acceleration peak: an acceleration ramp shorter than dt
@@ -453,8 +453,9 @@ def check_plan(plan: Plan, geometry, limits: LimitsModel, torque_limit_nm, task_
     out = np.flatnonzero((P[:, 0] < xlo) | (P[:, 0] > xhi) | (P[:, 1] < ylo) | (P[:, 1] > yhi))
     if out.size:
         k = out[0]
+        axis = "x" if P[k, 0] < xlo or P[k, 0] > xhi else "y"
         raise PlanningError(f"{where(k)}: outside the workspace limits.workspace_x_mm {list(limits.workspace_x_mm)}, "
-                            f"workspace_y_mm {list(limits.workspace_y_mm)}")
+                            f"workspace_y_mm {list(limits.workspace_y_mm)}", f"limits.workspace_{axis}_mm")
     q = K.inverse(geometry, P, check=False)
     bad = np.flatnonzero(~np.all(np.isfinite(q), axis=-1))
     if bad.size:
@@ -462,33 +463,38 @@ def check_plan(plan: Plan, geometry, limits: LimitsModel, torque_limit_nm, task_
         try:
             K.inverse(geometry, P[k])
         except K.UnreachableError as err:
-            raise PlanningError(f"{where(k)}: unreachable: {err}") from None
+            raise PlanningError(f"{where(k)}: unreachable: {err}", "path") from None
     cond = K.conditioning(geometry, P, q)
     k = int(np.argmin(cond.margin))
     if cond.margin[k] < limits.min_singularity_margin:
         raise PlanningError(f"{where(k)}: singularity margin {cond.margin[k]:.3f} below "
-                            f"limits.min_singularity_margin = {limits.min_singularity_margin}")
+                            f"limits.min_singularity_margin = {limits.min_singularity_margin}",
+                            "limits.min_singularity_margin")
     speed = np.hypot(V[:, 0], V[:, 1])
     k = int(np.argmax(speed))
     if speed[k] > limits.max_velocity_m_s * (1 + 1e-9):
-        raise PlanningError(f"{where(k)}: speed {speed[k]:.3f} m/s exceeds limits.max_velocity_m_s = {limits.max_velocity_m_s}")
+        raise PlanningError(f"{where(k)}: speed {speed[k]:.3f} m/s exceeds limits.max_velocity_m_s = {limits.max_velocity_m_s}",
+                            "limits.max_velocity_m_s")
     acc = np.hypot(A[:, 0], A[:, 1])
     k = int(np.argmax(acc))
     if acc[k] > limits.max_acceleration_m_s2 * (1 + 1e-9):
         raise PlanningError(f"{where(k)}: acceleration {acc[k]:.2f} m/s^2 exceeds "
-                            f"limits.max_acceleration_m_s2 = {limits.max_acceleration_m_s2}")
+                            f"limits.max_acceleration_m_s2 = {limits.max_acceleration_m_s2}",
+                            "limits.max_acceleration_m_s2")
     S = K.jacobian(geometry, P, q)
     w = np.abs(np.einsum("nij,nj->ni", S, V))
     k, j = np.unravel_index(int(np.argmax(w)), w.shape)
     if w[k, j] > limits.max_joint_velocity_rad_s:
         raise PlanningError(f"{where(k)}: joint {j + 1} speed {w[k, j]:.2f} rad/s exceeds "
-                            f"limits.max_joint_velocity_rad_s = {limits.max_joint_velocity_rad_s}")
+                            f"limits.max_joint_velocity_rad_s = {limits.max_joint_velocity_rad_s}",
+                            "limits.max_joint_velocity_rad_s")
     tau = np.abs(np.einsum("nij,nj->ni", K.torque_map(S), task_mass_kg * A))
     lim = np.asarray(torque_limit_nm, float)
     ratio = tau / lim
     k, j = np.unravel_index(int(np.argmax(ratio)), ratio.shape)
     if ratio[k, j] > 0.8:
         raise PlanningError(f"{where(k)}: joint {j + 1} needs about {tau[k, j]:.1f} N*m to accelerate "
-                            f"{task_mass_kg} kg at {acc[k]:.2f} m/s^2: over 80% of control.torque_limit_nm = {lim[j]}")
+                            f"{task_mass_kg} kg at {acc[k]:.2f} m/s^2: over 80% of control.torque_limit_nm = {lim[j]}",
+                            f"control.torque_limit_nm[{j}]")
     return PlanCheck(plan.duration, float(speed.max()), float(acc.max()), float(w.max()), float(cond.margin.min()),
                      float(tau.max()))

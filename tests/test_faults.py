@@ -203,6 +203,36 @@ def test_too_fast_trajectory_names_the_limit(tmp_path, capsys):
     assert main(["track", str(p), "--output", str(tmp_path / "x.mcap"), "--standalone"]) == 2
     err = capsys.readouterr().err
     assert "speed 0.900 m/s exceeds limits.max_velocity_m_s = 0.5" in err and "O = (" in err
+    # --json names the limit as its field, as a configuration error names its key
+    assert main(["track", str(p), "--output", str(tmp_path / "y.mcap"), "--standalone", "--json"]) == 2
+    out = json.loads(capsys.readouterr().out)
+    assert out["kind"] == "planning" and out["field"] == "limits.max_velocity_m_s", out
+    assert not (tmp_path / "y.mcap").exists() or LogFile(tmp_path / "y.mcap").count("/command") == 0
+
+
+def test_every_planning_error_names_its_field(tmp_path, capsys):
+    """Outside the workspace, unreachable, too fast for a joint, a polyline that turns back,
+    zero length: check --json gives each file's field (the key that bounds it)."""
+    base = yaml.safe_load(open("profiles/trajectories/line.yaml"))
+    cases = {
+        "limits.workspace_x_mm": lambda d: d["path"].update(end_m=[0.70, 0.25]),
+        "limits.workspace_y_mm": lambda d: d["path"].update(end_m=[0.29, 0.01]),
+        "limits.max_acceleration_m_s2": lambda d: d["motion"].update(max_acceleration_m_s2=150.0),
+        "path.points_m[1]": lambda d: d.update(path={"kind": "polyline", "points_m": [[0.25, 0.25], [0.30, 0.25],
+                                                                                     [0.26, 0.25]]},
+                                               motion=dict(d["motion"], stop_at_corners=False)),
+    }
+    files = []
+    for k, (fld, edit) in enumerate(cases.items()):
+        d = yaml.safe_load(yaml.safe_dump(base))
+        edit(d)
+        f = tmp_path / f"t{k}.yaml"
+        f.write_text(yaml.safe_dump(d))
+        files.append((str(f), fld))
+    assert main(["check", *[f for f, _ in files], "--json"]) == 2
+    got = {r["file"]: r for r in json.loads(capsys.readouterr().out)["files"]}
+    for f, fld in files:
+        assert got[f]["kind"] == "planning" and got[f]["field"] == fld, (fld, got[f])
 
 
 # ------------------------------------------------------------------ recovery

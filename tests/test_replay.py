@@ -171,3 +171,58 @@ def test_replay_of_a_run_its_control_check_faulted_ends_in_that_fault(tmp_path):
     assert s["identical"] and not s["diverged"], s
     assert [f.split(":")[0] for f in s["replayed_faults"]] == ["FAULT following_error"], s["replayed_faults"]
     assert s["tracking_cycles"] == res.summary["path_cycles"] > 200, (s["tracking_cycles"], res.summary["path_cycles"])
+
+
+def _without_cycles(src: Path, dst: Path, windows) -> None:
+    """``src`` as a recorder that dropped whole cycles would have left it: every message of the
+    cycles in ``windows`` ((from, to) s after the log's start_ns) gone but the events."""
+    from mcap.reader import make_reader
+
+    start = LogFile(src).start_ns
+
+    with open(src, "rb") as f, open(dst, "wb") as g:
+        r = make_reader(f)
+        h = r.get_header()
+        w = Writer(g)
+        w.start(profile=h.profile, library=h.library)
+        summ = r.get_summary()
+        sch = {sid: w.register_schema(s.name, s.encoding, s.data) for sid, s in summ.schemas.items()}
+        chan = {cid: w.register_channel(c.topic, c.message_encoding, sch.get(c.schema_id, 0), c.metadata)
+                for cid, c in summ.channels.items()}
+        for m in r.iter_metadata():
+            w.add_metadata(m.name, m.metadata)
+        for a in r.iter_attachments():
+            w.add_attachment(a.log_time, a.create_time, a.name, a.media_type, a.data)
+        for _, ch, msg in r.iter_messages(log_time_order=False):
+            rel = (msg.log_time - start) / 1e9
+            if ch.topic != "/events" and any(a <= rel < b for a, b in windows):
+                continue
+            w.add_message(chan[ch.id], msg.log_time, msg.data, msg.publish_time, msg.sequence)
+        w.finish()
+
+
+def test_replay_steps_over_cycles_the_recorder_dropped_and_stays_identical(tmp_path, capsys):
+    """A log the recorder dropped whole cycles from (its queue overflowed): the cycle with the
+    plan's start, and cycles on the path.  Replay names each gap, makes the live run's requests
+    of a lost cycle at the next one, and takes the estimator up after a gap from its recorded
+    joint rates: every command it can compare is the recorded one.  (Before: it filtered
+    across the gap, made the track request nowhere and faulted on a following error.)"""
+    lg = LogFile(DATA / "line.mcap")
+    ev = {m["message"].split(" ")[0]: (m["timestamp"]["sec"] * 10**9 + m["timestamp"]["nsec"] - lg.start_ns) / 1e9
+          for m in lg.messages("/events")}
+    t_track = ev["tracking"]
+    full = replay(DATA / "line.mcap").summary
+    period = 1.0 / C.load_profile(DATA / "profile-250hz.yaml").control.rate_hz
+    path_t = t_track + 0.5 * full["duration_s"]
+    assert ev["enabled,"] < t_track - 0.5 * period  # the gap holds the request, not the enable's end
+    windows = [(t_track - 0.5 * period, t_track + 3.5 * period), (path_t, path_t + 10 * period)]
+    _without_cycles(DATA / "line.mcap", tmp_path / "gaps.mcap", windows)
+    s = replay(tmp_path / "gaps.mcap").summary
+    assert [g["cycles_lost"] for g in s["gaps"]] == [4, 10] and s["cycles_lost"] == 14, s["gaps"]
+    assert s["identical"] and s["max_abs_diff_nm"] == [0.0, 0.0, 0.0] and not s["diverged"], s
+    assert not s["replayed_faults"] and s["final_mode"] == full["final_mode"]
+    assert s["cycles"] == full["cycles"] - 14 and s["commands_compared"] < full["commands_compared"]
+    assert full["tracking_cycles"] - 10 <= s["tracking_cycles"] < full["tracking_cycles"], (s, full)
+    assert main(["replay", str(tmp_path / "gaps.mcap")]) == 0
+    out = capsys.readouterr().out
+    assert "(identical)" in out and "the log lacks 14 cycles in 2 gaps" in out, out
