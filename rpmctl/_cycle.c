@@ -11,6 +11,11 @@
  * documented form; this file is only its faster form, and the Python runs when it is not
  * built (no C compiler at install).
  *
+ * For Python floats (what the loop passes: the HAL's readings and replay's are floats): a numpy
+ * scalar comes back as a float here and as a numpy scalar from the Python code, an int beyond
+ * 2**53 is rounded to a double here before it is subtracted, and numpy's division by zero
+ * gives inf there where this raises.
+ *
  * Kin(ax, ay, la, lb2, bias, estimate_type)        the five 3-tuples of CycleKinematics
  *   .forward_jacobian(q0, q1, q2) -> (x, y, S, margin)
  *   .closure(q0, q1, q2, x, y) -> (r1, r2, r3)
@@ -170,22 +175,29 @@ static PyObject *tuple_of(Py_ssize_t n, const double *v)
     return t;
 }
 
-/* an instance of a tuple subclass (a NamedTuple) from its items, as tuple.__new__ builds it;
- * steals the references in items (all of them, also on failure) */
+/* an instance of a tuple subclass (a NamedTuple) from its items: tuple.__new__(type, items),
+ * as the NamedTuple's own __new__ makes it (whatever a tuple holds besides its items in this
+ * Python version, a cached hash say, is set up by tuple's own constructor); steals the
+ * references in items (all of them, also on failure) */
 static PyObject *named(PyObject *type, Py_ssize_t n, PyObject **items)
 {
-    PyTypeObject *tp = (PyTypeObject *)type;
     PyObject *t = NULL;
     for (Py_ssize_t i = 0; i < n; i++) {
         if (items[i] == NULL)
             goto fail;
     }
-    t = tp->tp_alloc(tp, n);
+    t = PyTuple_New(n);
     if (t == NULL)
         goto fail;
     for (Py_ssize_t i = 0; i < n; i++)
         PyTuple_SET_ITEM(t, i, items[i]);
-    return t;
+    PyObject *args = PyTuple_Pack(1, t);
+    Py_DECREF(t);
+    if (args == NULL)
+        return NULL;
+    PyObject *r = PyTuple_Type.tp_new((PyTypeObject *)type, args, NULL);
+    Py_DECREF(args);
+    return r;
 fail:
     for (Py_ssize_t i = 0; i < n; i++)
         Py_XDECREF(items[i]);
@@ -593,8 +605,12 @@ PyMODINIT_FUNC PyInit__cycle(void)
     if (m == NULL)
         return NULL;
     Py_INCREF(&KinType);
-    if (PyModule_AddObject(m, "Kin", (PyObject *)&KinType) < 0 || PyModule_AddIntConstant(m, "PROTOCOL", PROTOCOL) < 0) {
+    if (PyModule_AddObject(m, "Kin", (PyObject *)&KinType) < 0) { /* (steals the reference on success only) */
         Py_DECREF(&KinType);
+        Py_DECREF(m);
+        return NULL;
+    }
+    if (PyModule_AddIntConstant(m, "PROTOCOL", PROTOCOL) < 0) {
         Py_DECREF(m);
         return NULL;
     }

@@ -25,7 +25,7 @@ from __future__ import annotations
 import bisect
 import math
 from dataclasses import dataclass
-from typing import Sequence
+from typing import Optional, Sequence
 
 import numpy as np
 import ruckig
@@ -193,10 +193,14 @@ class BlendedPlan:
 
 
 def blend_polyline(points: Sequence, *, tolerance_m: float, vmax: float, amax: float, jmax: float,
-                   source: str = "trajectory") -> BlendedPlan:
-    """The blended path through ``points`` (m) and its jerk-limited profile."""
-    pts = [tuple(map(float, p)) for p in points]
-    pts = [p for k, p in enumerate(pts) if k == 0 or math.dist(p, pts[k - 1]) > 1e-9]
+                   source: str = "trajectory", labels: Optional[Sequence[int]] = None) -> BlendedPlan:
+    """The blended path through ``points`` (m) and its jerk-limited profile.  ``labels``: each
+    point's index in the trajectory's ``path.points_m`` (errors name that one)."""
+    raw = [tuple(map(float, p)) for p in points]
+    labels = list(range(len(raw))) if labels is None else list(labels)
+    keep = [k for k in range(len(raw)) if k == 0 or math.dist(raw[k], raw[k - 1]) > 1e-9]
+    pts = [raw[k] for k in keep]
+    labels = [labels[k] for k in keep]
     if len(pts) < 2:
         raise PlanningError(f"{source}: a polyline needs two distinct points", "path.points_m")
     if tolerance_m <= 0:
@@ -212,9 +216,9 @@ def blend_polyline(points: Sequence, *, tolerance_m: float, vmax: float, amax: f
         if cos_t > 1 - 1e-12:
             continue  # collinear: no corner
         if cos_t < -1 + 1e-6:
-            raise PlanningError(f"{source}: the path reverses at point {k} ({pts[k][0]:.4f}, {pts[k][1]:.4f}) m: "
-                                "a blend cannot turn back; stop there (stop_at_corners: true) or split the path",
-                                f"path.points_m[{k}]")
+            raise PlanningError(f"{source}: the path reverses at point {labels[k]} ({pts[k][0]:.4f}, "
+                                f"{pts[k][1]:.4f}) m: a blend cannot turn back; stop there (stop_at_corners: true) or "
+                                "split the path", f"path.points_m[{labels[k]}]")
         lam, dev1 = _shape(math.acos(cos_t), u_in, u_out)
         share_in = lengths[k - 1] * (0.5 if k - 1 > 0 else 0.9)
         share_out = lengths[k] * (0.5 if k < n - 2 else 0.9)

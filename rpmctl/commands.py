@@ -760,10 +760,13 @@ def cmd_replay(args) -> int:
             print(f"WARNING: the replay diverged: {d}")
         if s.get("gaps"):
             g = s["gaps"]
-            print(f"WARNING: the log lacks {s['cycles_lost']} cycles in {len(g)} gaps (the recorder dropped them), the "
-                  f"first {g[0]['cycles_lost']} before t = {g[0]['t']:.3f} s: replay steps over them, makes their "
-                  "requests at the next cycle and takes the estimator up from its recorded rates (commands are "
-                  "compared on the recorded cycles only)")
+            rec = sum(x["cycles_lost"] for x in g if x["by"] == "recorder")
+            why = ("the recorder dropped them" if rec == s["cycles_lost"] else
+                   "the loop recorded nothing in them" if not rec else f"the recorder dropped {rec} of them")
+            print(f"WARNING: the log lacks {s['cycles_lost']} cycles in {len(g)} gaps ({why}), the first "
+                  f"{g[0]['cycles_lost']} before t = {g[0]['t']:.3f} s: replay steps over them and makes their "
+                  "requests at the next cycle; after the recorder's gaps the estimator takes up from its recorded "
+                  "rates (commands are compared on the recorded cycles only)")
         if s["truncated"]:
             print(f"WARNING: {s['truncated']}")
     return 0

@@ -79,17 +79,28 @@ def _states(rows: list[dict], path) -> list[JointState]:
     return out
 
 
-def _gaps(states: list[JointState], cycle_at: dict[float, int]) -> dict[int, int]:
-    """State index -> how many cycles the log lacks just before it: the loop's own cycle
-    count (/loop) jumps by more than one there, the recorder having dropped whole cycles (a
-    late cycle of the live loop is one cycle late, not a jump of the count)."""
+def _gaps(states: list[JointState], loop_at: dict[float, dict], leading: bool) -> dict[int, tuple[int, bool]]:
+    """State index -> (how many cycles the log lacks just before it, whether the recorder
+    dropped them).  The loop's own cycle count (/loop ``cycle``) jumps by more than one there
+    (a late cycle of the live loop is one cycle late, not a jump of the count).  The
+    recorder's drop count (/loop ``dropped``, cumulative) rose across it: the recorder
+    dropped those cycles (its queue overflowed); it did not: the loop recorded nothing there
+    (a read that failed, a step that raised).  ``leading``: a log that begins at the loop's
+    first cycles (a standalone run): its first recorded cycle after a drop is a gap too."""
     out = {}
-    prev = None
+    prev_c = prev_d = None
     for k, s in enumerate(states):
-        c = cycle_at.get(s.t)
-        if c is not None and prev is not None and c - prev > 1:
-            out[k] = c - prev - 1
-        prev = c
+        row = loop_at.get(s.t)
+        c = row.get("cycle") if row is not None else None
+        if c is None:
+            continue
+        d = row.get("dropped") or 0
+        if prev_c is None:
+            if leading and c > 1 and d > 0:
+                out[k] = (c - 1, True)
+        elif c - prev_c > 1:
+            out[k] = (c - prev_c - 1, d > prev_d)
+        prev_c, prev_d = c, d
     return out
 
 
@@ -209,6 +220,17 @@ def _requests(lg: LogFile, index: dict[int, int], lost: Optional[list[tuple[int,
     return out
 
 
+def _events_after(lg: LogFile, ns_last: int) -> list[tuple[float, str]]:
+    """The events the loop recorded after the log's last recorded cycle: (t, message)."""
+    start = lg.start_ns
+    out = []
+    for m in lg.messages("/events"):
+        ns = m["timestamp"]["sec"] * 1_000_000_000 + m["timestamp"]["nsec"] - start
+        if ns > ns_last and m.get("name", "rpmctl") == "rpmctl":
+            out.append((ns / 1e9, m["message"]))
+    return out
+
+
 # cycles before a service job's log, on its first reading: a pose and a warm filter (as the
 # live enable waits for), the enable, then HOLD
 _RESUME_CYCLES = 40
@@ -299,8 +321,10 @@ def _run(loop: ControlLoop, states, requests, refs, *, missed_cycles, phases, co
             # live.  (A fault from the readings, a drive's statusword say, the loop finds itself.)
             reason, _, detail = post_fault.partition(": ")
             loop.external_fault(now, reason, f"replayed from the log: {detail}")
-        if k in resume:
-            loop.est.resume(resume[k])
+        if k in resume:  # the first cycle after a gap (the recorder's: the estimator's rates are recorded)
+            if resume[k] is not None:
+                loop.est.resume(resume[k])
+            loop._last_done = None  # the live loop cycled through the gap: no stall to find in it
         m = missed_cycles.get(now, prev_missed)
         loop.step(now, 0.0, max(0, m - prev_missed))
         prev_missed = m
@@ -323,12 +347,19 @@ def replay(path, profile: Optional[C.RobotProfile] = None) -> ReplayResult:
     cmds = {d["t"]: d for d in lg.decoded("/command")}
     loop_rows = lg.decoded("/loop")
     missed_cum = {d["t"]: d["missed"] for d in loop_rows}
-    gaps = _gaps(states, {d["t"]: d["cycle"] for d in loop_rows if "cycle" in d})
-    resume = {k: (js_rows[k].get("qd1"), js_rows[k].get("qd2"), js_rows[k].get("qd3")) for k in gaps}
-    resume = {k: qd for k, qd in resume.items() if None not in qd}
+    first = refs.get(states[0].t) if states else None
+    began_holding = first is not None and first["mode"] == Mode.HOLD
+    gaps = _gaps(states, {d["t"]: d for d in loop_rows}, leading=not began_holding)
+    # after the recorder's gaps the estimator takes up from its recorded rates; after cycles the
+    # loop itself recorded nothing in (a failed read: no estimate either) it filters on as live did
+    resume = {}
+    for k, (_, dropped) in gaps.items():
+        qd = (js_rows[k].get("qd1"), js_rows[k].get("qd2"), js_rows[k].get("qd3"))
+        resume[k] = qd if dropped and None not in qd else None
     index = {round(s.t * 1e9): k for k, s in enumerate(states)}
-    lost = [(round(states[k - 1].t * 1e9), round(states[k].t * 1e9), k) for k in gaps]
+    lost = [(round(states[k - 1].t * 1e9) if k else -1, round(states[k].t * 1e9), k) for k in gaps]
     requests = _requests(lg, index, lost)
+    after_end = _events_after(lg, round(states[-1].t * 1e9)) if states else []
     n_phases = 1 + max((int(r["phase"]) for r in refs.values()), default=0)
     phases = _phases_from(lg, n_phases)
     hw = RecordedDrives(states)
@@ -339,8 +370,6 @@ def replay(path, profile: Optional[C.RobotProfile] = None) -> ReplayResult:
     loop_log = logging.getLogger("rpmctl.loop")
     level = loop_log.level
     loop_log.setLevel(logging.CRITICAL)  # the replayed faults are in the summary, not the journal
-    first = refs.get(states[0].t) if states else None
-    began_holding = first is not None and first["mode"] == Mode.HOLD
     try:
         why = _resume(loop, hw, states[0], first) if began_holding else None
         diverged, recorded_faults = _run(loop, states, requests, refs, missed_cycles=missed_cum, phases=phases,
@@ -366,9 +395,15 @@ def replay(path, profile: Optional[C.RobotProfile] = None) -> ReplayResult:
     missing = sorted(set(cmds) - set(cap.commands))
     if missing:
         diverged.append(f"{len(missing)} recorded commands not recomputed (first at t = {missing[0]:.6f} s)")
-    if diverged and gaps:
-        diverged.append(f"the log lacks {sum(gaps.values())} cycles in {len(gaps)} gaps: what the live loop did in "
-                        "them (an enable or a stop completing) is not in the log, and replay cannot follow it there")
+    if after_end:
+        t_end, msg = after_end[0]
+        diverged.append(f"the log's last cycles are missing: {len(after_end)} events after its last recorded cycle "
+                        f"(t = {states[-1].t:.6f} s), the first at t = {t_end:.6f} s: {msg!r} (the recorder dropped "
+                        "them, or the file ends early); replay ends at the last recorded cycle")
+    if diverged and gaps and not after_end:
+        diverged.append(f"the log lacks {sum(c for c, _ in gaps.values())} cycles in {len(gaps)} gaps: a lifecycle "
+                        "step the live loop completed inside one (an enable, a stop) is not in the log, and replay "
+                        "cannot follow it there")
     tr = loop.tracking
     duration = (states[-1].t - states[0].t) if n > 1 else 0.0
     md = lg.metadata.get("profile", {})
@@ -397,8 +432,9 @@ def replay(path, profile: Optional[C.RobotProfile] = None) -> ReplayResult:
         "began_holding": began_holding,
         # cycles the recorder dropped (the loop's cycle count jumps): replay steps over them and
         # takes the estimator up after each gap from its recorded rates
-        "gaps": [{"t": round(states[k].t - states[0].t, 6), "cycles_lost": c} for k, c in sorted(gaps.items())],
-        "cycles_lost": sum(gaps.values()),
+        "gaps": [{"t": states[k].t, "cycles_lost": c, "by": "recorder" if dropped else "loop"}
+                 for k, (c, dropped) in sorted(gaps.items())],
+        "cycles_lost": sum(c for c, _ in gaps.values()),
         "truncated": lg.truncated,
     }
     return ReplayResult(summary, T, rec, rep, err)

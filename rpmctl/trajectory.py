@@ -347,8 +347,14 @@ def plan_trajectory(traj: Trajectory, start, geometry=None, limits: Optional[Lim
 
             jerk = m.max_jerk_m_s3 or (limits.max_jerk_m_s3 if limits is not None else 100.0 * m.max_acceleration_m_s2)
             pts = [run[0].at(0.0)[0]] + [seg.at(seg.length)[0] for seg in run]
+            labels = None
+            if isinstance(traj.path, PolylinePath):  # each point's index in points_m (segments_of skips repeats)
+                pm = [tuple(q) for q in traj.path.points_m]
+                labels = [0] + [j + 1 for j in range(len(pm) - 1) if pm[j] != pm[j + 1]]
+                labels = labels if forward else labels[::-1]
             bp = blend_polyline(pts, tolerance_m=m.blend_tolerance_mm * 1e-3, vmax=m.max_velocity_m_s,
-                                amax=m.max_acceleration_m_s2, jmax=jerk, source=str(traj.source or traj.name))
+                                amax=m.max_acceleration_m_s2, jmax=jerk, source=str(traj.source or traj.name),
+                                labels=labels)
             plan.move(f"path{r}.blended", bp.path, bp.profile)
     plan.dwell("final", plan.end, traj.settle_s)
     return plan

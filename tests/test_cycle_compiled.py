@@ -8,7 +8,7 @@ import math
 import random
 
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from rpmctl import config as C
@@ -109,6 +109,11 @@ anything = st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.sampled_
 
 
 @settings(max_examples=400, deadline=None)
+@example(q=(math.nan, 0.5, 0.5), prev=(0.0, 0.5, 0.5), dt=None, x=0.3, y=0.25, r=(0.3, 0.25, 0.0, 0.0), w=(0, 0, 0))
+@example(q=(math.pi, -math.pi, 0.5), prev=(0.0, 0.0, 0.5), dt=-0.0, x=0.3, y=0.25, r=(0.3, 0.25, 0.0, 0.0),
+         w=(1.0, -1.0, 0.0))  # a turn of exactly +-pi (round half to even), dt -0.0 is falsy
+@example(q=(3 * math.pi, -5 * math.pi, 0.5), prev=(0.0, 0.0, 0.5), dt=0.001, x=0.3, y=0.25,
+         r=(0.3, 0.25, 0.0, 0.0), w=(0, 0, 0))  # 1.5 and -2.5 turns: half to even both ways
 @given(q=st.tuples(anything, anything, anything), prev=st.tuples(anything, anything, anything),
        dt=st.one_of(st.none(), anything), x=anything, y=anything, r=st.tuples(anything, anything, finite, finite),
        w=st.tuples(finite, finite, finite))
@@ -143,3 +148,30 @@ def test_a_raw_estimator_and_a_singular_reading_agree(prof):
     a = _outcome(pa.update, q0, None)
     assert a[0] == "raised" and a[1] is ZeroDivisionError, a
     assert _same(a, _outcome(ca.update, q0, None))
+
+
+def test_the_boundaries_of_the_filter_and_of_the_circle_test_are_the_same(prof):
+    """Exact boundaries the random inputs never hit: an interval exactly 1e-9 s off the period
+    (the nominal-period constant is taken at <=), two circles exactly tangent (h^2 = 0 is a
+    meeting, not a miss) and a point exactly on the line of centres (the branch test is < 0)."""
+    g = prof.geometry.to_geometry()
+    for compiled in (False, True):
+        assert control.Estimator(g, 1e-9, 50.0, compiled=compiled).compiled is compiled
+    pe, ce = (control.Estimator(g, 1e-9, 50.0, compiled=c) for c in (False, True))
+    q0 = _home(prof)
+    q1 = (q0[0] + 1e-6, q0[1], q0[2])
+    for e in (pe, ce):
+        e.update(q0, None)
+    assert 2e-9 - 1e-9 == 1e-9  # |h - period| exactly 1e-9: the precomputed alpha
+    a, b = pe.update(q1, 2e-9), ce.update(q1, 2e-9)
+    assert _same(a, b), (a, b)
+    assert a.qd[0] == pytest.approx(pe.alpha * 1e-6 / 2e-9), a.qd  # (not 2e-9 / (2e-9 + tau))
+    # elbows on the base joints (active links of length 0): circles of radius 1 at distance 2 meet
+    # in one point; of radius 1.5, the point (1, 0) is on the line of the centres
+    for lb, x, y, want in ((1.0, 1.0, 0.3, None), (1.5, 1.0, 0.0, None)):
+        flat = K.Geometry(base=[[0.0, 0.0], [2.0, 0.0], [1.0, 5.0]], active=[0.0] * 3, passive=[lb] * 3,
+                          bias=[0.0] * 3, mode=[1.0] * 3)
+        kp, kc = (control.Estimator(flat, 1e-3, 0.0, compiled=c).kin for c in (False, True))
+        ra, rb = kp.closure(0.0, 0.0, 0.0, x, y), kc.closure(0.0, 0.0, 0.0, x, y)
+        assert _same(ra, rb), (lb, ra, rb)
+        assert math.isfinite(ra[2]), ra  # chains 1 and 2 meet: chain 3's miss is a distance

@@ -221,6 +221,10 @@ def test_every_planning_error_names_its_field(tmp_path, capsys):
         "path.points_m[1]": lambda d: d.update(path={"kind": "polyline", "points_m": [[0.25, 0.25], [0.30, 0.25],
                                                                                      [0.26, 0.25]]},
                                                motion=dict(d["motion"], stop_at_corners=False)),
+        # repeated points: the index is the file's, not the de-duplicated list's
+        "path.points_m[2]": lambda d: d.update(path={"kind": "polyline", "points_m": [
+            [0.20, 0.22], [0.20, 0.22], [0.24, 0.22], [0.24, 0.22], [0.20, 0.22], [0.20, 0.26]]},
+            motion=dict(d["motion"], stop_at_corners=False)),
     }
     files = []
     for k, (fld, edit) in enumerate(cases.items()):

@@ -173,13 +173,14 @@ def test_replay_of_a_run_its_control_check_faulted_ends_in_that_fault(tmp_path):
     assert s["tracking_cycles"] == res.summary["path_cycles"] > 200, (s["tracking_cycles"], res.summary["path_cycles"])
 
 
-def _without_cycles(src: Path, dst: Path, windows) -> None:
+def _without_cycles(src: Path, dst: Path, windows, *, by_recorder: bool = True) -> None:
     """``src`` as a recorder that dropped whole cycles would have left it: every message of the
-    cycles in ``windows`` ((from, to) s after the log's start_ns) gone but the events."""
+    cycles in ``windows`` ((from, to) s after the log's start_ns) gone but the events, and the
+    drop count of the later /loop rows raised by the records dropped (``by_recorder``; False:
+    the count stays, as when the loop itself recorded nothing in those cycles)."""
     from mcap.reader import make_reader
 
     start = LogFile(src).start_ns
-
     with open(src, "rb") as f, open(dst, "wb") as g:
         r = make_reader(f)
         h = r.get_header()
@@ -193,36 +194,75 @@ def _without_cycles(src: Path, dst: Path, windows) -> None:
             w.add_metadata(m.name, m.metadata)
         for a in r.iter_attachments():
             w.add_attachment(a.log_time, a.create_time, a.name, a.media_type, a.data)
-        for _, ch, msg in r.iter_messages(log_time_order=False):
+        dropped = 0
+        for _, ch, msg in r.iter_messages(log_time_order=True):
             rel = (msg.log_time - start) / 1e9
             if ch.topic != "/events" and any(a <= rel < b for a, b in windows):
+                dropped += 1
                 continue
-            w.add_message(chan[ch.id], msg.log_time, msg.data, msg.publish_time, msg.sequence)
+            data = msg.data
+            if ch.topic == "/loop" and by_recorder and dropped:
+                d = json.loads(data)
+                d["dropped"] += dropped
+                data = json.dumps(d).encode()
+            w.add_message(chan[ch.id], msg.log_time, data, msg.publish_time, msg.sequence)
         w.finish()
+
+
+def _line_times():
+    lg = LogFile(DATA / "line.mcap")
+    ev = {m["message"].split(" ")[0]: (m["timestamp"]["sec"] * 10**9 + m["timestamp"]["nsec"] - lg.start_ns) / 1e9
+          for m in lg.messages("/events")}
+    period = 1.0 / C.load_profile(DATA / "profile-250hz.yaml").control.rate_hz
+    return ev, period, replay(DATA / "line.mcap").summary
 
 
 def test_replay_steps_over_cycles_the_recorder_dropped_and_stays_identical(tmp_path, capsys):
     """A log the recorder dropped whole cycles from (its queue overflowed): the cycle with the
-    plan's start, and cycles on the path.  Replay names each gap, makes the live run's requests
-    of a lost cycle at the next one, and takes the estimator up after a gap from its recorded
-    joint rates: every command it can compare is the recorded one.  (Before: it filtered
-    across the gap, made the track request nowhere and faulted on a following error.)"""
-    lg = LogFile(DATA / "line.mcap")
-    ev = {m["message"].split(" ")[0]: (m["timestamp"]["sec"] * 10**9 + m["timestamp"]["nsec"] - lg.start_ns) / 1e9
-          for m in lg.messages("/events")}
+    plan's start, cycles on the path, and a gap longer than limits.max_stall_s.  Replay names
+    each gap, makes the live run's requests of a lost cycle at the next one, takes the
+    estimator up after a gap from its recorded joint rates and finds no stall in it (the live
+    loop cycled through): every command it can compare is the recorded one.  (Before: it
+    filtered across the gap, made the track request nowhere and faulted on a following error.)"""
+    ev, period, full = _line_times()
     t_track = ev["tracking"]
-    full = replay(DATA / "line.mcap").summary
-    period = 1.0 / C.load_profile(DATA / "profile-250hz.yaml").control.rate_hz
-    path_t = t_track + 0.5 * full["duration_s"]
+    path_t = t_track + 0.4 * full["duration_s"]
     assert ev["enabled,"] < t_track - 0.5 * period  # the gap holds the request, not the enable's end
-    windows = [(t_track - 0.5 * period, t_track + 3.5 * period), (path_t, path_t + 10 * period)]
+    windows = [(t_track - 0.5 * period, t_track + 3.5 * period), (path_t, path_t + 10 * period),
+               (path_t + 0.2, path_t + 0.2 + 30 * period)]  # 120 ms > limits.max_stall_s (50 ms)
     _without_cycles(DATA / "line.mcap", tmp_path / "gaps.mcap", windows)
     s = replay(tmp_path / "gaps.mcap").summary
-    assert [g["cycles_lost"] for g in s["gaps"]] == [4, 10] and s["cycles_lost"] == 14, s["gaps"]
+    assert [(g["cycles_lost"], g["by"]) for g in s["gaps"]] == [(4, "recorder"), (10, "recorder"), (30, "recorder")]
+    assert s["cycles_lost"] == 44 and abs(s["gaps"][0]["t"] - (t_track + 3.5 * period)) < period, s["gaps"]
     assert s["identical"] and s["max_abs_diff_nm"] == [0.0, 0.0, 0.0] and not s["diverged"], s
     assert not s["replayed_faults"] and s["final_mode"] == full["final_mode"]
-    assert s["cycles"] == full["cycles"] - 14 and s["commands_compared"] < full["commands_compared"]
-    assert full["tracking_cycles"] - 10 <= s["tracking_cycles"] < full["tracking_cycles"], (s, full)
+    assert s["cycles"] == full["cycles"] - 44 and s["commands_compared"] < full["commands_compared"]
+    assert full["tracking_cycles"] - 40 <= s["tracking_cycles"] < full["tracking_cycles"], (s, full)
     assert main(["replay", str(tmp_path / "gaps.mcap")]) == 0
     out = capsys.readouterr().out
-    assert "(identical)" in out and "the log lacks 14 cycles in 2 gaps" in out, out
+    assert "(identical)" in out and "the log lacks 44 cycles in 3 gaps" in out, out
+
+
+def test_replay_names_a_gap_at_the_start_or_end_and_cycles_the_loop_did_not_record(tmp_path):
+    """The first cycles dropped: the estimator takes up at the first recorded one (identical);
+    with the enable request among them, the loop had no reading yet to enable on: a divergence
+    that says why.  The last cycles dropped: the events after them say so (not silence).  A
+    jump of the cycle count without recorder drops is the loop's own (a failed read records
+    nothing): named as such, and replay filters on across it as the live estimator did."""
+    ev, period, full = _line_times()
+    _without_cycles(DATA / "line.mcap", tmp_path / "head.mcap", [(0.0, ev["enabling"] - 2.5 * period)])
+    s = replay(tmp_path / "head.mcap").summary
+    assert [(g["cycles_lost"], g["by"]) for g in s["gaps"]] == [(3, "recorder")], s["gaps"]
+    assert s["identical"] and not s["diverged"] and s["commands_compared"] == full["commands_compared"], s
+    _without_cycles(DATA / "line.mcap", tmp_path / "head2.mcap", [(0.0, ev["enabling"] + 2.5 * period)])
+    s = replay(tmp_path / "head2.mcap").summary
+    assert not s["identical"] and any("enable refused" in d for d in s["diverged"]), s["diverged"]
+    assert "a lifecycle step the live loop completed inside one" in s["diverged"][-1], s["diverged"]
+    end = ev["disabling"] - 3 * period
+    _without_cycles(DATA / "line.mcap", tmp_path / "tail.mcap", [(end, 1e9)])
+    s = replay(tmp_path / "tail.mcap").summary
+    assert any("the log's last cycles are missing" in d and "plan paper-line finished" in d for d in s["diverged"]), s["diverged"]
+    t = ev["tracking"] + 0.3 * full["duration_s"]
+    _without_cycles(DATA / "line.mcap", tmp_path / "own.mcap", [(t, t + 5 * period)], by_recorder=False)
+    s = replay(tmp_path / "own.mcap").summary
+    assert [(g["cycles_lost"], g["by"]) for g in s["gaps"]] == [(5, "loop")], s["gaps"]
