@@ -4,7 +4,7 @@ estimator, task-space PD).
 
 Everything else is in pyproject.toml.  Both extensions are optional: without a C compiler (or
 Python's headers) the install still succeeds and the same arithmetic runs in Python
-(hal/sim/physics.py, rpmctl/control.py and rpmctl/kinematics.py), about 20 and 8 us slower per
+(hal/sim/physics.py, rpmctl/control.py and rpmctl/kinematics.py), about 20 and 7 us slower per
 cycle.  -ffp-contract=off keeps the compiled arithmetic bit for bit that of the Python code (no
 fused multiply-add); -fno-builtin-sin/-cos keeps cos and sin two libm calls, as Python makes
 them (no merging into sincos()).

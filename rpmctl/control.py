@@ -139,6 +139,9 @@ class ControlOutput(NamedTuple):
 
 
 class TaskPD:
+    """The gains and limits are fixed at construction (the compiled form takes them as one
+    tuple built here): new gains, a new TaskPD (as a profile change builds a new loop)."""
+
     def __init__(self, kp, kv, torque_limit, compiled: bool = True):
         self.kpx, self.kpy = float(kp[0]), float(kp[1])
         self.kvx, self.kvy = float(kv[0]), float(kv[1])

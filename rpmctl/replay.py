@@ -271,9 +271,12 @@ def _resume(loop: ControlLoop, hw: "RecordedDrives", js0: JointState, ref0: dict
 
 def _run(loop: ControlLoop, states, requests, refs, *, missed_cycles, phases, commands, resume=None):
     """Cycle the loop over the recorded states, making the live run's requests at their cycles;
-    ``commands`` gets each cycle's ControlOutput by the cycle's time.  ``resume``: state index
-    -> the estimator's recorded joint rates there, for the first cycle after a gap in the log
-    (the estimator takes up there as the live one was, rather than filter across the gap)."""
+    ``commands`` gets each cycle's ControlOutput by the cycle's time.  ``resume``: the state
+    index of the first cycle after each gap in the log -> the estimator's recorded joint rates
+    there after a gap of the recorder's (the estimator takes up there as the live one was,
+    rather than filter across the gap), None after cycles the loop recorded nothing in (it
+    filters on as live did); either way the loop finds no stall in the gap (the live loop
+    cycled through it)."""
     resume = resume or {}
     n = len(states)
     diverged: list[str] = []
@@ -430,8 +433,8 @@ def replay(path, profile: Optional[C.RobotProfile] = None) -> ReplayResult:
         # a job of the service: the drives were enabled before the log opened; replay brought the
         # loop to HOLD there on cycles before the log's first (_resume)
         "began_holding": began_holding,
-        # cycles the recorder dropped (the loop's cycle count jumps): replay steps over them and
-        # takes the estimator up after each gap from its recorded rates
+        # cycles the log lacks (the loop's cycle count jumps), by the recorder (its drop count rose)
+        # or the loop (it recorded nothing: a failed read); replay steps over them (see _run)
         "gaps": [{"t": states[k].t, "cycles_lost": c, "by": "recorder" if dropped else "loop"}
                  for k, (c, dropped) in sorted(gaps.items())],
         "cycles_lost": sum(c for c, _ in gaps.values()),
