@@ -191,6 +191,16 @@ class LogFile:
         for _, data in self.by_topic.get(topic, ()):
             yield loads(data)
 
+    def events(self) -> list[tuple[int, int, str, str]]:
+        """The /events messages as (ns since ``start_ns``, level, message, name), in log order."""
+        start = self.start_ns
+        out = []
+        for e in self.messages("/events"):
+            ts = e.get("timestamp", {})
+            out.append((ts.get("sec", 0) * 1_000_000_000 + ts.get("nsec", 0) - start, e.get("level", 0),
+                        e.get("message", ""), e.get("name", "rpmctl")))
+        return out
+
     def decoded(self, topic: str) -> list[dict]:
         """Every message of ``topic`` decoded, in log order: ``list(messages(topic))`` in one
         orjson call over the payloads joined as a JSON array (the same values; 3-4x faster)."""

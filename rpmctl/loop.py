@@ -927,6 +927,15 @@ class ControlLoop:
         elif self.hal_errors <= 3 or not self._rate_limited("hal_error", now):
             self._event(now, "error", f"in FAULT: {text} ({self.hal_errors} HAL errors)")
 
+    def take_up_after_gap(self, qd=None) -> None:
+        """The next cycle follows cycles this loop did not see (replay across a gap in a log,
+        the live loop having cycled through them): no stall is measured across the gap, and
+        with ``qd`` (the live estimator's rates at that next cycle) the estimator takes up from
+        them instead of filtering across the gap (Estimator.resume)."""
+        self._last_done = None
+        if qd is not None:
+            self.est.resume(qd)
+
     def external_fault(self, now: float, reason: str, detail: str) -> None:
         """A fault from outside the cycle (estop), on the loop's thread."""
         if self.mode is not Mode.FAULT:

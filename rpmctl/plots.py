@@ -138,16 +138,13 @@ def load_runs(path: Path | str, label: Optional[str] = None) -> list[Run]:
         true_t = true_ex = true_ey = np.zeros(0)
 
     md = lg.metadata
-    start_ns = lg.start_ns
     faults, stops = [], []
     finished = False  # the ramped stop that disables the drives after a finished plan is no interruption
-    for e in lg.messages("/events"):
-        ts = e.get("timestamp", {})
-        te = (ts.get("sec", 0) * 1_000_000_000 + ts.get("nsec", 0) - start_ns) * 1e-9
-        msg = e.get("message", "")
+    for ns, level, msg, _ in lg.events():
+        te = ns * 1e-9
         if msg.startswith("plan ") and msg.endswith(" finished"):
             finished = True
-        if e.get("level", 0) >= 4:
+        if level >= 4:
             faults.append((te, msg))
         elif "stop" in msg and ("ramped" in msg or "requested" in msg or "signal" in msg) and not finished:
             stops.append((te, msg))

@@ -198,36 +198,22 @@ def _phases_from(lg: LogFile, n: int) -> list[_Phase]:
     return out or [_Phase("phase0", False)]
 
 
-def _requests(lg: LogFile, index: dict[int, int], lost: Optional[list[tuple[int, int, int]]] = None
+def _requests(events, index: dict[int, int], lost: Optional[list[tuple[int, int, int]]] = None
               ) -> dict[int, list[tuple[str, str]]]:
-    """Cycle index -> the requests the live run made at that cycle (from its events).  An
-    event of a cycle the log lacks (``lost``: (from ns, to ns, the next cycle's index) of each
-    gap) is made at the first cycle after the gap."""
-    start = lg.start_ns
+    """Cycle index -> the requests the live run made at that cycle (from its events,
+    LogFile.events()).  An event of a cycle the log lacks (``lost``: (from ns, to ns, the next
+    cycle's index) of each gap) is made at the first cycle after the gap."""
     out: dict[int, list] = {}
-    for m in lg.messages("/events"):
-        ns = m["timestamp"]["sec"] * 1_000_000_000 + m["timestamp"]["nsec"] - start
+    for ns, _, msg, _ in events:
         k = index.get(ns)
         if k is None:
             k = next((nxt for a, b, nxt in lost or () if a < ns < b), None)
             if k is None:
                 continue
-        msg = m["message"]
         for prefix, kind in (("enabling the drives", "enable"), ("tracking ", "track"), ("ramped stop: ", "stop"),
                              ("fault reset", "reset"), ("FAULT ", "fault")):
             if msg.startswith(prefix):
                 out.setdefault(k, []).append((kind, msg[len(prefix):]))
-    return out
-
-
-def _events_after(lg: LogFile, ns_last: int) -> list[tuple[float, str]]:
-    """The events the loop recorded after the log's last recorded cycle: (t, message)."""
-    start = lg.start_ns
-    out = []
-    for m in lg.messages("/events"):
-        ns = m["timestamp"]["sec"] * 1_000_000_000 + m["timestamp"]["nsec"] - start
-        if ns > ns_last and m.get("name", "rpmctl") == "rpmctl":
-            out.append((ns / 1e9, m["message"]))
     return out
 
 
@@ -325,9 +311,7 @@ def _run(loop: ControlLoop, states, requests, refs, *, missed_cycles, phases, co
             reason, _, detail = post_fault.partition(": ")
             loop.external_fault(now, reason, f"replayed from the log: {detail}")
         if k in resume:  # the first cycle after a gap (the recorder's: the estimator's rates are recorded)
-            if resume[k] is not None:
-                loop.est.resume(resume[k])
-            loop._last_done = None  # the live loop cycled through the gap: no stall to find in it
+            loop.take_up_after_gap(resume[k])
         m = missed_cycles.get(now, prev_missed)
         loop.step(now, 0.0, max(0, m - prev_missed))
         prev_missed = m
@@ -361,8 +345,12 @@ def replay(path, profile: Optional[C.RobotProfile] = None) -> ReplayResult:
         resume[k] = qd if dropped and None not in qd else None
     index = {round(s.t * 1e9): k for k, s in enumerate(states)}
     lost = [(round(states[k - 1].t * 1e9) if k else -1, round(states[k].t * 1e9), k) for k in gaps]
-    requests = _requests(lg, index, lost)
-    after_end = _events_after(lg, round(states[-1].t * 1e9)) if states else []
+    events = lg.events()
+    requests = _requests(events, index, lost)
+    # what the live run recorded after the log's last cycle: its last cycles are missing
+    ns_last = round(states[-1].t * 1e9) if states else None
+    after_end = [(ns / 1e9, msg) for ns, _, msg, name in events
+                 if ns_last is not None and ns > ns_last and name == "rpmctl"]
     n_phases = 1 + max((int(r["phase"]) for r in refs.values()), default=0)
     phases = _phases_from(lg, n_phases)
     hw = RecordedDrives(states)

@@ -69,12 +69,20 @@ class Arc(Segment):
 def segments_of(path) -> list[Segment]:
     if isinstance(path, LinePath):
         return [Line(tuple(path.start_m), tuple(path.end_m))]
-    if isinstance(path, PolylinePath):
+    if isinstance(path, PolylinePath):  # a point repeated at once is one point (polyline_indices)
         pts = [tuple(p) for p in path.points_m]
-        return [Line(a, b) for a, b in zip(pts[:-1], pts[1:]) if a != b]
+        idx = polyline_indices(path)
+        return [Line(pts[a], pts[b]) for a, b in zip(idx[:-1], idx[1:])]
     if isinstance(path, CirclePath):
         return [Arc(tuple(path.center_m), path.radius_m, math.radians(path.start_angle_deg), math.radians(path.sweep_deg))]
     raise TypeError(f"unknown path {type(path).__name__}")
+
+
+def polyline_indices(path: PolylinePath) -> list[int]:
+    """The ``points_m`` index of each point the segments of :func:`segments_of` run through
+    (a point repeated in the file is one point of the path: its first index)."""
+    pts = [tuple(p) for p in path.points_m]
+    return [0] + [j + 1 for j in range(len(pts) - 1) if pts[j] != pts[j + 1]]
 
 
 def reverse(seg: Segment) -> Segment:
@@ -348,9 +356,8 @@ def plan_trajectory(traj: Trajectory, start, geometry=None, limits: Optional[Lim
             jerk = m.max_jerk_m_s3 or (limits.max_jerk_m_s3 if limits is not None else 100.0 * m.max_acceleration_m_s2)
             pts = [run[0].at(0.0)[0]] + [seg.at(seg.length)[0] for seg in run]
             labels = None
-            if isinstance(traj.path, PolylinePath):  # each point's index in points_m (segments_of skips repeats)
-                pm = [tuple(q) for q in traj.path.points_m]
-                labels = [0] + [j + 1 for j in range(len(pm) - 1) if pm[j] != pm[j + 1]]
+            if isinstance(traj.path, PolylinePath):  # each point's index in points_m, for the errors
+                labels = polyline_indices(traj.path)
                 labels = labels if forward else labels[::-1]
             bp = blend_polyline(pts, tolerance_m=m.blend_tolerance_mm * 1e-3, vmax=m.max_velocity_m_s,
                                 amax=m.max_acceleration_m_s2, jmax=jerk, source=str(traj.source or traj.name),
