@@ -179,10 +179,16 @@ class LoopCpu:
     """Where the daemon's loop thread (its SCHED_FIFO 80 thread) runs, or last ran while it
     sleeps: its CPU from /proc/<pid>/task/<tid>/stat (field 39), sampled every millisecond
     from a thread here (observation only); ``seen(a, b)``: the CPUs it was on in [a, b], None
-    when unknown."""
+    when unknown.
+
+    The same samples note where the daemon's other threads were *running* (state R): a vCPU
+    the host stops while one of them runs there stops the GIL with it, and the loop thread,
+    awake on its own vCPU, cannot run Python until that vCPU runs again.  ``gil_seen(a, b)``:
+    the CPUs another daemon thread was seen running on in [a, b]."""
 
     def __init__(self, pid: int, priority: int = 80):
         self.path = None
+        self.pid = pid
         for tid in sorted(os.listdir(f"/proc/{pid}/task"), key=int):
             try:
                 f = open(f"/proc/{pid}/task/{tid}/stat").read().rsplit(")", 1)[1].split()
@@ -190,12 +196,39 @@ class LoopCpu:
                 continue
             if int(f[38]) == os.SCHED_FIFO and int(f[37]) == priority:
                 self.path = f"/proc/{pid}/task/{tid}/stat"
+                self.tid = tid
                 break
         self.samples: list[tuple[float, int]] = []
+        self.others: list[tuple[float, frozenset]] = []  # (time, CPUs another thread ran on), on change
         self._stop = threading.Event()
         self._t = threading.Thread(target=self._run, daemon=True)
         if self.path is not None:
             self._t.start()
+
+    def _running_elsewhere(self, files: dict) -> frozenset:
+        """The CPUs the daemon's other threads are running on now (threads come and go)."""
+        try:
+            tids = os.listdir(f"/proc/{self.pid}/task")
+        except OSError:
+            return frozenset()
+        out = set()
+        for tid in tids:
+            if tid == self.tid:
+                continue
+            f = files.get(tid)
+            try:
+                if f is None:
+                    f = files[tid] = open(f"/proc/{self.pid}/task/{tid}/stat")
+                f.seek(0)
+                rest = f.read().rsplit(")", 1)[1].split()
+            except (OSError, IndexError):
+                files.pop(tid, None)
+                continue
+            if rest and rest[0] == "R":
+                out.add(int(rest[36]))
+        for tid in [t for t in files if t not in tids]:
+            files.pop(tid).close()
+        return frozenset(out)
 
     def _run(self) -> None:
         try:
@@ -203,30 +236,46 @@ class LoopCpu:
         except OSError:
             return
         last = None
+        last_others = None
+        files: dict = {}
         while not self._stop.wait(0.001):
             try:
                 f.seek(0)
                 cpu = int(f.read().rsplit(")", 1)[1].split()[36])
             except (OSError, ValueError, IndexError):
                 return
+            now = time.time()
             if cpu != last:
-                self.samples.append((time.time(), cpu))
+                self.samples.append((now, cpu))
                 last = cpu
+            others = self._running_elsewhere(files)
+            if others != last_others:
+                self.others.append((now, others))
+                last_others = others
+        for x in files.values():
+            x.close()
 
     def close(self) -> None:
         self._stop.set()
         if self._t.is_alive():
             self._t.join(2)
 
+    @staticmethod
+    def _during(samples, a: float, b: float) -> set:
+        out = set()
+        for k, (t, v) in enumerate(samples):
+            end = samples[k + 1][0] if k + 1 < len(samples) else math.inf
+            if t <= b and end >= a:
+                out |= v if isinstance(v, frozenset) else {v}
+        return out
+
     def seen(self, a: float, b: float):
         if not self.samples:
             return None
-        out = set()
-        for k, (t, cpu) in enumerate(self.samples):
-            end = self.samples[k + 1][0] if k + 1 < len(self.samples) else math.inf
-            if t <= b and end >= a:
-                out.add(cpu)
-        return out or None
+        return self._during(self.samples, a, b) or None
+
+    def gil_seen(self, a: float, b: float) -> set:
+        return self._during(self.others, a, b)
 
 
 def _quantile(sorted_values, q: float, period_s: float):
@@ -269,8 +318,11 @@ def analyse(frames, period_s: float, nodes=(1, 2, 3), canaries: "Canaries | None
            "frames": len(frames)}
     if canaries is not None and canaries.rt:
         # each gap less the run of host stalls that held its SYNC back on the loop's CPU (Canaries.excused): what the machine does not explain
-        def seen(a, b):
-            return loop_cpu.seen(a - 0.001, b) if loop_cpu is not None else None
+        def seen(a, b):  # the loop thread's CPUs in the gap, and those another daemon thread ran on (the GIL)
+            if loop_cpu is None:
+                return None
+            cpus = loop_cpu.seen(a - 0.001, b)
+            return None if cpus is None else cpus | loop_cpu.gil_seen(a - 0.001, b)
 
         rest = [(g - canaries.excused(t - g, t, period_s, seen(t - g, t)), g, t) for g, t in zip(gaps_raw, times)]
         r, g, t = max(rest, default=(0.0, 0.0, None))
@@ -378,8 +430,13 @@ def measure(tmp: Path, *, slow_client: bool = False, max_stall_s: float | None =
                             "output": str(tmp / f"track{k}.mcap")})
             results[f"track{k}"] = r.get("outcome") or r.get("error")
             details[f"track{k}"] = r.get("fault")
+            if str(results[f"track{k}"]).startswith("faulted"):  # as an operator would: reset, enable, go on
+                results[f"track{k}_recovery"] = (_ask(sock, {"cmd": "reset"}).get("ok"),
+                                                 _ask(sock, {"cmd": "enable"}).get("ok"))
         marks["calibrate"] = time.time()
-        r = _job(sock, {"cmd": "calibrate", "path": (ROOT / "tests/data/calibration_mini.yaml").read_text(),
+        # the mini path with 16 stations: one whose window a host stall swallows is left out (12 would not be enough)
+        mini = (ROOT / "tests/data/calibration_mini.yaml").read_text().replace("count: 12", "count: 16")
+        r = _job(sock, {"cmd": "calibrate", "path": mini,
                         "validation": (ROOT / "tests/data/validation_mini.yaml").read_text(),
                         "output": str(tmp / "cal.yaml"), "log": str(tmp / "cal.mcap")})
         results["calibrate"] = r.get("outcome") or r.get("error")
@@ -406,9 +463,18 @@ def measure(tmp: Path, *, slow_client: bool = False, max_stall_s: float | None =
             loop_cpu.close()
     out = analyse(sniffer.frames, 1.0 / RATE_HZ, canaries=canaries, loop_cpu=loop_cpu)
     out["loop_cpu_changes"] = len(loop_cpu.samples) if loop_cpu is not None and loop_cpu.path else None
+    out["other_threads_cpu_changes"] = len(loop_cpu.others) if loop_cpu is not None and loop_cpu.path else None
     out["worst_at"] = [(g, _phase_of(t, marks)) for g, t in out["worst_at"]]
     if out["unexplained_worst"] is not None and out["unexplained_worst"]["t"] is not None:
         out["unexplained_worst"]["t"] = _phase_of(out["unexplained_worst"]["t"], marks)
+    # the longest stall of the host (any vCPU, by the canaries) during each job, to judge its outcome by
+    names = list(marks)
+    out["job_host_stalls_ms"] = {}
+    if canaries is not None and canaries.rt:
+        for a, b in zip(names, names[1:]):
+            inside = [min(y, marks[b]) - max(x, marks[a]) for iv in canaries.stalls.values() for x, y in iv
+                      if y > marks[a] and x < marks[b]]
+            out["job_host_stalls_ms"][a] = round(max(inside, default=0.0) * 1e3, 1)
     faulted = [k for k, v in details.items() if v]
     warnings = [ln for ln in (tmp / "daemon.log").read_text().splitlines() if ln.startswith(("WARNING", "ERROR", "CRITICAL"))]
     out.update(session_s=round(wall, 1), jobs=results, job_faults=details,

@@ -1193,9 +1193,10 @@ def identify_in_worker(q_cal, q_val, profile, datum_spec, settings, *, progress:
 # ------------------------------------------------------------------ calibration
 @dataclass
 class CalibrationCollected:
-    cal: tuple
+    cal: tuple  # Collector.readings() of each path: (q, sd, n, targets, index) of its sampled stations
     val: tuple
     outcome: Outcome
+    warnings: list = field(default_factory=list)  # stations left out (not sampled)
 
 
 # a calibration path whose stations cannot identify the 12 parameters is refused before motion
@@ -1227,6 +1228,44 @@ def check_identifiable(engine: Engine, recorder: Optional[Recorder], traj: Traje
     return cond
 
 
+def _unsampled_stations(engine: Engine, recorder: Optional[Recorder], plan: Plan, col, set_id: int) -> None:
+    """Stations whose sampling window no cycle ran in (a host stall longer than the window, in
+    real time) are left out, with a warning in the log and the journal, as long as the sampled
+    ones still identify the parameters (the calibration path: at least 12 stations and the
+    condition number the path itself is held to before motion) or validate them (one station);
+    otherwise the calibration fails, naming them."""
+    import numpy as np
+
+    from .calibration.identify import planned_conditioning
+    from .calibration.params import parse_datum
+
+    missed = col.unsampled
+    wins = plan.windows
+    where = ", ".join(f"{k} ({wins[k].target[0] * 1e3:.1f}, {wins[k].target[1] * 1e3:.1f}) mm at "
+                      f"{wins[k].t0:.3f}-{wins[k].t1:.3f} s" for k in missed[:5]) + (" ..." if len(missed) > 5 else "")
+    what = f"calibration path {plan.name}" if set_id == 0 else f"validation path {plan.name}"
+    n_left = len(wins) - len(missed)
+    head = (f"{what}: {len(missed)} of {len(wins)} stations not sampled (no cycle of the loop ran in their "
+            f"{wins[missed[0]].t1 - wins[missed[0]].t0:.3f} s window: {engine.loop.missed} cycles missed so far): "
+            f"station {where}")
+    if set_id == 0:
+        g = engine.profile.geometry.to_geometry()
+        targets = np.array([w.target for k, w in enumerate(wins) if col.n[k] > 0], float).reshape(-1, 2)
+        cond = planned_conditioning(targets, g, parse_datum("mean_length", g)) if len(targets) >= 12 else math.inf
+        if not cond <= REFUSED_CONDITION:
+            raise RpmctlError(f"{head}; the {n_left} sampled cannot identify the 12 parameters (condition number "
+                              f"{cond:.3g}; allowed <= {REFUSED_CONDITION:g}, at least 12 stations)")
+        msg = f"{head}; identified from the {n_left} sampled (condition number {cond:.3g})"
+    else:
+        if n_left == 0:
+            raise RpmctlError(f"{head}; none is left to validate with")
+        msg = f"{head}; validated on the {n_left} sampled"
+    log.warning("%s", msg)
+    if recorder is not None:
+        recorder.event(engine.now, "warning", msg)
+    col.warning = msg
+
+
 def calibrate_collect_job(engine: Engine, traj: Trajectory, validation: Trajectory, recorder: Recorder, *,
                           progress=None, stop: Optional[StopFlag] = None,
                           on_calibration_readings: Optional[Callable[[tuple], None]] = None) -> CalibrationCollected:
@@ -1242,6 +1281,7 @@ def calibrate_collect_job(engine: Engine, traj: Trajectory, validation: Trajecto
     plan2, _ = plan_for(engine, validation, start=plan1.end)
     check_identifiable(engine, recorder, traj, plan1)
     readings = []
+    warnings: list[str] = []
     for set_id, plan in ((0, plan1), (1, plan2)):
         col = Collector(plan, set_id, recorder)
         record_plan(recorder, plan, "plan" if set_id == 0 else "plan_validation")
@@ -1252,12 +1292,13 @@ def calibrate_collect_job(engine: Engine, traj: Trajectory, validation: Trajecto
         if outcome.kind != "completed":
             return CalibrationCollected((), (), outcome)
         if not col.complete:
-            raise RpmctlError(f"calibration path {plan.name}: stopped before every station was sampled "
-                              f"({int((col.n > 0).sum())} of {len(col.n)})")
+            _unsampled_stations(engine, recorder, plan, col, set_id)
         readings.append(col.readings())
+        if col.warning is not None:
+            warnings.append(col.warning)
         if set_id == 0 and on_calibration_readings is not None:
             on_calibration_readings(readings[0])
-    return CalibrationCollected(readings[0], readings[1], Outcome("completed"))
+    return CalibrationCollected(readings[0], readings[1], Outcome("completed"), warnings)
 
 
 def calibration_output_checked(output: Path, profile: RobotProfile) -> Path:
@@ -1292,6 +1333,8 @@ def identify_and_write(collected: CalibrationCollected, profile: RobotProfile, b
                                        build=build if profile.bus.simulate else None,
                                        data_sha=R.sha256_of(csv_path), data_source=str(csv_path), progress=progress,
                                        worker=worker, pending=pending, stop=stop)
+    if collected.warnings:  # stations left out: the report says so (the result stands on the rest)
+        report["warnings"] = list(collected.warnings) + list(report.get("warnings", ()))
     if recorder is not None:
         recorder.add_metadata("calibration_result", {**report["parameters"], "datum": datum, "seed": seed,
                                                      "maxiter": settings.maxiter})

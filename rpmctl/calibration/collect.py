@@ -31,6 +31,7 @@ class Collector:
         self.sumsq = np.zeros((m, 3))
         self.n = np.zeros(m, dtype=int)
         self._done = np.zeros(m, dtype=bool)
+        self.warning = None  # what the job said of the stations it left out
         self._k = 0
 
     def __call__(self, loop, now, js, est):
@@ -78,24 +79,34 @@ class Collector:
     def complete(self) -> bool:
         return bool(np.all(self.n > 0))
 
+    @property
+    def unsampled(self) -> list[int]:
+        """The stations whose window no cycle of the loop ran in (in real time: a stall of
+        the host longer than the window; the loop skips the cycles it missed)."""
+        return [int(k) for k in np.flatnonzero(self.n == 0)]
+
     def readings(self):
-        m = len(self.plan.windows)
-        q = np.full((m, 3), np.nan)
-        sd = np.full((m, 3), np.nan)
-        for k in range(m):
-            if self.n[k] > 0:
-                q[k], sd[k] = self.mean_std(k)
-        targets = np.array([w.target for w in self.plan.windows])
-        return q, sd, self.n.copy(), targets
+        """(q, sd, n, targets, index) of the sampled stations, in the plan's order; ``index``
+        is each one's station number in the plan (an unsampled station has no row)."""
+        index = np.flatnonzero(self.n > 0)
+        q = np.zeros((len(index), 3))
+        sd = np.zeros((len(index), 3))
+        for j, k in enumerate(index):
+            q[j], sd[j] = self.mean_std(k)
+        targets = np.array([w.target for w in self.plan.windows], float).reshape(-1, 2)[index]
+        return q, sd, self.n[index].copy(), targets, index
 
 
-def write_csv(path: Path, sets: list[tuple[int, np.ndarray, np.ndarray, np.ndarray, np.ndarray]]) -> None:
+def write_csv(path: Path, sets: list[tuple]) -> None:
+    """Rows of (set, q, sd, n, targets, index) sets (Collector.readings()); ``index``, the
+    station's number in its plan, may be left out (then the row's)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     with open(path, "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["set", "index", "q1_rad", "q2_rad", "q3_rad", "std1_rad", "std2_rad", "std3_rad", "n",
                     "target_x_m", "target_y_m"])
-        for set_id, q, sd, n, targets in sets:
+        for set_id, q, sd, n, targets, *rest in sets:
+            index = rest[0] if rest else range(len(q))
             for k in range(len(q)):
-                w.writerow([set_id, k, *(f"{v:.12g}" for v in q[k]), *(f"{v:.6g}" for v in sd[k]), int(n[k]),
-                            f"{targets[k][0]:.6f}", f"{targets[k][1]:.6f}"])
+                w.writerow([set_id, int(index[k]), *(f"{v:.12g}" for v in q[k]), *(f"{v:.6g}" for v in sd[k]),
+                            int(n[k]), f"{targets[k][0]:.6f}", f"{targets[k][1]:.6f}"])
