@@ -24,6 +24,7 @@ import sys
 import tempfile
 import threading
 import time
+from typing import Optional
 from pathlib import Path
 
 import yaml
@@ -148,8 +149,8 @@ class Canaries:
 
     def excused(self, t_prev: float, t: float, period_s: float, cpus=None) -> float:
         """How much of the SYNC gap (t_prev, t] the host's stalls explain: on a CPU the loop
-        thread was seen on in the gap (``cpus``; any CPU when not known), the run of stalls that
-        ended within 1.5 periods before the SYNC came (that one held it back), with the stalls
+        thread was seen on in the gap (``cpus``; every CPU when not known; the others: below),
+        the run of stalls that ended within 1.5 periods before the SYNC came (that one held it back), with the stalls
         before it that follow one another by less than a period; their overlap with the gap,
         the best CPU's.  The holes between the stalls of the run, and all before the run began,
         stay the daemon's: a loop already late when the host took its vCPU, a pause of its own
@@ -160,13 +161,19 @@ class Canaries:
         thread woken on time, kept off its vCPU 4 ms by short host stalls (timer interrupts
         arriving in a batch; the canary's run_delay grew by 1.4 ms there, so that part was not
         recorded as the host's), then 33 ms of that vCPU not running at all: no event of any kind
-        on it, the armed 1 ms canary timer included.)"""
+        on it, the armed 1 ms canary timer included.)
+
+        On a CPU the loop thread was not seen on, the run must have ended within half a period
+        before the SYNC: on a host that stops both vCPUs ~100 ms at a time, gaps of 26 periods
+        ended 0.2-1.5 ms after a stall of the other vCPU, with none on the loop's own."""
         best = 0.0
         for cpu, intervals in self.stalls.items():
-            if cpus is not None and cpu not in cpus:
-                continue
+            # on a CPU the loop was not seen on, only a run that ended within half a period of the
+            # SYNC: the SYNC came the moment that vCPU ran again (a GIL holder or the relay there,
+            # which the sampler, itself on a stopped vCPU, may not have seen)
+            within = 1.5 * period_s if cpus is None or cpu in cpus else 0.5 * period_s
             inside = sorted((a, b) for a, b in intervals if b > t_prev and a < t)
-            if not inside or not inside[-1][1] >= t - 1.5 * period_s:
+            if not inside or not inside[-1][1] > t - within:
                 continue
             k = len(inside) - 1
             while k > 0 and inside[k][0] - inside[k - 1][1] < period_s:
@@ -181,14 +188,18 @@ class LoopCpu:
     from a thread here (observation only); ``seen(a, b)``: the CPUs it was on in [a, b], None
     when unknown.
 
-    The same samples note where the daemon's other threads were *running* (state R): a vCPU
-    the host stops while one of them runs there stops the GIL with it, and the loop thread,
-    awake on its own vCPU, cannot run Python until that vCPU runs again.  ``gil_seen(a, b)``:
-    the CPUs another daemon thread was seen running on in [a, b]."""
+    The same samples note where the daemon's other threads were *running* (state R, or
+    runnable and queued there): a vCPU the host stops while one of them runs there stops the
+    GIL with it, and the loop thread, awake on its own vCPU, cannot run Python until that vCPU
+    runs again.  And where the threads of ``sim_pid`` were: its socketcand server relays each
+    SYNC to the sniffer and stamps it, so a relay thread woken onto a stopped vCPU delays what
+    the sniffer sees (on a robot the wire is no process).  ``gil_seen(a, b)``: the CPUs
+    another daemon thread, or a simulator thread, was seen running or queued on in [a, b]."""
 
-    def __init__(self, pid: int, priority: int = 80):
+    def __init__(self, pid: int, priority: int = 80, sim_pid: Optional[int] = None):
         self.path = None
         self.pid = pid
+        self.sim_pid = sim_pid
         for tid in sorted(os.listdir(f"/proc/{pid}/task"), key=int):
             try:
                 f = open(f"/proc/{pid}/task/{tid}/stat").read().rsplit(")", 1)[1].split()
@@ -206,29 +217,36 @@ class LoopCpu:
             self._t.start()
 
     def _running_elsewhere(self, files: dict) -> frozenset:
-        """The CPUs the daemon's other threads are running on now (threads come and go)."""
-        try:
-            tids = os.listdir(f"/proc/{self.pid}/task")
-        except OSError:
-            return frozenset()
+        """The CPUs the daemon's other threads and the simulator's are running or queued on now
+        (threads come and go)."""
         out = set()
-        for tid in tids:
+        for pid in (self.pid, self.sim_pid):
+            if pid is not None:
+                self._running(pid, files, out)
+        return frozenset(out)
+
+    def _running(self, pid: int, files: dict, out: set) -> None:
+        try:
+            tids = [(pid, t) for t in os.listdir(f"/proc/{pid}/task")]
+        except OSError:
+            return
+        for key in tids:
+            tid = key[1]
             if tid == self.tid:
                 continue
-            f = files.get(tid)
+            f = files.get(key)
             try:
                 if f is None:
-                    f = files[tid] = open(f"/proc/{self.pid}/task/{tid}/stat")
+                    f = files[key] = open(f"/proc/{pid}/task/{tid}/stat")
                 f.seek(0)
                 rest = f.read().rsplit(")", 1)[1].split()
             except (OSError, IndexError):
-                files.pop(tid, None)
+                files.pop(key, None)
                 continue
             if rest and rest[0] == "R":
                 out.add(int(rest[36]))
-        for tid in [t for t in files if t not in tids]:
-            files.pop(tid).close()
-        return frozenset(out)
+        for key in [k for k in files if k[0] == pid and k not in tids]:
+            files.pop(key).close()
 
     def _run(self) -> None:
         try:
@@ -332,7 +350,12 @@ def analyse(frames, period_s: float, nodes=(1, 2, 3), canaries: "Canaries | None
         out.update(max_unexplained_gap_periods=round(r / period_s, 2),
                    p999_unexplained_periods=_quantile(sorted(x[0] for x in rest), 0.999, period_s),
                    unexplained_worst={"raw_periods": round(g / period_s, 1), "unexplained_periods": round(r / period_s, 2),
-                                      "t": t},
+                                      "t": t, "gap_s": None if t is None else (round(t - g, 4), round(t, 4)),
+                                      # the stalls and the CPUs near it, to see why they did not explain it
+                                      "stalls_near": None if t is None else {
+                                          cpu: [(round(a, 4), round(b, 4)) for a, b in iv if b > t - g - 0.05 and a < t + 0.05]
+                                          for cpu, iv in canaries.stalls.items()},
+                                      "loop_cpus": None if t is None else seen(t - g, t)},
                    largest_gap_left_periods=round(worst_left / period_s, 2),
                    machine_stalls={"count": len(all_stalls), "max_ms": round(max(all_stalls, default=0.0) * 1e3, 2),
                                    "total_ms": round(sum(all_stalls) * 1e3, 1), "gaps_adjusted": len(adjusted),
@@ -412,7 +435,7 @@ def measure(tmp: Path, *, slow_client: bool = False, max_stall_s: float | None =
         daemon = subprocess.Popen(RPMCTL + ["serve", "--config", str(cfg)], cwd=ROOT, env=env,
                                   stdout=subprocess.DEVNULL, stderr=journal, text=True)
         wait_ready(sock, 60.0)
-        loop_cpu = LoopCpu(daemon.pid)  # (its loop thread exists once the socket is ready)
+        loop_cpu = LoopCpu(daemon.pid, sim_pid=sim.pid)  # (its loop thread exists once the socket is ready)
         line = (ROOT / "profiles/trajectories/line.yaml").read_text()
         results = {}
         details = {}  # each job's fault (reason, detail), None when it had none

@@ -408,10 +408,16 @@ def wait_state(sock, state, timeout=60.0):
         time.sleep(0.05)
 
 
+def _mini_path() -> str:
+    """The mini calibration path with 16 stations instead of 12: the daemon runs in real time on a
+    shared host, and a station whose window a host stall swallows is left out (12 leave none to spare)."""
+    return (ROOT / "tests/data/calibration_mini.yaml").read_text().replace("count: 12", "count: 16")
+
+
 def test_calibrate_through_the_daemon(daemon, tmp_path):
     p, notify, sock = daemon()
     c = DaemonClient(sock, timeout=120)
-    got = job_replies(c, {"cmd": "calibrate", "path": (ROOT / "tests/data/calibration_mini.yaml").read_text(),
+    got = job_replies(c, {"cmd": "calibrate", "path": _mini_path(),
                           "validation": (ROOT / "tests/data/validation_mini.yaml").read_text(),
                           "output": str(tmp_path / "cal.yaml")})
     c.close()
@@ -433,7 +439,7 @@ def test_a_stop_during_the_identification_ends_the_job_stopped_and_frees_the_wor
     job "stopped (client)" with no profile written (fails if the stop is not watched during
     the identification: the job completes), and the next calibration completes."""
     p, notify, sock = daemon()
-    mini = {"path": (ROOT / "tests/data/calibration_mini.yaml").read_text(),
+    mini = {"path": _mini_path(),
             "validation": (ROOT / "tests/data/validation_mini.yaml").read_text()}
     c = DaemonClient(sock, timeout=120)
     c.send({"cmd": "calibrate", **mini, "paper_settings": True, "maxiter": 100000, "output": str(tmp_path / "slow.yaml")})

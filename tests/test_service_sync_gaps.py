@@ -17,7 +17,15 @@ before the loop's CPU was sampled): 1.3-2.7 periods left in 62, 4.5-9.5 in 5, 10
 the largest raw gaps 11-27 periods.  The bound stays 12, which none of the 70 passed; the gaps
 left at 10-11 periods are not explained (one: the loop thread on a CPU whose canary ran on
 time for 16 ms of it: the daemon's, its other threads' or the guest kernel's).  Without
-SCHED_FIFO for the canaries every gap counts."""
+SCHED_FIFO for the canaries every gap counts.
+
+On a host that stops both vCPUs for ~100 ms at a time, gaps of 26 periods came with a stall
+of the vCPU the loop was not on, and none on its own: the SYNC passes through the simulator's
+socketcand server (which stamps it for the sniffer), and a daemon thread holding the GIL
+stops the loop; so a stall on a CPU where another daemon thread or a simulator thread was
+running or queued counts as well (benchmarks.sync_gaps.LoopCpu.gil_seen).  A job that ends
+faulted is accepted only when the host stopped a vCPU for >= 40 ms in it, and the session
+then resets, enables and goes on."""
 
 from benchmarks.sync_gaps import measure
 
@@ -76,11 +84,14 @@ def test_a_gap_is_excused_only_by_the_host_stalls_that_held_the_sync_back():
     assert rest(0.064, {0: [(0.0, 0.020), (0.060, 0.063)]}) == 15.25
     # a stall that ended 20 ms (5 periods) before its SYNC: nothing
     assert rest(0.040, {1: [(0.002, 0.020)]}) == 10.0
-    # the loop paused 56 ms on CPU 0 while CPU 1 stalled 30 ms up to 2 ms before the SYNC:
+    # the loop paused 56 ms on CPU 0 while CPU 1 stalled 30 ms up to 3 ms before the SYNC:
     # with the loop seen only on CPU 0, nothing; unknown, the other CPU's stall is taken out
-    assert rest(0.056, {1: [(0.024, 0.054)]}, cpus={0}) == 14.0
-    assert rest(0.056, {1: [(0.024, 0.054)]}) == 6.5
-    assert rest(0.056, {1: [(0.024, 0.054)]}, cpus={0, 1}) == 6.5
+    assert rest(0.056, {1: [(0.023, 0.053)]}, cpus={0}) == 14.0
+    assert rest(0.056, {1: [(0.023, 0.053)]}) == 6.5
+    assert rest(0.056, {1: [(0.023, 0.053)]}, cpus={0, 1}) == 6.5
+    # ...but a stall of the other CPU that ended within half a period (2 ms) of the SYNC held it
+    # back (the SYNC came the moment that vCPU ran: a GIL holder or the relay was there)
+    assert rest(0.056, {1: [(0.024, 0.0555)]}, cpus={0}) == 6.125
 
     lc = LoopCpu.__new__(LoopCpu)
     lc.samples = [(99.0, 1), (T + 0.010, 0)]  # moved to CPU 0 10 ms into the gap
@@ -97,7 +108,7 @@ def test_a_gap_is_excused_only_by_the_host_stalls_that_held_the_sync_back():
         frames += [(T - 0.2 + k * p, 0x181, enabled), (T - 0.2 + k * p + 1e-5, 0x080, b"")]
     frames = [f for f in frames if f[0] <= T + 2e-5]
     frames += [(T + 0.056, 0x181, enabled), (T + 0.056 + 1e-5, 0x080, b"")]
-    c.stalls = {1: [(T + 0.024, T + 0.054)]}
+    c.stalls = {1: [(T + 0.023, T + 0.053)]}
     lc.samples = [(99.0, 0)]
     r = analyse(frames, p, canaries=c, loop_cpu=lc)
     assert r["max_gap_periods"] == 14.0 and r["max_unexplained_gap_periods"] == 14.0, r
