@@ -24,7 +24,6 @@ import sys
 import tempfile
 import threading
 import time
-from typing import Optional
 from pathlib import Path
 
 import yaml
@@ -171,10 +170,12 @@ class Canaries:
             # on a CPU the loop was not seen on, only a run that ended within half a period of the
             # SYNC: the SYNC came the moment that vCPU ran again (a GIL holder or the relay there,
             # which the sampler, itself on a stopped vCPU, may not have seen)
-            within = 1.5 * period_s if cpus is None or cpu in cpus else 0.5 * period_s
+            mine = cpus is None or cpu in cpus
             inside = sorted((a, b) for a, b in intervals if b > t_prev and a < t)
-            if not inside or not inside[-1][1] > t - within:
+            if not inside or not inside[-1][1] > t - (1.5 if mine else 0.5) * period_s:
                 continue
+            if not mine and inside[-1][1] > t + 0.25 * period_s:
+                continue  # still stopped after the SYNC came: it did not hold it back
             k = len(inside) - 1
             while k > 0 and inside[k][0] - inside[k - 1][1] < period_s:
                 k -= 1
@@ -186,20 +187,10 @@ class LoopCpu:
     """Where the daemon's loop thread (its SCHED_FIFO 80 thread) runs, or last ran while it
     sleeps: its CPU from /proc/<pid>/task/<tid>/stat (field 39), sampled every millisecond
     from a thread here (observation only); ``seen(a, b)``: the CPUs it was on in [a, b], None
-    when unknown.
+    when unknown."""
 
-    The same samples note where the daemon's other threads were *running* (state R, or
-    runnable and queued there): a vCPU the host stops while one of them runs there stops the
-    GIL with it, and the loop thread, awake on its own vCPU, cannot run Python until that vCPU
-    runs again.  And where the threads of ``sim_pid`` were: its socketcand server relays each
-    SYNC to the sniffer and stamps it, so a relay thread woken onto a stopped vCPU delays what
-    the sniffer sees (on a robot the wire is no process).  ``gil_seen(a, b)``: the CPUs
-    another daemon thread, or a simulator thread, was seen running or queued on in [a, b]."""
-
-    def __init__(self, pid: int, priority: int = 80, sim_pid: Optional[int] = None):
+    def __init__(self, pid: int, priority: int = 80):
         self.path = None
-        self.pid = pid
-        self.sim_pid = sim_pid
         for tid in sorted(os.listdir(f"/proc/{pid}/task"), key=int):
             try:
                 f = open(f"/proc/{pid}/task/{tid}/stat").read().rsplit(")", 1)[1].split()
@@ -207,46 +198,12 @@ class LoopCpu:
                 continue
             if int(f[38]) == os.SCHED_FIFO and int(f[37]) == priority:
                 self.path = f"/proc/{pid}/task/{tid}/stat"
-                self.tid = tid
                 break
         self.samples: list[tuple[float, int]] = []
-        self.others: list[tuple[float, frozenset]] = []  # (time, CPUs another thread ran on), on change
         self._stop = threading.Event()
         self._t = threading.Thread(target=self._run, daemon=True)
         if self.path is not None:
             self._t.start()
-
-    def _running_elsewhere(self, files: dict) -> frozenset:
-        """The CPUs the daemon's other threads and the simulator's are running or queued on now
-        (threads come and go)."""
-        out = set()
-        for pid in (self.pid, self.sim_pid):
-            if pid is not None:
-                self._running(pid, files, out)
-        return frozenset(out)
-
-    def _running(self, pid: int, files: dict, out: set) -> None:
-        try:
-            tids = [(pid, t) for t in os.listdir(f"/proc/{pid}/task")]
-        except OSError:
-            return
-        for key in tids:
-            tid = key[1]
-            if tid == self.tid:
-                continue
-            f = files.get(key)
-            try:
-                if f is None:
-                    f = files[key] = open(f"/proc/{pid}/task/{tid}/stat")
-                f.seek(0)
-                rest = f.read().rsplit(")", 1)[1].split()
-            except (OSError, IndexError):
-                files.pop(key, None)
-                continue
-            if rest and rest[0] == "R":
-                out.add(int(rest[36]))
-        for key in [k for k in files if k[0] == pid and k not in tids]:
-            files.pop(key).close()
 
     def _run(self) -> None:
         try:
@@ -254,46 +211,30 @@ class LoopCpu:
         except OSError:
             return
         last = None
-        last_others = None
-        files: dict = {}
         while not self._stop.wait(0.001):
             try:
                 f.seek(0)
                 cpu = int(f.read().rsplit(")", 1)[1].split()[36])
             except (OSError, ValueError, IndexError):
                 return
-            now = time.time()
             if cpu != last:
-                self.samples.append((now, cpu))
+                self.samples.append((time.time(), cpu))
                 last = cpu
-            others = self._running_elsewhere(files)
-            if others != last_others:
-                self.others.append((now, others))
-                last_others = others
-        for x in files.values():
-            x.close()
 
     def close(self) -> None:
         self._stop.set()
         if self._t.is_alive():
             self._t.join(2)
 
-    @staticmethod
-    def _during(samples, a: float, b: float) -> set:
-        out = set()
-        for k, (t, v) in enumerate(samples):
-            end = samples[k + 1][0] if k + 1 < len(samples) else math.inf
-            if t <= b and end >= a:
-                out |= v if isinstance(v, frozenset) else {v}
-        return out
-
     def seen(self, a: float, b: float):
         if not self.samples:
             return None
-        return self._during(self.samples, a, b) or None
-
-    def gil_seen(self, a: float, b: float) -> set:
-        return self._during(self.others, a, b)
+        out = set()
+        for k, (t, cpu) in enumerate(self.samples):
+            end = self.samples[k + 1][0] if k + 1 < len(self.samples) else math.inf
+            if t <= b and end >= a:
+                out.add(cpu)
+        return out or None
 
 
 def _quantile(sorted_values, q: float, period_s: float):
@@ -336,11 +277,8 @@ def analyse(frames, period_s: float, nodes=(1, 2, 3), canaries: "Canaries | None
            "frames": len(frames)}
     if canaries is not None and canaries.rt:
         # each gap less the run of host stalls that held its SYNC back on the loop's CPU (Canaries.excused): what the machine does not explain
-        def seen(a, b):  # the loop thread's CPUs in the gap, and those another daemon thread ran on (the GIL)
-            if loop_cpu is None:
-                return None
-            cpus = loop_cpu.seen(a - 0.001, b)
-            return None if cpus is None else cpus | loop_cpu.gil_seen(a - 0.001, b)
+        def seen(a, b):
+            return loop_cpu.seen(a - 0.001, b) if loop_cpu is not None else None
 
         rest = [(g - canaries.excused(t - g, t, period_s, seen(t - g, t)), g, t) for g, t in zip(gaps_raw, times)]
         r, g, t = max(rest, default=(0.0, 0.0, None))
@@ -355,7 +293,7 @@ def analyse(frames, period_s: float, nodes=(1, 2, 3), canaries: "Canaries | None
                                       "stalls_near": None if t is None else {
                                           cpu: [(round(a, 4), round(b, 4)) for a, b in iv if b > t - g - 0.05 and a < t + 0.05]
                                           for cpu, iv in canaries.stalls.items()},
-                                      "loop_cpus": None if t is None else seen(t - g, t)},
+                                      "loop_cpus": None if t is None else sorted(seen(t - g, t) or ())},
                    largest_gap_left_periods=round(worst_left / period_s, 2),
                    machine_stalls={"count": len(all_stalls), "max_ms": round(max(all_stalls, default=0.0) * 1e3, 2),
                                    "total_ms": round(sum(all_stalls) * 1e3, 1), "gaps_adjusted": len(adjusted),
@@ -435,10 +373,11 @@ def measure(tmp: Path, *, slow_client: bool = False, max_stall_s: float | None =
         daemon = subprocess.Popen(RPMCTL + ["serve", "--config", str(cfg)], cwd=ROOT, env=env,
                                   stdout=subprocess.DEVNULL, stderr=journal, text=True)
         wait_ready(sock, 60.0)
-        loop_cpu = LoopCpu(daemon.pid, sim_pid=sim.pid)  # (its loop thread exists once the socket is ready)
+        loop_cpu = LoopCpu(daemon.pid)  # (its loop thread exists once the socket is ready)
         line = (ROOT / "profiles/trajectories/line.yaml").read_text()
         results = {}
         details = {}  # each job's fault (reason, detail), None when it had none
+        done_at = {}  # when each job's reply came
         t0 = time.monotonic()
         marks = {"enable": time.time()}
         results["enable"] = _ask(sock, {"cmd": "enable"})
@@ -453,6 +392,7 @@ def measure(tmp: Path, *, slow_client: bool = False, max_stall_s: float | None =
                             "output": str(tmp / f"track{k}.mcap")})
             results[f"track{k}"] = r.get("outcome") or r.get("error")
             details[f"track{k}"] = r.get("fault")
+            done_at[f"track{k}"] = time.time()
             if str(results[f"track{k}"]).startswith("faulted"):  # as an operator would: reset, enable, go on
                 results[f"track{k}_recovery"] = (_ask(sock, {"cmd": "reset"}).get("ok"),
                                                  _ask(sock, {"cmd": "enable"}).get("ok"))
@@ -464,6 +404,9 @@ def measure(tmp: Path, *, slow_client: bool = False, max_stall_s: float | None =
                         "output": str(tmp / "cal.yaml"), "log": str(tmp / "cal.mcap")})
         results["calibrate"] = r.get("outcome") or r.get("error")
         details["calibrate"] = r.get("fault")
+        done_at["calibrate"] = time.time()
+        if str(results["calibrate"]).startswith("faulted"):
+            results["calibrate_recovery"] = (_ask(sock, {"cmd": "reset"}).get("ok"),)
         marks["disable"] = time.time()
         results["disable"] = _ask(sock, {"cmd": "disable"})
         marks["end"] = time.time()
@@ -486,18 +429,18 @@ def measure(tmp: Path, *, slow_client: bool = False, max_stall_s: float | None =
             loop_cpu.close()
     out = analyse(sniffer.frames, 1.0 / RATE_HZ, canaries=canaries, loop_cpu=loop_cpu)
     out["loop_cpu_changes"] = len(loop_cpu.samples) if loop_cpu is not None and loop_cpu.path else None
-    out["other_threads_cpu_changes"] = len(loop_cpu.others) if loop_cpu is not None and loop_cpu.path else None
     out["worst_at"] = [(g, _phase_of(t, marks)) for g, t in out["worst_at"]]
     if out["unexplained_worst"] is not None and out["unexplained_worst"]["t"] is not None:
         out["unexplained_worst"]["t"] = _phase_of(out["unexplained_worst"]["t"], marks)
-    # the longest stall of the host (any vCPU, by the canaries) during each job, to judge its outcome by
-    names = list(marks)
-    out["job_host_stalls_ms"] = {}
+    # the host's stalls (any vCPU, by the canaries) in each job, to judge its outcome by: each one's
+    # length and how long before the job's reply it ended (ms), longest first
+    out["job_host_stalls"] = {}
     if canaries is not None and canaries.rt:
-        for a, b in zip(names, names[1:]):
-            inside = [min(y, marks[b]) - max(x, marks[a]) for iv in canaries.stalls.values() for x, y in iv
-                      if y > marks[a] and x < marks[b]]
-            out["job_host_stalls_ms"][a] = round(max(inside, default=0.0) * 1e3, 1)
+        for job, t_done in done_at.items():
+            a = marks[job]
+            inside = sorted(((round((min(y, t_done) - max(x, a)) * 1e3, 1), round((t_done - y) * 1e3, 1))
+                             for iv in canaries.stalls.values() for x, y in iv if y > a and x < t_done), reverse=True)
+            out["job_host_stalls"][job] = inside[:5]
     faulted = [k for k, v in details.items() if v]
     warnings = [ln for ln in (tmp / "daemon.log").read_text().splitlines() if ln.startswith(("WARNING", "ERROR", "CRITICAL"))]
     out.update(session_s=round(wall, 1), jobs=results, job_faults=details,

@@ -1232,8 +1232,9 @@ def _unsampled_stations(engine: Engine, recorder: Optional[Recorder], plan: Plan
     """Stations whose sampling window no cycle ran in (a host stall longer than the window, in
     real time) are left out, with a warning in the log and the journal, as long as the sampled
     ones still identify the parameters (the calibration path: at least 12 stations and the
-    condition number the path itself is held to before motion) or validate them (one station);
-    otherwise the calibration fails, naming them."""
+    condition number the path itself is held to before motion) or validate them (half the
+    validation path's stations); otherwise the calibration fails, naming them.  A station the
+    loop did not jump over (no cycle missed across its window) fails it as well."""
     import numpy as np
 
     from .calibration.identify import planned_conditioning
@@ -1241,13 +1242,20 @@ def _unsampled_stations(engine: Engine, recorder: Optional[Recorder], plan: Plan
 
     missed = col.unsampled
     wins = plan.windows
-    where = ", ".join(f"{k} ({wins[k].target[0] * 1e3:.1f}, {wins[k].target[1] * 1e3:.1f}) mm at "
-                      f"{wins[k].t0:.3f}-{wins[k].t1:.3f} s" for k in missed[:5]) + (" ..." if len(missed) > 5 else "")
     what = f"calibration path {plan.name}" if set_id == 0 else f"validation path {plan.name}"
+
+    def where(ks):
+        return ", ".join(f"{k} ({wins[k].target[0] * 1e3:.1f}, {wins[k].target[1] * 1e3:.1f}) mm at "
+                         f"{wins[k].t0:.3f}-{wins[k].t1:.3f} s" for k in ks[:5]) + (" ..." if len(ks) > 5 else "")
+
+    unexplained = [k for k in missed if k not in set(col.stalled_over)]
+    if unexplained:  # no cycle missed there: not the host's; as before, the calibration fails
+        raise RpmctlError(f"{what}: stopped before every station was sampled ({len(wins) - len(missed)} of "
+                          f"{len(wins)}): station {where(unexplained)} had no cycle in its window")
     n_left = len(wins) - len(missed)
-    head = (f"{what}: {len(missed)} of {len(wins)} stations not sampled (no cycle of the loop ran in their "
-            f"{wins[missed[0]].t1 - wins[missed[0]].t0:.3f} s window: {engine.loop.missed} cycles missed so far): "
-            f"station {where}")
+    head = (f"{what}: {len(missed)} of {len(wins)} stations not sampled (the loop missed "
+            f"{', '.join(str(int(col.skipped[k])) for k in missed[:5])} cycles across their "
+            f"{wins[missed[0]].t1 - wins[missed[0]].t0:.3f} s windows: a stall of the host): station {where(missed)}")
     if set_id == 0:
         g = engine.profile.geometry.to_geometry()
         targets = np.array([w.target for k, w in enumerate(wins) if col.n[k] > 0], float).reshape(-1, 2)
@@ -1257,8 +1265,8 @@ def _unsampled_stations(engine: Engine, recorder: Optional[Recorder], plan: Plan
                               f"{cond:.3g}; allowed <= {REFUSED_CONDITION:g}, at least 12 stations)")
         msg = f"{head}; identified from the {n_left} sampled (condition number {cond:.3g})"
     else:
-        if n_left == 0:
-            raise RpmctlError(f"{head}; none is left to validate with")
+        if n_left < max(1, (len(wins) + 1) // 2):  # the validation judges the result: half the circle at least
+            raise RpmctlError(f"{head}; {n_left} left to validate with (at least half of them needed)")
         msg = f"{head}; validated on the {n_left} sampled"
     log.warning("%s", msg)
     if recorder is not None:
@@ -1279,6 +1287,11 @@ def calibrate_collect_job(engine: Engine, traj: Trajectory, validation: Trajecto
     since = loop.cycle
     plan1, _ = plan_for(engine, traj)
     plan2, _ = plan_for(engine, validation, start=plan1.end)
+    period = engine.loop.period
+    for t in (traj, validation):  # a window shorter than a cycle may hold no reading at all
+        if t.samples is not None and t.samples.average_s < period - 1e-12:
+            raise PlanningError(f"{t.name}: samples.average_s = {t.samples.average_s:g} s is shorter than the loop's "
+                                f"period ({period:g} s): allowed {period:g} to 10 s", "samples.average_s")
     check_identifiable(engine, recorder, traj, plan1)
     readings = []
     warnings: list[str] = []

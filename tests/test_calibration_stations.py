@@ -66,7 +66,8 @@ def test_a_station_the_loop_missed_is_left_out_with_a_warning(setup, tmp_path):
     # the other stations' readings are the undisturbed run's (lockstep: the same cycles) up to the stall
     assert np.array_equal(q[:5], full.cal[0][:5])
     (msg,) = col.warnings
-    assert msg.startswith(f"calibration path {traj.name}: 1 of 16 stations not sampled") and "station 5 (" in msg, msg
+    assert msg.startswith(f"calibration path {traj.name}: 1 of 16 stations not sampled (the loop missed 13 cycles "
+                          "across their 0.040 s windows: a stall of the host)") and "station 5 (" in msg, msg
     assert "identified from the 15 sampled (condition number" in msg, msg
     assert msg in events  # the log says it, as the journal does
     assert len(col.val[0]) == len(full.val[0])  # the validation path is whole
@@ -111,3 +112,21 @@ def test_the_report_names_the_stations_left_out(setup, tmp_path):
     report = jobs.identify_and_write(col, prof, None, "mean_length", DESettings(maxiter=5), tmp_path / "cal.yaml", None)
     assert report["samples"] == 15 and col.warnings[0] in report["warnings"], report["warnings"]
     assert "station 9 (" in col.warnings[0]
+
+
+def test_a_sampling_window_shorter_than_a_cycle_is_refused_before_motion(setup, tmp_path):
+    """average_s below the loop's period could hold no reading by itself (no stall): refused
+    before any drive is enabled, naming the field and the allowed range."""
+    from rpmctl.errors import PlanningError
+
+    prof, traj, val = setup
+    short = traj.model_copy(update={"samples": traj.samples.model_copy(update={"average_s": 0.0035})})
+    s = jobs.open_standalone("calibrate", prof, None, output=tmp_path / "c.mcap")
+    try:
+        with pytest.raises(PlanningError) as e:
+            jobs.calibrate_collect_job(s.engine, short, val, s.recorder)
+        assert s.engine.loop.cycle == 0 or s.engine.loop.mode.name in ("IDLE",), s.engine.loop.mode
+    finally:
+        s.close()
+    assert e.value.field == "samples.average_s" and "0.0035 s is shorter than the loop's period (0.004 s)" in str(e.value)
+    assert "allowed 0.004 to 10 s" in str(e.value), str(e.value)

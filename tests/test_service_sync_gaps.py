@@ -19,39 +19,47 @@ left at 10-11 periods are not explained (one: the loop thread on a CPU whose can
 time for 16 ms of it: the daemon's, its other threads' or the guest kernel's).  Without
 SCHED_FIFO for the canaries every gap counts.
 
-On a host that stops both vCPUs for ~100 ms at a time, gaps of 26 periods came with a stall
-of the vCPU the loop was not on, and none on its own: the SYNC passes through the simulator's
-socketcand server (which stamps it for the sniffer), and a daemon thread holding the GIL
-stops the loop; so a stall on a CPU where another daemon thread or a simulator thread was
-running or queued counts as well (benchmarks.sync_gaps.LoopCpu.gil_seen).  A job that ends
-faulted is accepted only when the host stopped a vCPU for >= 40 ms in it, and the session
-then resets, enables and goes on."""
+On a host that stops the vCPUs for ~100 ms at a time, gaps of 26 periods ended 0.2-1.5 ms
+after a stall of the vCPU the loop was not on, with none on its own: the SYNC passes through
+the simulator's socketcand server (which stamps it for the sniffer), and a daemon thread
+holding the GIL stops the loop.  So a run of stalls on another CPU counts too when it ended
+within half a period before the SYNC (not one still going on after it).  A job may end
+faulted only by a fault a host stall makes the loop find, within 2 s of a stall of >= 40 ms,
+one job a session; the session then resets (enables) and goes on."""
 
 from benchmarks.sync_gaps import measure
 
 BOUND_PERIODS = 12  # the benchmark's target is 5; up to 11.4 periods were left in 70 sessions
-# a job may end faulted only where the host itself stopped the VM's vCPUs this long in it (the
-# canaries): 10 periods at 250 Hz.  A stall of 100 ms with a drive holding its last torque (its
-# SYNC window is 50 periods on the built-in builds) moved the robot 160 mm off its path once, and
-# the loop faulted it as it must (following_error); that is the host's, not the daemon's.
+# a job may end faulted only by what a stall of the host makes the loop find (its fault reaction
+# ended the job within JOB_END_AFTER_STALL_S of a stall of >= 10 periods at 250 Hz), one job a
+# session at most, and the session resets (and enables) and goes on.  A stall of 100 ms with a
+# drive holding its last torque (its SYNC window is 50 periods on the built-in builds) moved the
+# robot 160 mm off its path once, and the loop faulted it as it must (following_error).
 HOST_STALL_EXCUSES_MS = 40.0
+JOB_END_AFTER_STALL_S = 2.0
+HOST_STALL_REASONS = ("following_error", "stall", "stale_tpdo", "missed_cycles", "encoder_jump", "torque_saturation")
 
 
 def test_sync_never_pauses_with_torque_on_across_a_daemon_session(tmp_path):
     r = measure(tmp_path, slow_client=True, max_stall_s=0.2)
     assert r["jobs"]["enable"]["ok"] and r["jobs"]["enable"]["hold_mm"] == r["jobs"]["enable"]["position_mm"], r
-    excused = {}  # job -> its outcome, where the host's stall in it explains a fault
+    excused = {}  # job -> its outcome and the stall that explains it
     for job in ("track1", "track2", "calibrate"):
-        outcome, stall = r["jobs"][job], r["job_host_stalls_ms"].get(job, 0.0)
-        if outcome != "completed":
-            assert str(outcome).startswith("faulted") and stall >= HOST_STALL_EXCUSES_MS, (
-                f"{job} ended {outcome!r} (fault {r['job_faults'][job]}) with the host's longest stall in it "
-                f"{stall} ms (a fault is the host's only after one of >= {HOST_STALL_EXCUSES_MS} ms); {r}")
-            excused[job] = (outcome, stall)
-    assert r["jobs"]["disable"]["state"] == "inactive", r
-    assert r["daemon_fault"] is None or excused, r
+        outcome, fault = r["jobs"][job], r["job_faults"][job]
+        if outcome == "completed":
+            continue
+        stalls = [(ms, before) for ms, before in r["job_host_stalls"].get(job, ())
+                  if ms >= HOST_STALL_EXCUSES_MS and before <= JOB_END_AFTER_STALL_S * 1e3]
+        why = (f"{job} ended {outcome!r} (fault {fault}); the host's stalls in it (ms, ms before its end): "
+               f"{r['job_host_stalls'].get(job)}; a fault is the host's only by {HOST_STALL_REASONS}, within "
+               f"{JOB_END_AFTER_STALL_S} s of a stall of >= {HOST_STALL_EXCUSES_MS} ms; {r}")
+        assert str(outcome).startswith("faulted") and fault and fault["reason"] in HOST_STALL_REASONS and stalls, why
+        assert all(r["jobs"][f"{job}_recovery"]), why  # reset (and enable) after it
+        excused[job] = (outcome, stalls[0])
+    assert len(excused) <= 1, f"more than one job faulted: {excused}; {r}"
+    assert r["jobs"]["disable"]["state"] == "inactive" and r["daemon_fault"] is None, r
     if excused:
-        print(f"faults explained by the host's stalls (job: outcome, longest stall ms): {excused}")
+        print(f"a fault explained by the host's stall (job: outcome, (stall ms, ms before the job's end)): {excused}")
     assert r["sync_gaps_with_torque"] > 1000, r
     why = (f"largest gap unexplained by the host's vCPU stalls {r['max_unexplained_gap_periods']} periods "
            f"({r['unexplained_worst']}); the largest raw gap {r['max_gap_periods']} periods, "
@@ -92,15 +100,13 @@ def test_a_gap_is_excused_only_by_the_host_stalls_that_held_the_sync_back():
     # ...but a stall of the other CPU that ended within half a period (2 ms) of the SYNC held it
     # back (the SYNC came the moment that vCPU ran: a GIL holder or the relay was there)
     assert rest(0.056, {1: [(0.024, 0.0555)]}, cpus={0}) == 6.125
+    # ...not one still going on after the SYNC came (it did not hold it back)
+    assert rest(0.056, {1: [(0.024, 0.200)]}, cpus={0}) == 14.0
+    assert rest(0.056, {0: [(0.024, 0.200)]}, cpus={0}) == 6.0  # (the loop's own CPU: as before)
 
     lc = LoopCpu.__new__(LoopCpu)
     lc.samples = [(99.0, 1), (T + 0.010, 0)]  # moved to CPU 0 10 ms into the gap
-    lc.others = [(99.0, frozenset())]
     assert lc.seen(T, T + 0.056) == {0, 1} and lc.seen(T + 0.02, T + 0.05) == {0}
-    # another daemon thread running on CPU 1 from 20 ms into the gap: the GIL is there
-    lc.others = [(99.0, frozenset()), (T + 0.020, frozenset({1})), (T + 0.060, frozenset())]
-    assert lc.gil_seen(T, T + 0.056) == {1} and lc.gil_seen(T, T + 0.015) == set()
-    lc.others = [(99.0, frozenset())]
     # analyse() on made-up frames at 250 Hz with a drive enabled: the same rule per gap
     enabled = (0x0027).to_bytes(2, "little") + bytes(6)  # statusword OPERATION ENABLED
     frames = []
@@ -114,8 +120,7 @@ def test_a_gap_is_excused_only_by_the_host_stalls_that_held_the_sync_back():
     assert r["max_gap_periods"] == 14.0 and r["max_unexplained_gap_periods"] == 14.0, r
     lc.samples = [(99.0, 1)]
     assert analyse(frames, p, canaries=c, loop_cpu=lc)["max_unexplained_gap_periods"] == 6.5
-    # the loop on CPU 0, CPU 1 stopped by the host while another daemon thread ran there (it held
-    # the GIL the loop waits for): the stall is the host's
+    # the loop on CPU 0, CPU 1 stopped by the host until 1 ms before the SYNC: the host's
     lc.samples = [(99.0, 0)]
-    lc.others = [(99.0, frozenset()), (T + 0.025, frozenset({1})), (T + 0.055, frozenset())]
-    assert analyse(frames, p, canaries=c, loop_cpu=lc)["max_unexplained_gap_periods"] == 6.5
+    c.stalls = {1: [(T + 0.023, T + 0.055)]}
+    assert analyse(frames, p, canaries=c, loop_cpu=lc)["max_unexplained_gap_periods"] == 6.0

@@ -31,8 +31,10 @@ class Collector:
         self.sumsq = np.zeros((m, 3))
         self.n = np.zeros(m, dtype=int)
         self._done = np.zeros(m, dtype=bool)
+        self.skipped = np.zeros(m, dtype=int)  # an unsampled station's: cycles the loop missed over its window
         self.warning = None  # what the job said of the stations it left out
         self._k = 0
+        self._missed = None  # loop.missed at the last cycle seen
 
     def __call__(self, loop, now, js, est):
         if loop.plan is not self.plan or loop.plan_t0 is None:
@@ -40,10 +42,14 @@ class Collector:
         t = now - loop.plan_t0
         wins = self.plan.windows
         k = self._k
+        missed = loop.missed
         while k < len(wins) and t >= wins[k].t1:
+            if self.n[k] == 0 and self._missed is not None:
+                self.skipped[k] = missed - self._missed  # jumped over between the last cycle and this one
             self._finish(k, now)
             k += 1
         self._k = k
+        self._missed = missed
         if k < len(wins) and wins[k].t0 <= t:
             q = js.position
             if self.n[k] == 0:
@@ -81,9 +87,14 @@ class Collector:
 
     @property
     def unsampled(self) -> list[int]:
-        """The stations whose window no cycle of the loop ran in (in real time: a stall of
-        the host longer than the window; the loop skips the cycles it missed)."""
+        """The stations whose window no cycle of the loop ran in."""
         return [int(k) for k in np.flatnonzero(self.n == 0)]
+
+    @property
+    def stalled_over(self) -> list[int]:
+        """The unsampled stations the loop jumped over: it missed cycles across the window (in
+        real time a stall of the host longer than the window; the loop skips what it missed)."""
+        return [int(k) for k in np.flatnonzero((self.n == 0) & (self.skipped > 0))]
 
     def readings(self):
         """(q, sd, n, targets, index) of the sampled stations, in the plan's order; ``index``
