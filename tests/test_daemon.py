@@ -846,7 +846,11 @@ def test_a_standalone_real_time_run_puts_its_python_threads_at_the_helpers_prior
     at normal priority that holds the GIL when ordinary work preempts it holds the loop too."""
     import time
 
+    from benchmarks.sync_gaps import Canaries
+
     _skip_unless_fifo_permitted()
+    canaries = Canaries()  # the host's own stalls of the vCPUs, to judge the run's outcome by
+    t_start = time.time()
     p = subprocess.Popen(RPMCTL + ["track", "line", "--standalone", "--realtime", "--no-progress", "--json",
                                    "--output", str(tmp_path / "rt.mcap")], cwd=ROOT,
                          env=dict(os.environ, PYTHONPATH=str(ROOT)), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
@@ -864,12 +868,22 @@ def test_a_standalone_real_time_run_puts_its_python_threads_at_the_helpers_prior
     finally:
         if p.poll() is None:
             p.kill()
-    assert p.returncode == 0 and json.loads(out)["outcome"] == "completed", err[-2000:]
+        canaries.close()
     assert pol.count((os.SCHED_FIFO, 80)) == 1, pol  # the loop thread
     assert pol.count((os.SCHED_FIFO, 10)) >= 4, pol  # this thread, CAN receive, the recorder's, ...
     # left at normal scheduling: only threads that are not Python's (numpy's BLAS pool; the run's
     # cores are this process's, which it inherited)
     assert pol.count((os.SCHED_OTHER, 0)) <= len(os.sched_getaffinity(0)) - 1, pol
+    # the run completed, or its loop found a stall the host made: the VM's vCPUs stopped >= 40 ms
+    # (the canaries) in a run whose threads are at their priorities (above); a stall fault without
+    # one is rpmctl's
+    outcome = json.loads(out)["outcome"] if out.strip() else None
+    host = max((b - a for iv in canaries.stalls.values() for a, b in iv if b > t_start), default=0.0)
+    if outcome != "completed":
+        assert outcome in ("faulted (stall)", "faulted (missed_cycles)") and host >= 0.040, (
+            f"outcome {outcome!r}; the host's longest stall of a vCPU in the run {host * 1e3:.1f} ms; {err[-2000:]}")
+    else:
+        assert p.returncode == 0, err[-2000:]
 
 
 def test_helpers_at_or_above_the_loops_priority_are_refused_at_start(tmp_path):
