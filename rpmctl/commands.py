@@ -174,6 +174,9 @@ def _check_file(f: str, path: Path, profile, g) -> dict:
     data, _ = C._read_yaml(resolved)
     if "path" in data:
         traj = C.load_trajectory(path)
+        from .jobs import check_sampling
+
+        check_sampling(traj, profile.control.rate_hz)
         start = traj_start(traj)
         plan = plan_trajectory(traj, start, g, profile.limits)
         chk = check_plan(plan, g, profile.limits, profile.control.torque_limit_nm,

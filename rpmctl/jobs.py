@@ -1228,6 +1228,16 @@ def check_identifiable(engine: Engine, recorder: Optional[Recorder], traj: Traje
     return cond
 
 
+def check_sampling(traj: Trajectory, rate_hz: float) -> None:
+    """A sampling window shorter than the loop's period may hold no reading at all: refused
+    before motion (``calibrate``) and by ``rpmctl check``."""
+    period = 1.0 / rate_hz
+    if traj.samples is not None and traj.samples.average_s < period - 1e-12:
+        raise PlanningError(f"{traj.source or traj.name}: samples.average_s = {traj.samples.average_s:g} s is shorter "
+                            f"than the loop's period ({period:g} s at control.rate_hz {rate_hz:g}): allowed "
+                            f"{period:g} to 10 s", "samples.average_s")
+
+
 def _unsampled_stations(engine: Engine, recorder: Optional[Recorder], plan: Plan, col, set_id: int) -> None:
     """Stations whose sampling window no cycle ran in (a host stall longer than the window, in
     real time) are left out, with a warning in the log and the journal, as long as the sampled
@@ -1253,9 +1263,10 @@ def _unsampled_stations(engine: Engine, recorder: Optional[Recorder], plan: Plan
         raise RpmctlError(f"{what}: stopped before every station was sampled ({len(wins) - len(missed)} of "
                           f"{len(wins)}): station {where(unexplained)} had no cycle in its window")
     n_left = len(wins) - len(missed)
-    head = (f"{what}: {len(missed)} of {len(wins)} stations not sampled (the loop missed "
-            f"{', '.join(str(int(col.skipped[k])) for k in missed[:5])} cycles across their "
-            f"{wins[missed[0]].t1 - wins[missed[0]].t0:.3f} s windows: a stall of the host): station {where(missed)}")
+    jumps = sorted({int(col.skipped[k]) for k in missed})  # (one stall over several windows: one count)
+    head = (f"{what}: {len(missed)} of {len(wins)} stations not sampled (the loop did not run across their "
+            f"{wins[missed[0]].t1 - wins[missed[0]].t0:.3f} s windows: {', '.join(map(str, jumps))} cycles missed, "
+            f"a stall of the host or of this process): station {where(missed)}")
     if set_id == 0:
         g = engine.profile.geometry.to_geometry()
         targets = np.array([w.target for k, w in enumerate(wins) if col.n[k] > 0], float).reshape(-1, 2)
@@ -1264,6 +1275,11 @@ def _unsampled_stations(engine: Engine, recorder: Optional[Recorder], plan: Plan
             raise RpmctlError(f"{head}; the {n_left} sampled cannot identify the 12 parameters (condition number "
                               f"{cond:.3g}; allowed <= {REFUSED_CONDITION:g}, at least 12 stations)")
         msg = f"{head}; identified from the {n_left} sampled (condition number {cond:.3g})"
+        from .calibration.identify import MAX_PLANNED_CONDITION
+
+        if cond > MAX_PLANNED_CONDITION:
+            msg += (f": above the trusted {MAX_PLANNED_CONDITION:g} at the nominal geometry, the result will be "
+                    "marked not trusted")
     else:
         if n_left < max(1, (len(wins) + 1) // 2):  # the validation judges the result: half the circle at least
             raise RpmctlError(f"{head}; {n_left} left to validate with (at least half of them needed)")
@@ -1287,11 +1303,8 @@ def calibrate_collect_job(engine: Engine, traj: Trajectory, validation: Trajecto
     since = loop.cycle
     plan1, _ = plan_for(engine, traj)
     plan2, _ = plan_for(engine, validation, start=plan1.end)
-    period = engine.loop.period
-    for t in (traj, validation):  # a window shorter than a cycle may hold no reading at all
-        if t.samples is not None and t.samples.average_s < period - 1e-12:
-            raise PlanningError(f"{t.name}: samples.average_s = {t.samples.average_s:g} s is shorter than the loop's "
-                                f"period ({period:g} s): allowed {period:g} to 10 s", "samples.average_s")
+    for t in (traj, validation):
+        check_sampling(t, engine.profile.control.rate_hz)
     check_identifiable(engine, recorder, traj, plan1)
     readings = []
     warnings: list[str] = []

@@ -66,9 +66,10 @@ def test_a_station_the_loop_missed_is_left_out_with_a_warning(setup, tmp_path):
     # the other stations' readings are the undisturbed run's (lockstep: the same cycles) up to the stall
     assert np.array_equal(q[:5], full.cal[0][:5])
     (msg,) = col.warnings
-    assert msg.startswith(f"calibration path {traj.name}: 1 of 16 stations not sampled (the loop missed 13 cycles "
-                          "across their 0.040 s windows: a stall of the host)") and "station 5 (" in msg, msg
-    assert "identified from the 15 sampled (condition number" in msg, msg
+    assert msg.startswith(f"calibration path {traj.name}: 1 of 16 stations not sampled (the loop did not run across "
+                          "their 0.040 s windows: 13 cycles missed, a stall of the host or of this process)"), msg
+    assert "station 5 (" in msg and "identified from the 15 sampled (condition number 1.19e+04)" in msg, msg
+    assert "the result will be marked not trusted" in msg, msg  # above the trusted 1e4 without station 5
     assert msg in events  # the log says it, as the journal does
     assert len(col.val[0]) == len(full.val[0])  # the validation path is whole
     # the readings file keeps each station's number; identify reads it back without the missed one
@@ -128,5 +129,92 @@ def test_a_sampling_window_shorter_than_a_cycle_is_refused_before_motion(setup, 
         assert s.engine.loop.cycle == 0 or s.engine.loop.mode.name in ("IDLE",), s.engine.loop.mode
     finally:
         s.close()
-    assert e.value.field == "samples.average_s" and "0.0035 s is shorter than the loop's period (0.004 s)" in str(e.value)
-    assert "allowed 0.004 to 10 s" in str(e.value), str(e.value)
+    assert e.value.field == "samples.average_s", e.value.field
+    assert "samples.average_s = 0.0035 s is shorter than the loop's period (0.004 s at control.rate_hz 250): " \
+           "allowed 0.004 to 10 s" in str(e.value), str(e.value)
+
+
+def test_rpmctl_check_refuses_the_same_sampling_window(setup, tmp_path, capsys):
+    import json
+
+    import yaml
+
+    from rpmctl.cli import main
+
+    f = tmp_path / "short.yaml"
+    d = yaml.safe_load((DATA / "calibration_mini.yaml").read_text())
+    d["samples"]["average_s"] = 0.002  # (the file format allows >= 0.001 s; the loop here runs at 250 Hz)
+    f.write_text(yaml.safe_dump(d))
+    rc = main(["check", "--profile", str(DATA / "profile-250hz.yaml"), str(f), "--json"])
+    r = json.loads(capsys.readouterr().out)
+    (entry,) = r["files"]
+    assert rc == 2 and not entry["ok"] and entry["field"] == "samples.average_s" and entry["kind"] == "planning", r
+    assert "allowed 0.004 to 10 s" in entry["error"], entry
+
+
+class _Win:
+    def __init__(self, t0, t1, target=(0.29, 0.25)):
+        self.t0, self.t1, self.target = t0, t1, target
+
+
+class _Plan:
+    def __init__(self, windows):
+        self.windows = windows
+        self.name = "fake"
+
+
+def _cycle(col, plan, times, missed_at=()):
+    """The listener at loop times ``times`` (plan_t0 = 0); ``missed_at``: (time, cycles) the
+    loop's missed count rises by, at that cycle."""
+    from types import SimpleNamespace
+
+    loop = SimpleNamespace(plan=plan, plan_t0=0.0, missed=0)
+    rises = dict(missed_at)
+    for t in times:
+        loop.missed += rises.get(t, 0)
+        col(loop, t, SimpleNamespace(position=(0.1, 0.2, 0.3)), None)
+    col.finish_all(times[-1])
+
+
+def test_a_station_without_a_reading_and_without_a_missed_cycle_fails_the_calibration(setup):
+    """No cycle in a window and none missed (nothing the host did): the calibration fails, as
+    before this round, naming the station."""
+    from types import SimpleNamespace
+
+    from rpmctl.calibration.collect import Collector
+
+    prof, _, _ = setup
+    plan = _Plan([_Win(0.010, 0.020), _Win(0.0305, 0.0308), _Win(0.040, 0.050)])
+    col = Collector(plan, 1)
+    _cycle(col, plan, [k * 0.004 for k in range(16)])  # every cycle ran: 0.0305-0.0308 holds none
+    assert col.unsampled == [1] and col.stalled_over == []
+    with pytest.raises(RpmctlError, match=r"station 1 \(.*had no cycle in its window"):
+        jobs._unsampled_stations(SimpleNamespace(profile=prof, now=0.0), None, plan, col, 1)
+
+
+def test_one_stall_over_several_stations_and_the_validation_half_rule(setup):
+    from types import SimpleNamespace
+
+    from rpmctl.calibration.collect import Collector
+
+    prof, _, _ = setup
+    eng = SimpleNamespace(profile=prof, now=0.0)
+    wins = [_Win(0.010 + 0.02 * k, 0.018 + 0.02 * k) for k in range(6)]
+    times = [k * 0.004 for k in range(36)]
+    # one stall from 0.028 to 0.072 s (11 cycles): stations 1 and 2 jumped over
+    stalled = [t for t in times if not 0.028 < t < 0.072]
+    plan = _Plan(wins)
+    col = Collector(plan, 1)
+    _cycle(col, plan, stalled, missed_at=[(stalled[stalled.index(0.028) + 1], 10)])
+    assert col.stalled_over == [1, 2] and list(col.skipped[[1, 2]]) == [10, 10], col.skipped
+    jobs._unsampled_stations(eng, None, plan, col, 1)
+    assert col.warning.startswith("validation path fake: 2 of 6 stations not sampled (the loop did not run across "
+                                  "their 0.008 s windows: 10 cycles missed,"), col.warning
+    assert "validated on the 4 sampled" in col.warning
+    # a longer stall takes four of six: less than half left to validate with
+    stalled = [t for t in times if not 0.028 < t < 0.112]
+    col = Collector(plan, 1)
+    _cycle(col, plan, stalled, missed_at=[(stalled[stalled.index(0.028) + 1], 20)])
+    assert col.stalled_over == [1, 2, 3, 4]
+    with pytest.raises(RpmctlError, match="2 left to validate with"):
+        jobs._unsampled_stations(eng, None, plan, col, 1)

@@ -850,21 +850,23 @@ def test_a_standalone_real_time_run_puts_its_python_threads_at_the_helpers_prior
 
     _skip_unless_fifo_permitted()
     canaries = Canaries()  # the host's own stalls of the vCPUs, to judge the run's outcome by
-    t_start = time.time()
     p = subprocess.Popen(RPMCTL + ["track", "line", "--standalone", "--realtime", "--no-progress", "--json",
                                    "--output", str(tmp_path / "rt.mcap")], cwd=ROOT,
                          env=dict(os.environ, PYTHONPATH=str(ROOT)), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                          text=True)
+    t_loop = None  # when the loop thread was first seen at its priority
     try:
         pol, deadline = [], time.monotonic() + 60
         while p.poll() is None and time.monotonic() < deadline:
             pol = [x for v in _task_policies(p.pid).values() for x in v] or pol  # (the last while it ran)
             if (os.SCHED_FIFO, 80) in pol:
+                t_loop = time.time()
                 time.sleep(0.5)  # the loop runs: every thread is there, each at its priority
                 pol = [x for v in _task_policies(p.pid).values() for x in v] or pol
                 break
             time.sleep(0.02)
         out, err = p.communicate(timeout=120)
+        t_end = time.time()
     finally:
         if p.poll() is None:
             p.kill()
@@ -874,14 +876,21 @@ def test_a_standalone_real_time_run_puts_its_python_threads_at_the_helpers_prior
     # left at normal scheduling: only threads that are not Python's (numpy's BLAS pool; the run's
     # cores are this process's, which it inherited)
     assert pol.count((os.SCHED_OTHER, 0)) <= len(os.sched_getaffinity(0)) - 1, pol
-    # the run completed, or its loop found a stall the host made: the VM's vCPUs stopped >= 40 ms
-    # (the canaries) in a run whose threads are at their priorities (above); a stall fault without
-    # one is rpmctl's
-    outcome = json.loads(out)["outcome"] if out.strip() else None
-    host = max((b - a for iv in canaries.stalls.values() for a, b in iv if b > t_start), default=0.0)
+    # the run completed, or its loop found a stall the host made: a stall fault whose gap a stall of
+    # the VM's vCPUs (the canaries) while the loop ran was as long as (less 2 periods), in a run whose
+    # threads are at their priorities (above); any other fault, or a stall without one, is rpmctl's
+    import re
+
+    r = json.loads(out) if out.strip() else {}
+    outcome, fault = r.get("outcome"), r.get("fault") or {}
     if outcome != "completed":
-        assert outcome in ("faulted (stall)", "faulted (missed_cycles)") and host >= 0.040, (
-            f"outcome {outcome!r}; the host's longest stall of a vCPU in the run {host * 1e3:.1f} ms; {err[-2000:]}")
+        host = max((min(b, t_end) - max(a, t_loop) for iv in canaries.stalls.values() for a, b in iv
+                    if t_loop is not None and b > t_loop and a < t_end), default=0.0)
+        m = re.match(r"([0-9.]+) s since the last completed cycle", fault.get("detail", ""))
+        gap = float(m.group(1)) if m and fault.get("reason") == "stall" else None
+        assert gap is not None and host >= gap - 2e-3, (
+            f"outcome {outcome!r} ({fault}); the host's longest stall of a vCPU while the loop ran "
+            f"{host * 1e3:.1f} ms; {err[-2000:]}")
     else:
         assert p.returncode == 0, err[-2000:]
 

@@ -24,20 +24,39 @@ after a stall of the vCPU the loop was not on, with none on its own: the SYNC pa
 the simulator's socketcand server (which stamps it for the sniffer), and a daemon thread
 holding the GIL stops the loop.  So a run of stalls on another CPU counts too when it ended
 within half a period before the SYNC (not one still going on after it).  A job may end
-faulted only by a fault a host stall makes the loop find, within 2 s of a stall of >= 40 ms,
-one job a session; the session then resets (enables) and goes on."""
+faulted only by a fault a host stall makes the loop find (following_error, encoder_jump,
+torque_saturation within 2 s of a stall of >= 40 ms; a stall fault with a host stall as long
+as its gap; never the streak faults), one job a session; the session then resets (enables)
+and goes on."""
 
 from benchmarks.sync_gaps import measure
 
 BOUND_PERIODS = 12  # the benchmark's target is 5; up to 11.4 periods were left in 70 sessions
-# a job may end faulted only by what a stall of the host makes the loop find (its fault reaction
-# ended the job within JOB_END_AFTER_STALL_S of a stall of >= 10 periods at 250 Hz), one job a
-# session at most, and the session resets (and enables) and goes on.  A stall of 100 ms with a
+# a job may end faulted only by what a stall of the host makes the loop find, one job a session
+# at most, and the session then resets (and enables) and goes on.  A stall of 100 ms with a
 # drive holding its last torque (its SYNC window is 50 periods on the built-in builds) moved the
-# robot 160 mm off its path once, and the loop faulted it as it must (following_error).
+# robot 160 mm off its path once, and the loop faulted it as it must (following_error): such a
+# fault counts as the host's within JOB_END_AFTER_STALL_S of a stall of >= 10 periods at 250 Hz.
+# A stall fault only with a host stall as long as its gap (less 2 periods); the streak faults
+# (stale TPDOs, missed cycles: 50 cycles = 200 ms here) never: one stall of the host does not
+# make them.
 HOST_STALL_EXCUSES_MS = 40.0
 JOB_END_AFTER_STALL_S = 2.0
-HOST_STALL_REASONS = ("following_error", "stall", "stale_tpdo", "missed_cycles", "encoder_jump", "torque_saturation")
+AFTER_A_STALL = ("following_error", "encoder_jump", "torque_saturation")
+
+
+def host_explains(fault, stalls, period_s: float = 0.004) -> bool:
+    """Whether the host's stalls in a job ((ms, ms before the job's end), longest first) explain
+    its ``fault`` ({reason, detail})."""
+    import re
+
+    if not fault:
+        return False
+    if fault["reason"] == "stall":
+        m = re.match(r"([0-9.]+) s since the last completed cycle", fault.get("detail", ""))
+        return bool(m) and any(ms >= (float(m.group(1)) - 2 * period_s) * 1e3 for ms, _ in stalls)
+    return fault["reason"] in AFTER_A_STALL and any(
+        ms >= HOST_STALL_EXCUSES_MS and before <= JOB_END_AFTER_STALL_S * 1e3 for ms, before in stalls)
 
 
 def test_sync_never_pauses_with_torque_on_across_a_daemon_session(tmp_path):
@@ -48,12 +67,11 @@ def test_sync_never_pauses_with_torque_on_across_a_daemon_session(tmp_path):
         outcome, fault = r["jobs"][job], r["job_faults"][job]
         if outcome == "completed":
             continue
-        stalls = [(ms, before) for ms, before in r["job_host_stalls"].get(job, ())
-                  if ms >= HOST_STALL_EXCUSES_MS and before <= JOB_END_AFTER_STALL_S * 1e3]
+        stalls = r["job_host_stalls"].get(job, [])
         why = (f"{job} ended {outcome!r} (fault {fault}); the host's stalls in it (ms, ms before its end): "
-               f"{r['job_host_stalls'].get(job)}; a fault is the host's only by {HOST_STALL_REASONS}, within "
-               f"{JOB_END_AFTER_STALL_S} s of a stall of >= {HOST_STALL_EXCUSES_MS} ms; {r}")
-        assert str(outcome).startswith("faulted") and fault and fault["reason"] in HOST_STALL_REASONS and stalls, why
+               f"{stalls}; a fault is the host's only by {AFTER_A_STALL} within {JOB_END_AFTER_STALL_S} s of a "
+               f"stall of >= {HOST_STALL_EXCUSES_MS} ms, or a stall fault with a host stall as long; {r}")
+        assert str(outcome).startswith("faulted") and host_explains(fault, stalls), why
         assert all(r["jobs"][f"{job}_recovery"]), why  # reset (and enable) after it
         excused[job] = (outcome, stalls[0])
     assert len(excused) <= 1, f"more than one job faulted: {excused}; {r}"
@@ -66,6 +84,18 @@ def test_sync_never_pauses_with_torque_on_across_a_daemon_session(tmp_path):
            f"{r['largest_gap_left_periods']} of it left; stalls {r['machine_stalls']}; {r}")
     assert r["max_unexplained_gap_periods"] <= BOUND_PERIODS, why
     assert r["p999_unexplained_periods"] <= 5, why
+
+
+def test_a_job_fault_is_the_hosts_only_when_its_stalls_explain_it():
+    near = [(100.2, 350.0)]
+    assert host_explains({"reason": "following_error", "detail": "162.31 mm"}, near)
+    assert not host_explains({"reason": "following_error", "detail": "x"}, [(100.2, 2500.0)])  # long before the end
+    assert not host_explains({"reason": "following_error", "detail": "x"}, [(30.0, 100.0)])  # too short a stall
+    assert host_explains({"reason": "stall", "detail": "0.101 s since the last completed cycle (25 cycles missed)"}, near)
+    assert not host_explains({"reason": "stall", "detail": "0.210 s since the last completed cycle"}, near)
+    assert not host_explains({"reason": "stale_tpdo", "detail": "drive 1: no TPDO for 50 cycles"}, near)
+    assert not host_explains({"reason": "missed_cycles", "detail": "50 late cycles in a row"}, near)
+    assert not host_explains(None, near)
 
 
 def test_a_gap_is_excused_only_by_the_host_stalls_that_held_the_sync_back():
