@@ -877,7 +877,7 @@ def test_a_standalone_real_time_run_puts_its_python_threads_at_the_helpers_prior
     # cores are this process's, which it inherited)
     assert pol.count((os.SCHED_OTHER, 0)) <= len(os.sched_getaffinity(0)) - 1, pol
     # the run completed, or its loop found a stall the host made: a stall fault whose gap a stall of
-    # the VM's vCPUs (the canaries) while the loop ran was as long as (less 2 periods), in a run whose
+    # the VM's vCPUs (the canaries) while the loop ran was as long as (less 4 ms), in a run whose
     # threads are at their priorities (above); any other fault, or a stall without one, is rpmctl's
     import re
 
@@ -888,7 +888,8 @@ def test_a_standalone_real_time_run_puts_its_python_threads_at_the_helpers_prior
                     if t_loop is not None and b > t_loop and a < t_end), default=0.0)
         m = re.match(r"([0-9.]+) s since the last completed cycle", fault.get("detail", ""))
         gap = float(m.group(1)) if m and fault.get("reason") == "stall" else None
-        assert gap is not None and host >= gap - 2e-3, (
+        # (the loop's gap is the stall, up to a period either side, and the canary's 1 ms resolution)
+        assert gap is not None and host >= gap - 4e-3, (
             f"outcome {outcome!r} ({fault}); the host's longest stall of a vCPU while the loop ran "
             f"{host * 1e3:.1f} ms; {err[-2000:]}")
     else:

@@ -37,7 +37,7 @@ BOUND_PERIODS = 12  # the benchmark's target is 5; up to 11.4 periods were left 
 # drive holding its last torque (its SYNC window is 50 periods on the built-in builds) moved the
 # robot 160 mm off its path once, and the loop faulted it as it must (following_error): such a
 # fault counts as the host's within JOB_END_AFTER_STALL_S of a stall of >= 10 periods at 250 Hz.
-# A stall fault only with a host stall as long as its gap (less 2 periods); the streak faults
+# A stall fault only with a host stall as long as its gap (less 2 periods and 2 ms); the streak faults
 # (stale TPDOs, missed cycles: 50 cycles = 200 ms here) never: one stall of the host does not
 # make them.
 HOST_STALL_EXCUSES_MS = 40.0
@@ -54,7 +54,8 @@ def host_explains(fault, stalls, period_s: float = 0.004) -> bool:
         return False
     if fault["reason"] == "stall":
         m = re.match(r"([0-9.]+) s since the last completed cycle", fault.get("detail", ""))
-        return bool(m) and any(ms >= (float(m.group(1)) - 2 * period_s) * 1e3 for ms, _ in stalls)
+        # (the loop's gap is the stall, up to a period either side, and the canary's 1 ms resolution)
+        return bool(m) and any(ms >= (float(m.group(1)) - 2 * period_s - 0.002) * 1e3 for ms, _ in stalls)
     return fault["reason"] in AFTER_A_STALL and any(
         ms >= HOST_STALL_EXCUSES_MS and before <= JOB_END_AFTER_STALL_S * 1e3 for ms, before in stalls)
 
