@@ -4,6 +4,7 @@ stays within the drives' consumer time.  Real time on the in-process loopback wi
 simulator on the wall clock (its SYNC watch and heartbeat consumer run on their own thread),
 the path a real robot takes; the figures asserted leave room for a loaded machine."""
 
+import math
 import os
 import time
 
@@ -37,8 +38,40 @@ class Spy(can.Listener):
         return [b - a for a, b in zip(ts, ts[1:])]
 
 
+_HOST: dict = {}  # the current test's canaries (benchmarks.sync_gaps.Canaries)
+
+
+def host_explains(rig, d, lost: str, profile=None) -> bool:
+    """Whether the host's own stalls of the vCPUs (the canaries, SCHED_FIFO 99 per CPU) explain
+    drive ``d``'s lost watch: a stall at least as long as its SYNC window ("sync") or the
+    heartbeat consumer time ("heartbeat").  The simulated drives run in this process on the
+    wall clock: a stopped VM stops the master and them alike, and on resuming a drive finds the
+    SYNC or heartbeat late as a real one under a frozen master would (its watch is the drives'
+    own, as it must be).  Without canaries (SCHED_FIFO refused) nothing is explained."""
+    c = _HOST.get("canaries")
+    if c is None or not c.rt:
+        return False
+    if c.procs:
+        c.close()  # (the stalls are reported when the canaries stop)
+    longest = max((b - a for iv in c.stalls.values() for a, b in iv), default=0.0)
+    period = rig.hardware.config.period_s
+    window = d.spec.sync_loss_periods * period if lost == "sync" else (
+        profile.bus.master_heartbeat_ms * profile.bus.heartbeat_timeout_factor / 1000 if profile else math.inf)
+    return longest >= window - period
+
+
+def watch_kept(rig, d, profile=None) -> bool:
+    """No lost SYNC or heartbeat (nor their EMCY), or one the host's stalls explain."""
+    sync = d.sync_lost or 0x8700 in d.emcy_sent
+    hb = d.hb_lost or 0x8130 in d.emcy_sent
+    return (not sync or host_explains(rig, d, "sync", profile)) and (not hb or host_explains(rig, d, "heartbeat", profile))
+
+
 @pytest.fixture
 def machine(profile, build, no_gc_pauses):
+    from benchmarks.sync_gaps import Canaries
+
+    _HOST["canaries"] = canaries = Canaries()
     rig = build_rig(profile, build, lockstep=False)  # loopback, the simulator on the wall clock
     spy = Spy()
     spy_bus = rig.sim.network.bus._hub.bus(channel="spy")
@@ -49,6 +82,8 @@ def machine(profile, build, no_gc_pauses):
     yield rig, loop, runner, spy
     rig.close()
     spy_bus.shutdown()
+    canaries.close()
+    _HOST.clear()
 
 
 def warm_up(hw, n: int = 3) -> None:
@@ -59,11 +94,16 @@ def warm_up(hw, n: int = 3) -> None:
         time.sleep(0.001)
 
 
-def no_drive_faulted(rig):
+def no_drive_faulted(rig, profile=None):
     for d in rig.sim.drives:
-        assert not d.sync_lost and not d.hb_lost, (d.spec.node_id, d.fault_causes)
-        assert not {0x8700, 0x8130} & set(d.emcy_sent), (d.spec.node_id, d.emcy_sent)
-    assert rig.sim.states() == (S.SWITCH_ON_DISABLED,) * 3
+        assert watch_kept(rig, d, profile), (d.spec.node_id, d.fault_causes, d.emcy_sent, _stalls())
+    if all(not (d.sync_lost or d.hb_lost) for d in rig.sim.drives):
+        assert rig.sim.states() == (S.SWITCH_ON_DISABLED,) * 3
+
+
+def _stalls():
+    c = _HOST.get("canaries")
+    return None if c is None else {cpu: [round((b - a) * 1e3, 1) for a, b in iv if b - a > 0.01] for cpu, iv in c.stalls.items()}
 
 
 def test_a_long_idle_at_the_low_rate_keeps_the_drives_healthy(machine, profile):
@@ -91,7 +131,7 @@ def test_a_long_idle_at_the_low_rate_keeps_the_drives_healthy(machine, profile):
     hb = spy.gaps(pdo.HEARTBEAT_BASE + profile.bus.master_node_id)
     consumer = profile.bus.master_heartbeat_ms * profile.bus.heartbeat_timeout_factor / 1000
     assert max(hb) < consumer, (max(hb), consumer)  # the master heartbeat within the drives' consumer time
-    no_drive_faulted(rig)
+    no_drive_faulted(rig, profile)
     # the run ended at the full rate again: SYNC supervision restored on every drive that had it
     assert not runner.idle and not rig.hardware.at_idle_rate
     assert [d.sync_period_us for d in rig.sim.drives] == [int(round(profile.period_s * 1e6))] * 3
@@ -274,10 +314,11 @@ def after_idle(runner, seconds, act, then):
     return until
 
 
-def assert_drives_kept_their_watch(rig):
-    """No drive lost SYNC or the master's heartbeat, nor sent the EMCY of either."""
+def assert_drives_kept_their_watch(rig, profile=None):
+    """No drive lost SYNC or the master's heartbeat, nor sent the EMCY of either, unless a stall
+    of the host as long as the drive's window explains it (host_explains)."""
     for d in rig.sim.drives:
-        assert not d.sync_lost and not d.hb_lost and not {0x8700, 0x8130} & set(d.emcy_sent), (d.spec.node_id, d.emcy_sent)
+        assert watch_kept(rig, d, profile), (d.spec.node_id, d.emcy_sent, _stalls())
 
 
 def later(fn, s=0.005):
@@ -407,7 +448,7 @@ def test_a_restore_sdo_that_times_out_stops_neither_sync_nor_the_heartbeat(machi
     hb = spy.gaps(pdo.HEARTBEAT_BASE + profile.bus.master_node_id, st["t_req"] - 0.2, st["t_fault"] + 0.2)
     consumer = profile.bus.master_heartbeat_ms * profile.bus.heartbeat_timeout_factor / 1000
     assert max(hb) < consumer
-    assert_drives_kept_their_watch(rig)
+    assert_drives_kept_their_watch(rig, profile)
     assert [d.sync_period_us for d in rig.sim.drives] == [period_us] * 3
 
 
@@ -487,7 +528,7 @@ def test_drives_that_answer_sdo_slowly_keep_their_sync_watch_through_enter_and_l
     assert loop.mode is Mode.HOLD, loop.fault
     assert runner.stats.idle_entries == 1
     assert [d.sync_period_us for d in rig.sim.drives] == [period_us] * 3
-    assert_drives_kept_their_watch(rig)
+    assert_drives_kept_their_watch(rig, profile)
 
 
 def test_loop_wake_runs_the_next_idle_cycle_at_once(machine):
@@ -572,4 +613,36 @@ def test_a_shutdown_with_slow_drives_keeps_the_heartbeat_until_each_consumer_is_
     time.sleep(0.4)  # the drives' consumers would have fired by now
     for d in rig.sim.drives:
         assert d.consumer_time_s == 0 and d.sync_period_us == 0, d.spec.node_id
-        assert not d.sync_lost and not d.hb_lost and not {0x8700, 0x8130} & set(d.emcy_sent), (d.spec.node_id, d.emcy_sent)
+        assert watch_kept(rig, d, profile), (d.spec.node_id, d.emcy_sent, _stalls())
+
+
+def test_a_lost_watch_is_the_hosts_only_with_a_stall_as_long_as_the_window(machine, profile):
+    """host_explains: a drive's lost SYNC counts as the host's only after a stall of a vCPU as
+    long as its window (less a period), its lost heartbeat only after one as long as the consumer
+    time; without canaries, never."""
+    from types import SimpleNamespace
+
+    from benchmarks.sync_gaps import Canaries
+
+    rig = machine[0]
+    d = rig.sim.drives[0]
+    window = d.spec.sync_loss_periods * profile.period_s
+    consumer = profile.bus.master_heartbeat_ms * profile.bus.heartbeat_timeout_factor / 1000
+    real = _HOST["canaries"]
+    try:
+        fake = Canaries.__new__(Canaries)
+        fake.rt, fake.procs = True, []
+        fake.stalls = {0: [(100.0, 100.0 + window)], 1: []}
+        _HOST["canaries"] = fake
+        assert host_explains(rig, d, "sync", profile) and not host_explains(rig, d, "heartbeat", profile)
+        fake.stalls = {1: [(100.0, 100.0 + window - 2 * profile.period_s)]}
+        assert not host_explains(rig, d, "sync", profile)
+        fake.stalls = {1: [(100.0, 100.0 + consumer)]}
+        assert host_explains(rig, d, "heartbeat", profile)
+        fake.rt = False
+        assert not host_explains(rig, d, "sync", profile)
+        ok = SimpleNamespace(sync_lost=False, hb_lost=False, emcy_sent=[], spec=d.spec)
+        lost = SimpleNamespace(sync_lost=True, hb_lost=False, emcy_sent=[0x8700], spec=d.spec)
+        assert watch_kept(rig, ok, profile) and not watch_kept(rig, lost, profile)
+    finally:
+        _HOST["canaries"] = real
