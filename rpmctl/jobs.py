@@ -1239,15 +1239,16 @@ def check_sampling(traj: Trajectory, rate_hz: float) -> None:
 
 
 def _unsampled_stations(engine: Engine, recorder: Optional[Recorder], plan: Plan, col, set_id: int) -> None:
-    """Stations whose sampling window no cycle ran in (a host stall longer than the window, in
-    real time) are left out, with a warning in the log and the journal, as long as the sampled
-    ones still identify the parameters (the calibration path: at least 12 stations and the
-    condition number the path itself is held to before motion) or validate them (half the
-    validation path's stations); otherwise the calibration fails, naming them.  A station the
-    loop did not jump over (no cycle missed across its window) fails it as well."""
+    """Stations whose sampling window the loop jumped over (it missed cycles across it: in real
+    time a stall of the host, or of this process, longer than the window) are left out, with a
+    warning in the log and the journal, as long as the sampled ones still identify the
+    parameters (the calibration path: at least 12 stations and the condition number the path
+    itself is held to before motion) or validate them (half the validation path's stations);
+    otherwise the calibration fails, naming them.  A station the loop did not jump over (no
+    cycle missed across its window) fails it as well."""
     import numpy as np
 
-    from .calibration.identify import planned_conditioning
+    from .calibration.identify import MAX_PLANNED_CONDITION, planned_conditioning
     from .calibration.params import parse_datum
 
     missed = col.unsampled
@@ -1258,7 +1259,8 @@ def _unsampled_stations(engine: Engine, recorder: Optional[Recorder], plan: Plan
         return ", ".join(f"{k} ({wins[k].target[0] * 1e3:.1f}, {wins[k].target[1] * 1e3:.1f}) mm at "
                          f"{wins[k].t0:.3f}-{wins[k].t1:.3f} s" for k in ks[:5]) + (" ..." if len(ks) > 5 else "")
 
-    unexplained = [k for k in missed if k not in set(col.stalled_over)]
+    jumped = set(col.stalled_over)
+    unexplained = [k for k in missed if k not in jumped]
     if unexplained:  # no cycle missed there: not the host's; as before, the calibration fails
         raise RpmctlError(f"{what}: stopped before every station was sampled ({len(wins) - len(missed)} of "
                           f"{len(wins)}): station {where(unexplained)} had no cycle in its window")
@@ -1275,8 +1277,6 @@ def _unsampled_stations(engine: Engine, recorder: Optional[Recorder], plan: Plan
             raise RpmctlError(f"{head}; the {n_left} sampled cannot identify the 12 parameters (condition number "
                               f"{cond:.3g}; allowed <= {REFUSED_CONDITION:g}, at least 12 stations)")
         msg = f"{head}; identified from the {n_left} sampled (condition number {cond:.3g})"
-        from .calibration.identify import MAX_PLANNED_CONDITION
-
         if cond > MAX_PLANNED_CONDITION:
             msg += (f": above the trusted {MAX_PLANNED_CONDITION:g} at the nominal geometry, the result will be "
                     "marked not trusted")
