@@ -149,8 +149,8 @@ class Canaries:
     def excused(self, t_prev: float, t: float, period_s: float, cpus=None) -> float:
         """How much of the SYNC gap (t_prev, t] the host's stalls explain: on a CPU the loop
         thread was seen on in the gap (``cpus``; every CPU when not known; the others: below),
-        the run of stalls that ended within 1.5 periods before the SYNC came (that one held it back), with the stalls
-        before it that follow one another by less than a period; their overlap with the gap,
+        the run of stalls that ended within 1.5 periods before the SYNC came (that one held it
+        back), with the stalls before it that follow one another by less than a period; their overlap with the gap,
         the best CPU's.  The holes between the stalls of the run, and all before the run began,
         stay the daemon's: a loop already late when the host took its vCPU, a pause of its own
         on another CPU, a stall long before the SYNC.
