@@ -146,6 +146,12 @@ class Canaries:
                 self.stalls[cpu] = []
         self.procs = []
 
+    def stalls_between(self, a: float = -math.inf, b: float = math.inf) -> list[tuple[float, float]]:
+        """The stalls of any CPU that overlap [a, b]: (their length inside it, when they ended),
+        in s, longest first (call after close())."""
+        return sorted(((min(y, b) - max(x, a), y) for iv in self.stalls.values() for x, y in iv if y > a and x < b),
+                      reverse=True)
+
     def excused(self, t_prev: float, t: float, period_s: float, cpus=None) -> float:
         """How much of the SYNC gap (t_prev, t] the host's stalls explain: on a CPU the loop
         thread was seen on in the gap (``cpus``; every CPU when not known; the others: below),
@@ -305,6 +311,14 @@ def analyse(frames, period_s: float, nodes=(1, 2, 3), canaries: "Canaries | None
     return out
 
 
+def stall_fault_gap_s(fault) -> "float | None":
+    """The gap (s) of the loop's stall fault ({reason, detail}), None for any other fault."""
+    import re
+
+    m = re.match(r"([0-9.]+) s since the last completed cycle", (fault or {}).get("detail", ""))
+    return float(m.group(1)) if m and fault.get("reason") == "stall" else None
+
+
 def _phase_of(t: float, marks: dict) -> str:
     name, t0 = "before enable", None
     for k, v in marks.items():
@@ -437,10 +451,8 @@ def measure(tmp: Path, *, slow_client: bool = False, max_stall_s: float | None =
     out["job_host_stalls"] = {}
     if canaries is not None and canaries.rt:
         for job, t_done in done_at.items():
-            a = marks[job]
-            inside = sorted(((round((min(y, t_done) - max(x, a)) * 1e3, 1), round((t_done - y) * 1e3, 1))
-                             for iv in canaries.stalls.values() for x, y in iv if y > a and x < t_done), reverse=True)
-            out["job_host_stalls"][job] = inside[:5]
+            out["job_host_stalls"][job] = [(round(ms * 1e3, 1), round((t_done - end) * 1e3, 1))
+                                           for ms, end in canaries.stalls_between(marks[job], t_done)[:5]]
     faulted = [k for k, v in details.items() if v]
     warnings = [ln for ln in (tmp / "daemon.log").read_text().splitlines() if ln.startswith(("WARNING", "ERROR", "CRITICAL"))]
     out.update(session_s=round(wall, 1), jobs=results, job_faults=details,

@@ -1204,18 +1204,26 @@ class CalibrationCollected:
 REFUSED_CONDITION = 1e7
 
 
+def stations_conditioning(engine: Engine, targets) -> float:
+    """The identification's condition number for stations at ``targets`` (m), at the profile's
+    nominal geometry and the default datum (inf for fewer than 12)."""
+    import numpy as np
+
+    from .calibration.identify import planned_conditioning
+    from .calibration.params import parse_datum
+
+    g = engine.profile.geometry.to_geometry()
+    return planned_conditioning(np.array(targets, float).reshape(-1, 2), g, parse_datum("mean_length", g))
+
+
 def check_identifiable(engine: Engine, recorder: Optional[Recorder], traj: Trajectory, plan: Plan) -> float:
     """The identification's condition number for the path's stations, at the nominal geometry
     (default datum), before any motion: over ``REFUSED_CONDITION`` a planning error; over the
     report's trusted bound a warning in the log (the result will be marked not trusted)."""
-    import numpy as np
+    from .calibration.identify import MAX_PLANNED_CONDITION
 
-    from .calibration.identify import MAX_PLANNED_CONDITION, planned_conditioning
-    from .calibration.params import parse_datum
-
-    g = engine.profile.geometry.to_geometry()
-    targets = np.array([w.target for w in plan.windows], float).reshape(-1, 2)
-    cond = planned_conditioning(targets, g, parse_datum("mean_length", g))
+    targets = [w.target for w in plan.windows]
+    cond = stations_conditioning(engine, targets)
     if not cond <= REFUSED_CONDITION:
         raise PlanningError(f"calibration path {traj.name}: its {len(targets)} stations cannot identify the 12 "
                             f"parameters (condition number {cond:.3g} at the nominal geometry; allowed <= "
@@ -1238,18 +1246,15 @@ def check_sampling(traj: Trajectory, rate_hz: float) -> None:
                             f"{period:g} to 10 s", "samples.average_s")
 
 
-def _unsampled_stations(engine: Engine, recorder: Optional[Recorder], plan: Plan, col, set_id: int) -> None:
+def _unsampled_stations(engine: Engine, recorder: Optional[Recorder], plan: Plan, col, set_id: int) -> str:
     """Stations whose sampling window the loop jumped over (it missed cycles across it: in real
     time a stall of the host, or of this process, longer than the window) are left out, with a
     warning in the log and the journal, as long as the sampled ones still identify the
     parameters (the calibration path: at least 12 stations and the condition number the path
     itself is held to before motion) or validate them (half the validation path's stations);
     otherwise the calibration fails, naming them.  A station the loop did not jump over (no
-    cycle missed across its window) fails it as well."""
-    import numpy as np
-
-    from .calibration.identify import MAX_PLANNED_CONDITION, planned_conditioning
-    from .calibration.params import parse_datum
+    cycle missed across its window) fails it as well.  Returns the warning."""
+    from .calibration.identify import MAX_PLANNED_CONDITION
 
     missed = col.unsampled
     wins = plan.windows
@@ -1270,9 +1275,7 @@ def _unsampled_stations(engine: Engine, recorder: Optional[Recorder], plan: Plan
             f"{wins[missed[0]].t1 - wins[missed[0]].t0:.3f} s windows: {', '.join(map(str, jumps))} cycles missed, "
             f"a stall of the host or of this process): station {where(missed)}")
     if set_id == 0:
-        g = engine.profile.geometry.to_geometry()
-        targets = np.array([w.target for k, w in enumerate(wins) if col.n[k] > 0], float).reshape(-1, 2)
-        cond = planned_conditioning(targets, g, parse_datum("mean_length", g)) if len(targets) >= 12 else math.inf
+        cond = stations_conditioning(engine, [w.target for k, w in enumerate(wins) if col.n[k] > 0])
         if not cond <= REFUSED_CONDITION:
             raise RpmctlError(f"{head}; the {n_left} sampled cannot identify the 12 parameters (condition number "
                               f"{cond:.3g}; allowed <= {REFUSED_CONDITION:g}, at least 12 stations)")
@@ -1287,7 +1290,7 @@ def _unsampled_stations(engine: Engine, recorder: Optional[Recorder], plan: Plan
     log.warning("%s", msg)
     if recorder is not None:
         recorder.event(engine.now, "warning", msg)
-    col.warning = msg
+    return msg
 
 
 def calibrate_collect_job(engine: Engine, traj: Trajectory, validation: Trajectory, recorder: Recorder, *,
@@ -1318,10 +1321,8 @@ def calibrate_collect_job(engine: Engine, traj: Trajectory, validation: Trajecto
         if outcome.kind != "completed":
             return CalibrationCollected((), (), outcome)
         if not col.complete:
-            _unsampled_stations(engine, recorder, plan, col, set_id)
+            warnings.append(_unsampled_stations(engine, recorder, plan, col, set_id))
         readings.append(col.readings())
-        if col.warning is not None:
-            warnings.append(col.warning)
         if set_id == 0 and on_calibration_readings is not None:
             on_calibration_readings(readings[0])
     return CalibrationCollected(readings[0], readings[1], Outcome("completed"), warnings)

@@ -344,6 +344,8 @@ def plan_trajectory(traj: Trajectory, start, geometry=None, limits: Optional[Lim
     closed = isinstance(traj.path, CirclePath) and abs(abs(traj.path.sweep_deg) % 360.0) < 1e-9
     if traj.samples is not None:
         return _sampled(plan, traj, segs)
+    # each point's index in points_m, for the blend's errors
+    labels = polyline_indices(traj.path) if isinstance(traj.path, PolylinePath) else None
     for r in range(traj.repeats):
         forward = closed or r % 2 == 0
         run = segs if forward else [reverse(s) for s in reversed(segs)]
@@ -355,13 +357,9 @@ def plan_trajectory(traj: Trajectory, start, geometry=None, limits: Optional[Lim
 
             jerk = m.max_jerk_m_s3 or (limits.max_jerk_m_s3 if limits is not None else 100.0 * m.max_acceleration_m_s2)
             pts = [run[0].at(0.0)[0]] + [seg.at(seg.length)[0] for seg in run]
-            labels = None
-            if isinstance(traj.path, PolylinePath):  # each point's index in points_m, for the errors
-                labels = polyline_indices(traj.path)
-                labels = labels if forward else labels[::-1]
             bp = blend_polyline(pts, tolerance_m=m.blend_tolerance_mm * 1e-3, vmax=m.max_velocity_m_s,
                                 amax=m.max_acceleration_m_s2, jmax=jerk, source=str(traj.source or traj.name),
-                                labels=labels)
+                                labels=labels if forward or labels is None else labels[::-1])
             plan.move(f"path{r}.blended", bp.path, bp.profile)
     plan.dwell("final", plan.end, traj.settle_s)
     return plan

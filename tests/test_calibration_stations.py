@@ -207,10 +207,10 @@ def test_one_stall_over_several_stations_and_the_validation_half_rule(setup):
     col = Collector(plan, 1)
     _cycle(col, plan, stalled, missed_at=[(stalled[stalled.index(0.028) + 1], 10)])
     assert col.stalled_over == [1, 2] and list(col.skipped[[1, 2]]) == [10, 10], col.skipped
-    jobs._unsampled_stations(eng, None, plan, col, 1)
-    assert col.warning.startswith("validation path fake: 2 of 6 stations not sampled (the loop did not run across "
-                                  "their 0.008 s windows: 10 cycles missed,"), col.warning
-    assert "validated on the 4 sampled" in col.warning
+    msg = jobs._unsampled_stations(eng, None, plan, col, 1)
+    assert msg.startswith("validation path fake: 2 of 6 stations not sampled (the loop did not run across "
+                          "their 0.008 s windows: 10 cycles missed,"), msg
+    assert "validated on the 4 sampled" in msg
     # a longer stall takes four of six: less than half left to validate with
     stalled = [t for t in times if not 0.028 < t < 0.112]
     col = Collector(plan, 1)

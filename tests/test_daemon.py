@@ -846,7 +846,7 @@ def test_a_standalone_real_time_run_puts_its_python_threads_at_the_helpers_prior
     at normal priority that holds the GIL when ordinary work preempts it holds the loop too."""
     import time
 
-    from benchmarks.sync_gaps import Canaries
+    from benchmarks.sync_gaps import Canaries, stall_fault_gap_s
 
     _skip_unless_fifo_permitted()
     canaries = Canaries()  # the host's own stalls of the vCPUs, to judge the run's outcome by
@@ -879,15 +879,12 @@ def test_a_standalone_real_time_run_puts_its_python_threads_at_the_helpers_prior
     # the run completed, or its loop found a stall the host made: a stall fault whose gap a stall of
     # the VM's vCPUs (the canaries) while the loop ran was as long as (less 4 ms), in a run whose
     # threads are at their priorities (above); any other fault, or a stall without one, is rpmctl's
-    import re
-
     r = json.loads(out) if out.strip() else {}
     outcome, fault = r.get("outcome"), r.get("fault") or {}
     if outcome != "completed":
-        host = max((min(b, t_end) - max(a, t_loop) for iv in canaries.stalls.values() for a, b in iv
-                    if t_loop is not None and b > t_loop and a < t_end), default=0.0)
-        m = re.match(r"([0-9.]+) s since the last completed cycle", fault.get("detail", ""))
-        gap = float(m.group(1)) if m and fault.get("reason") == "stall" else None
+        stalls = canaries.stalls_between(t_loop, t_end) if t_loop is not None else []
+        host = stalls[0][0] if stalls else 0.0  # the longest while the loop ran
+        gap = stall_fault_gap_s(fault)
         # (the loop's gap is the stall, up to a period either side, and the canary's 1 ms resolution)
         assert gap is not None and host >= gap - 4e-3, (
             f"outcome {outcome!r} ({fault}); the host's longest stall of a vCPU while the loop ran "

@@ -53,7 +53,7 @@ def host_explains(rig, d, lost: str, profile=None) -> bool:
         return False
     if c.procs:
         c.close()  # (the stalls are reported when the canaries stop)
-    longest = max((b - a for iv in c.stalls.values() for a, b in iv), default=0.0)
+    longest = max((ms for ms, _ in c.stalls_between()), default=0.0)
     period = rig.hardware.config.period_s
     window = d.spec.sync_loss_periods * period if lost == "sync" else (
         profile.bus.master_heartbeat_ms * profile.bus.heartbeat_timeout_factor / 1000 if profile else math.inf)

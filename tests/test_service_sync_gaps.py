@@ -29,7 +29,7 @@ torque_saturation within 2 s of a stall of >= 40 ms; a stall fault with a host s
 as its gap; never the streak faults), one job a session; the session then resets (enables)
 and goes on."""
 
-from benchmarks.sync_gaps import measure
+from benchmarks.sync_gaps import measure, stall_fault_gap_s
 
 BOUND_PERIODS = 12  # the benchmark's target is 5; up to 11.4 periods were left in 70 sessions
 # a job may end faulted only by what a stall of the host makes the loop find, one job a session
@@ -48,14 +48,12 @@ AFTER_A_STALL = ("following_error", "encoder_jump", "torque_saturation")
 def host_explains(fault, stalls, period_s: float = 0.004) -> bool:
     """Whether the host's stalls in a job ((ms, ms before the job's end), longest first) explain
     its ``fault`` ({reason, detail})."""
-    import re
-
     if not fault:
         return False
+    gap = stall_fault_gap_s(fault)
     if fault["reason"] == "stall":
-        m = re.match(r"([0-9.]+) s since the last completed cycle", fault.get("detail", ""))
         # (the loop's gap is the stall, up to a period either side, and the canary's 1 ms resolution)
-        return bool(m) and any(ms >= (float(m.group(1)) - 2 * period_s - 0.002) * 1e3 for ms, _ in stalls)
+        return gap is not None and any(ms >= (gap - 2 * period_s - 0.002) * 1e3 for ms, _ in stalls)
     return fault["reason"] in AFTER_A_STALL and any(
         ms >= HOST_STALL_EXCUSES_MS and before <= JOB_END_AFTER_STALL_S * 1e3 for ms, before in stalls)
 

@@ -32,7 +32,6 @@ class Collector:
         self.n = np.zeros(m, dtype=int)
         self._done = np.zeros(m, dtype=bool)
         self.skipped = np.zeros(m, dtype=int)  # an unsampled station's: cycles the loop missed over its window
-        self.warning = None  # what the job said of the stations it left out
         self._k = 0
         self._missed = None  # loop.missed at the last cycle seen
 
